@@ -1,0 +1,3 @@
+from mocapstream.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,34 @@
+"""Sans-IO wire codecs: pure functions and small state machines from bytes to records and back.
+
+One module per format (``calc``, ``calc_legacy``, ``bvh``, ``bvh_string``); ``Framer`` cuts byte
+streams into frames. No sockets, no asyncio, no clocks in here.
+"""
+
+from __future__ import annotations
+
+from .errors import *  # noqa: F403
+from .errors import __all__ as _errors_all
+
+#: Format names as the command line spells them -> codec module name.
+FORMATS: dict[str, str] = {
+    "calc": "calc",
+    "calc-legacy": "calc_legacy",
+    "bvh": "bvh",
+    "bvh-legacy": "bvh",
+    "bvh-string": "bvh_string",
+}
+
+
+def __getattr__(name: str):
+    import importlib
+
+    if name == "Framer":
+        from .framer import Framer
+
+        return Framer
+    if name in set(FORMATS.values()):
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = ["FORMATS", "Framer", *_errors_all]

@@ -1,0 +1,127 @@
+"""Vectorised quaternion helpers, (x, y, z, w) order, Hamilton product, right-handed.
+
+Shared by the fixture generator, the record-to-BVH conversion and the tests so that one
+convention holds everywhere. Every function broadcasts over leading axes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
+
+_AXES = {"X": np.array([1.0, 0.0, 0.0]), "Y": np.array([0.0, 1.0, 0.0]),
+         "Z": np.array([0.0, 0.0, 1.0])}
+
+#: The six Euler orders a BVH broadcast can use.
+ROTATION_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+
+
+def multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b (apply b first, then a, to a vector)."""
+    ax, ay, az, aw = np.moveaxis(np.asarray(a), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b), -1, 0)
+    return np.stack(
+        (
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ),
+        axis=-1,
+    )
+
+
+def conjugate(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q)
+    return np.concatenate((-q[..., :3], q[..., 3:]), axis=-1)
+
+
+def normalize(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def canonical(q: np.ndarray) -> np.ndarray:
+    """The same rotation with w >= 0, so that q and -q compare equal."""
+    q = np.asarray(q)
+    return np.where(q[..., 3:4] < 0, -q, q)
+
+
+def from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    axis = np.asarray(axis, dtype=np.float64)
+    axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    half = np.asarray(angle, dtype=np.float64)[..., None] / 2.0
+    return np.concatenate((axis * np.sin(half), np.cos(half)), axis=-1)
+
+
+def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors v by unit quaternions q."""
+    q = np.asarray(q)
+    v = np.asarray(v)
+    u = q[..., :3]
+    w = q[..., 3:4]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def from_euler(angles_deg: np.ndarray, order: str) -> np.ndarray:
+    """q = q_a1(angle1) * q_a2(angle2) * q_a3(angle3) for order "a1a2a3" (BVH channel order)."""
+    order = _check_order(order)
+    angles = np.radians(np.asarray(angles_deg, dtype=np.float64))
+    out = None
+    for k, axis in enumerate(order):
+        qk = from_axis_angle(np.broadcast_to(_AXES[axis], (*angles.shape[:-1], 3)), angles[..., k])
+        out = qk if out is None else multiply(out, qk)
+    return out
+
+
+def to_euler(q: np.ndarray, order: str) -> np.ndarray:
+    """Inverse of ``from_euler``: angles in degrees, in channel order, via the rotation matrix."""
+    order = _check_order(order)
+    m = to_matrix(normalize(q))
+    i, j, k = ("XYZ".index(a) for a in order)
+    # R = R_i(a) R_j(b) R_k(c). sign = +1 for cyclic (XYZ, YZX, ZXY) orders.
+    sign = 1.0 if (j - i) % 3 == 1 else -1.0
+    sb = np.clip(sign * m[..., i, k], -1.0, 1.0)
+    b = np.arcsin(sb)
+    a = np.arctan2(-sign * m[..., j, k], m[..., k, k])
+    c = np.arctan2(-sign * m[..., i, j], m[..., i, i])
+    # Gimbal lock: put everything into the first angle.
+    lock = np.abs(sb) > 1.0 - 1e-9
+    if np.any(lock):
+        a_lock = np.arctan2(sign * m[..., k, j], m[..., j, j])
+        a = np.where(lock, a_lock, a)
+        c = np.where(lock, 0.0, c)
+    return np.degrees(np.stack((a, b, c), axis=-1))
+
+
+def to_matrix(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
+    return np.stack(
+        (
+            np.stack((1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)), -1),
+            np.stack((2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)), -1),
+            np.stack((2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)), -1),
+        ),
+        axis=-2,
+    )
+
+
+def angular_velocity(q0: np.ndarray, q1: np.ndarray, dt: float, *, body: bool = True) -> np.ndarray:
+    """Mean angular velocity (rad/s) taking q0 to q1 in dt; in the body frame unless told."""
+    d = multiply(conjugate(q0), q1) if body else multiply(q1, conjugate(q0))
+    d = canonical(d)
+    vec = d[..., :3]
+    s = np.linalg.norm(vec, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s[..., 0], d[..., 3])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        axis = np.where(s > 1e-12, vec / np.maximum(s, 1e-300), 0.0)
+    return axis * (angle / dt)[..., None]
+
+
+def _check_order(order: str) -> str:
+    order = order.upper()
+    if order not in ROTATION_ORDERS:
+        raise ValueError(f"rotation order must be one of {', '.join(ROTATION_ORDERS)}, not {order!r}")
+    return order
