@@ -123,5 +123,6 @@ def angular_velocity(q0: np.ndarray, q1: np.ndarray, dt: float, *, body: bool = 
 def _check_order(order: str) -> str:
     order = order.upper()
     if order not in ROTATION_ORDERS:
-        raise ValueError(f"rotation order must be one of {', '.join(ROTATION_ORDERS)}, not {order!r}")
+        known = ", ".join(ROTATION_ORDERS)
+        raise ValueError(f"rotation order must be one of {known}, not {order!r}")
     return order

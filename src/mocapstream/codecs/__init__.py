@@ -31,4 +31,4 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["FORMATS", "Framer", *_errors_all]
+__all__ = ["FORMATS", "Framer", *_errors_all]  # noqa: F405
