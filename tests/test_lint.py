@@ -15,7 +15,6 @@ def test_ruff_clean() -> None:
     ruff = shutil.which("ruff") or shutil.which("ruff", path=str(sys.prefix) + "/bin")
     if ruff is None:
         pytest.skip("ruff not installed (it comes with the test extra)")
-    result = subprocess.run(
-        [ruff, "check", "src", "tests", "tools", "fixtures"], cwd=REPO, capture_output=True, text=True
-    )
+    paths = ["src", "tests", "tools", "fixtures"]
+    result = subprocess.run([ruff, "check", *paths], cwd=REPO, capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
