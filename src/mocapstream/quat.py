@@ -120,6 +120,23 @@ def angular_velocity(q0: np.ndarray, q1: np.ndarray, dt: float, *, body: bool = 
     return axis * (angle / dt)[..., None]
 
 
+def slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Spherical interpolation from q0 (u = 0) to q1 (u = 1) along the shorter arc."""
+    q0 = normalize(q0)
+    q1 = normalize(q1)
+    u = np.asarray(u, dtype=np.float64)[..., None]
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.clip(np.abs(dot), 0.0, 1.0)
+    theta = np.arccos(dot)
+    s = np.sin(theta)
+    near = s < 1e-9
+    safe = np.where(near, 1.0, s)
+    w0 = np.where(near, 1.0 - u, np.sin((1.0 - u) * theta) / safe)
+    w1 = np.where(near, u, np.sin(u * theta) / safe)
+    return normalize(w0 * q0 + w1 * q1)
+
+
 def _check_order(order: str) -> str:
     order = order.upper()
     if order not in ROTATION_ORDERS:
