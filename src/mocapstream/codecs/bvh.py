@@ -1,0 +1,731 @@
+"""BVH binary frames as Axis Studio and Axis Neuron broadcast them (tokens 0xDDFF / 0xEEFF).
+
+A 64-byte header, then DataCount float32 values, then (DataVersion 2.x only) a trailer of rigid
+bodies and grounding records. The DataVersion alone selects the header layout:
+
+- below 1.1: the legacy Axis Neuron header (u32 DataCount, WithDisp, WithReference; no frame
+  index, no time code);
+- 1.1 up to below 2.0: Axis Studio's header (u16 DataCount, u8 flags, FrameIndex, time code);
+- 2.x: as 1.1 plus the trailer; u32 @58 holds flags (bit 31: the time-code word is wall time,
+  bit 30: grounding records follow the rigid bodies);
+- 3 and above: rejected.
+
+The wire says neither the skeleton order nor the rotation order, so ``decode`` takes both.
+Decoding is ``np.frombuffer`` on the payload; a Pose's quaternions are computed on first use
+(``Pose.quat``) so that building Poses stays cheap. ``decode_into`` fills a ``POSE_DTYPE`` array
+(quaternions included, vectorised over the frames) for the receiver's ring.
+
+Our decisions (see docs/PROTOCOL.md, section bvh): payload floats must be finite (NonFiniteValue
+otherwise); rigid-body and grounding floats are passed through unchecked; trailer counts are capped
+(``MAX_RIGID_BODIES``, ``MAX_GROUNDING``, ``MAX_GROUNDED``: Oversized above) so that a length field
+can never make a reader wait for, or allocate, gigabytes.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections import namedtuple
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..quat import ROTATION_ORDERS
+from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
+from ..skeleton import get as get_skeleton
+from .errors import (
+    BadDataCount,
+    BadEndToken,
+    BadStartToken,
+    NonFiniteValue,
+    Oversized,
+    TooShort,
+    TrailerTooShort,
+    UnknownVersion,
+)
+
+HEADER_SIZE = 64
+START_TOKEN = 0xDDFF
+END_TOKEN = 0xEEFF
+_START_BYTES = b"\xff\xdd"
+_END_BYTES = b"\xff\xee"
+
+#: Floats in the motion payload: WithDisp = 1 (6 per joint) and WithDisp = 0 (Hips 6, others 3).
+FLOATS_WITH_DISP = N_SEGMENTS * 6  # 354
+FLOATS_WITHOUT_DISP = 6 + (N_SEGMENTS - 1) * 3  # 180
+REFERENCE_FLOATS = 6
+
+RIGID_BODY_SIZE = 44
+GROUNDING_RECORD_SIZE = 128
+GROUNDING_FLOATS = 30
+#: Our caps on the 2.x trailer counts (Noitom documents none; far above any real take).
+MAX_RIGID_BODIES = 256
+MAX_GROUNDING = 64
+MAX_GROUNDED = 64
+
+FLAG_WALL_TIME = 1 << 31
+FLAG_GROUNDING = 1 << 30
+
+#: Versions as (major, minor, revision, build); on the wire the bytes are build, revision,
+#: minor, major.
+DEFAULT_VERSION = (1, 1, 0, 1)
+DEFAULT_LEGACY_VERSION = (1, 0, 0, 0)
+DEFAULT_TRAILER_VERSION = (2, 1, 0, 4)
+
+HEADERS = ("bvh", "bvh-legacy")
+
+# token, version, count, disp, ref, avatar, name, reserved, reserved, token
+_LEGACY = struct.Struct("<H4BIIII32sIIH")
+_STUDIO = struct.Struct("<H4BHBBI32sIIIIH")  # token, version, count, disp, ref, avatar, name,
+#                                              frame, reserved, timecode, reserved/flags, token
+_U32 = struct.Struct("<I")
+_U32_PAIR = struct.Struct("<II")
+assert _LEGACY.size == _STUDIO.size == HEADER_SIZE
+
+RIGID_BODY_DTYPE = np.dtype(
+    [
+        ("id", "<i4"),
+        ("unknown1", "<u4"),
+        ("unknown2", "<u4"),
+        ("status", "<i4"),
+        ("position", "<f4", (3,)),
+        ("rotation", "<f4", (4,)),
+    ]
+)
+GROUNDING_DTYPE = np.dtype(
+    [("joint_tag", "<u4"), ("lowest_index", "<u4"), ("values", "<f4", (GROUNDING_FLOATS,))]
+)
+assert RIGID_BODY_DTYPE.itemsize == RIGID_BODY_SIZE
+assert GROUNDING_DTYPE.itemsize == GROUNDING_RECORD_SIZE
+
+#: One pose per element, for the receiver's ring; frame -1 = the wire carries no frame index.
+POSE_DTYPE = np.dtype(
+    [
+        ("avatar", np.uint32),
+        ("frame", np.int64),
+        ("timecode", np.uint32),
+        ("recv_mono_ns", np.int64),
+        ("recv_wall_ns", np.int64),
+        ("translation", np.float32, (N_SEGMENTS, 3)),
+        ("euler", np.float32, (N_SEGMENTS, 3)),
+        ("quat", np.float32, (N_SEGMENTS, 4)),
+    ],
+    align=True,
+)
+
+BvhHeader = namedtuple(
+    "BvhHeader",
+    "version layout data_count with_disp with_reference avatar_index avatar_name frame_index "
+    "timecode flags",
+)
+BvhHeader.__doc__ = """A parsed header. version is (major, minor, revision, build); layout is
+"legacy", "1.1" or "2.x"; frame_index is None for the legacy layout; flags is 0 below 2.x."""
+
+SmpteTime = namedtuple("SmpteTime", "hour minute second frame rate_code")
+WallTime = namedtuple("WallTime", "hour minute second millisecond")
+
+
+@dataclass
+class RigidBody:
+    """One 44-byte rigid-body record of the 2.x trailer (two u32 fields are not understood)."""
+
+    id: int
+    unknown1: int
+    unknown2: int
+    status: int
+    position: np.ndarray  # (3,) f4
+    rotation: np.ndarray  # (4,) f4, x, y, z, w
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, RigidBody):
+            return NotImplemented
+        return (self.id, self.unknown1, self.unknown2, self.status) == (
+            other.id, other.unknown1, other.unknown2, other.status
+        ) and _same_floats(self.position, other.position) and _same_floats(
+            self.rotation, other.rotation
+        )
+
+
+@dataclass
+class Grounding:
+    """The 2.x grounding block: M records of 128 bytes, then the K joint tags that are grounded."""
+
+    records: np.ndarray  # GROUNDING_DTYPE, (M,)
+    grounded: tuple[int, ...] = ()
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Grounding):
+            return NotImplemented
+        return tuple(self.grounded) == tuple(other.grounded) and (
+            self.records.tobytes() == np.asarray(other.records, GROUNDING_DTYPE).tobytes()
+        )
+
+
+def _same_floats(a: np.ndarray, b: np.ndarray) -> bool:
+    return np.asarray(a, "<f4").tobytes() == np.asarray(b, "<f4").tobytes()
+
+
+@dataclass(eq=False)
+class Pose:
+    """One performer's BVH frame: per-joint translation (cm) and rotation (degrees, wire order).
+
+    ``translation`` rows of joints the wire does not carry (WithDisp = 0: all but Hips) are NaN.
+    ``quat`` (x, y, z, w) is q_a1(angle1) * q_a2(angle2) * q_a3(angle3) for rotation order
+    a1a2a3, computed from ``euler`` on first access unless given.
+    """
+
+    avatar_index: int
+    avatar_name: str
+    frame_index: int | None
+    translation: np.ndarray  # (59, 3) f4
+    euler: np.ndarray  # (59, 3) f4
+    rotation_order: str = "YXZ"
+    timecode: int = 0
+    timecode_kind: str | None = None  # "smpte", "wall" or None (absent)
+    with_disp: bool = True
+    reference: np.ndarray | None = None  # (6,) f4 when WithReference
+    rigid_bodies: list[RigidBody] = field(default_factory=list)
+    grounding: Grounding | None = None
+    version: tuple[int, int, int, int] | None = None
+    skeleton: str = AXIS_STUDIO.name
+    recv_mono_ns: int = 0
+    recv_wall_ns: int = 0
+    _quat: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def quat(self) -> np.ndarray:
+        if self._quat is None:
+            self._quat = euler_to_quat(self.euler, self.rotation_order).astype(np.float32)
+        return self._quat
+
+    @quat.setter
+    def quat(self, value: np.ndarray) -> None:
+        self._quat = value
+
+    @property
+    def smpte(self) -> SmpteTime | None:
+        return decode_smpte(self.timecode) if self.timecode_kind == "smpte" else None
+
+    @property
+    def wall_time(self) -> WallTime | None:
+        return decode_wall_time(self.timecode) if self.timecode_kind == "wall" else None
+
+
+# --- time code ------------------------------------------------------------------------------
+
+
+def decode_smpte(word: int) -> SmpteTime:
+    """Frame bits 0-9, second 10-15, minute 16-21, hour 22-26, rate code 27-31."""
+    return SmpteTime(
+        (word >> 22) & 0x1F, (word >> 16) & 0x3F, (word >> 10) & 0x3F, word & 0x3FF, word >> 27
+    )
+
+
+def encode_smpte(hour: int, minute: int, second: int, frame: int, rate_code: int = 0) -> int:
+    _check_bits(hour, 5, "hour"), _check_bits(minute, 6, "minute"), _check_bits(second, 6, "second")
+    _check_bits(frame, 10, "frame"), _check_bits(rate_code, 5, "rate code")
+    return frame | second << 10 | minute << 16 | hour << 22 | rate_code << 27
+
+
+def decode_wall_time(word: int) -> WallTime:
+    """2.x with flag bit 31: hour bits 0-4, minute 5-11, second 12-18, millisecond 19-31."""
+    return WallTime(word & 0x1F, (word >> 5) & 0x7F, (word >> 12) & 0x7F, word >> 19)
+
+
+def encode_wall_time(hour: int, minute: int, second: int, millisecond: int) -> int:
+    _check_bits(hour, 5, "hour"), _check_bits(minute, 7, "minute"), _check_bits(second, 7, "second")
+    _check_bits(millisecond, 13, "millisecond")
+    return hour | minute << 5 | second << 12 | millisecond << 19
+
+
+def _check_bits(value: int, bits: int, what: str) -> None:
+    if not 0 <= value < (1 << bits):
+        raise ValueError(f"{what} {value} does not fit in {bits} bits")
+
+
+# --- header and framing ---------------------------------------------------------------------
+
+
+def _layout(version: tuple[int, int, int, int]) -> str:
+    major, minor = version[0], version[1]
+    if major >= 3:
+        raise UnknownVersion(f"unknown BVH version {'.'.join(map(str, version))}")
+    if (major, minor) < (1, 1):
+        return "legacy"
+    return "1.1" if major < 2 else "2.x"
+
+
+def payload_floats(with_disp: bool, with_reference: bool) -> int:
+    """DataCount for a layout: 354 / 180 floats, plus 6 with the reference node."""
+    return (FLOATS_WITH_DISP if with_disp else FLOATS_WITHOUT_DISP) + (
+        REFERENCE_FLOATS if with_reference else 0
+    )
+
+
+_COUNTS = {(d, r): payload_floats(d, r) for d in (False, True) for r in (False, True)}
+
+
+def parse_header(buf: bytes | bytearray | memoryview, offset: int = 0) -> BvhHeader:
+    """Check and read one 64-byte header; the DataCount must match WithDisp / WithReference."""
+    held = len(buf) - offset
+    if held < HEADER_SIZE:
+        raise TooShort(f"BVH header needs {HEADER_SIZE} bytes, got {max(held, 0)}")
+    fields = _STUDIO.unpack_from(buf, offset)
+    token, build, revision, minor, major = fields[:5]
+    if token != START_TOKEN:
+        raise BadStartToken(f"BVH start token is {bytes(buf[offset:offset + 2]).hex()}, not ffdd")
+    if major >= 3:
+        _layout((major, minor, revision, build))
+    if fields[-1] != END_TOKEN:
+        raise BadEndToken(
+            f"BVH end token is {bytes(buf[offset + 62:offset + 64]).hex()}, not ffee"
+        )
+    version = (major, minor, revision, build)
+    if major < 1 or (major == 1 and minor < 1):
+        layout = "legacy"
+        _, _, _, _, _, count, disp, ref, avatar, name, _, _, _ = _LEGACY.unpack_from(buf, offset)
+        frame_index, timecode, flags = None, 0, 0
+    else:
+        layout = "1.1" if major < 2 else "2.x"
+        (_, _, _, _, _, count, disp, ref, avatar, name, frame_index, _, timecode, word, _) = fields
+        flags = word if major == 2 else 0
+    disp, ref = disp != 0, ref != 0
+    if count != _COUNTS[disp, ref]:
+        raise BadDataCount(
+            f"BVH DataCount {count} does not match WithDisp={int(disp)} "
+            f"WithReference={int(ref)} ({_COUNTS[disp, ref]} floats)"
+        )
+    nul = name.find(b"\0")
+    avatar_name = (name if nul < 0 else name[:nul]).decode("utf-8", "replace")
+    return BvhHeader(
+        version, layout, count, disp, ref, avatar, avatar_name, frame_index, timecode, flags
+    )
+
+
+def _check_start(buf, offset: int) -> bool:
+    """False when more bytes are needed; raises on a wrong start token or version."""
+    held = len(buf) - offset
+    if (held >= 1 and buf[offset] != 0xFF) or (held >= 2 and buf[offset + 1] != 0xDD):
+        raise BadStartToken(
+            f"BVH start token is {bytes(buf[offset:offset + 2]).hex()}, not ffdd"
+        )
+    if held >= 6:
+        _layout((buf[offset + 5], buf[offset + 4], buf[offset + 3], buf[offset + 2]))
+    return held >= HEADER_SIZE
+
+
+def frame_length(buf: bytes | bytearray | memoryview, offset: int = 0) -> int | None:
+    """Bytes of the whole frame starting at ``offset``; None while more bytes are needed.
+
+    Raises a DecodeError subclass as soon as the bytes held show the frame is invalid (start
+    token, version, end token, DataCount, trailer counts above our caps). For 2.x it walks the
+    trailer, reading each count only once its bytes are held.
+    """
+    if not _check_start(buf, offset):
+        return None
+    header = parse_header(buf, offset)
+    length = HEADER_SIZE + 4 * header.data_count
+    if header.layout != "2.x":
+        return length
+    end = _trailer_end(buf, offset + length, header.flags, need_more=None)
+    return None if end is None else end - offset
+
+
+def _trailer_end(buf, pos: int, flags: int, *, need_more):
+    """End offset of the 2.x trailer at ``pos``; ``need_more`` is returned when bytes run out
+    (None from frame_length) or, when it is an exception class, raised."""
+    end = len(buf)
+
+    def short(what: str):
+        if need_more is None:
+            return None
+        raise need_more(f"BVH trailer too short for {what}")
+
+    if pos + 4 > end:
+        return short("the rigid-body count")
+    (n,) = _U32.unpack_from(buf, pos)
+    if n > MAX_RIGID_BODIES:
+        raise Oversized(f"BVH rigid-body count {n} exceeds {MAX_RIGID_BODIES}")
+    pos += 4 + n * RIGID_BODY_SIZE
+    if flags & FLAG_GROUNDING:
+        if pos > end:
+            return short(f"{n} rigid bodies")
+        if pos + 4 > end:
+            return short("the grounding count")
+        (m,) = _U32.unpack_from(buf, pos)
+        if m > MAX_GROUNDING:
+            raise Oversized(f"BVH grounding count {m} exceeds {MAX_GROUNDING}")
+        pos += 4 + m * GROUNDING_RECORD_SIZE
+        if pos + 4 > end:
+            return short(f"{m} grounding records")
+        (k,) = _U32.unpack_from(buf, pos)
+        if k > MAX_GROUNDED:
+            raise Oversized(f"BVH grounded-joint count {k} exceeds {MAX_GROUNDED}")
+        pos += 4 + 4 * k
+        if pos > end:
+            return short(f"{k} grounded joints")
+    elif pos > end:
+        return short(f"{n} rigid bodies")
+    return pos
+
+
+# --- decode ---------------------------------------------------------------------------------
+
+
+def _check_order(rotation_order: str) -> str:
+    order = rotation_order.upper()
+    if order not in ROTATION_ORDERS:
+        raise ValueError(
+            f"rotation order must be one of {', '.join(ROTATION_ORDERS)}, not {rotation_order!r}"
+        )
+    return order
+
+
+def _frames(data) -> list[tuple[int, BvhHeader, int]]:
+    """(offset, header, end) of every frame in ``data``, which must hold whole frames only."""
+    out = []
+    offset, total = 0, len(data)
+    if total == 0:
+        raise TooShort(f"BVH header needs {HEADER_SIZE} bytes, got 0")
+    while offset < total:
+        header = parse_header(data, offset)
+        payload_end = offset + HEADER_SIZE + 4 * header.data_count
+        if payload_end > total:
+            raise TooShort(
+                f"BVH frame needs {payload_end - offset} bytes, got {total - offset}"
+            )
+        if header.layout == "2.x":
+            end = _trailer_end(data, payload_end, header.flags, need_more=TrailerTooShort)
+        else:
+            end = payload_end
+        out.append((offset, header, end))
+        offset = end
+    return out
+
+
+_F4 = np.dtype("<f4")
+_NAN_TRANSLATION = np.full((N_SEGMENTS, 3), np.nan, dtype=np.float32)
+
+
+def _payload(data, offset: int, header: BvhHeader) -> np.ndarray:
+    values = np.frombuffer(data, _F4, header.data_count, offset + HEADER_SIZE)
+    if not isinstance(data, bytes):
+        values = values.copy()  # the caller's buffer may be reused; bytes cannot change
+    # One dot product is finite exactly when every value is (or a value is above ~1e19, which
+    # the exact check below then clears): cheaper than np.isfinite on the hot path.
+    if not math.isfinite(values.dot(values)):
+        bad = np.flatnonzero(~np.isfinite(values))
+        if len(bad):
+            raise NonFiniteValue(f"BVH payload float {int(bad[0])} is {values[bad[0]]}")
+    return values
+
+
+def _split(values: np.ndarray, header: BvhHeader):
+    """(translation, euler, reference) views/arrays from a checked payload."""
+    reference = None
+    if header.with_reference:
+        reference, values = values[:REFERENCE_FLOATS], values[REFERENCE_FLOATS:]
+    if header.with_disp:
+        joints = values.reshape(N_SEGMENTS, 6)
+        return joints[:, :3], joints[:, 3:], reference
+    translation = _NAN_TRANSLATION.copy()
+    translation[0] = values[:3]
+    return translation, values[3:].reshape(N_SEGMENTS, 3), reference
+
+
+def _trailer(data, pos: int, flags: int) -> tuple[list[RigidBody], Grounding | None]:
+    (n,) = _U32.unpack_from(data, pos)
+    pos += 4
+    bodies = [
+        RigidBody(int(r["id"]), int(r["unknown1"]), int(r["unknown2"]), int(r["status"]),
+                  r["position"].copy(), r["rotation"].copy())
+        for r in np.frombuffer(data, RIGID_BODY_DTYPE, count=n, offset=pos)
+    ]
+    pos += n * RIGID_BODY_SIZE
+    if not flags & FLAG_GROUNDING:
+        return bodies, None
+    (m,) = _U32.unpack_from(data, pos)
+    pos += 4
+    records = np.frombuffer(data, GROUNDING_DTYPE, count=m, offset=pos).copy()
+    pos += m * GROUNDING_RECORD_SIZE
+    (k,) = _U32.unpack_from(data, pos)
+    tags = tuple(int(t) for t in np.frombuffer(data, "<u4", count=k, offset=pos + 4))
+    return bodies, Grounding(records, tags)
+
+
+def decode(
+    data: bytes | bytearray | memoryview,
+    rotation_order: str = "YXZ",
+    skeleton: Skeleton | str = AXIS_STUDIO,
+) -> list[Pose]:
+    """Every frame held by ``data`` (whole frames back to back) as Poses."""
+    order = rotation_order if rotation_order in ROTATION_ORDERS else _check_order(rotation_order)
+    skeleton_name = skeleton.name if isinstance(skeleton, Skeleton) else get_skeleton(skeleton).name
+    poses = []
+    for offset, header, _end in _frames(data):
+        values = _payload(data, offset, header)
+        translation, euler, reference = _split(values, header)
+        bodies, grounding = [], None
+        if header.layout == "2.x":
+            bodies, grounding = _trailer(data, offset + HEADER_SIZE + 4 * header.data_count,
+                                         header.flags)
+        kind = None
+        if header.timecode:
+            kind = "wall" if header.flags & FLAG_WALL_TIME else "smpte"
+        poses.append(
+            Pose(
+                header.avatar_index, header.avatar_name, header.frame_index, translation, euler,
+                order, header.timecode, kind, header.with_disp, reference, bodies, grounding,
+                header.version, skeleton_name,
+            )
+        )
+    return poses
+
+
+def decode_into(
+    data: bytes | bytearray | memoryview, out: np.ndarray, rotation_order: str = "YXZ"
+) -> int:
+    """Write every frame of ``data`` into ``out`` (POSE_DTYPE, at least as long); return the count.
+
+    Nothing is written unless the whole of ``data`` decodes. Receive times are left as they are
+    (the caller stamps them); quaternions are computed vectorised over the frames.
+    """
+    order = _check_order(rotation_order)
+    frames = _frames(data)
+    n = len(frames)
+    if out.dtype != POSE_DTYPE:
+        raise TypeError(f"out must be a POSE_DTYPE array, not {out.dtype}")
+    if len(out) < n:
+        raise ValueError(f"out holds {len(out)} poses, data has {n} frames")
+    parts = [(_split(_payload(data, off, h), h), h) for off, h, _ in frames]
+    dest = out[:n]
+    for i, ((translation, euler, _), h) in enumerate(parts):
+        rec = dest[i]
+        rec["avatar"] = h.avatar_index
+        rec["frame"] = -1 if h.frame_index is None else h.frame_index
+        rec["timecode"] = h.timecode
+        rec["translation"] = translation
+        rec["euler"] = euler
+    dest["quat"] = euler_to_quat(dest["euler"], order)
+    return n
+
+
+def poses_to_array(poses: Iterable[Pose]) -> np.ndarray:
+    """Poses as a POSE_DTYPE array (frame -1 where the pose has no frame index)."""
+    poses = list(poses)
+    out = np.zeros(len(poses), dtype=POSE_DTYPE)
+    for rec, p in zip(out, poses, strict=True):
+        rec["avatar"] = p.avatar_index
+        rec["frame"] = -1 if p.frame_index is None else p.frame_index
+        rec["timecode"] = p.timecode
+        rec["recv_mono_ns"] = p.recv_mono_ns
+        rec["recv_wall_ns"] = p.recv_wall_ns
+        rec["translation"] = p.translation
+        rec["euler"] = p.euler
+        rec["quat"] = p.quat
+    return out
+
+
+# --- Euler angles to quaternions, fast -------------------------------------------------------
+
+_UNIT = {"X": 0, "Y": 1, "Z": 2}
+
+
+def _basis_product(axes: Sequence[int]) -> np.ndarray:
+    """The quaternion product of the imaginary units named by ``axes`` (x, y, z, w)."""
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    for a in axes:
+        u = np.zeros(4)
+        u[a] = 1.0
+        x1, y1, z1, w1 = q
+        x2, y2, z2, w2 = u
+        q = np.array([
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        ])
+    return q
+
+
+def _euler_matrix(order: str) -> np.ndarray:
+    """(8, 4): q = sum over (i, j, k) in {c, s}^3 of h1_i h2_j h3_k times this row.
+
+    Each elemental rotation is c_k + s_k u_k (half angles); expanding the product of three gives
+    eight monomials, each a signed basis quaternion.
+    """
+    axes = [_UNIT[a] for a in order]
+    rows = []
+    for i in (0, 1):
+        for j in (0, 1):
+            for k in (0, 1):
+                picked = [a for a, on in zip(axes, (i, j, k), strict=True) if on]
+                rows.append(_basis_product(picked))
+    return np.array(rows)
+
+
+_EULER_MATRICES = {order: _euler_matrix(order) for order in ROTATION_ORDERS}
+
+
+def euler_to_quat(angles_deg: np.ndarray, order: str) -> np.ndarray:
+    """Same as ``quat.from_euler`` (q_a1 * q_a2 * q_a3), as one matrix product: fast for BVH."""
+    half = np.radians(np.asarray(angles_deg, dtype=np.float64)) * 0.5
+    cs = np.stack((np.cos(half), np.sin(half)))  # (2, ..., 3)
+    a, b, c = cs[..., 0], cs[..., 1], cs[..., 2]  # (2, ...)
+    mono = a[:, None, None] * b[None, :, None] * c[None, None, :]  # (2, 2, 2, ...)
+    mono = mono.reshape(8, -1)
+    q = _EULER_MATRICES[_check_order(order)].T @ mono  # (4, n)
+    return q.T.reshape(*np.shape(angles_deg)[:-1], 4)
+
+
+# --- encode ---------------------------------------------------------------------------------
+
+
+def _wire_version(version: Sequence[int]) -> tuple[int, int, int, int]:
+    major, minor, revision, build = (int(v) for v in version)
+    for v in (major, minor, revision, build):
+        if not 0 <= v <= 255:
+            raise ValueError(f"version part {v} is not a byte")
+    return build, revision, minor, major
+
+
+def _choose_version(pose: Pose, header: str, version) -> tuple[int, int, int, int]:
+    if header not in HEADERS:
+        raise ValueError(f"header must be one of {', '.join(HEADERS)}, not {header!r}")
+    if version is None:
+        version = pose.version
+        if version is None or (_layout(tuple(version)) == "legacy") != (header == "bvh-legacy"):
+            version = DEFAULT_LEGACY_VERSION if header == "bvh-legacy" else DEFAULT_VERSION
+    version = tuple(int(v) for v in version)
+    layout = _layout(version)
+    if (layout == "legacy") != (header == "bvh-legacy"):
+        raise ValueError(
+            f"version {'.'.join(map(str, version))} selects the {layout} layout, "
+            f"not header {header!r}"
+        )
+    return version
+
+
+def _encode_name(name: str) -> bytes:
+    raw = name.encode("utf-8")
+    if len(raw) > 31:
+        raise ValueError(f"avatar name is {len(raw)} bytes in UTF-8; at most 31 fit")
+    return raw
+
+
+def payload_values(pose: Pose, *, with_disp: bool, with_reference: bool) -> np.ndarray:
+    """The DataCount floats of a pose in wire order (shared with the BVH string codec)."""
+    euler = np.asarray(pose.euler, dtype=np.float32).reshape(N_SEGMENTS, 3)
+    translation = np.asarray(pose.translation, dtype=np.float32).reshape(N_SEGMENTS, 3)
+    if with_disp:
+        motion = np.concatenate((translation, euler), axis=1).reshape(-1)
+    else:
+        motion = np.concatenate((translation[0], euler.reshape(-1)))
+    if with_reference:
+        ref = pose.reference
+        ref = np.zeros(REFERENCE_FLOATS, np.float32) if ref is None else np.asarray(ref, "<f4")
+        if ref.shape != (REFERENCE_FLOATS,):
+            raise ValueError(f"reference must hold {REFERENCE_FLOATS} floats, not {ref.shape}")
+        motion = np.concatenate((ref, motion))
+    if not np.isfinite(motion).all():
+        bad = int(np.flatnonzero(~np.isfinite(motion))[0])
+        raise ValueError(
+            f"pose value {bad} of the payload is {motion[bad]}: BVH values must be finite"
+            + (" (translations of joints other than Hips are absent: encode with with_disp="
+               "False)" if with_disp and not np.isfinite(translation).all() else "")
+        )
+    return motion.astype("<f4", copy=False)
+
+
+def _encode_trailer(pose: Pose) -> bytes:
+    bodies = pose.rigid_bodies or []
+    if len(bodies) > MAX_RIGID_BODIES:
+        raise ValueError(f"{len(bodies)} rigid bodies exceed {MAX_RIGID_BODIES}")
+    arr = np.zeros(len(bodies), RIGID_BODY_DTYPE)
+    for rec, b in zip(arr, bodies, strict=True):
+        rec["id"], rec["unknown1"], rec["unknown2"], rec["status"] = (
+            b.id, b.unknown1, b.unknown2, b.status
+        )
+        rec["position"], rec["rotation"] = b.position, b.rotation
+    parts = [_U32.pack(len(bodies)), arr.tobytes()]
+    g = pose.grounding
+    if g is not None:
+        records = np.asarray(g.records, GROUNDING_DTYPE).reshape(-1)
+        if len(records) > MAX_GROUNDING or len(g.grounded) > MAX_GROUNDED:
+            raise ValueError("too many grounding records or grounded joints")
+        parts += [_U32.pack(len(records)), records.tobytes(), _U32.pack(len(g.grounded)),
+                  np.asarray(g.grounded, "<u4").tobytes()]
+    return b"".join(parts)
+
+
+def encode(
+    pose: Pose,
+    *,
+    header: str = "bvh",
+    with_disp: bool = True,
+    with_reference: bool = False,
+    version: Sequence[int] | None = None,
+) -> bytes:
+    """One frame's bytes. ``header`` "bvh" writes Axis Studio's 1.1 layout (2.x with trailer when
+    the version says 2), "bvh-legacy" the Axis Neuron layout.
+
+    ``version=None`` uses the pose's own version when it selects the same layout, otherwise
+    1.1.0.1 ("bvh") or 1.0.0.0 ("bvh-legacy"). A 2.x frame sets flag bit 31 when the pose's
+    time code is wall time and bit 30 (with the grounding block) when it has grounding. The
+    reference node, when asked for and absent from the pose, is written as six zeros.
+    """
+    ver = _choose_version(pose, header, version)
+    layout = _layout(ver)
+    values = payload_values(pose, with_disp=with_disp, with_reference=with_reference)
+    name = _encode_name(pose.avatar_name)
+    wire_version = _wire_version(ver)
+    count = len(values)
+    if layout == "legacy":
+        head = _LEGACY.pack(START_TOKEN, *wire_version, count, int(with_disp),
+                            int(with_reference), pose.avatar_index, name, 0, 0, END_TOKEN)
+        return head + values.tobytes()
+    flags = 0
+    if pose.timecode_kind == "wall":
+        if layout != "2.x":
+            raise ValueError("a wall-time time code needs a 2.x version")
+        flags |= FLAG_WALL_TIME
+    trailer = b""
+    if layout == "2.x":
+        if pose.grounding is not None:
+            flags |= FLAG_GROUNDING
+        trailer = _encode_trailer(pose)
+    frame_index = 0 if pose.frame_index is None else pose.frame_index
+    head = _STUDIO.pack(START_TOKEN, *wire_version, count, int(with_disp), int(with_reference),
+                        pose.avatar_index, name, frame_index & 0xFFFFFFFF, 0,
+                        pose.timecode & 0xFFFFFFFF, flags, END_TOKEN)
+    return head + values.tobytes() + trailer
+
+
+__all__ = [
+    "DEFAULT_LEGACY_VERSION",
+    "DEFAULT_TRAILER_VERSION",
+    "DEFAULT_VERSION",
+    "FLAG_GROUNDING",
+    "FLAG_WALL_TIME",
+    "HEADER_SIZE",
+    "POSE_DTYPE",
+    "BvhHeader",
+    "Grounding",
+    "Pose",
+    "RigidBody",
+    "SmpteTime",
+    "WallTime",
+    "decode",
+    "decode_into",
+    "decode_smpte",
+    "decode_wall_time",
+    "encode",
+    "encode_smpte",
+    "encode_wall_time",
+    "euler_to_quat",
+    "frame_length",
+    "parse_header",
+    "payload_floats",
+    "poses_to_array",
+]
