@@ -1,0 +1,154 @@
+"""BVH string frames, Axis Neuron's text form: ``"<avatarIndex> <avatarName> v0 v1 ... vN ||"``.
+
+The values follow the binary payload's layout (354 floats with displacement, 180 without, six
+more first with the reference node). The text carries no version, frame index or time code, so
+its Poses have ``frame_index`` None. Known only from community decoders (Noitom's Linux library
+rejects the format), so most of this is our reading; see docs/PROTOCOL.md, section bvh-string.
+
+Avatar names with spaces: the value count is one of four known counts, so the decoder takes as
+the name whatever tokens precede the values, choosing the shortest name whose remaining tokens
+are all numbers of a known count; runs of whitespace inside a name come back as one space.
+The encoder refuses names holding ``||`` or line breaks, which would break the framing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
+from ..skeleton import get as get_skeleton
+from .bvh import (
+    FLOATS_WITH_DISP,
+    FLOATS_WITHOUT_DISP,
+    REFERENCE_FLOATS,
+    Pose,
+    _check_order,
+    payload_values,
+)
+from .errors import BadText, NonFiniteValue, Oversized
+
+DELIMITER = b"||"
+#: Longest text frame we accept: 360 values of 32 characters, a name and slack.
+MAX_TEXT = 16384
+
+_COUNTS = {
+    # value count -> (with_disp, with_reference)
+    FLOATS_WITH_DISP: (True, False),
+    FLOATS_WITH_DISP + REFERENCE_FLOATS: (True, True),
+    FLOATS_WITHOUT_DISP: (False, False),
+    FLOATS_WITHOUT_DISP + REFERENCE_FLOATS: (False, True),
+}
+
+
+def _frames_of(text: str | bytes | bytearray | memoryview) -> list[str]:
+    if isinstance(text, str):
+        raw = text
+    else:
+        try:
+            raw = bytes(text).decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise BadText(f"BVH string is not UTF-8 (byte {exc.start})") from None
+    if len(raw) > MAX_TEXT * 64:
+        raise Oversized(f"BVH string of {len(raw)} characters exceeds {MAX_TEXT * 64}")
+    parts = [p for p in raw.split("||") if p.strip()]
+    if not parts:
+        raise BadText("BVH string frame is empty")
+    return parts
+
+
+def _decode_one(frame: str, order: str, skeleton_name: str, with_disp: bool | None) -> Pose:
+    if len(frame) > MAX_TEXT:
+        raise Oversized(f"BVH string frame of {len(frame)} characters exceeds {MAX_TEXT}")
+    tokens = frame.split()
+    if not tokens:
+        raise BadText("BVH string frame is empty")
+    try:
+        avatar_index = int(tokens[0])
+    except ValueError:
+        raise BadText(f"BVH string avatar index {tokens[0][:20]!r} is not an integer") from None
+    if not 0 <= avatar_index <= 0xFFFFFFFF:
+        raise BadText(f"BVH string avatar index {avatar_index} is out of range")
+    rest = tokens[1:]
+    counts = [c for c, (disp, _) in _COUNTS.items() if with_disp is None or disp == with_disp]
+    # Shortest name first: the largest count that fits.
+    values = None
+    for count in sorted(counts, reverse=True):
+        k = len(rest) - count
+        if k < 0:
+            continue
+        try:
+            values = np.array([float(t) for t in rest[k:]], dtype=np.float32)
+        except ValueError:
+            continue
+        name_tokens = rest[:k]
+        break
+    if values is None:
+        known = "/".join(str(c) for c in sorted(counts))
+        raise BadText(
+            f"BVH string has {len(rest)} tokens after the avatar index; expected a name and "
+            f"{known} numbers"
+        )
+    if not np.isfinite(values).all():
+        bad = int(np.flatnonzero(~np.isfinite(values))[0])
+        raise NonFiniteValue(f"BVH string value {bad} is {values[bad]}")
+    disp, ref = _COUNTS[len(values)]
+    reference = None
+    if ref:
+        reference, values = values[:REFERENCE_FLOATS], values[REFERENCE_FLOATS:]
+    if disp:
+        joints = values.reshape(N_SEGMENTS, 6)
+        translation, euler = joints[:, :3], joints[:, 3:]
+    else:
+        translation = np.full((N_SEGMENTS, 3), np.nan, dtype=np.float32)
+        translation[0] = values[:3]
+        euler = values[3:].reshape(N_SEGMENTS, 3)
+    return Pose(
+        avatar_index=avatar_index,
+        avatar_name=" ".join(name_tokens),
+        frame_index=None,
+        translation=translation,
+        euler=euler,
+        rotation_order=order,
+        with_disp=disp,
+        reference=reference,
+        skeleton=skeleton_name,
+    )
+
+
+def decode(
+    text: str | bytes | bytearray | memoryview,
+    rotation_order: str = "YXZ",
+    skeleton: Skeleton | str = AXIS_STUDIO,
+    with_disp: bool | None = None,
+) -> list[Pose]:
+    """Every ``||``-terminated frame in ``text`` (the trailing ``||`` may be missing, as the
+    Framer strips it). ``with_disp`` None infers the layout from the value count."""
+    order = _check_order(rotation_order)
+    skeleton_name = get_skeleton(skeleton).name
+    return [_decode_one(f, order, skeleton_name, with_disp) for f in _frames_of(text)]
+
+
+def _format(values: np.ndarray, decimals: int | None) -> str:
+    if decimals is None:
+        return " ".join(map(str, values))  # numpy's shortest text that reads back the same float32
+    return " ".join(f"{v:.{decimals}f}" for v in values.tolist())
+
+
+def encode(
+    pose: Pose,
+    with_disp: bool = True,
+    *,
+    with_reference: bool = False,
+    decimals: int | None = None,
+) -> bytes:
+    """One text frame ending in ``" ||"``. ``decimals`` None writes each float32 exactly (its
+    shortest round-tripping text); an int writes fixed decimals as Axis Neuron's exports do (6)."""
+    name = pose.avatar_name
+    if "||" in name or "\n" in name or "\r" in name:
+        raise ValueError("a BVH string avatar name cannot hold '||' or line breaks")
+    values = payload_values(pose, with_disp=with_disp, with_reference=with_reference)
+    head = f"{int(pose.avatar_index)} {name} " if name.strip() else f"{int(pose.avatar_index)} "
+    return (head + _format(values, decimals) + " ||").encode("utf-8")
+
+
+__all__ = ["DELIMITER", "MAX_TEXT", "decode", "encode"]
