@@ -1,0 +1,416 @@
+"""BVH motion files as Axis Studio and Axis Neuron export them (.bvh, or gzip of one).
+
+HIERARCHY (ROOT / JOINT / End Site, OFFSET, CHANNELS in any count and order, translation
+channels on any joint or none) and MOTION (``Frames:``, ``Frame Time:``, one line of values per
+frame). CRLF and trailing spaces are fine. The MOTION section streams in batches
+(``BvhMotion.iter_batches``), so memory stays bounded whatever the file size;
+``read_bvh(path)`` loads the values too unless told not to.
+
+``BvhMotion.to_poses`` maps the file's joints to one of our skeletons by name (legacy when there
+is a Spine3, Axis Studio when there is a Neck1) and reorders the channel values into the BVH
+wire layout: rotations in the file's rotation order (one order for all joints, or an error),
+translations from position channels where a joint has them and from its OFFSET otherwise (what
+Axis Studio sends with WithDisp = 1: the joint's static offset in the parent's frame, in cm).
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..codecs.bvh import Pose
+from ..errors import MocapstreamError
+from ..quat import ROTATION_ORDERS
+from ..skeleton import AXIS_STUDIO, LEGACY, Skeleton
+from ..skeleton import get as get_skeleton
+
+#: The joint Axis Neuron writes for the reference node when an export carries one.
+REFERENCE_JOINT = "Reference"
+_CHANNELS = {
+    "xposition": ("position", 0), "yposition": ("position", 1), "zposition": ("position", 2),
+    "xrotation": ("rotation", 0), "yrotation": ("rotation", 1), "zrotation": ("rotation", 2),
+}
+#: Longest line we read (a frame of 360 values is about 4 KB).
+MAX_LINE = 1 << 20
+
+
+class BvhFormatError(MocapstreamError, ValueError):
+    """A BVH file that does not follow the format; says the file and line."""
+
+    def __init__(self, message: str, *, path: str | None = None, line: int | None = None):
+        self.path, self.line, self.message = path, line, message
+        where = ", ".join(p for p in (path, None if line is None else f"line {line}") if p)
+        super().__init__(f"{where}: {message}" if where else message)
+
+
+@dataclass
+class BvhJoint:
+    name: str
+    parent: int  # index into BvhMotion.joints, -1 for a root
+    offset: tuple[float, float, float]
+    channels: tuple[str, ...]  # as written, e.g. ("Xposition", ..., "Zrotation")
+    first_channel: int  # column of the first channel in a MOTION line
+    end_site: tuple[float, float, float] | None = None
+
+
+@dataclass
+class BvhMotion:
+    """A parsed BVH file: the hierarchy, the frame time and (when loaded) the values."""
+
+    path: str
+    joints: list[BvhJoint]
+    n_frames: int
+    frame_time: float
+    values: np.ndarray | None = None  # (n_frames, n_channels) float32
+    _data_line: int = field(default=0, repr=False)  # 1-based line of the first frame
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(j.name for j in self.joints)
+
+    @property
+    def parents(self) -> tuple[int, ...]:
+        return tuple(j.parent for j in self.joints)
+
+    @property
+    def offsets(self) -> np.ndarray:
+        return np.array([j.offset for j in self.joints], dtype=np.float64).reshape(-1, 3)
+
+    @property
+    def channels(self) -> tuple[tuple[str, ...], ...]:
+        return tuple(j.channels for j in self.joints)
+
+    @property
+    def n_channels(self) -> int:
+        return sum(len(j.channels) for j in self.joints)
+
+    @property
+    def rate_hz(self) -> float:
+        return 1.0 / self.frame_time if self.frame_time > 0 else 0.0
+
+    def detect_skeleton(self) -> Skeleton:
+        """Legacy when the file has Spine3 (and no Neck1), Axis Studio when it has Neck1."""
+        names = set(self.names)
+        if "Neck1" in names and "Spine3" not in names:
+            return AXIS_STUDIO
+        if "Spine3" in names and "Neck1" not in names:
+            return LEGACY
+        raise BvhFormatError(
+            "cannot tell the skeleton: expected a Spine3 (legacy) or a Neck1 (Axis Studio) joint",
+            path=self.path,
+        )
+
+    def rotation_order(self) -> str:
+        """The one rotation order every joint's rotation channels agree with (YXZ preferred)."""
+        fitting = list(ROTATION_ORDERS)
+        for j in self.joints:
+            axes = [c[0].upper() for c in j.channels if c.lower().endswith("rotation")]
+            fitting = [o for o in fitting if [a for a in o if a in axes] == axes]
+            if not fitting:
+                orders = sorted({
+                    "".join(c[0].upper() for c in k.channels if c.lower().endswith("rotation"))
+                    for k in self.joints
+                } - {""})
+                raise BvhFormatError(
+                    f"joints use different rotation orders ({', '.join(orders)}); "
+                    "one order for all joints is needed",
+                    path=self.path,
+                )
+        return "YXZ" if "YXZ" in fitting else fitting[0]
+
+    def iter_batches(self, batch_size: int = 1024) -> Iterator[np.ndarray]:
+        """The MOTION values, (<= batch_size, n_channels) float32 at a time, from memory when
+        loaded, else streamed from the file."""
+        if batch_size < 1:
+            raise ValueError("batch_size must be at least 1")
+        if self.values is not None:
+            for start in range(0, len(self.values), batch_size):
+                yield self.values[start : start + batch_size]
+            return
+        with _open_text(self.path) as f:
+            for _ in range(self._data_line - 1):
+                f.readline()
+            yield from _read_values(f, self, batch_size)
+
+    def to_poses(
+        self,
+        avatar_index: int = 0,
+        avatar_name: str = "",
+        *,
+        skeleton: Skeleton | str | None = None,
+        batch_size: int = 1024,
+    ) -> Iterator[Pose]:
+        """One Pose per frame (frame_index = frame number in the file, from 0), values reordered
+        into the wire layout. ``skeleton`` None detects it from the joint names."""
+        skel = self.detect_skeleton() if skeleton is None else get_skeleton(skeleton)
+        order = self.rotation_order()
+        rot_idx, pos_idx, base, ref_idx = self._gather(skel, order)
+        with_disp = bool((pos_idx[:] >= 0).all())
+        frame = 0
+        for batch in self.iter_batches(batch_size):
+            ext = np.concatenate((batch, np.zeros((len(batch), 1), np.float32)), axis=1)
+            euler = ext[:, rot_idx]  # (B, 59, 3); index -1 -> the zero column
+            trans = np.where(pos_idx >= 0, ext[:, pos_idx], base).astype(np.float32)
+            refs = None if ref_idx is None else ext[:, ref_idx]
+            for b in range(len(batch)):
+                yield Pose(
+                    avatar_index=avatar_index,
+                    avatar_name=avatar_name,
+                    frame_index=frame,
+                    translation=trans[b],
+                    euler=euler[b],
+                    rotation_order=order,
+                    with_disp=with_disp,
+                    reference=None if refs is None else refs[b],
+                    skeleton=skel.name,
+                )
+                frame += 1
+
+    def _gather(self, skel: Skeleton, order: str):
+        """Column indices (-1: none) for each wire joint's three angles and x, y, z positions."""
+        by_name = {j.name: j for j in self.joints}
+        missing = [n for n in skel.names if n not in by_name]
+        if missing:
+            shown = ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else "")
+            raise BvhFormatError(
+                f"{len(missing)} joints of the {skel.name} skeleton are missing: {shown}",
+                path=self.path,
+            )
+        n = len(skel.names)
+        rot = np.full((n, 3), -1, dtype=np.int64)
+        pos = np.full((n, 3), -1, dtype=np.int64)
+        base = np.zeros((n, 3), dtype=np.float32)
+        for k, name in enumerate(skel.names):
+            self._columns(by_name[name], order, rot[k], pos[k])
+            base[k] = by_name[name].offset
+        ref = None
+        if REFERENCE_JOINT in by_name:
+            r_rot, r_pos = np.full(3, -1), np.full(3, -1)
+            self._columns(by_name[REFERENCE_JOINT], order, r_rot, r_pos)
+            ref = np.concatenate((r_pos, r_rot))
+        return rot, pos, base, ref
+
+    @staticmethod
+    def _columns(joint: BvhJoint, order: str, rot: np.ndarray, pos: np.ndarray) -> None:
+        for c, ch in enumerate(joint.channels):
+            kind, axis = _CHANNELS[ch.lower()]
+            col = joint.first_channel + c
+            if kind == "position":
+                pos[axis] = col
+            else:
+                rot[order.index("XYZ"[axis])] = col
+
+
+def _open_text(path: str | Path) -> io.TextIOBase:
+    """Text with universal newlines (CRLF fine); gzip recognised by its magic bytes."""
+    with open(path, "rb") as probe:
+        magic = probe.read(2)
+    raw = gzip.open(path, "rb") if magic == b"\x1f\x8b" else open(path, "rb")
+    return io.TextIOWrapper(raw, encoding="utf-8", errors="surrogateescape", newline=None)
+
+
+class _Lines:
+    """Line reader that counts lines and names them in errors."""
+
+    def __init__(self, f, path: str):
+        self.f, self.path, self.line = f, path, 0
+
+    def next(self) -> str | None:
+        """The next non-blank line, stripped; None at the end of the file."""
+        while True:
+            text = self.f.readline(MAX_LINE + 1)
+            if not text:
+                return None
+            self.line += 1
+            if len(text) > MAX_LINE:
+                raise self.error(f"line longer than {MAX_LINE} characters")
+            text = text.strip()
+            if text:
+                return text
+
+    def error(self, message: str) -> BvhFormatError:
+        return BvhFormatError(message, path=self.path, line=self.line)
+
+
+def _floats(lines: _Lines, parts: list[str], n: int, what: str) -> tuple[float, ...]:
+    if len(parts) != n:
+        raise lines.error(f"{what} needs {n} numbers, got {len(parts)}")
+    try:
+        return tuple(float(p) for p in parts)
+    except ValueError:
+        bad = " ".join(parts)[:60]
+        raise lines.error(f"{what} has a value that is not a number: {bad}") from None
+
+
+def _parse_hierarchy(lines: _Lines) -> list[BvhJoint]:
+    first = lines.next()
+    if first is None or first.upper() != "HIERARCHY":
+        raise lines.error("file does not start with HIERARCHY")
+    joints: list[BvhJoint] = []
+    stack: list[int | str] = []  # joint indices, or "end" for an End Site block
+    pending: tuple[str, int] | None = None  # a ROOT/JOINT/End Site waiting for its "{"
+    channel = 0
+    while True:
+        text = lines.next()
+        if text is None:
+            raise lines.error("file ends inside HIERARCHY (no MOTION section)")
+        parts = text.split()
+        key = parts[0].upper()
+        if pending is not None:
+            if text != "{":
+                raise lines.error(f"expected '{{' after {pending[0]}, got {text[:40]!r}")
+            name, parent = pending
+            pending = None
+            if name == "End Site":
+                stack.append("end")
+            else:
+                joints.append(BvhJoint(name, parent, (0.0, 0.0, 0.0), (), channel))
+                stack.append(len(joints) - 1)
+            continue
+        if key == "MOTION":
+            if stack:
+                raise lines.error("MOTION before every '{' is closed")
+            if not joints:
+                raise lines.error("HIERARCHY has no joints")
+            return joints
+        if key in ("ROOT", "JOINT"):
+            if len(parts) != 2:
+                raise lines.error(f"{parts[0]} needs one name, got {text[:60]!r}")
+            if key == "ROOT" and stack:
+                raise lines.error("ROOT inside another joint")
+            if key == "JOINT" and (not stack or stack[-1] == "end"):
+                raise lines.error("JOINT outside a joint")
+            if any(j.name == parts[1] for j in joints):
+                raise lines.error(f"joint {parts[1]!r} appears twice")
+            pending = (parts[1], stack[-1] if stack else -1)
+        elif key == "END":
+            if len(parts) != 2 or parts[1].upper() != "SITE" or not stack or stack[-1] == "end":
+                raise lines.error(f"unexpected {text[:40]!r}")
+            pending = ("End Site", stack[-1])
+        elif key == "OFFSET":
+            values = _floats(lines, parts[1:], 3, "OFFSET")
+            if not stack:
+                raise lines.error("OFFSET outside a joint")
+            if stack[-1] == "end":
+                joints[stack[-2]].end_site = values
+            else:
+                joints[stack[-1]].offset = values
+        elif key == "CHANNELS":
+            if not stack or stack[-1] == "end":
+                raise lines.error("CHANNELS outside a joint")
+            try:
+                count = int(parts[1])
+            except (IndexError, ValueError):
+                raise lines.error("CHANNELS needs a count") from None
+            names = tuple(parts[2:])
+            if count != len(names):
+                raise lines.error(f"CHANNELS says {count} but names {len(names)}")
+            seen = set()
+            for ch in names:
+                if ch.lower() not in _CHANNELS or ch.lower() in seen:
+                    raise lines.error(f"unknown or repeated channel {ch!r}")
+                seen.add(ch.lower())
+            joint = joints[stack[-1]]
+            if joint.channels:
+                raise lines.error(f"joint {joint.name!r} has CHANNELS twice")
+            joint.channels, joint.first_channel = names, channel
+            channel += len(names)
+        elif text == "}":
+            if not stack:
+                raise lines.error("unbalanced '}'")
+            stack.pop()
+        else:
+            raise lines.error(f"unexpected {text[:40]!r} in HIERARCHY")
+
+
+def _parse_motion_header(lines: _Lines) -> tuple[int, float]:
+    text = lines.next()
+    if text is None or not text.lower().startswith("frames:"):
+        raise lines.error("expected 'Frames: N' after MOTION")
+    try:
+        n_frames = int(text.split(":", 1)[1])
+    except ValueError:
+        raise lines.error(f"bad frame count {text[:40]!r}") from None
+    if n_frames < 0:
+        raise lines.error(f"negative frame count {n_frames}")
+    text = lines.next()
+    if text is None or not text.lower().startswith("frame time:"):
+        raise lines.error("expected 'Frame Time: seconds' after Frames")
+    try:
+        frame_time = float(text.split(":", 1)[1])
+    except ValueError:
+        raise lines.error(f"bad frame time {text[:40]!r}") from None
+    if not frame_time > 0 or frame_time == float("inf"):
+        raise lines.error(f"frame time must be positive, got {frame_time}")
+    return n_frames, frame_time
+
+
+def _read_values(f, motion: BvhMotion, batch_size: int) -> Iterator[np.ndarray]:
+    lines = _Lines(f, motion.path)
+    lines.line = motion._data_line - 1
+    n_ch, remaining = motion.n_channels, motion.n_frames
+    while remaining > 0:
+        want = min(batch_size, remaining)
+        rows: list[list[str]] = []
+        for _ in range(want):
+            text = lines.next()
+            if text is None:
+                done = motion.n_frames - remaining + len(rows)
+                raise lines.error(f"file ends after {done} of {motion.n_frames} frames")
+            tokens = text.split()
+            if len(tokens) != n_ch:
+                raise lines.error(f"frame has {len(tokens)} values, the HIERARCHY has {n_ch}")
+            rows.append(tokens)
+        try:
+            batch = np.array(
+                [float(t) for row in rows for t in row], dtype=np.float64
+            ).astype(np.float32).reshape(len(rows), n_ch)
+        except ValueError:
+            first = lines.line - len(rows) + 1
+            for k, row in enumerate(rows):
+                try:
+                    [float(t) for t in row]
+                except ValueError:
+                    raise BvhFormatError(
+                        "frame has a value that is not a number",
+                        path=motion.path, line=first + k,
+                    ) from None
+            raise
+        remaining -= len(rows)
+        yield batch
+    extra = lines.next()
+    if extra is not None:
+        raise lines.error(f"more frames than the {motion.n_frames} that Frames: declares")
+
+
+def read_bvh(path: str | Path, *, load: bool = True) -> BvhMotion:
+    """Parse a .bvh / .bvh.gz file; ``load=False`` reads the header only (values streamed later
+    through ``iter_batches`` / ``to_poses``). Errors are BvhFormatError naming file and line."""
+    path = str(path)
+    try:
+        f = _open_text(path)
+    except OSError as exc:
+        raise BvhFormatError(f"cannot open: {exc.strerror or exc}", path=path) from None
+    with f:
+        lines = _Lines(f, path)
+        try:
+            joints = _parse_hierarchy(lines)
+            n_frames, frame_time = _parse_motion_header(lines)
+            motion = BvhMotion(path, joints, n_frames, frame_time, None, lines.line + 1)
+            if load:
+                batches = list(_read_values(f, motion, 4096))
+                motion.values = (
+                    np.concatenate(batches) if batches
+                    else np.empty((0, motion.n_channels), np.float32)
+                )
+        except (OSError, EOFError, gzip.BadGzipFile) as exc:
+            raise BvhFormatError(f"cannot read: {exc}", path=path, line=lines.line) from None
+    return motion
+
+
+__all__ = ["REFERENCE_JOINT", "BvhFormatError", "BvhJoint", "BvhMotion", "read_bvh"]
