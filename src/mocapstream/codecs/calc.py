@@ -1,0 +1,686 @@
+"""Axis Studio's Calc broadcast (0xDCCF ... 0xECCF): the seed's sensor record on the wire.
+
+A frame is a 64-byte header and 1 to 59 segment blocks whose layout follows the field mask
+(docs/PROTOCOL.md, section calc). Decoding is one ``np.frombuffer``-style gather per frame:
+for every (device, mask, block count) a *plan* maps the wire's 32-bit words straight onto the
+record's float words, so a full PNS frame costs one ``np.take`` plus a few checks.
+
+Segment k of the wire is index k of ``FRAME_DTYPE``'s segment axis ("wire index"); which joint
+that is depends on the skeleton setting (Axis Studio or legacy), which the stream does not say.
+The ``skeleton`` arguments only name segments in messages.
+"""
+
+from __future__ import annotations
+
+import struct
+import warnings
+from collections import namedtuple
+from functools import lru_cache
+from typing import NamedTuple
+
+import numpy as np
+
+from ..record import FLOAT_FIELDS, FRAME_DTYPE, LOST_UNKNOWN, as_frames
+from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
+from .errors import (
+    BadDataCount,
+    BadEndToken,
+    BadFieldMask,
+    BadLostWord,
+    BadStartToken,
+    NonFiniteValue,
+    TooManySegments,
+    TooShort,
+    UnknownDeviceType,
+    UnknownVersion,
+)
+
+HEADER_SIZE = 64
+START_TOKEN = b"\xcf\xdc"  # u16 0xDCCF at offset 0
+END_TOKEN = b"\xcf\xec"  # u16 0xECCF at offset 62
+START_VALUE = 0xDCCF
+END_VALUE = 0xECCF
+
+DEVICE_PNS = 1
+DEVICE_PNL = 2
+DEVICES = {"pns": DEVICE_PNS, "pnl": DEVICE_PNL}
+DEVICE_NAMES = {DEVICE_PNS: "pns", DEVICE_PNL: "pnl"}
+
+#: Version our encoder writes: (major, minor, revision, build); on the wire build comes first.
+DEFAULT_VERSION = (2, 0, 1, 0)
+#: PNL's time word (mask bits 8/9) is defined from this version on.
+PNL_TIME_VERSION = (2, 0, 1, 0)
+
+#: Lost word values: u32 0/1 and float32 0.0/1.0 (and -0.0, which equals 0.0).
+LOST_F32_ONE = 0x3F800000
+LOST_F32_NEG_ZERO = 0x80000000
+
+# (bit, field name, number of 32-bit words, kind) in wire order. kind: "f" float32 into the
+# record, "lost" the Lost word, "u" u32 not in the record, "x" float32 extra (PNL).
+PNS_LAYOUT: tuple[tuple[int, str, int, str], ...] = (
+    (0, "lost", 1, "lost"),
+    (1, "sensor_quat", 4, "f"),
+    (2, "sensor_gyro", 3, "f"),
+    (3, "sensor_acce", 3, "f"),
+    (4, "joint_velo", 3, "f"),
+    (5, "joint_posi", 3, "f"),
+    (6, "bone_quat", 4, "f"),
+    (7, "tail", 1, "u"),
+)
+# PNL: bits 8 and 9 share one u32 ("time"), present when either is set.
+PNL_LAYOUT: tuple[tuple[int, str, int, str], ...] = (
+    (0, "unread0", 1, "u"),
+    (1, "sensor_id", 1, "u"),
+    (2, "unread2", 1, "u"),
+    (3, "sensor_quat", 4, "f"),
+    (4, "sensor_gyro", 3, "f"),
+    (5, "sensor_acce", 3, "f"),
+    (6, "compass", 3, "x"),
+    (7, "temperature", 1, "x"),
+    (8, "time", 1, "u"),
+)
+PNS_FULL_MASK = 0x00FF
+PNL_FULL_MASK = 0x03FF
+_VALID_BITS = {DEVICE_PNS: PNS_FULL_MASK, DEVICE_PNL: PNL_FULL_MASK}
+
+#: Time word meaning for PNL frames (``PNL_EXTRAS_DTYPE["time_kind"]``).
+TIME_NONE, TIME_SMPTE, TIME_WALL, TIME_BOTH = 0, 1, 2, 3
+
+#: PNL's extra per-segment fields (and PNS's unread tail word), one element per frame.
+PNL_EXTRAS_DTYPE = np.dtype(
+    [
+        ("frame", np.int64),
+        ("avatar", np.uint32),
+        ("device", np.uint8),  # 1 PNS, 2 PNL
+        ("time_kind", np.uint8),  # TIME_NONE / TIME_SMPTE (bit 8) / TIME_WALL (bit 9) / TIME_BOTH
+        ("n_segments", np.uint8),
+        ("sensor_id", np.uint32, (N_SEGMENTS,)),  # PNL bit 1; 0 where not carried
+        ("compass", np.float32, (N_SEGMENTS, 3)),  # PNL bit 6; NaN where not carried
+        ("temperature", np.float32, (N_SEGMENTS,)),  # PNL bit 7; NaN where not carried
+        ("time", np.uint32, (N_SEGMENTS,)),  # PNL bits 8/9 raw word; 0 where not carried
+        ("unread0", np.uint32, (N_SEGMENTS,)),  # PNL bit 0 raw word
+        ("unread2", np.uint32, (N_SEGMENTS,)),  # PNL bit 2 raw word
+        ("tail", np.uint32, (N_SEGMENTS,)),  # PNS bit 7 raw word
+    ],
+    align=True,
+)
+
+_HEADER = struct.Struct("<H4BII32sIIHHIH")  # 64 bytes
+assert _HEADER.size == HEADER_SIZE
+
+CalcHeader = namedtuple(
+    "CalcHeader",
+    "version data_count avatar_index avatar_name frame_index device_type field_mask "
+    "block_size n_segments",
+)
+CalcHeader.__doc__ = """One Calc header. ``version`` is (major, minor, revision, build)."""
+
+# The record's float fields must be one contiguous run of float32 words in FLOAT_FIELDS order;
+# decode writes them with a single gather.
+_FIELD_OFFSETS = {name: FRAME_DTYPE.fields[name][1] for name in FRAME_DTYPE.names}
+_FIELD_COMPS = {name: FRAME_DTYPE.fields[name][0].shape[-1] for name in FLOAT_FIELDS}
+_FLOAT_BYTE0 = _FIELD_OFFSETS[FLOAT_FIELDS[0]]
+_FLOAT_WORD0 = _FLOAT_BYTE0 // 4
+_FLOAT_WORDS = sum(N_SEGMENTS * c for c in _FIELD_COMPS.values())
+_REC_WORDS = FRAME_DTYPE.itemsize // 4
+_LOST_BYTE0 = _FIELD_OFFSETS["lost"]
+_ITEM = FRAME_DTYPE.itemsize
+_FIELD_BASE: dict[str, int] = {}
+_pos = 0
+for _name in FLOAT_FIELDS:
+    if _FIELD_OFFSETS[_name] != _FLOAT_BYTE0 + 4 * _pos:
+        raise ImportError("FRAME_DTYPE float fields are not contiguous: calc's plan needs it")
+    _FIELD_BASE[_name] = _pos
+    _pos += N_SEGMENTS * _FIELD_COMPS[_name]
+assert _pos == _FLOAT_WORDS and _FLOAT_BYTE0 % 4 == 0 and _ITEM % 8 == 0
+_FIXED = struct.Struct("<qqqI")  # frame, recv_mono_ns, recv_wall_ns, avatar at offset 0
+assert [_FIELD_OFFSETS[n] for n in ("frame", "recv_mono_ns", "recv_wall_ns", "avatar")] == [
+    0,
+    8,
+    16,
+    24,
+]
+_ZEROS = np.zeros(_FLOAT_WORDS, dtype=np.float32)
+
+# A gather of a non-finite float times 0.0 is how we test finiteness in one BLAS call; the
+# "invalid value" warning it raises for inf is the expected signal, not a problem.
+warnings.filterwarnings(
+    "ignore", message="invalid value encountered in dot", category=RuntimeWarning,
+    module=r"mocapstream\.codecs\.calc",
+)
+
+
+class _Plan(NamedTuple):
+    device: int
+    mask: int
+    n: int
+    block_size: int  # bytes
+    block_words: int
+    layout: tuple  # ((name, first word in block, words, kind), ...) carried fields
+    src: np.ndarray  # wire word index per carried record float word (intp), ordered by dst
+    dst: np.ndarray  # record float word index (relative to the float run)
+    full: bool  # dst covers every record float word
+    lost_col: int | None  # word of the Lost word within a block
+    time_kind: int
+
+
+def _layout(device: int) -> tuple[tuple[int, str, int, str], ...]:
+    return PNS_LAYOUT if device == DEVICE_PNS else PNL_LAYOUT
+
+
+def block_layout(device: int, mask: int) -> tuple[tuple[str, int, int, str], ...]:
+    """Carried fields of one block: (name, first 32-bit word, words, kind), in wire order."""
+    out = []
+    word = 0
+    for bit, name, words, kind in _layout(device):
+        if name == "time":
+            present = mask & 0x300
+        else:
+            present = mask & (1 << bit)
+        if present:
+            out.append((name, word, words, kind))
+            word += words
+    return tuple(out)
+
+
+_BLOCK_SIZES: dict[tuple[int, int], int] = {}
+
+
+def block_size(device: int, mask: int) -> int:
+    """Bytes in one segment block for this device and field mask (0 when the mask is empty)."""
+    key = (device, mask)
+    size = _BLOCK_SIZES.get(key)
+    if size is None:
+        size = 4 * sum(w for _, _, w, _ in block_layout(device, mask))
+        if len(_BLOCK_SIZES) < 65536:
+            _BLOCK_SIZES[key] = size
+    return size
+
+
+@lru_cache(maxsize=4096)
+def block_dtype(device: int, mask: int) -> np.dtype:
+    """A structured dtype for one wire block, for ``np.frombuffer(payload, block_dtype(...))``."""
+    names, formats, offsets = [], [], []
+    for name, word, words, kind in block_layout(device, mask):
+        base = "<f4" if kind in ("f", "x") else "<u4"
+        names.append(name)
+        formats.append(base if words == 1 else (base, (words,)))
+        offsets.append(4 * word)
+    return np.dtype(
+        {"names": names, "formats": formats, "offsets": offsets,
+         "itemsize": block_size(device, mask)}
+    )
+
+
+_PLANS: dict[tuple[int, int, int, bool], _Plan] = {}
+
+
+def _plan(device: int, mask: int, n: int, version: tuple) -> _Plan:
+    key = (device, mask, n, version >= PNL_TIME_VERSION)
+    plan = _PLANS.get(key)
+    if plan is None:
+        if len(_PLANS) >= 4096:  # fuzzed masks must not grow the cache without bound
+            _PLANS.clear()
+        plan = _PLANS[key] = _make_plan(device, mask, n, key[3])
+    return plan
+
+
+def _make_plan(device: int, mask: int, n: int, time_ok: bool) -> _Plan:
+    layout = block_layout(device, mask)
+    bw = sum(w for _, _, w, _ in layout)
+    src, dst = [], []
+    lost_col = None
+    for name, word, words, kind in layout:
+        if kind == "f":
+            base = _FIELD_BASE[name]
+            seg = np.arange(n)[:, None]
+            comp = np.arange(words)[None, :]
+            src.append((seg * bw + word + comp).ravel())
+            dst.append((base + seg * words + comp).ravel())
+        elif kind == "lost":
+            lost_col = word
+    src_a = np.concatenate(src).astype(np.intp) if src else np.empty(0, np.intp)
+    dst_a = np.concatenate(dst).astype(np.intp) if dst else np.empty(0, np.intp)
+    order = np.argsort(dst_a, kind="stable")
+    src_a, dst_a = src_a[order], dst_a[order]
+    full = len(dst_a) == _FLOAT_WORDS
+    time_kind = TIME_NONE
+    if device == DEVICE_PNL and time_ok:
+        time_kind = (TIME_SMPTE if mask & 0x100 else 0) | (TIME_WALL if mask & 0x200 else 0)
+    return _Plan(device, mask, n, 4 * bw, bw, layout, src_a, dst_a, full, lost_col, time_kind)
+
+
+def _hex2(b: bytes) -> str:
+    return " ".join(f"{x:02X}" for x in b)
+
+
+def _version_str(v: tuple) -> str:
+    return ".".join(str(x) for x in v)
+
+
+def _check(buf, offset: int, avail: int) -> tuple:
+    """Validate the header at ``offset``; returns the unpacked tuple and the plan."""
+    if avail < HEADER_SIZE:
+        raise TooShort(f"calc: {avail} bytes, a header needs {HEADER_SIZE}")
+    h = _HEADER.unpack_from(buf, offset)
+    if h[0] != START_VALUE:
+        raise BadStartToken(
+            f"calc: start token {_hex2(bytes(buf[offset:offset + 2]))}, expected CF DC"
+        )
+    if h[13] != END_VALUE:
+        raise BadEndToken(
+            f"calc: end token {_hex2(bytes(buf[offset + 62:offset + 64]))} at +62, expected CF EC"
+        )
+    version = (h[4], h[3], h[2], h[1])
+    if version[0] < 2:
+        raise UnknownVersion(
+            f"calc: version {_version_str(version)} is not supported (major must be 2 or more)"
+        )
+    device, mask, count = h[9], h[10], h[5]
+    if device not in _VALID_BITS:
+        raise UnknownDeviceType(f"calc: device type {device}, expected 1 (PNS) or 2 (PNL)")
+    if mask & ~_VALID_BITS[device]:
+        raise BadFieldMask(
+            f"calc: field mask 0x{mask:04X} sets bits undefined for "
+            f"{DEVICE_NAMES[device].upper()} (valid 0x{_VALID_BITS[device]:04X})"
+        )
+    bsize = block_size(device, mask)
+    if bsize == 0:
+        raise BadFieldMask(f"calc: field mask 0x{mask:04X} selects no field (zero block size)")
+    if count % bsize:
+        raise BadDataCount(
+            f"calc: DataCount {count} is not a whole number of {bsize}-byte blocks"
+        )
+    n = count // bsize
+    if n == 0:
+        raise BadDataCount("calc: DataCount 0 (no segment blocks)")
+    if n > N_SEGMENTS:
+        raise TooManySegments(f"calc: {n} segment blocks, at most {N_SEGMENTS}")
+    return h, _plan(device, mask, n, version)
+
+
+def _header_tuple(h: tuple, plan: _Plan) -> CalcHeader:
+    name = h[7].split(b"\0", 1)[0].decode("utf-8", errors="replace")
+    return CalcHeader(
+        version=(h[4], h[3], h[2], h[1]),
+        data_count=h[5],
+        avatar_index=h[6],
+        avatar_name=name,
+        frame_index=h[8],
+        device_type=h[9],
+        field_mask=h[10],
+        block_size=plan.block_size,
+        n_segments=plan.n,
+    )
+
+
+def parse_header(buf, offset: int = 0) -> CalcHeader:
+    """The header at ``offset``, fully validated (payload bytes are not needed)."""
+    h, plan = _check(buf, offset, len(buf) - offset)
+    return _header_tuple(h, plan)
+
+
+def frame_length(buf, offset: int = 0) -> int | None:
+    """Bytes of the frame starting at ``offset``; None while the header is incomplete.
+
+    Raises a DecodeError subclass as soon as the bytes held show the frame is invalid (the
+    start token is checked from 2 bytes on, the rest once the 64 header bytes are there).
+    """
+    avail = len(buf) - offset
+    if avail < HEADER_SIZE:
+        if avail >= 2 and bytes(buf[offset:offset + 2]) != START_TOKEN:
+            raise BadStartToken(
+                f"calc: start token {_hex2(bytes(buf[offset:offset + 2]))}, expected CF DC"
+            )
+        return None
+    h, _ = _check(buf, offset, avail)
+    return HEADER_SIZE + h[5]
+
+
+def _scan(data, skeleton: Skeleton) -> list[tuple[int, tuple, _Plan]]:
+    """Validate every frame's header and length: [(offset, header tuple, plan), ...]."""
+    total = len(data)
+    frames = []
+    off = 0
+    while True:
+        avail = total - off
+        if frames and avail and bytes(data[off:off + 2]) != START_TOKEN[: min(avail, 2)]:
+            raise BadDataCount(
+                f"calc: DataCount {frames[-1][1][5]} leaves {avail} trailing bytes that are "
+                f"not a frame ({total} bytes held)"
+            )
+        h, plan = _check(data, off, avail)
+        need = HEADER_SIZE + h[5]
+        if need > avail:
+            raise BadDataCount(
+                f"calc: DataCount {h[5]} needs {need} bytes, the packet holds {avail}"
+            )
+        frames.append((off, h, plan))
+        off += need
+        if off == total:
+            return frames
+
+
+def _lost_u8(words: np.ndarray, skeleton: Skeleton) -> np.ndarray:
+    """Lost words -> 0/1; u32 0/1 and float32 0.0/1.0 (and -0.0) are accepted."""
+    if words.max() <= 1:
+        return words
+    ok = (words <= 1) | (words == LOST_F32_ONE) | (words == LOST_F32_NEG_ZERO)
+    if not ok.all():
+        k = int(np.flatnonzero(~ok)[0])
+        raise BadLostWord(
+            f"calc: segment {k} ({skeleton.names[k]}): Lost word 0x{int(words[k]):08X} is "
+            "not 0/1 (u32) or 0.0/1.0 (float32)"
+        )
+    return ((words == 1) | (words == LOST_F32_ONE)).astype(np.uint8)
+
+
+def _raise_nonfinite(plan: _Plan, wire_words: np.ndarray, skeleton: Skeleton, extras=False):
+    """Find the first non-finite carried float and name its segment and field."""
+    f = wire_words.view(np.float32).reshape(plan.n, plan.block_words)
+    for name, word, words, kind in plan.layout:
+        if kind == "f" or (extras and kind == "x"):
+            bad = ~np.isfinite(f[:, word:word + words])
+            if bad.any():
+                k = int(np.flatnonzero(bad.any(axis=1))[0])
+                raise NonFiniteValue(
+                    f"calc: segment {k} ({skeleton.names[k]}): {name} is not finite"
+                )
+
+
+def _write(data, off, h, plan, b, wf, j, recv_mono_ns, recv_wall_ns, skeleton, allow_nonfinite):
+    """Write one validated frame into record j, given flat u8 and float32 views of ``out``.
+
+    Floats move as float32 words by index (bit patterns, NaN payloads included, are kept).
+    Finiteness: the dot product with zeros is 0 unless some value is NaN or infinite.
+    """
+    n, bw = plan.n, plan.block_words
+    wire = np.frombuffer(data, np.float32, n * bw, off + HEADER_SIZE)
+    w0 = j * _REC_WORDS + _FLOAT_WORD0
+    region = wf[w0:w0 + _FLOAT_WORDS]
+    if plan.full:
+        np.take(wire, plan.src, out=region, mode="wrap")
+        if not allow_nonfinite and region.dot(_ZEROS):
+            _raise_nonfinite(plan, wire, skeleton)
+    else:
+        region[:] = np.nan
+        if len(plan.src):
+            g = wire[plan.src]
+            if not allow_nonfinite and g.dot(_ZEROS[: len(g)]):
+                _raise_nonfinite(plan, wire, skeleton)
+            region[plan.dst] = g
+    b0 = j * _ITEM + _LOST_BYTE0
+    if plan.lost_col is None:
+        b[b0:b0 + N_SEGMENTS] = LOST_UNKNOWN
+    else:
+        b[b0:b0 + n] = _lost_u8(wire.view(np.uint32)[plan.lost_col::bw], skeleton)
+        if n < N_SEGMENTS:
+            b[b0 + n:b0 + N_SEGMENTS] = LOST_UNKNOWN
+    _FIXED.pack_into(b, j * _ITEM, h[8], recv_mono_ns, recv_wall_ns, h[6])
+
+
+def decode_into(
+    data,
+    out: np.ndarray,
+    *,
+    recv_mono_ns: int = 0,
+    recv_wall_ns: int = 0,
+    skeleton: Skeleton = AXIS_STUDIO,
+    allow_nonfinite: bool = False,
+) -> int:
+    """Decode every frame in ``data`` into ``out[0:k]`` (FRAME_DTYPE); returns k.
+
+    All headers are validated before anything is written; a bad payload value (Lost word,
+    non-finite float) raises after earlier frames were written, and the count is then not
+    returned, so a ring must not advance. The receive times are stamped into every frame.
+    Raises ``ValueError`` (not a DecodeError) when ``out`` has room for fewer frames.
+    """
+    frames = _scan(data, skeleton)
+    k = len(frames)
+    if out.dtype != FRAME_DTYPE or out.ndim != 1:
+        raise TypeError("out must be a 1-d FRAME_DTYPE array")
+    if len(out) < k:
+        raise ValueError(f"out holds {len(out)} frames, the data holds {k}")
+    if not out.flags.c_contiguous:
+        tmp = np.empty(k, FRAME_DTYPE)
+        decode_into(data, tmp, recv_mono_ns=recv_mono_ns, recv_wall_ns=recv_wall_ns,
+                    skeleton=skeleton, allow_nonfinite=allow_nonfinite)
+        out[:k] = tmp
+        return k
+    b = out[:k].view(np.uint8)
+    wf = b.view(np.float32)
+    for j, (off, h, plan) in enumerate(frames):
+        _write(data, off, h, plan, b, wf, j, recv_mono_ns, recv_wall_ns, skeleton,
+               allow_nonfinite)
+    return k
+
+
+def decode(
+    data, *, skeleton: Skeleton = AXIS_STUDIO, allow_nonfinite: bool = False
+) -> np.ndarray:
+    """Every frame in ``data`` (one datagram, or frames back to back) as FRAME_DTYPE records.
+
+    Fields a frame does not carry are NaN, Lost not carried is LOST_UNKNOWN; receive times 0.
+    """
+    frames = _scan(data, skeleton)
+    out = np.zeros(len(frames), FRAME_DTYPE)
+    b = out.view(np.uint8)
+    wf = b.view(np.float32)
+    for j, (off, h, plan) in enumerate(frames):
+        _write(data, off, h, plan, b, wf, j, 0, 0, skeleton, allow_nonfinite)
+    return out
+
+
+def decode_pnl(
+    data, *, skeleton: Skeleton = AXIS_STUDIO, allow_nonfinite: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Records plus PNL_EXTRAS_DTYPE extras (sensor id, compass, temperature, time word).
+
+    Works for PNS frames too (their extras carry only the unread tail word).
+    """
+    frames = _scan(data, skeleton)
+    out = np.zeros(len(frames), FRAME_DTYPE)
+    b = out.view(np.uint8)
+    wf = b.view(np.float32)
+    extras = np.zeros(len(frames), PNL_EXTRAS_DTYPE)
+    for j, (off, h, plan) in enumerate(frames):
+        _write(data, off, h, plan, b, wf, j, 0, 0, skeleton, allow_nonfinite)
+        e = extras[j]
+        e["frame"], e["avatar"], e["device"] = h[8], h[6], plan.device
+        e["time_kind"], e["n_segments"] = plan.time_kind, plan.n
+        e["compass"] = np.nan
+        e["temperature"] = np.nan
+        blocks = np.frombuffer(data, block_dtype(plan.device, plan.mask), plan.n,
+                               off + HEADER_SIZE)
+        carried = set(blocks.dtype.names)
+        if not allow_nonfinite and carried & {"compass", "temperature"}:
+            wire = np.frombuffer(data, np.uint32, plan.n * plan.block_words, off + HEADER_SIZE)
+            for name in ("compass", "temperature"):
+                if name in carried and not np.isfinite(blocks[name]).all():
+                    _raise_nonfinite(plan, wire, skeleton, extras=True)
+        for name in ("sensor_id", "compass", "temperature", "time", "unread0", "unread2",
+                     "tail"):
+            if name in carried:
+                e[name][: plan.n] = blocks[name]
+    return out, extras
+
+
+# --- time words (PNL bits 8/9; same layouts as BVH's time code) ---------------------------
+
+
+def decode_timecode(word: int) -> tuple[int, int, int, int, int]:
+    """SMPTE-style time code -> (hour, minute, second, frame, rate code)."""
+    return (
+        (word >> 22) & 0x1F,
+        (word >> 16) & 0x3F,
+        (word >> 10) & 0x3F,
+        word & 0x3FF,
+        (word >> 27) & 0x1F,
+    )
+
+
+def encode_timecode(hour: int, minute: int, second: int, frame: int, rate: int = 0) -> int:
+    return (
+        (frame & 0x3FF) | (second & 0x3F) << 10 | (minute & 0x3F) << 16 | (hour & 0x1F) << 22
+        | (rate & 0x1F) << 27
+    )
+
+
+def decode_walltime(word: int) -> tuple[int, int, int, int]:
+    """Wall time word -> (hour, minute, second, millisecond)."""
+    return (word & 0x1F, (word >> 5) & 0x7F, (word >> 12) & 0x7F, (word >> 19) & 0x1FFF)
+
+
+def encode_walltime(hour: int, minute: int, second: int, millisecond: int) -> int:
+    return (
+        (hour & 0x1F) | (minute & 0x7F) << 5 | (second & 0x7F) << 12
+        | (millisecond & 0x1FFF) << 19
+    )
+
+
+# --- encoder ------------------------------------------------------------------------------
+
+
+def _device_code(device: str | int) -> int:
+    if isinstance(device, str):
+        try:
+            return DEVICES[device.lower()]
+        except KeyError:
+            raise ValueError(f"device must be 'pns' or 'pnl', not {device!r}") from None
+    if device not in DEVICE_NAMES:
+        raise ValueError(f"device must be 1 (PNS) or 2 (PNL), not {device!r}")
+    return int(device)
+
+
+def encode(
+    frame: np.ndarray | np.void,
+    *,
+    device: str | int = "pns",
+    field_mask: int | None = None,
+    version: tuple[int, int, int, int] | None = None,
+    avatar_name: str = "",
+    lost_as: str = "u32",
+    n_segments: int = N_SEGMENTS,
+    extras: np.ndarray | np.void | None = None,
+    unknown_lost: int | None = None,
+    allow_nonfinite: bool = False,
+) -> bytes:
+    """One Calc frame from one FRAME_DTYPE record (avatar index and frame number from it).
+
+    Defaults: a full PNS frame (mask 0xFF, 59 blocks, version 2.0.1.0), Lost as u32 0/1
+    (``lost_as="f32"`` writes float32 0.0/1.0), the tail word and unread words as 0.
+    A Lost of LOST_UNKNOWN cannot be written: pass a mask without bit 0, or ``unknown_lost=0``
+    (or 1) to write it as that. Non-finite floats in carried fields raise ValueError unless
+    ``allow_nonfinite``. PNL: default mask 0x3F (bits 0-5), or 0xFF with ``extras`` (a
+    PNL_EXTRAS_DTYPE element; its ``time_kind`` adds bit 8 or 9); sensor ids come from
+    ``extras`` (0 without).
+    """
+    rec = np.ascontiguousarray(as_frames(frame))
+    if len(rec) != 1:
+        raise ValueError(f"encode takes one frame, got {len(rec)}")
+    dev = _device_code(device)
+    if version is None:
+        version = DEFAULT_VERSION
+    if len(version) != 4 or not all(0 <= int(x) <= 255 for x in version):
+        raise ValueError(f"version must be 4 bytes (major, minor, revision, build), not {version}")
+    version = tuple(int(x) for x in version)
+    if version[0] < 2:
+        raise ValueError(f"version {_version_str(version)}: Calc needs major 2 or more")
+    if extras is not None:
+        extras = np.asarray(extras).reshape(-1)[0]
+    if field_mask is None:
+        if dev == DEVICE_PNS:
+            field_mask = PNS_FULL_MASK
+        elif extras is None:
+            field_mask = 0x003F
+        else:
+            kind = int(extras["time_kind"])
+            field_mask = 0x00FF | (0x100 if kind & TIME_SMPTE else 0) | (
+                0x200 if kind & TIME_WALL else 0
+            )
+    if field_mask & ~_VALID_BITS[dev] or block_size(dev, field_mask) == 0:
+        raise ValueError(f"field mask 0x{field_mask:04X} is not valid for {DEVICE_NAMES[dev]}")
+    if not 1 <= n_segments <= N_SEGMENTS:
+        raise ValueError(f"n_segments must be 1..{N_SEGMENTS}, not {n_segments}")
+    if lost_as not in ("u32", "f32"):
+        raise ValueError(f"lost_as must be 'u32' or 'f32', not {lost_as!r}")
+    plan = _plan(dev, field_mask, n_segments, version)
+    n, bw = plan.n, plan.block_words
+    buf = bytearray(HEADER_SIZE + plan.block_size * n)
+    wire = np.frombuffer(buf, np.uint32, n * bw, HEADER_SIZE)
+    words = rec.view(np.uint32)
+    if len(plan.src):
+        g = words[_FLOAT_WORD0 + plan.dst]
+        if not allow_nonfinite:
+            f = g.view(np.float32)
+            if not np.isfinite(f).all():
+                bad = int(plan.dst[np.flatnonzero(~np.isfinite(f))[0]])
+                name = next(x for x in reversed(FLOAT_FIELDS) if _FIELD_BASE[x] <= bad)
+                k = (bad - _FIELD_BASE[name]) // _FIELD_COMPS[name]
+                raise ValueError(
+                    f"calc encode: segment {k}: {name} is not finite (allow_nonfinite=True "
+                    "to send it, or a field mask without it)"
+                )
+        wire[plan.src] = g
+    if plan.lost_col is not None:
+        lost = rec["lost"][0, :n]
+        if lost.max() > 1:
+            unknown = lost == LOST_UNKNOWN
+            if (~unknown & (lost > 1)).any():
+                raise ValueError("calc encode: Lost values must be 0, 1 or LOST_UNKNOWN")
+            if unknown_lost is None:
+                raise ValueError(
+                    "calc encode: Lost is unknown (255) and cannot be written; use a field "
+                    "mask without bit 0, or unknown_lost=0"
+                )
+            lost = np.where(unknown, np.uint8(unknown_lost != 0), lost)
+        lw = lost.astype(np.uint32)
+        if lost_as == "f32":
+            lw *= LOST_F32_ONE
+        wire[plan.lost_col::bw] = lw
+    if extras is not None:
+        blocks = np.frombuffer(buf, block_dtype(dev, field_mask), n, HEADER_SIZE)
+        for name in ("sensor_id", "compass", "temperature", "time", "unread0", "unread2",
+                     "tail"):
+            if name in blocks.dtype.names:
+                v = extras[name][:n]
+                if name in ("compass", "temperature") and not allow_nonfinite and not (
+                    np.isfinite(v).all()
+                ):
+                    raise ValueError(f"calc encode: extras {name} is not finite")
+                blocks[name] = v
+    # At most 32 bytes, cut at a character boundary.
+    name_b = avatar_name.encode("utf-8")[:32].decode("utf-8", "ignore").encode("utf-8")
+    _HEADER.pack_into(
+        buf, 0, START_VALUE, version[3], version[2], version[1], version[0],
+        plan.block_size * n, int(rec["avatar"][0]), name_b, int(rec["frame"][0]) & 0xFFFFFFFF,
+        dev, field_mask, 0, 0, END_VALUE,
+    )
+    return bytes(buf)
+
+
+__all__ = [
+    "DEFAULT_VERSION",
+    "DEVICE_PNL",
+    "DEVICE_PNS",
+    "END_TOKEN",
+    "HEADER_SIZE",
+    "PNL_EXTRAS_DTYPE",
+    "PNL_FULL_MASK",
+    "PNS_FULL_MASK",
+    "START_TOKEN",
+    "CalcHeader",
+    "block_dtype",
+    "block_layout",
+    "block_size",
+    "decode",
+    "decode_into",
+    "decode_pnl",
+    "decode_timecode",
+    "decode_walltime",
+    "encode",
+    "encode_timecode",
+    "encode_walltime",
+    "frame_length",
+    "parse_header",
+]
