@@ -1,0 +1,679 @@
+"""The replay server: streams captures as Axis Studio would broadcast them, so that everything
+runs without a suit.
+
+Three parts, so that reading a file never delays a send and no client can stall another:
+
+- a producer thread reads the captures in batches, numbers the frames (loops, restarts) and
+  encodes them into packets, a bounded queue ahead of the schedule (bounded memory, whatever the
+  file size);
+- a sender thread waits for each frame's deadline on an absolute schedule (``pacing``), applies
+  the seeded faults and writes each packet to the UDP target and to every TCP client;
+- the event loop only accepts TCP clients. Each client has its own bounded buffer of bytes the
+  kernel did not take yet; when it is full that client's packets are dropped and counted (only
+  whole packets, so its byte stream stays well framed), and a client that stays full for
+  ``tcp_stall_s`` is disconnected. The others are unaffected.
+
+Frame numbers on the wire are the capture's own. With ``loop`` they keep increasing across
+loops by default (``loop_frames="continue"``): a receiver sees one unbroken stream, as from a
+live suit. ``loop_frames="restart"`` sends each loop with the capture's numbers again, as a
+playback that repeats its take would (Axis Studio's Edit-mode Repeat plays the take's frames
+again); a receiver then counts one restart per loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import queue
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import numpy as np
+
+from ..errors import MocapstreamError
+from ..skeleton import AXIS_STUDIO, Skeleton
+from .faults import FAULT_KINDS, FaultConfig, FaultInjector, FrameNumbering
+from .pacing import JitterStats, Schedule, wait_until
+from .packets import BVH_FORMATS, Packetizer, check_format, renumber_poses
+from .sources import DEFAULT_RATE_HZ, CaptureError, Source, open_source
+
+#: Ticks (one packet per performer each) per queue item, and queue items held ahead.
+CHUNK_TICKS = 16
+QUEUE_CHUNKS = 32
+#: Bytes a TCP client may have pending in user space before its packets are dropped.
+TCP_CLIENT_BUFFER = 4 << 20
+
+_UNSET: Any = object()
+
+
+class ReplayError(MocapstreamError):
+    """The server cannot start or stream (address in use, host unknown, bad options)."""
+
+
+class _End:
+    """Queue marker: the captures are done (``error`` set when a reader failed)."""
+
+    def __init__(self, error: BaseException | None = None) -> None:
+        self.error = error
+
+
+class _TcpClient:
+    """One connected client: a non-blocking socket and the bytes it has not taken yet."""
+
+    def __init__(self, sock: socket.socket, address: Any, limit: int) -> None:
+        self.sock = sock
+        self.address = address
+        self.limit = limit
+        self.pending: deque[memoryview] = deque()
+        self.pending_bytes = 0
+        self.packets = 0
+        self.dropped = 0
+        self.full_since: float | None = None
+        self.closed = False
+        self.reason: str | None = None
+
+    def flush(self) -> None:
+        while self.pending and not self.closed:
+            head = self.pending[0]
+            try:
+                n = self.sock.send(head)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                self.close(f"send failed: {exc.strerror or exc}")
+                return
+            self.pending_bytes -= n
+            if n == len(head):
+                self.pending.popleft()
+            else:
+                self.pending[0] = head[n:]
+                return
+
+    def push(self, packet: bytes, now: float, stall_s: float | None) -> None:
+        self.flush()
+        if self.closed:
+            return
+        if self.pending_bytes + len(packet) > self.limit:
+            self.dropped += 1
+            if self.full_since is None:
+                self.full_since = now
+            elif stall_s is not None and now - self.full_since > stall_s:
+                self.close(f"stalled: nothing taken for {stall_s:g} s")
+            return
+        self.full_since = None
+        self.packets += 1
+        if self.pending:
+            self.pending.append(memoryview(packet))
+            self.pending_bytes += len(packet)
+            return
+        try:
+            n = self.sock.send(packet)
+        except (BlockingIOError, InterruptedError):
+            n = 0
+        except OSError as exc:
+            self.close(f"send failed: {exc.strerror or exc}")
+            return
+        if n < len(packet):
+            self.pending.append(memoryview(packet)[n:])
+            self.pending_bytes += len(packet) - n
+
+    def close(self, reason: str) -> None:
+        if not self.closed:
+            self.closed = True
+            self.reason = reason
+            with contextlib.suppress(OSError):
+                self.sock.close()
+
+    def as_dict(self) -> dict:
+        addr = self.address
+        return {
+            "address": f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) else str(addr),
+            "packets": self.packets,
+            "dropped": self.dropped,
+            "pending_bytes": self.pending_bytes,
+            "closed": self.reason,
+        }
+
+
+def _resolve(host: str, port: int, kind: int, *, passive: bool = False) -> tuple:
+    try:
+        infos = socket.getaddrinfo(host or None, port, type=kind,
+                                   flags=socket.AI_PASSIVE if passive else 0)
+    except socket.gaierror as exc:
+        raise ReplayError(f"cannot resolve host {host!r}: {exc.strerror}") from None
+    except (OverflowError, TypeError) as exc:
+        raise ReplayError(f"bad address {host!r} port {port!r}: {exc}") from None
+    return infos[0]
+
+
+def _captures(captures: Any) -> list:
+    if isinstance(captures, (str, os.PathLike, np.ndarray)):
+        return [captures]
+    out = list(captures)
+    if not out:
+        raise ValueError("no capture to replay")
+    return out
+
+
+class ReplayServer:
+    """Streams one or more captures (paths of CSV / .csv.gz / MCAP / BVH files, or FRAME_DTYPE
+    arrays) to a UDP target and/or to TCP clients; capture ``k`` goes out as avatar ``k``.
+
+    Use as ``async with ReplayServer(...) as server: await server.wait_done()``. Opening reads
+    and checks every capture's first batch and binds the sockets, so a capture that does not
+    parse, a port in use or a host that does not resolve raise (``CsvFormatError``,
+    ``CaptureError``, ``ReplayError``) before anything is sent.
+
+    ``udp`` defaults to 127.0.0.1:7012 (Axis Studio's broadcast port) unless ``tcp_listen`` is
+    given. ``fps`` overrides the capture's rate (inferred from recorded receive times, or a BVH
+    file's Frame Time, else 60 Hz: ``summary()["rate_origin"]`` says which). ``start`` is the
+    first frame number to send (BVH files: frame position), ``frames`` how many frames per
+    performer, ``duration`` seconds of schedule. ``wait_for_clients`` holds the start until that
+    many TCP clients are connected (tests, and scripts that must not miss the start).
+    """
+
+    def __init__(
+        self,
+        captures: Any,
+        *,
+        udp: tuple[str, int] | None = _UNSET,
+        tcp_listen: tuple[str, int] | None = None,
+        format: str = "calc",
+        fps: float | None = None,
+        speed: float = 1.0,
+        max_speed: bool = False,
+        loop: bool = False,
+        loop_frames: str = "continue",
+        start: int | None = None,
+        frames: int | None = None,
+        duration: float | None = None,
+        faults: FaultConfig | None = None,
+        skeleton: Skeleton = AXIS_STUDIO,
+        avatar_names: Sequence[str] | None = None,
+        wait_for_clients: int = 0,
+        tcp_client_buffer: int = TCP_CLIENT_BUFFER,
+        tcp_stall_s: float | None = 10.0,
+    ) -> None:
+        self._captures = _captures(captures)
+        if udp is _UNSET:
+            udp = None if tcp_listen is not None else ("127.0.0.1", 7012)
+        if udp is None and tcp_listen is None:
+            raise ValueError("nowhere to send: give udp=(host, port) and/or tcp_listen=")
+        self.udp = udp
+        self.tcp_listen = tcp_listen
+        self.format = check_format(format)
+        if fps is not None and not fps > 0:
+            raise ValueError(f"fps must be positive, got {fps!r}")
+        if not speed > 0:
+            raise ValueError(f"speed must be positive, got {speed!r}")
+        if loop_frames not in ("continue", "restart"):
+            raise ValueError(f"loop_frames must be 'continue' or 'restart', got {loop_frames!r}")
+        if frames is not None and frames < 0:
+            raise ValueError(f"frames must not be negative, got {frames!r}")
+        if duration is not None and duration < 0:
+            raise ValueError(f"duration must not be negative, got {duration!r}")
+        self.fps = fps
+        self.speed = float(speed)
+        self.max_speed = bool(max_speed)
+        self.loop = bool(loop)
+        self.loop_frames = loop_frames
+        self.start = start
+        self.frames = frames
+        self.duration = duration
+        self.faults = faults or FaultConfig()
+        self.skeleton = skeleton
+        self.avatar_names = list(avatar_names or [])
+        self.wait_for_clients = int(wait_for_clients)
+        self.tcp_client_buffer = int(tcp_client_buffer)
+        self.tcp_stall_s = tcp_stall_s
+
+        self.sources: list[Source] = []
+        self.rate_hz: float | None = None
+        self.rate_origin: str | None = None
+        self.notes: list[str] = []
+        self._udp_sock: socket.socket | None = None
+        self._udp_addr: Any = None
+        self._listen_sock: socket.socket | None = None
+        self._accept_task: asyncio.Task | None = None
+        self._new_clients: queue.SimpleQueue[_TcpClient] = queue.SimpleQueue()
+        self._clients: list[_TcpClient] = []
+        self._all_clients: list[_TcpClient] = []
+        self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_CHUNKS)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._done: asyncio.Future | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._error: BaseException | None = None
+
+        self._jitter = JitterStats()
+        self._numbering = FrameNumbering(self.faults.restart_every)
+        self._injector: FaultInjector | None = None
+        self._loops = 0
+        self._ticks = 0
+        self._frames_played = 0
+        self._packets = 0
+        self._bytes = 0
+        self._send_errors = 0
+        self._t_first: int | None = None
+        self._t_last: int | None = None
+        self._ended = "running"
+
+    # --- lifecycle ------------------------------------------------------------------------
+
+    async def __aenter__(self) -> ReplayServer:
+        self._loop = asyncio.get_running_loop()
+        self._done = self._loop.create_future()
+        try:
+            await asyncio.to_thread(self._open_sources)
+            self._open_sockets()
+        except BaseException:
+            self._close_all()
+            raise
+        self._injector = FaultInjector(self.faults, self._packetizers[0].corrupt)
+        if self._listen_sock is not None:
+            self._accept_task = asyncio.ensure_future(self._accept())
+        for target, name in ((self._produce, "replay-producer"), (self._send, "replay-sender")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            self._threads.append(t)
+            t.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        self._stop.set()
+        if self._accept_task is not None:
+            self._accept_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._accept_task
+        for t in self._threads:
+            await asyncio.to_thread(t.join)
+        self._close_all()
+
+    def _close_all(self) -> None:
+        for src in self.sources:
+            src.close()
+        for c in self._all_clients:
+            c.close("server closed")
+        while True:
+            try:
+                self._new_clients.get_nowait().close("server closed")
+            except queue.Empty:
+                break
+        for s in (self._udp_sock, self._listen_sock):
+            if s is not None:
+                s.close()
+
+    async def wait_done(self, timeout: float | None = None) -> dict:
+        """Wait until every frame is sent (never, with ``loop``); returns ``summary()``.
+
+        Raises the reader's error when a capture turned out bad further on.
+        """
+        assert self._done is not None, "use the server as `async with`"
+        await asyncio.wait_for(asyncio.shield(self._done), timeout)
+        if self._error is not None:
+            raise self._error
+        return self.summary()
+
+    @property
+    def done(self) -> bool:
+        return self._done is not None and self._done.done()
+
+    @property
+    def tcp_address(self) -> tuple[str, int] | None:
+        """The listening socket's actual (host, port), e.g. the port chosen for port 0."""
+        if self._listen_sock is None:
+            return None
+        return self._listen_sock.getsockname()[:2]
+
+    @property
+    def udp_target(self) -> tuple[str, int] | None:
+        return None if self._udp_addr is None else self._udp_addr[:2]
+
+    @property
+    def clients(self) -> int:
+        return sum(1 for c in self._all_clients if not c.closed) + self._new_clients.qsize()
+
+    # --- opening --------------------------------------------------------------------------
+
+    def _open_sources(self) -> None:
+        for capture in self._captures:
+            self.sources.append(open_source(capture))
+        kinds = {s.kind for s in self.sources}
+        if "poses" in kinds and self.format not in BVH_FORMATS:
+            bvh = next(s.name for s in self.sources if s.kind == "poses")
+            raise CaptureError(
+                f"{bvh}: a BVH motion file holds joint rotations only: it replays as "
+                f"{', '.join(BVH_FORMATS)}, not {self.format}"
+            )
+        if self.fps is not None:
+            self.rate_hz, self.rate_origin = float(self.fps), "option"
+        else:
+            known = [s for s in self.sources if s.rate_hz]
+            if known:
+                self.rate_hz, self.rate_origin = known[0].rate_hz, known[0].rate_origin
+                others = {round(s.rate_hz, 3) for s in known[1:]} - {round(self.rate_hz, 3)}
+                if others:
+                    self.notes.append(
+                        f"captures have different rates; all go out at {self.rate_hz:g} Hz"
+                    )
+            else:
+                self.rate_hz, self.rate_origin = DEFAULT_RATE_HZ, "default"
+                self.notes.append(
+                    f"the capture does not say its rate; sending at {DEFAULT_RATE_HZ:g} Hz "
+                    "(set one with fps=)"
+                )
+        self._packetizers = [
+            Packetizer(self.format, skeleton=self.skeleton,
+                       avatar_name=self.avatar_names[k] if k < len(self.avatar_names) else "")
+            for k in range(len(self.sources))
+        ]
+        # Encode one frame of each capture now: an encoder that rejects the data fails here.
+        for k, src in enumerate(self.sources):
+            if src.kind == "records" and src.first is not None:
+                self._packetizers[k].records(src.first[:1].copy())
+
+    def _open_sockets(self) -> None:
+        if self.udp is not None:
+            host, port = self.udp
+            family, kind, proto, _, addr = _resolve(host, port, socket.SOCK_DGRAM)
+            s = socket.socket(family, kind, proto)
+            if family == socket.AF_INET:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+            with contextlib.suppress(OSError):
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+            self._udp_sock, self._udp_addr = s, addr
+        if self.tcp_listen is not None:
+            host, port = self.tcp_listen
+            family, kind, proto, _, addr = _resolve(host, port, socket.SOCK_STREAM, passive=True)
+            s = socket.socket(family, kind, proto)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(addr)
+                s.listen(64)
+            except OSError as exc:
+                s.close()
+                raise ReplayError(
+                    f"cannot listen on TCP {host}:{port}: {exc.strerror or exc}"
+                ) from None
+            s.setblocking(False)
+            self._listen_sock = s
+
+    async def _accept(self) -> None:
+        assert self._loop is not None and self._listen_sock is not None
+        while True:
+            try:
+                conn, addr = await self._loop.sock_accept(self._listen_sock)
+            except asyncio.CancelledError:
+                raise
+            except OSError:
+                await asyncio.sleep(0.05)  # e.g. out of file descriptors: try again shortly
+                continue
+            conn.setblocking(False)
+            with contextlib.suppress(OSError):
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._new_clients.put(_TcpClient(conn, addr, self.tcp_client_buffer))
+
+    # --- producer thread: captures -> numbered, encoded packets -----------------------------
+
+    def _source_packets(self, k: int, src: Source) -> Iterator[list[bytes]]:
+        pk = self._packetizers[k]
+        start = self.start
+        limit = self.frames
+        emitted = 0
+        offset = 0
+        if limit == 0:
+            return
+        while True:
+            first = last = None
+            pose_pos = 0
+            for batch in src.batches():
+                if self._stop.is_set():
+                    return
+                if src.kind == "records":
+                    if start is not None:
+                        batch = batch[batch["frame"] >= start]
+                    if not len(batch):
+                        continue
+                    if first is None:
+                        first = int(batch["frame"][0])
+                    last = int(batch["frame"][-1])
+                    if limit is not None:
+                        batch = batch[: limit - emitted]
+                    batch = batch.copy()
+                    batch["avatar"] = k
+                    batch["frame"] = [self._numbering.number(k, int(f) + offset)
+                                      for f in batch["frame"]]
+                    for i in range(0, len(batch), CHUNK_TICKS):
+                        yield pk.records(batch[i : i + CHUNK_TICKS])
+                else:
+                    pos0 = pose_pos
+                    pose_pos += len(batch)
+                    keep = [(p, pos0 + j) for j, p in enumerate(batch) if pos0 + j >= (start or 0)]
+                    if not keep:
+                        continue
+                    if first is None:
+                        first = keep[0][1]
+                    last = keep[-1][1]
+                    if limit is not None:
+                        keep = keep[: limit - emitted]
+                    nums = [self._numbering.number(k, pos + offset) for _, pos in keep]
+                    batch = renumber_poses([p for p, _ in keep], k, nums)
+                    for i in range(0, len(batch), CHUNK_TICKS):
+                        yield pk.poses(batch[i : i + CHUNK_TICKS])
+                emitted += len(batch)
+                if limit is not None and emitted >= limit:
+                    return
+            if first is None or not self.loop:
+                return
+            if k == 0:
+                self._loops += 1
+            if self.loop_frames == "continue":
+                offset += last - first + 1
+
+    def _produce(self) -> None:
+        gens = [self._source_packets(k, s) for k, s in enumerate(self.sources)]
+        pending: list[deque[bytes]] = [deque() for _ in gens]
+        live = list(range(len(gens)))
+        error: BaseException | None = None
+        try:
+            while live and not self._stop.is_set():
+                for k in list(live):
+                    if not pending[k]:
+                        try:
+                            pending[k].extend(next(gens[k]))
+                        except StopIteration:
+                            live.remove(k)
+                n = min((len(pending[k]) for k in live), default=0)
+                if n == 0:
+                    continue
+                chunk = [[(k, pending[k].popleft()) for k in live] for _ in range(n)]
+                if not self._put(chunk):
+                    return
+                time.sleep(0)  # let the sender thread take the GIL if it is waiting
+            # performers whose captures are longer than the others' go on alone
+        except BaseException as exc:  # a reader's error further on: stop with its message
+            error = exc
+        self._put(_End(error))
+
+    def _put(self, item: Any) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    # --- sender thread: schedule, faults, sockets -------------------------------------------
+
+    def _emit(self, packet: bytes) -> None:
+        self._packets += 1
+        self._bytes += len(packet)
+        if self._udp_sock is not None:
+            try:
+                self._udp_sock.sendto(packet, self._udp_addr)
+            except OSError:
+                self._send_errors += 1
+        if self._clients:
+            now = time.monotonic()
+            for c in self._clients:
+                c.push(packet, now, self.tcp_stall_s)
+
+    def _take_clients(self) -> None:
+        while True:
+            try:
+                c = self._new_clients.get_nowait()
+            except queue.Empty:
+                break
+            self._clients.append(c)
+            self._all_clients.append(c)
+        if any(c.closed for c in self._clients):
+            self._clients = [c for c in self._clients if not c.closed]
+
+    def _wait_for_clients(self) -> bool:
+        while len(self._clients) < self.wait_for_clients:
+            if self._stop.wait(0.01):
+                return False
+            self._take_clients()
+        return True
+
+    def _send(self) -> None:
+        injector = self._injector
+        assert injector is not None
+        schedule: Schedule | None = None
+        i = 0
+        rate = float(self.rate_hz or DEFAULT_RATE_HZ)
+        try:
+            while not self._stop.is_set():
+                try:
+                    item = self._queue.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                if isinstance(item, _End):
+                    self._error = item.error
+                    self._ended = "error" if item.error else "end of capture"
+                    break
+                stopped = False
+                for tick in item:
+                    self._take_clients()
+                    if schedule is None:
+                        if not self._wait_for_clients():
+                            stopped = True
+                            break
+                        schedule = Schedule(rate, self.speed)
+                        self._t_first = schedule.t0_ns
+                    if self.duration is not None:
+                        if self.max_speed:
+                            over = time.perf_counter_ns() - schedule.t0_ns >= self.duration * 1e9
+                        else:
+                            over = schedule.offset_s(i) >= self.duration
+                        if over:
+                            self._ended = "duration"
+                            stopped = True
+                            break
+                    if not self.max_speed:
+                        due = schedule.deadline_ns(i)
+                        now = wait_until(due, self._stop)
+                        if self._stop.is_set():
+                            stopped = True
+                            break
+                        self._jitter.add(now - due)
+                    for avatar, packet in tick:
+                        for out in injector.apply(avatar, packet):
+                            self._emit(out)
+                        self._frames_played += 1
+                    self._t_last = time.perf_counter_ns()
+                    i += 1
+                    self._ticks = i
+                if stopped:
+                    break
+            for out in injector.flush():
+                self._emit(out)
+            self._drain_clients()
+        except BaseException as exc:  # never die silently: wait_done() raises it
+            self._error = exc
+            self._ended = "error"
+        finally:
+            if self._stop.is_set() and self._ended == "running":
+                self._ended = "stopped"
+            if self._loop is not None and self._done is not None:
+                with contextlib.suppress(RuntimeError):
+                    self._loop.call_soon_threadsafe(self._set_done)
+
+    def _set_done(self) -> None:
+        if self._done is not None and not self._done.done():
+            self._done.set_result(None)
+
+    def _drain_clients(self, timeout: float = 1.0) -> None:
+        """Give clients that lag a moment to take what is pending (bounded: never hangs)."""
+        end = time.monotonic() + timeout
+        while any(c.pending and not c.closed for c in self._clients):
+            for c in self._clients:
+                c.flush()
+            if time.monotonic() > end or self._stop.wait(0.005):
+                break
+
+    # --- results --------------------------------------------------------------------------
+
+    def summary(self) -> dict:
+        """Plain JSON-able dict of what was sent and injected.
+
+        ``frames`` is frames played from the captures; ``frames_sent`` those that went out
+        intact (played minus dropped, truncated and corrupted: what a receiver can count);
+        ``packets_sent`` every write including duplicates and damaged ones.
+        """
+        counts = dict.fromkeys(FAULT_KINDS, 0)
+        if self._injector is not None:
+            counts.update(self._injector.counts)
+        counts["restarts"] = self._numbering.restarts
+        damaged = counts["dropped"] + counts["truncated"] + counts["corrupted"]
+        elapsed = None
+        if self._t_first is not None and self._t_last is not None:
+            elapsed = (self._t_last - self._t_first) / 1e9
+        out: dict = {
+            "format": self.format,
+            "captures": [s.name for s in self.sources],
+            "performers": len(self.sources),
+            "rate_hz": self.rate_hz,
+            "rate_origin": self.rate_origin,
+            "speed": self.speed,
+            "max_speed": self.max_speed,
+            "frames": self._frames_played,
+            "frames_sent": self._frames_played - damaged,
+            "ticks": self._ticks,
+            "packets_sent": self._packets,
+            "bytes_sent": self._bytes,
+            "loops": self._loops,
+            "faults": counts,
+            "seed": self.faults.seed,
+            "duration_s": None if elapsed is None else round(elapsed, 6),
+            "send_rate_hz": (round((self._ticks - 1) / elapsed, 3)
+                             if elapsed and self._ticks > 1 else None),
+            "jitter": self._jitter.as_dict(),
+            "drift_us": self._jitter.as_dict()["drift_us"],
+            "ended": self._ended,
+            "error": None if self._error is None else str(self._error),
+            "notes": list(self.notes),
+        }
+        if self._udp_sock is not None:
+            host, port = self._udp_addr[:2]
+            out["udp"] = {"target": f"{host}:{port}", "send_errors": self._send_errors}
+        if self._listen_sock is not None:
+            host, port = self.tcp_address or ("?", 0)
+            out["tcp"] = {
+                "listen": f"{host}:{port}",
+                "clients_total": len(self._all_clients),
+                "clients_now": self.clients,
+                "clients": [c.as_dict() for c in self._all_clients],
+            }
+        return out
+
+
+__all__ = ["CHUNK_TICKS", "TCP_CLIENT_BUFFER", "ReplayError", "ReplayServer"]

@@ -1,0 +1,184 @@
+"""Captures to replay, read in batches so that sending starts at once and memory stays bounded.
+
+A source yields batches: FRAME_DTYPE arrays (CSV, MCAP, arrays) or lists of BVH ``Pose`` (BVH
+motion files, which hold joint rotations only). Opening a source reads and checks its header and
+first batch, so a capture that does not parse fails before anything is sent, with the reader's
+own message; a bad line further on surfaces when the stream reaches it.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import MocapstreamError
+from ..record import FRAME_DTYPE, as_frames
+
+#: Rate used when neither an option nor the capture says: Axis Studio's common broadcast rate.
+DEFAULT_RATE_HZ = 60.0
+#: Rows per batch read from a file: small enough that the first one is ready well within 1 s.
+BATCH_FRAMES = 512
+#: Rates this close (relative) to a whole number of Hz are taken as that number.
+_SNAP = 0.005
+
+
+class CaptureError(MocapstreamError, ValueError):
+    """A capture that cannot be replayed (unknown kind, empty, wrong format for its content)."""
+
+
+Batch = Any  # np.ndarray of FRAME_DTYPE, or list[Pose]
+
+
+@dataclass
+class Source:
+    """One capture: ``kind`` "records" or "poses", its rate if it says, and its batches."""
+
+    name: str
+    kind: str
+    rate_hz: float | None
+    rate_origin: str | None
+    opener: Callable[[], Iterator[Batch]]
+    first: Batch | None = None
+    rest: Iterator[Batch] | None = None
+    info: dict = field(default_factory=dict)
+
+    def batches(self) -> Iterator[Batch]:
+        """The capture from its start; the first call reuses the batch read while opening."""
+        if self.rest is not None:
+            first, rest = self.first, self.rest
+            self.first = self.rest = None
+            if first is not None:
+                yield first
+            yield from rest
+        else:
+            yield from self.opener()
+
+    def close(self) -> None:
+        rest, self.rest, self.first = self.rest, None, None
+        close = getattr(rest, "close", None)
+        if close is not None:
+            close()
+
+
+def infer_rate(frames: np.ndarray) -> float | None:
+    """Rate from recorded receive times (median interval per frame step), or None without them."""
+    frames = as_frames(frames)
+    if len(frames) < 2:
+        return None
+    t = frames["recv_mono_ns"].astype(np.int64)
+    if t.size == 0 or (t == 0).any():
+        return None
+    dt = np.diff(t)
+    df = np.diff(frames["frame"].astype(np.int64))
+    ok = (dt > 0) & (df > 0)
+    if not ok.any():
+        return None
+    period = float(np.median(dt[ok] / df[ok]))
+    if period <= 0:
+        return None
+    rate = 1e9 / period
+    whole = round(rate)
+    return float(whole) if whole > 0 and abs(rate - whole) <= _SNAP * whole else rate
+
+
+def _kind_of(path: Path) -> str:
+    name = path.name.lower()
+    for suffix, kind in ((".csv", "csv"), (".csv.gz", "csv"), (".mcap", "mcap"),
+                         (".bvh", "bvh"), (".bvh.gz", "bvh")):
+        if name.endswith(suffix):
+            return kind
+    raise CaptureError(
+        f"{path}: unknown kind of capture (expected .csv, .csv.gz, .mcap, .bvh or .bvh.gz)"
+    )
+
+
+def _array_batches(frames: np.ndarray, size: int) -> Iterator[np.ndarray]:
+    for i in range(0, len(frames), size):
+        yield frames[i : i + size]
+
+
+def _mcap_batches(path: Path) -> Iterator[np.ndarray]:
+    from ..capture.mcap import read_mcap
+
+    for item in read_mcap(path):
+        arr = np.asarray(item)
+        if arr.dtype != FRAME_DTYPE:
+            raise CaptureError(f"{path}: MCAP messages are not frame records ({arr.dtype})")
+        yield arr.reshape(-1)
+
+
+def _pose_batches(motion: Any, size: int) -> Iterator[list]:
+    batch: list = []
+    for pose in motion.to_poses():
+        batch.append(pose)
+        if len(batch) >= size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES
+                ) -> Source:
+    """Open and check one capture (reads its first batch). Raises the reader's error."""
+    if isinstance(capture, np.ndarray):
+        frames = as_frames(capture)
+        if len(frames) == 0:
+            raise CaptureError("the capture array holds no frames")
+        src = Source("array", "records", infer_rate(frames), None,
+                     lambda: _array_batches(frames, batch_frames))
+        if src.rate_hz is not None:
+            src.rate_origin = "recv times"
+        src.info["frames"] = len(frames)
+        return src
+
+    path = Path(capture)
+    kind = _kind_of(path)
+    if not path.is_file():
+        raise CaptureError(f"{path}: no such file")
+
+    if kind == "bvh":
+        from ..capture.bvh_file import read_bvh
+
+        motion = read_bvh(path)
+        n = int(np.asarray(motion.values).shape[0])
+        if n == 0:
+            raise CaptureError(f"{path}: the BVH file holds no frames")
+        frame_time = float(motion.frame_time)
+        src = Source(str(path), "poses", 1.0 / frame_time if frame_time > 0 else None,
+                     "BVH Frame Time" if frame_time > 0 else None,
+                     lambda: _pose_batches(motion, batch_frames))
+        src.info.update(frames=n, frame_time=frame_time, motion=motion)
+        return src
+
+    if kind == "csv":
+        from ..capture.csv import read_csv
+
+        def opener() -> Iterator[np.ndarray]:
+            return read_csv(path, batch_size=batch_frames)
+    else:
+
+        def opener() -> Iterator[np.ndarray]:
+            return _mcap_batches(path)
+
+    it = opener()
+    first = None
+    for batch in it:
+        batch = as_frames(batch)
+        if len(batch):
+            first = batch
+            break
+    if first is None:
+        raise CaptureError(f"{path}: the capture holds no frames")
+    rate = infer_rate(first)
+    return Source(str(path), "records", rate, "recv times" if rate else None, opener,
+                  first=first, rest=it)
+
+
+__all__ = ["BATCH_FRAMES", "DEFAULT_RATE_HZ", "CaptureError", "Source", "infer_rate",
+           "open_source"]
