@@ -1,0 +1,113 @@
+"""Sensor records (FRAME_DTYPE) to BVH Poses and back, so captures can go out as Axis Studio's
+BVH broadcast.
+
+A record's ``bone_quat`` is each segment's global orientation and ``joint_posi`` its joint's global
+position in metres. A BVH frame holds each joint's rotation relative to its parent and, with
+WithDisp = 1, its translation in the parent's frame in cm (BVH's OFFSET, per frame):
+
+    local_k       = conj(G_parent) * G_k                       (Hips: G_0)
+    translation_k = rotate(conj(G_parent), p_k - p_parent) * 100 (Hips: p_0 * 100)
+
+with the parents of Noitom's tree (``Skeleton.bvh_parents``: the shoulders hang from Spine2, or
+Spine3 in the legacy tree, not from Spine1 as the seed's table says), since that is the tree every
+BVH consumer applies. Axis Studio with WithDisp = 1 sends, for joints other than Hips, the
+skeleton's (near constant) bone offsets; ours are the same quantity measured from the record,
+so they vary a little when the record's bone lengths do. With WithDisp = 0 only Hips's
+translation travels.
+
+``poses_to_frames`` is the inverse (forward kinematics), for round trips: it fills ``bone_quat``,
+``joint_posi`` (NaN where a joint's translation is absent), ``frame`` and ``avatar``; every other
+field is NaN and Lost is unknown, since BVH does not carry them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+
+from .. import quat
+from ..record import as_frames, empty_frames
+from ..skeleton import AXIS_STUDIO, Skeleton
+from ..skeleton import get as get_skeleton
+from .bvh import Pose, _check_order, euler_to_quat
+
+
+def frames_to_poses(
+    frames: np.ndarray,
+    *,
+    skeleton: Skeleton | str = AXIS_STUDIO,
+    rotation_order: str = "YXZ",
+    with_disp: bool = True,
+    avatar_name: str = "",
+) -> list[Pose]:
+    """One Pose per record: local Euler angles (degrees, in ``rotation_order``) and translations
+    (cm) through Noitom's tree. NaN inputs give NaN outputs (which the encoders refuse)."""
+    frames = as_frames(frames)
+    skel = get_skeleton(skeleton)
+    order = _check_order(rotation_order)
+    if len(frames) == 0:
+        return []
+    parents = skel.parent_array(bvh=True)
+    g = quat.normalize(frames["bone_quat"].astype(np.float64))  # (N, 59, 4)
+    p = frames["joint_posi"].astype(np.float64)  # (N, 59, 3) m
+    local = g.copy()
+    g_parent_conj = quat.conjugate(g[:, parents[1:]])
+    local[:, 1:] = quat.multiply(g_parent_conj, g[:, 1:])
+    euler = quat.to_euler(local, order).astype(np.float32)
+    translation = np.empty(p.shape, dtype=np.float32)
+    translation[:, 0] = p[:, 0] * 100.0
+    translation[:, 1:] = quat.rotate(g_parent_conj, p[:, 1:] - p[:, parents[1:]]) * 100.0
+    if not with_disp:
+        translation[:, 1:] = np.nan
+    return [
+        Pose(
+            avatar_index=int(rec["avatar"]),
+            avatar_name=avatar_name,
+            frame_index=int(rec["frame"]),
+            translation=translation[i],
+            euler=euler[i],
+            rotation_order=order,
+            with_disp=with_disp,
+            skeleton=skel.name,
+            recv_mono_ns=int(rec["recv_mono_ns"]),
+            recv_wall_ns=int(rec["recv_wall_ns"]),
+        )
+        for i, rec in enumerate(frames)
+    ]
+
+
+def poses_to_frames(
+    poses: Iterable[Pose], *, skeleton: Skeleton | str | None = None
+) -> np.ndarray:
+    """Global bone orientations and joint positions (m) by forward kinematics through Noitom's
+    tree; ``skeleton`` None takes each pose's own. All poses must share one rotation order."""
+    poses = list(poses)
+    out = empty_frames(len(poses))
+    if not poses:
+        return out
+    names = {p.skeleton for p in poses} if skeleton is None else {get_skeleton(skeleton).name}
+    orders = {p.rotation_order for p in poses}
+    if len(names) != 1 or len(orders) != 1:
+        raise ValueError("poses_to_frames needs one skeleton and one rotation order")
+    skel = get_skeleton(names.pop())
+    parents = skel.parent_array(bvh=True)
+    local = euler_to_quat(np.stack([p.euler for p in poses]), orders.pop())  # (N, 59, 4)
+    t = np.stack([p.translation for p in poses]).astype(np.float64) / 100.0  # (N, 59, 3) m
+    g = np.empty_like(local)
+    pos = np.empty_like(t)
+    g[:, 0], pos[:, 0] = local[:, 0], t[:, 0]
+    for k in range(1, len(parents)):
+        par = parents[k]
+        g[:, k] = quat.multiply(g[:, par], local[:, k])
+        pos[:, k] = pos[:, par] + quat.rotate(g[:, par], t[:, k])
+    out["bone_quat"] = g
+    out["joint_posi"] = pos
+    out["avatar"] = [p.avatar_index for p in poses]
+    out["frame"] = [-1 if p.frame_index is None else p.frame_index for p in poses]
+    out["recv_mono_ns"] = [p.recv_mono_ns for p in poses]
+    out["recv_wall_ns"] = [p.recv_wall_ns for p in poses]
+    return out
+
+
+__all__ = ["frames_to_poses", "poses_to_frames"]
