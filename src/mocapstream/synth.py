@@ -237,7 +237,9 @@ def _pose(t: np.ndarray, g: _Gait, skeleton: Skeleton) -> tuple[np.ndarray, np.n
     hips_pitch = 4.0 + 2.0 * np.cos(2 * phi)  # forward tilt
     put("Hips", np.degrees(heading) + pelvis_yaw, hips_pitch, 4.0 * at * np.sin(phi))
 
-    put_sides("UpLeg", lambda p, _: (3 * np.sin(p), -al * (10 + 20 * np.cos(p)), 3 * np.cos(p)))
+    # The thighs undo the pelvis roll (feet stay about hip width apart) and abduct slightly.
+    put_sides("UpLeg", lambda p, _: (3 * np.sin(p), -al * (10 + 20 * np.cos(p)),
+                                     -1.5 - 4.0 * at * np.sin(p)))
     put_sides("Leg", lambda p, _: (0.0, 5 + al * (12 * _bump(p - 0.9, 4) + 50 * _bump(p - 4.3, 3)),
                                    0.0))
     put_sides("Foot", lambda p, _: (0.0, -al * (8 * np.sin(p - 0.3) - 14 * _bump(p - 3.6, 5)),
@@ -255,7 +257,7 @@ def _pose(t: np.ndarray, g: _Gait, skeleton: Skeleton) -> tuple[np.ndarray, np.n
 
     swing = lambda p: aa * (5.0 - 20.0 * np.cos(p))  # noqa: E731  arm forward when the leg is back
     put_sides("Shoulder", lambda p, _: (-3.0 * aa * np.cos(p), 0.0, 2.0 + 1.5 * np.cos(2 * p)))
-    put_sides("Arm", lambda p, _: (0.0, -swing(p), 78.0))
+    put_sides("Arm", lambda p, _: (0.0, -swing(p), 81.0))
     put_sides("ForeArm", lambda p, _: (18.0 + 0.4 * swing(p), 0.0, 0.0))
     put_sides("Hand", lambda p, _: (0.0, 4.0 * np.sin(p), 6.0 + 4.0 * np.cos(p)))
 
