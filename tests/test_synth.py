@@ -9,12 +9,17 @@ against the interpolation instead.
 
 from __future__ import annotations
 
+import gzip
+import importlib.util
+
 import numpy as np
 import pytest
 
 from mocapstream import quat, synth
 from mocapstream.record import FLOAT_FIELDS, FRAME_DTYPE
 from mocapstream.skeleton import AXIS_STUDIO, LEGACY
+
+from .conftest import REPO
 
 SOURCES = synth.sensor_sources()
 SENSORS = synth.sensor_segments()
@@ -248,3 +253,64 @@ def test_bad_arguments() -> None:
         synth.generate(-1)
     with pytest.raises(ValueError, match="rate_hz"):
         synth.generate(10, 0.0)
+
+
+# --- the committed fixtures, read back through the CSV reader --------------------------------
+
+
+def load_make_fixtures():
+    script = REPO / "tools" / "make_fixtures.py"
+    spec = importlib.util.spec_from_file_location("make_fixtures", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def make_fixtures():
+    pytest.importorskip("mocapstream.capture.csv", reason="the CSV reader/writer is not built yet")
+    return load_make_fixtures()
+
+
+def read_fixture(name: str) -> np.ndarray:
+    from mocapstream.fixtures import path
+
+    from mocapstream import read_csv
+    from mocapstream.record import concat
+
+    return concat(read_csv(path(name)))
+
+
+@pytest.mark.parametrize("name", ["walk-60hz.csv.gz", "walk-240hz-lost.csv.gz"])
+def test_committed_fixture(make_fixtures, name: str) -> None:
+    spec = make_fixtures.FIXTURES[name]
+    frames = read_fixture(name)
+    rate = spec["rate_hz"]
+    assert len(frames) == spec["n_frames"]
+    np.testing.assert_array_equal(frames["frame"], np.arange(len(frames)))
+    check_physics(frames, rate)
+    check_copies(frames)
+    bursts = check_lost_bursts(frames, rate)
+    if "lost" in name:
+        assert bursts >= 3
+    # The file holds what the generator makes (to float32 rounding of platform maths).
+    fresh = make_fixtures.build(name)
+    np.testing.assert_array_equal(frames["lost"], fresh["lost"])
+    for field in FLOAT_FIELDS:
+        np.testing.assert_allclose(frames[field], fresh[field], rtol=0, atol=1e-5, err_msg=field)
+
+
+def test_fixture_sizes(make_fixtures) -> None:
+    from mocapstream.fixtures import path
+
+    total = sum(path(name).stat().st_size for name in make_fixtures.FIXTURES)
+    assert total < 5_000_000
+
+
+def test_make_fixtures_is_byte_reproducible(make_fixtures, tmp_path) -> None:
+    first = make_fixtures.write_all(tmp_path / "a")
+    second = make_fixtures.write_all(tmp_path / "b")
+    for a, b in zip(first, second, strict=True):
+        assert a.read_bytes() == b.read_bytes(), a.name
+        with gzip.open(a) as f:
+            assert f.readline().startswith(b"Frame-No,Hips-Sensor-Lost,")

@@ -321,13 +321,13 @@ def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def _draw_bursts(
-    rng: np.random.Generator, n: int, rate_hz: float, sensors: np.ndarray
+    rng: np.random.Generator, n: int, rate_hz: float, sensors: np.ndarray, per_second: float
 ) -> list[tuple[int, int, int]]:
     """(segment, first, end) Lost bursts, end exclusive, each with a good frame on both sides."""
     longest = max(LOST_MIN_FRAMES, round(LOST_MAX_SECONDS * rate_hz))
     if n < LOST_MIN_FRAMES + 2:
         return []
-    count = max(1, int(rng.poisson(LOST_BURSTS_PER_SECOND * n / rate_hz)))
+    count = max(1, int(rng.poisson(per_second * n / rate_hz)))
     taken: dict[int, list[tuple[int, int]]] = {}
     out = []
     for _ in range(count):
@@ -353,10 +353,13 @@ def generate(
     skeleton: Skeleton = AXIS_STUDIO,
     start_frame: int = 0,
     gloves: bool = True,
+    bursts_per_s: float = LOST_BURSTS_PER_SECOND,
 ) -> np.ndarray:
     """A walking performer as ``n_frames`` records of ``FRAME_DTYPE``; identical for equal seeds.
 
-    Frame numbers are ``start_frame ..``, receive times 0. See the module doc for the model.
+    Frame numbers are ``start_frame ..``, receive times 0. ``gloves`` puts a sensor on each
+    finger (else the fingers copy the hand's); ``bursts_per_s`` is the mean Lost burst rate over
+    the whole suit (at least one burst when ``lost_bursts``). See the module doc for the model.
     """
     if n_frames < 0:
         raise ValueError(f"n_frames must be >= 0, not {n_frames}")
@@ -366,7 +369,7 @@ def generate(
     gait = _Gait.draw(rng)
     mounts = _random_rotations(rng, len(skeleton))
     sensors = sensor_segments(skeleton, gloves=gloves)
-    bursts = _draw_bursts(rng, n_frames, rate_hz, sensors) if lost_bursts else []
+    bursts = _draw_bursts(rng, n_frames, rate_hz, sensors, bursts_per_s) if lost_bursts else []
 
     parents = skeleton.parent_array()
     offsets = bone_offsets(skeleton)
