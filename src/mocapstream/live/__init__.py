@@ -1,0 +1,22 @@
+"""Live reception: asyncio UDP / TCP transports, a ring per avatar, subscribers, honest stats.
+
+``Receiver`` is the entry point; see its docstring and the README's "Receiving live" section.
+"""
+
+from __future__ import annotations
+
+from .loop import run
+from .receiver import Receiver
+from .ring import FrameRing
+from .stats import FrameNumbers
+from .subscription import POLICIES, SubscriberOverrun, Subscription
+
+__all__ = [
+    "POLICIES",
+    "FrameNumbers",
+    "FrameRing",
+    "Receiver",
+    "SubscriberOverrun",
+    "Subscription",
+    "run",
+]

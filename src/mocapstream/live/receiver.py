@@ -1,0 +1,512 @@
+"""The live receiver: transports in, one ring per avatar, subscriptions and callbacks out.
+
+Hot path for Calc over UDP, per datagram: one ``struct.unpack_from`` of the header words that
+say the frame's length, avatar and frame number; ``calc.decode_into`` straight into the scratch
+slot of that avatar's ring (receive stamps included); commit; the in-order frame-number test.
+Everything else (Lost tallies, callbacks, waking readers, ``wait_for_frames``) runs once per
+receive batch. Other formats decode into a scratch array and are copied into the rings.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import struct
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import numpy as np
+
+from ..codecs.errors import DecodeError
+from ..record import FRAME_DTYPE
+from ..skeleton import AXIS_STUDIO, Skeleton
+from ..skeleton import get as get_skeleton
+from .stats import MalformedCounter
+from .stream import Stream
+from .subscription import Subscription
+from .udp import DEFAULT_PORT, DEFAULT_RCVBUF, UdpTransport
+
+log = logging.getLogger("mocapstream.live")
+
+FrameCallback = Callable[[np.ndarray], Any]
+
+_DEFAULT_UDP = ("0.0.0.0", DEFAULT_PORT)
+_UNSET: Any = object()
+
+# Calc header words at offset 6: u32 DataCount, u32 AvatarIndex, char[32] name, u32 FrameIndex.
+_CALC_PEEK = struct.Struct("<II32xI")
+_CALC_LEGACY_PEEK = _CALC_PEEK  # same offsets; DataCount counts floats there
+
+
+def _name(raw: Any) -> str:
+    return bytes(raw).split(b"\0", 1)[0].decode("utf-8", errors="replace")
+
+
+class _Format:
+    """How one wire format decodes: its record dtype, a fast path (Calc) and a generic one."""
+
+    def __init__(
+        self,
+        name: str,
+        skeleton: Skeleton,
+        rotation_order: str,
+        allow_nonfinite: bool,
+    ) -> None:
+        from .. import codecs
+
+        if name not in codecs.FORMATS:
+            raise ValueError(
+                f"unknown format {name!r}; choose one of {', '.join(codecs.FORMATS)}"
+            )
+        self.name = name
+        self.module = getattr(codecs, codecs.FORMATS[name])
+        self.fast = name == "calc"
+        self.skeleton = skeleton
+        self.rotation_order = rotation_order
+        self.allow_nonfinite = allow_nonfinite
+        if name in ("calc", "calc-legacy"):
+            self.dtype = FRAME_DTYPE
+        else:
+            from ..codecs.bvh import POSE_DTYPE
+
+            self.dtype = POSE_DTYPE
+
+    def decode(self, data: Any) -> tuple[np.ndarray, dict[int, str]]:
+        """Generic path: every frame in ``data`` as ``self.dtype`` records (recv times 0), and
+        the avatar names the frames carry."""
+        mod, name = self.module, self.name
+        if name in ("calc", "calc-legacy"):
+            if name == "calc":
+                frames = mod.decode(
+                    data, skeleton=self.skeleton, allow_nonfinite=self.allow_nonfinite
+                )
+            else:
+                frames = mod.decode(data)
+            names = {int(frames["avatar"][0]): _name(data[14:46])} if len(frames) else {}
+            return frames, names
+        if name in ("bvh", "bvh-legacy"):
+            poses = mod.decode(data, self.rotation_order, self.skeleton)
+        else:  # bvh-string
+            poses = mod.decode(data, rotation_order=self.rotation_order, skeleton=self.skeleton)
+        from ..codecs.bvh import poses_to_array
+
+        return poses_to_array(poses), {p.avatar_index: p.avatar_name for p in poses}
+
+    def framer(self) -> Any:
+        from ..codecs import Framer
+
+        return Framer(self.name)
+
+
+class Receiver:
+    """Receive one or more performers' frames over UDP and/or TCP.
+
+    ``async with Receiver(udp=("0.0.0.0", 7012)) as rx:`` binds (or connects) on entry and stops
+    on exit. With neither ``udp`` nor ``tcp`` given it listens on UDP 0.0.0.0:7012 (the port Axis
+    Studio's broadcast uses in Noitom's demos).
+
+    Options: ``capacity`` frames per avatar ring (default 4096, 17 s at 240 Hz); ``spill`` frames
+    each ``block`` subscriber may keep beyond the ring (default = capacity); ``rcvbuf`` bytes
+    asked for SO_RCVBUF (granted size in stats); ``sources`` accept UDP datagrams only from these
+    hosts; ``multicast_interface`` for joining a group; ``allow_nonfinite`` keeps frames with
+    NaN / inf (default: dropped and counted as malformed ``non-finite``); ``idle_timeout``,
+    ``backoff_initial``, ``backoff_max``, ``on_state`` for TCP; ``reorder_window`` and
+    ``restart_jump`` for frame-number accounting (see ``stats.FrameNumbers``).
+    """
+
+    def __init__(
+        self,
+        udp: tuple[str, int] | None = _UNSET,
+        tcp: tuple[str, int] | None = None,
+        format: str = "calc",
+        skeleton: Skeleton | str = AXIS_STUDIO,
+        capacity: int = 4096,
+        *,
+        spill: int | None = None,
+        rcvbuf: int | None = DEFAULT_RCVBUF,
+        sources: Iterable[str] | None = None,
+        multicast_interface: str | int | None = None,
+        reuse_port: bool = False,
+        rotation_order: str = "YXZ",
+        allow_nonfinite: bool = False,
+        idle_timeout: float | None = 5.0,
+        backoff_initial: float = 0.1,
+        backoff_max: float = 5.0,
+        on_state: Callable[[str, str], Any] | None = None,
+        reorder_window: int = 32,
+        restart_jump: int = 1_000_000,
+        max_batch: int = 256,
+    ) -> None:
+        if udp is _UNSET:
+            udp = _DEFAULT_UDP if tcp is None else None
+        if capacity < 2:
+            raise ValueError(f"capacity must be at least 2 frames, got {capacity}")
+        self.skeleton = get_skeleton(skeleton) if isinstance(skeleton, str) else skeleton
+        self._fmt = _Format(format, self.skeleton, rotation_order, allow_nonfinite)
+        self.format = format
+        self.dtype: np.dtype = self._fmt.dtype
+        self.capacity = int(capacity)
+        self.spill = int(capacity if spill is None else spill)
+        self._stream_opts = {"reorder_window": reorder_window, "restart_jump": restart_jump}
+        self._streams: dict[int, Stream] = {}
+        self._any_subs: set[Subscription] = set()  # avatar=None subscriptions
+        self._subs: list[Subscription] = []
+        self._callbacks: list[tuple[FrameCallback, int | None]] = []
+        self._callback_errors = 0
+        self._frame_waiters: list[tuple[int, int | None, asyncio.Future]] = []
+        self.malformed = MalformedCounter()
+        self.frames = 0
+        self.internal_errors = 0
+        self._started_mono = 0
+        self._started_wall = 0
+        self._running = False
+        self._closed = False
+        self._udp: UdpTransport | None = None
+        self._tcp: Any = None
+        self._udp_args = udp
+        self._tcp_args = tcp
+        self._udp_opts = {
+            "rcvbuf": rcvbuf,
+            "sources": sources,
+            "multicast_interface": multicast_interface,
+            "reuse_port": reuse_port,
+            "max_batch": max_batch,
+        }
+        self._tcp_opts = {
+            "idle_timeout": idle_timeout,
+            "backoff_initial": backoff_initial,
+            "backoff_max": backoff_max,
+            "on_state": on_state,
+        }
+        self._allow_nonfinite = allow_nonfinite
+        if self._fmt.fast:
+            self._decode_into = self._fmt.module.decode_into
+            self._sink = self._on_calc
+        else:
+            self._sink = self._on_generic
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    async def start(self) -> Receiver:
+        if self._running:
+            return self
+        loop = asyncio.get_running_loop()
+        self._started_mono, self._started_wall = time.monotonic_ns(), time.time_ns()
+        if self._udp_args is not None:
+            host, port = self._udp_args
+            self._udp = UdpTransport(host, port, self._sink, self._end_batch, **self._udp_opts)
+            self._udp.open(loop)
+            self.malformed.where = f"udp {host}:{self._udp.bound_address[1]}"
+        if self._tcp_args is not None:
+            from .tcp import TcpClient
+
+            host, port = self._tcp_args
+            self._tcp = TcpClient(
+                host,
+                port,
+                self._fmt.framer,
+                self._sink,
+                self._end_batch,
+                self.malformed.add,
+                **self._tcp_opts,
+            )
+            self._tcp.start()
+            if self._udp is None:
+                self.malformed.where = f"tcp {host}:{port}"
+        self._running = True
+        return self
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._running = False
+        if self._udp is not None:
+            self._udp.close()
+        if self._tcp is not None:
+            await self._tcp.close()
+        for sub in list(self._subs):
+            sub._closed = True
+            sub._wake()
+        for _, _, fut in self._frame_waiters:
+            if not fut.done():
+                fut.cancel()
+        self._frame_waiters.clear()
+
+    async def __aenter__(self) -> Receiver:
+        try:
+            return await self.start()
+        except BaseException:
+            await self.close()
+            raise
+
+    async def __aexit__(self, *exc: Any) -> None:
+        await self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def bound_address(self) -> tuple[str, int] | None:
+        """The UDP address actually bound (the real port when 0 was asked), else None."""
+        return None if self._udp is None else self._udp.bound_address
+
+    @property
+    def tcp(self) -> Any:
+        """The TCP client (its ``state``, ``wait_state(state, timeout)``), or None."""
+        return self._tcp
+
+    @property
+    def avatars(self) -> list[int]:
+        return sorted(self._streams)
+
+    def stream(self, avatar: int) -> Stream:
+        return self._streams.get(avatar) or self._new_stream(avatar)
+
+    # -- hot path -----------------------------------------------------------------------------
+    def _new_stream(self, avatar: int) -> Stream:
+        stream = Stream(avatar, self.dtype, self.capacity, **self._stream_opts)
+        self._streams[avatar] = stream
+        for sub in self._any_subs:
+            sub._attach(stream)
+        return stream
+
+    def _on_calc(self, buf: Any, n: int, recv_mono_ns: int, recv_wall_ns: int) -> None:
+        """One Calc datagram (or one TCP frame) of ``n`` bytes at the start of ``buf``."""
+        try:
+            if n >= 64:
+                count, avatar, number = _CALC_PEEK.unpack_from(buf, 6)
+                if count + 64 == n:
+                    stream = self._streams.get(avatar)
+                    if stream is None:
+                        stream = self._new_stream(avatar)
+                        stream.name = _name(buf[14:46])
+                    ring = stream.ring
+                    self._decode_into(
+                        buf[:n],
+                        ring.slots[ring.end % ring.size],
+                        recv_mono_ns=recv_mono_ns,
+                        recv_wall_ns=recv_wall_ns,
+                        skeleton=self.skeleton,
+                        allow_nonfinite=self._allow_nonfinite,
+                    )
+                    stream.commit()
+                    numbers = stream.numbers
+                    if number == numbers.last + 1:
+                        numbers.last = number
+                    else:
+                        numbers.irregular(number)
+                    if ring.end - stream.batch_start >= stream.flush_every:
+                        self._flush(stream)
+                    return
+            self._generic(bytes(buf[:n]), recv_mono_ns, recv_wall_ns)
+        except DecodeError as exc:
+            self.malformed.add(exc.kind, str(exc))
+        except Exception as exc:  # a bug must not stop the receiver; count and log it once
+            self._internal_error(exc)
+
+    def _on_generic(self, buf: Any, n: int, recv_mono_ns: int, recv_wall_ns: int) -> None:
+        try:
+            self._generic(bytes(buf[:n]), recv_mono_ns, recv_wall_ns)
+        except DecodeError as exc:
+            self.malformed.add(exc.kind, str(exc))
+        except Exception as exc:
+            self._internal_error(exc)
+
+    def _generic(self, data: bytes, recv_mono_ns: int, recv_wall_ns: int) -> None:
+        frames, names = self._fmt.decode(data)
+        for rec in frames:
+            avatar = int(rec["avatar"])
+            stream = self._streams.get(avatar)
+            if stream is None:
+                stream = self._new_stream(avatar)
+                stream.name = names.get(avatar, "") if names else ""
+            ring = stream.ring
+            i = ring.end % ring.size
+            ring.buf[i] = rec
+            stream.mono[i] = recv_mono_ns
+            stream.wall[i] = recv_wall_ns
+            stream.commit()
+            stream.numbers.note(int(rec["frame"]))
+            if ring.end - stream.batch_start >= stream.flush_every:
+                self._flush(stream)
+
+    def _internal_error(self, exc: Exception) -> None:
+        self.internal_errors += 1
+        if self.internal_errors == 1:
+            log.exception("internal error while receiving (counted; receiving on): %s", exc)
+
+    # -- once per batch -----------------------------------------------------------------------
+    def _end_batch(self) -> None:
+        try:
+            for stream in self._streams.values():
+                if stream.batch_start != stream.ring.end:
+                    self._flush(stream)
+        except Exception as exc:
+            self._internal_error(exc)
+
+    def _flush(self, stream: Stream) -> None:
+        start = max(stream.batch_start, stream.ring.start)
+        new = stream.ring.end - stream.batch_start
+        if not stream.flush():
+            return
+        self.frames += new
+        if self._callbacks:
+            views = stream.ring.views(start, stream.ring.end)
+            for callback, avatar in self._callbacks:
+                if avatar is not None and avatar != stream.avatar:
+                    continue
+                for view in views:
+                    try:
+                        callback(view)
+                    except Exception:
+                        self._callback_errors += 1
+                        if self._callback_errors == 1:
+                            log.exception("on_frame callback failed (counted; calling on)")
+                now = time.monotonic_ns()
+                for view in views:
+                    stream.latency.add(now - view["recv_mono_ns"])
+        for sub in stream.waiters:
+            sub._wake()
+        for sub in self._any_subs:
+            sub._wake()
+        if self._frame_waiters:
+            self._check_frame_waiters()
+
+    def _check_frame_waiters(self) -> None:
+        keep = []
+        for n, avatar, fut in self._frame_waiters:
+            if fut.done():
+                continue
+            have = self.frames if avatar is None else self._frames_of(avatar)
+            if have >= n:
+                fut.set_result(have)
+            else:
+                keep.append((n, avatar, fut))
+        self._frame_waiters = keep
+
+    def _frames_of(self, avatar: int) -> int:
+        stream = self._streams.get(avatar)
+        return 0 if stream is None else stream.batch_start
+
+    # -- readers ------------------------------------------------------------------------------
+    def subscribe(
+        self,
+        policy: str = "ring",
+        avatar: int | None = None,
+        *,
+        spill: int | None = None,
+        batch: int = 256,
+    ) -> Subscription:
+        """A reader with its own cursor from now on; ``avatar=None`` reads every avatar."""
+        if self._closed:
+            raise RuntimeError("receiver is closed")
+        sub = Subscription(
+            self, policy, avatar, spill=self.spill if spill is None else spill, batch=batch
+        )
+        self._subs.append(sub)
+        if avatar is None:
+            self._any_subs.add(sub)
+            for stream in self._streams.values():
+                sub._attach(stream)
+        else:
+            sub._attach(self.stream(int(avatar)))
+        return sub
+
+    def _detach(self, sub: Subscription) -> None:
+        self._any_subs.discard(sub)
+        if sub in self._subs:
+            self._subs.remove(sub)
+
+    def on_frame(
+        self, callback: FrameCallback, avatar: int | None = None
+    ) -> Callable[[], None]:
+        """Call ``callback(frames)`` from the event loop once per receive batch and avatar.
+
+        ``frames`` is a view into the ring, valid only during the call (copy what you keep).
+        A callback that raises is counted and logged once; it never stops the receiver.
+        Returns a function that removes the callback.
+        """
+        entry = (callback, avatar)
+        self._callbacks.append(entry)
+
+        def remove() -> None:
+            with contextlib.suppress(ValueError):
+                self._callbacks.remove(entry)
+
+        return remove
+
+    def latest(self, n: int = 1, avatar: int | None = None) -> np.ndarray:
+        """A copy of the newest ``n`` frames of one avatar, or of all avatars merged by receive
+        time (``avatar=None``)."""
+        if avatar is not None:
+            stream = self._streams.get(int(avatar))
+            return np.empty(0, self.dtype) if stream is None else stream.ring.last(n)
+        parts = [s.ring.last(n) for s in self._streams.values()]
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return np.empty(0, self.dtype)
+        if len(parts) == 1:
+            return parts[0]
+        out = np.concatenate(parts)
+        out = out[np.argsort(out["recv_mono_ns"], kind="stable")]
+        return out[-n:] if n > 0 else out[:0]
+
+    async def wait_for_frames(
+        self, n: int, timeout: float | None = None, avatar: int | None = None
+    ) -> int:
+        """Wait until ``n`` frames in total (or of ``avatar``) arrived; returns the count.
+
+        Raises ``TimeoutError`` after ``timeout`` seconds.
+        """
+        have = self.frames if avatar is None else self._frames_of(avatar)
+        if have >= n:
+            return have
+        fut = asyncio.get_running_loop().create_future()
+        self._frame_waiters.append((int(n), avatar, fut))
+        try:
+            return await asyncio.wait_for(fut, timeout)
+        except asyncio.TimeoutError:
+            have = self.frames if avatar is None else self._frames_of(avatar)
+            raise TimeoutError(
+                f"{have} of {n} frames arrived within {timeout} s"
+                + (f" (avatar {avatar})" if avatar is not None else "")
+            ) from None
+
+    # -- stats --------------------------------------------------------------------------------
+    def stats(self) -> dict:
+        """Receiver-wide counters and one dict per avatar stream; plain JSON-able values.
+
+        ``streams`` is keyed by avatar index (int keys; ``json.dumps`` writes them as strings).
+        """
+        now_mono, now_wall = time.monotonic_ns(), time.time_ns()
+        receiver: dict[str, Any] = {
+            "format": self.format,
+            "skeleton": self.skeleton.name,
+            "running": self._running,
+            "uptime_s": round((now_mono - self._started_mono) / 1e9, 3)
+            if self._started_mono
+            else 0.0,
+            "time_wall_ns": now_wall,
+            "frames": self.frames,
+            "malformed": self.malformed.as_dict(),
+            "malformed_total": self.malformed.total,
+            "callback_errors": self._callback_errors,
+            "internal_errors": self.internal_errors,
+            "subscribers": len(self._subs),
+            "capacity": self.capacity,
+            "spill": self.spill,
+        }
+        if self._udp is not None:
+            receiver["udp"] = self._udp.stats()
+        if self._tcp is not None:
+            receiver["tcp"] = self._tcp.stats()
+        return {
+            "receiver": receiver,
+            "streams": {a: s.stats(now_mono) for a, s in sorted(self._streams.items())},
+        }
+
+
+__all__ = ["Receiver"]

@@ -1,0 +1,93 @@
+"""A preallocated ring of records addressed by sequence number.
+
+Sequence numbers count every frame a stream ever committed (0, 1, 2, ...), independent of the
+sender's frame numbers, so a reader's cursor is one integer and "how far behind" is a subtraction.
+The ring holds the last ``capacity`` committed frames plus one scratch slot: the decoder writes the
+next frame into the scratch slot, so a packet that fails to decode half way never corrupts a frame
+a reader may still fetch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class FrameRing:
+    """Frames ``[start, end)`` of a stream, at most ``capacity`` of them, in one numpy array."""
+
+    __slots__ = ("buf", "capacity", "end", "size", "slots", "start")
+
+    def __init__(self, capacity: int, dtype: np.dtype) -> None:
+        if capacity < 1:
+            raise ValueError(f"ring capacity must be at least 1, got {capacity}")
+        self.capacity = int(capacity)
+        self.size = self.capacity + 1
+        self.buf = np.zeros(self.size, dtype=dtype)
+        # one 1-element view per slot, made once: decoders write into these without allocating
+        self.slots = [self.buf[i : i + 1] for i in range(self.size)]
+        self.start = 0  # oldest sequence number held
+        self.end = 0  # next sequence number to be committed
+
+    def __len__(self) -> int:
+        return self.end - self.start
+
+    @property
+    def next_index(self) -> int:
+        """Array index of the scratch slot the next frame goes into."""
+        return self.end % self.size
+
+    def commit(self) -> int:
+        """Make the scratch slot the newest frame; returns the sequence number evicted, or -1."""
+        self.end += 1
+        if self.end - self.start > self.capacity:
+            self.start += 1
+            return self.start - 1
+        return -1
+
+    def push(self, record: np.ndarray | np.void) -> int:
+        """Copy one record in (the slow path: spills, foreign decoders)."""
+        self.buf[self.end % self.size] = record
+        return self.commit()
+
+    def reset_to(self, seq: int) -> None:
+        """Empty the ring and continue numbering at ``seq`` (spills start where they are needed)."""
+        self.start = self.end = seq
+
+    def drop_until(self, seq: int) -> None:
+        """Forget frames before ``seq`` (a reader consumed them)."""
+        if seq > self.start:
+            self.start = min(seq, self.end)
+
+    def index_of(self, seq: int) -> int:
+        return seq % self.size
+
+    def views(self, start: int, stop: int) -> list[np.ndarray]:
+        """Frames ``[start, stop)`` as one or two contiguous views (no copy). Must be held."""
+        if start < self.start or stop > self.end or start > stop:
+            raise IndexError(
+                f"frames {start}..{stop} not held (ring holds {self.start}..{self.end})"
+            )
+        if start == stop:
+            return []
+        i, j = start % self.size, stop % self.size
+        if i < j:
+            return [self.buf[i:j]]
+        if j == 0:
+            return [self.buf[i:]]
+        return [self.buf[i:], self.buf[:j]]
+
+    def get(self, start: int, stop: int) -> np.ndarray:
+        """A copy of frames ``[start, stop)``: safe to keep while the ring moves on."""
+        parts = self.views(start, stop)
+        if len(parts) == 1:
+            return parts[0].copy()
+        if not parts:
+            return self.buf[:0].copy()
+        return np.concatenate(parts)
+
+    def last(self, n: int) -> np.ndarray:
+        n = max(0, min(int(n), len(self)))
+        return self.get(self.end - n, self.end)
+
+
+__all__ = ["FrameRing"]

@@ -1,0 +1,333 @@
+"""Subscriptions: a reader's own cursor into each stream's ring, with a named drop policy.
+
+Policies (what happens when the reader is slower than the stream):
+
+- ``latest``: every read returns only the newest frame (per avatar); the frames in between are
+  counted as ``skipped``.
+- ``ring``: every frame while the reader keeps up. A reader that falls a full ring behind jumps to
+  the oldest frame still held; the frames it missed are counted (``overruns`` events,
+  ``overrun_frames`` frames).
+- ``block``: every frame. Frames about to leave the ring are copied into the reader's own bounded
+  spill; a reader that falls further behind than ring + spill loses the oldest spilled frames and
+  its next read raises :class:`SubscriberOverrun` saying how many (it can then read on).
+
+The receiver never waits for a reader: a slow reader only costs its own frames.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..errors import MocapstreamError
+from .ring import FrameRing
+
+if TYPE_CHECKING:
+    from .receiver import Receiver
+    from .stream import Stream
+
+POLICIES = ("latest", "ring", "block")
+
+
+class SubscriberOverrun(MocapstreamError):
+    """A ``block`` subscriber fell further behind than ring plus spill and lost frames."""
+
+    def __init__(self, lost: int, *, avatar: int, first: int, last: int, behind_limit: int) -> None:
+        self.lost = lost
+        self.avatar = avatar
+        self.first_seq = first
+        self.last_seq = last
+        super().__init__(
+            f"block subscriber lost {lost} frame{'s' if lost != 1 else ''} of avatar {avatar} "
+            f"(stream sequence {first}..{last}): it fell more than {behind_limit} frames "
+            f"(ring + spill) behind; reading on continues with the oldest frame still kept"
+        )
+
+
+class Cursor:
+    """One subscription's position in one stream."""
+
+    __slots__ = (
+        "delivered",
+        "lost",
+        "lost_first",
+        "lost_last",
+        "lost_pending",
+        "overrun_frames",
+        "overruns",
+        "policy",
+        "pos",
+        "skipped",
+        "spill",
+        "spill_capacity",
+        "stream",
+    )
+
+    def __init__(self, stream: Stream, policy: str, spill_capacity: int, *, start: int) -> None:
+        self.stream = stream
+        self.policy = policy
+        self.pos = start
+        self.spill_capacity = spill_capacity
+        self.spill: FrameRing | None = None  # allocated the first time it is needed
+        self.delivered = 0
+        self.skipped = 0
+        self.overruns = 0
+        self.overrun_frames = 0
+        self.lost = 0
+        self.lost_pending = 0
+        self.lost_first = -1
+        self.lost_last = -1
+
+    def pending(self) -> int:
+        return self.stream.ring.end - self.pos
+
+    def spill_one(self, seq: int, record: np.void | np.ndarray) -> None:
+        """``seq`` is leaving the ring; keep it if this reader has not read it yet."""
+        if seq < self.pos:
+            return
+        spill = self.spill
+        if spill is None:
+            spill = self.spill = FrameRing(self.spill_capacity, self.stream.ring.buf.dtype)
+        if len(spill) == 0:
+            spill.reset_to(seq)
+        evicted = spill.push(record)
+        if evicted >= 0:
+            if self.lost_pending == 0:
+                self.lost_first = evicted
+            self.lost_last = evicted
+            self.lost_pending += 1
+            self.lost += 1
+            self.pos = spill.start
+
+    def take(self, n: int) -> np.ndarray | None:
+        """Up to ``n`` frames for this reader (a copy), or None when nothing is new."""
+        ring = self.stream.ring
+        end = ring.end
+        if self.policy == "latest":
+            if end <= self.pos:
+                return None
+            self.skipped += end - self.pos - 1
+            self.pos = end
+            self.delivered += 1
+            return ring.get(end - 1, end)
+        if self.policy == "block":
+            return self._take_block(n)
+        if self.pos < ring.start:  # ring policy, a full ring behind
+            self.overruns += 1
+            self.overrun_frames += ring.start - self.pos
+            self.pos = ring.start
+        if end <= self.pos:
+            return None
+        stop = min(end, self.pos + n)
+        out = ring.get(self.pos, stop)
+        self.pos = stop
+        self.delivered += len(out)
+        return out
+
+    def _take_block(self, n: int) -> np.ndarray | None:
+        if self.lost_pending:
+            exc = SubscriberOverrun(
+                self.lost_pending,
+                avatar=self.stream.avatar,
+                first=self.lost_first,
+                last=self.lost_last,
+                behind_limit=self.stream.ring.capacity + self.spill_capacity,
+            )
+            self.lost_pending = 0
+            raise exc
+        ring = self.stream.ring
+        parts = []
+        spill = self.spill
+        if spill is not None and len(spill) and self.pos < spill.end:
+            stop = min(spill.end, self.pos + n)
+            parts.append(spill.get(self.pos, stop))
+            n -= stop - self.pos
+            self.pos = stop
+            spill.drop_until(stop)
+        if n > 0 and ring.end > self.pos:
+            start = max(self.pos, ring.start)
+            stop = min(ring.end, start + n)
+            parts.append(ring.get(start, stop))
+            self.pos = stop
+        if not parts:
+            return None
+        out = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        self.delivered += len(out)
+        return out
+
+    def stats(self) -> dict:
+        spill = self.spill
+        return {
+            "policy": self.policy,
+            "pending": max(0, self.pending()),
+            "delivered": self.delivered,
+            "skipped": self.skipped,
+            "overruns": self.overruns,
+            "overrun_frames": self.overrun_frames,
+            "lost": self.lost,
+            "spilled": 0 if spill is None else len(spill),
+        }
+
+
+class Subscription:
+    """A reader of one avatar's stream (or of all of them, ``avatar=None``).
+
+    ``async for frame in sub`` yields single records (numpy structured scalars);
+    ``await sub.read(n)`` returns an array of 1..n frames (an empty array once the receiver is
+    closed). Closing the subscription (or leaving ``async with``) detaches it.
+    """
+
+    def __init__(
+        self, receiver: Receiver, policy: str, avatar: int | None, *, spill: int, batch: int = 256
+    ) -> None:
+        if policy not in POLICIES:
+            raise ValueError(f"unknown policy {policy!r}; choose one of {', '.join(POLICIES)}")
+        self._rx = receiver
+        self.policy = policy
+        self.avatar = avatar
+        self._spill = int(spill)
+        self._batch_size = int(batch)
+        self._cursors: list[Cursor] = []
+        self._waiter: asyncio.Future | None = None
+        self._closed = False
+        self._iter_buf: np.ndarray | None = None
+        self._iter_pos = 0
+        self._next = 0  # round-robin start among streams
+
+    # -- wiring (called by the receiver) -------------------------------------------------------
+    def _attach(self, stream: Stream, *, from_start: bool = False) -> None:
+        start = stream.ring.start if from_start else stream.ring.end
+        cursor = Cursor(stream, self.policy, self._spill, start=start)
+        self._cursors.append(cursor)
+        stream.cursors.append(cursor)
+        if self.policy == "block":
+            stream.block.append(cursor)
+        if self.avatar is not None:
+            stream.waiters.add(self)
+
+    def _wake(self) -> None:
+        waiter = self._waiter
+        if waiter is not None and not waiter.done():
+            waiter.set_result(None)
+
+    # -- reading -------------------------------------------------------------------------------
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def available(self) -> int:
+        """Frames this reader could read now (for ``latest``: streams with a newer frame)."""
+        if self.policy == "latest":
+            return sum(1 for c in self._cursors if c.pending() > 0)
+        return sum(max(0, c.pending()) + (len(c.spill) if c.spill else 0) for c in self._cursors)
+
+    def read_nowait(self, n: int = 1024) -> np.ndarray:
+        """0..n frames without waiting. Raises :class:`SubscriberOverrun` (block policy only)."""
+        parts: list[np.ndarray] = []
+        cursors = self._cursors
+        count = len(cursors)
+        remaining = int(n)
+        now = 0
+        for k in range(count):
+            if remaining <= 0:
+                break
+            cursor = cursors[(self._next + k) % count]
+            part = cursor.take(remaining)
+            if part is None or len(part) == 0:
+                continue
+            if not now:
+                now = time.monotonic_ns()
+            cursor.stream.latency.add(now - part["recv_mono_ns"])
+            parts.append(part)
+            remaining -= len(part)
+        if count:
+            self._next = (self._next + 1) % count
+        if not parts:
+            return np.empty(0, dtype=self._rx.dtype)
+        if len(parts) == 1:
+            return parts[0]
+        out = np.concatenate(parts)
+        return out[np.argsort(out["recv_mono_ns"], kind="stable")]
+
+    async def read(self, n: int = 1024, timeout: float | None = None) -> np.ndarray:
+        """Wait for at least one frame, return 1..n. Empty array: the receiver (or this) closed.
+
+        Raises ``TimeoutError`` when ``timeout`` seconds pass with nothing new.
+        """
+        loop = asyncio.get_running_loop()
+        deadline = None if timeout is None else loop.time() + timeout
+        while True:
+            out = self.read_nowait(n)
+            if len(out) or self._closed:
+                return out
+            self._waiter = loop.create_future()
+            try:
+                if deadline is None:
+                    await self._waiter
+                else:
+                    left = deadline - loop.time()
+                    if left <= 0:
+                        raise TimeoutError(f"no frame within {timeout} s")
+                    try:
+                        await asyncio.wait_for(self._waiter, left)
+                    except asyncio.TimeoutError:
+                        raise TimeoutError(f"no frame within {timeout} s") from None
+            finally:
+                self._waiter = None
+
+    def __aiter__(self) -> Subscription:
+        return self
+
+    async def __anext__(self) -> np.void:
+        buf = self._iter_buf
+        if buf is not None and self._iter_pos < len(buf):
+            frame = buf[self._iter_pos]
+            self._iter_pos += 1
+            return frame
+        self._iter_buf = None
+        buf = await self.read(1 if self.policy == "latest" else self._batch_size)
+        if len(buf) == 0:
+            raise StopAsyncIteration
+        self._iter_buf, self._iter_pos = buf, 1
+        return buf[0]
+
+    # -- lifetime ------------------------------------------------------------------------------
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for cursor in self._cursors:
+            stream = cursor.stream
+            if cursor in stream.cursors:
+                stream.cursors.remove(cursor)
+            if cursor in stream.block:
+                stream.block.remove(cursor)
+            stream.waiters.discard(self)
+        self._rx._detach(self)
+        self._wake()
+
+    async def __aenter__(self) -> Subscription:
+        return self
+
+    async def __aexit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __enter__(self) -> Subscription:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def stats(self) -> dict:
+        keys = ("delivered", "skipped", "overruns", "overrun_frames", "lost")
+        per = [c.stats() for c in self._cursors]
+        out: dict = {"policy": self.policy, "avatar": self.avatar}
+        for key in keys:
+            out[key] = sum(p[key] for p in per)
+        return out
+
+
+__all__ = ["POLICIES", "Cursor", "SubscriberOverrun", "Subscription"]

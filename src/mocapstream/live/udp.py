@@ -1,0 +1,276 @@
+"""UDP transport: a non-blocking socket drained by ``loop.add_reader`` with ``recv_into``.
+
+Why not asyncio's datagram transport: the stock selector transport reads every datagram with a
+fresh 256 KiB ``recvfrom``, about 7x the cost of draining into one preallocated buffer
+(``../shared/reference/PERFORMANCE.md``). ``add_reader`` works the same on uvloop and on the stock
+loop. Each wake-up drains up to ``max_batch`` datagrams, stamping each one with
+``time.monotonic_ns()`` / ``time.time_ns()`` as it is read, before anything decodes it; the
+receiver then runs its end-of-batch work (stats, wake-ups, callbacks) once per wake-up.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ipaddress
+import logging
+import socket
+import struct
+import sys
+import time
+from collections.abc import Callable, Iterable
+
+log = logging.getLogger("mocapstream.live")
+
+DEFAULT_PORT = 7012
+DEFAULT_RCVBUF = 8 << 20
+#: Larger than any UDP payload (65,507 IPv4 / 65,527 IPv6): the kernel never truncates into it.
+RECV_BUFFER = 65536
+
+DatagramSink = Callable[[memoryview, int, int, int], None]
+
+
+def is_multicast(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host.split("%", 1)[0]).is_multicast
+    except ValueError:
+        return False
+
+
+def _resolve(host: str, port: int) -> tuple[int, tuple]:
+    """(family, sockaddr) for a bind address; '' and '0.0.0.0' mean every IPv4 interface."""
+    if host in ("", "*"):
+        host = "0.0.0.0"
+    infos = socket.getaddrinfo(host, port, 0, socket.SOCK_DGRAM, 0, socket.AI_PASSIVE)
+    family, _, _, _, sockaddr = infos[0]
+    return family, sockaddr
+
+
+def _interface_index(interface: str | int | None) -> int:
+    if interface is None or interface == "":
+        return 0
+    if isinstance(interface, int) or str(interface).isdigit():
+        return int(interface)
+    return socket.if_nametoindex(str(interface))
+
+
+def open_udp_socket(
+    host: str,
+    port: int,
+    *,
+    rcvbuf: int | None = DEFAULT_RCVBUF,
+    multicast_interface: str | int | None = None,
+    reuse_port: bool = False,
+) -> tuple[socket.socket, dict]:
+    """A bound, non-blocking UDP socket, and what was asked and granted.
+
+    A multicast ``host`` joins that group (IPv4: ``multicast_interface`` is the local interface
+    address, default any; IPv6: an interface name or index, default 0 = the kernel's choice) and
+    binds the group's port. SO_BROADCAST is set so a broadcast stream (Axis Studio's default
+    setting) arrives on a wildcard bind.
+    """
+    family, sockaddr = _resolve(host, port)
+    group = host if is_multicast(host) else None
+    sock = socket.socket(family, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+        if group is not None or reuse_port:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if reuse_port and hasattr(socket, "SO_REUSEPORT"):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        if family == socket.AF_INET6:
+            try:
+                sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 0)
+            except OSError:  # pragma: no cover - platforms without dual stack
+                pass
+        requested = granted = None
+        if rcvbuf:
+            requested = int(rcvbuf)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, requested)
+            except OSError as exc:  # pragma: no cover - the kernel refused outright
+                log.warning("SO_RCVBUF %d refused: %s", requested, exc)
+        granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        if requested and granted < requested:
+            log.info(
+                "receive buffer: asked %d bytes, the kernel granted %d (raise net.core.rmem_max "
+                "to hold more datagrams across event-loop stalls)",
+                requested,
+                granted,
+            )
+        if group is None:
+            sock.bind(sockaddr)
+        else:
+            # Linux filters by the bound address: bind the group. Windows cannot bind it.
+            bind_host = group
+            if sys.platform == "win32":
+                bind_host = "::" if family == socket.AF_INET6 else ""
+            if family == socket.AF_INET6:
+                sock.bind((bind_host, sockaddr[1], 0, sockaddr[3] if len(sockaddr) > 3 else 0))
+                mreq = socket.inet_pton(socket.AF_INET6, group.split("%", 1)[0]) + struct.pack(
+                    "@I", _interface_index(multicast_interface)
+                )
+                sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_JOIN_GROUP, mreq)
+            else:
+                sock.bind((bind_host, sockaddr[1]))
+                iface = socket.inet_aton(str(multicast_interface or "0.0.0.0"))
+                mreq = socket.inet_aton(group) + iface
+                sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+        sock.setblocking(False)
+    except BaseException:
+        sock.close()
+        raise
+    bound = sock.getsockname()
+    info = {
+        "transport": "udp",
+        "family": "ipv6" if family == socket.AF_INET6 else "ipv4",
+        "address": [bound[0], bound[1]],
+        "multicast_group": group,
+        "rcvbuf_requested": requested,
+        "rcvbuf_granted": granted,
+    }
+    return sock, info
+
+
+class UdpTransport:
+    """Owns the socket; calls ``sink(buffer, nbytes, recv_mono_ns, recv_wall_ns)`` per datagram
+    and ``end_batch()`` once per wake-up."""
+
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        sink: DatagramSink,
+        end_batch: Callable[[], None],
+        *,
+        rcvbuf: int | None = DEFAULT_RCVBUF,
+        sources: Iterable[str] | None = None,
+        multicast_interface: str | int | None = None,
+        reuse_port: bool = False,
+        max_batch: int = 256,
+    ) -> None:
+        self.host, self.port = host, int(port)
+        self._sink = sink
+        self._end_batch = end_batch
+        self._rcvbuf = rcvbuf
+        self._sources = None if sources is None else self._normalise_sources(sources)
+        self._multicast_interface = multicast_interface
+        self._reuse_port = reuse_port
+        self._max_batch = int(max_batch)
+        self._buf = bytearray(RECV_BUFFER)
+        self._mv = memoryview(self._buf)
+        self._sock: socket.socket | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.info: dict = {}
+        self.datagrams = 0
+        self.bytes = 0
+        self.filtered = 0
+        self.batches = 0
+        self.socket_errors = 0
+        self._error_kinds: set[str] = set()
+
+    @staticmethod
+    def _normalise_sources(sources: Iterable[str]) -> frozenset[str]:
+        out = set()
+        for s in sources:
+            for info in socket.getaddrinfo(s, None, 0, socket.SOCK_DGRAM):
+                out.add(info[4][0])
+        return frozenset(out)
+
+    @property
+    def bound_address(self) -> tuple[str, int] | None:
+        if self._sock is None:
+            return None
+        name = self._sock.getsockname()
+        return (name[0], name[1])
+
+    def open(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._sock, self.info = open_udp_socket(
+            self.host,
+            self.port,
+            rcvbuf=self._rcvbuf,
+            multicast_interface=self._multicast_interface,
+            reuse_port=self._reuse_port,
+        )
+        self._loop = loop
+        drain = self._drain_filtered if self._sources is not None else self._drain
+        loop.add_reader(self._sock.fileno(), drain)
+
+    def close(self) -> None:
+        sock, self._sock = self._sock, None
+        if sock is None:
+            return
+        if self._loop is not None and not self._loop.is_closed():
+            self._loop.remove_reader(sock.fileno())
+        sock.close()
+
+    def _socket_error(self, exc: OSError) -> None:
+        self.socket_errors += 1
+        kind = type(exc).__name__
+        if kind not in self._error_kinds:
+            self._error_kinds.add(kind)
+            log.warning("UDP receive error (%s): %s; counted, receiving on", kind, exc)
+
+    def _drain(self) -> None:
+        sock = self._sock
+        if sock is None:
+            return
+        recv_into = sock.recv_into
+        buf, mv, sink = self._buf, self._mv, self._sink
+        mono, wall = time.monotonic_ns, time.time_ns
+        count = nbytes = 0
+        for _ in range(self._max_batch):
+            try:
+                n = recv_into(buf)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:  # e.g. ICMP port unreachable surfaced on some platforms
+                self._socket_error(exc)
+                break
+            sink(mv, n, mono(), wall())
+            count += 1
+            nbytes += n
+        self.datagrams += count
+        self.bytes += nbytes
+        self.batches += 1
+        self._end_batch()
+
+    def _drain_filtered(self) -> None:
+        sock = self._sock
+        if sock is None:
+            return
+        recvfrom_into = sock.recvfrom_into
+        buf, mv, sink, sources = self._buf, self._mv, self._sink, self._sources
+        mono, wall = time.monotonic_ns, time.time_ns
+        count = nbytes = 0
+        for _ in range(self._max_batch):
+            try:
+                n, addr = recvfrom_into(buf)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                self._socket_error(exc)
+                break
+            tm, tw = mono(), wall()
+            count += 1
+            nbytes += n
+            if addr[0] not in sources:
+                self.filtered += 1
+                continue
+            sink(mv, n, tm, tw)
+        self.datagrams += count
+        self.bytes += nbytes
+        self.batches += 1
+        self._end_batch()
+
+    def stats(self) -> dict:
+        return {
+            **self.info,
+            "datagrams": self.datagrams,
+            "bytes": self.bytes,
+            "filtered": self.filtered,
+            "batches": self.batches,
+            "socket_errors": self.socket_errors,
+        }
+
+
+__all__ = ["DEFAULT_PORT", "DEFAULT_RCVBUF", "UdpTransport", "is_multicast", "open_udp_socket"]
