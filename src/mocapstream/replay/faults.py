@@ -80,6 +80,12 @@ class FrameNumbering:
         self._count[avatar] = n + 1
         return frame - self._offset.get(avatar, 0)
 
+    def before_restart(self, avatar: int) -> bool:
+        """Whether the next frame of ``avatar`` restarts the counter (so this one must not be
+        reordered across it: a receiver could not tell that from a restart)."""
+        every = self.restart_every
+        return every is not None and self._count.get(avatar, 0) % every == 0
+
 
 class FaultInjector:
     """Applies a ``FaultConfig`` to a stream of packets; ``counts`` says what it did."""
@@ -95,8 +101,12 @@ class FaultInjector:
         self._held: dict[int, bytes] = {}
         self.counts = dict.fromkeys(self._KINDS, 0)
 
-    def apply(self, avatar: int, packet: bytes) -> list[bytes]:
-        """The packets to put on the wire now, in order, for this packet of ``avatar``."""
+    def apply(self, avatar: int, packet: bytes, reorderable: bool = True) -> list[bytes]:
+        """The packets to put on the wire now, in order, for this packet of ``avatar``.
+
+        ``reorderable`` False (the frame before a counter restart) makes a reorder draw send
+        the packet unfaulted.
+        """
         held = self._held.pop(avatar, None)
         if held is not None:
             return [packet, held]  # the packet after a reordered one goes out unfaulted
@@ -110,7 +120,7 @@ class FaultInjector:
         if kind == 1:
             self.counts["duplicated"] += 1
             return [packet, packet]
-        if kind == 2:
+        if kind == 2 and reorderable:
             self.counts["reordered"] += 1
             self._held[avatar] = packet
             return []
@@ -120,7 +130,7 @@ class FaultInjector:
         if kind == 4:
             self.counts["corrupted"] += 1
             return [self._corrupt(packet)]
-        return [packet]
+        return [packet]  # a reorder draw on an unreorderable packet, or a 1-byte truncate
 
     def flush(self) -> list[bytes]:
         """Packets still held back at the end of the stream.

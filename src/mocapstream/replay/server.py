@@ -422,7 +422,16 @@ class ReplayServer:
 
     # --- producer thread: captures -> numbered, encoded packets -----------------------------
 
-    def _source_packets(self, k: int, src: Source) -> Iterator[list[bytes]]:
+    def _number(self, k: int, frames: list[int], offset: int) -> tuple[list[int], list[bool]]:
+        """Wire frame numbers, and for each whether it may be reordered (not before a restart)."""
+        num = self._numbering
+        nums, flags = [], []
+        for f in frames:
+            nums.append(num.number(k, f + offset))
+            flags.append(not num.before_restart(k))
+        return nums, flags
+
+    def _source_packets(self, k: int, src: Source) -> Iterator[list[tuple[bytes, bool]]]:
         pk = self._packetizers[k]
         start = self.start
         limit = self.frames
@@ -448,10 +457,11 @@ class ReplayServer:
                         batch = batch[: limit - emitted]
                     batch = batch.copy()
                     batch["avatar"] = k
-                    batch["frame"] = [self._numbering.number(k, int(f) + offset)
-                                      for f in batch["frame"]]
+                    nums, flags = self._number(k, batch["frame"].tolist(), offset)
+                    batch["frame"] = nums
                     for i in range(0, len(batch), CHUNK_TICKS):
-                        yield pk.records(batch[i : i + CHUNK_TICKS])
+                        packets = pk.records(batch[i : i + CHUNK_TICKS])
+                        yield list(zip(packets, flags[i : i + CHUNK_TICKS], strict=True))
                 else:
                     pos0 = pose_pos
                     pose_pos += len(batch)
@@ -463,10 +473,11 @@ class ReplayServer:
                     last = keep[-1][1]
                     if limit is not None:
                         keep = keep[: limit - emitted]
-                    nums = [self._numbering.number(k, pos + offset) for _, pos in keep]
+                    nums, flags = self._number(k, [pos for _, pos in keep], offset)
                     batch = renumber_poses([p for p, _ in keep], k, nums)
                     for i in range(0, len(batch), CHUNK_TICKS):
-                        yield pk.poses(batch[i : i + CHUNK_TICKS])
+                        packets = pk.poses(batch[i : i + CHUNK_TICKS])
+                        yield list(zip(packets, flags[i : i + CHUNK_TICKS], strict=True))
                 emitted += len(batch)
                 if limit is not None and emitted >= limit:
                     return
@@ -479,7 +490,7 @@ class ReplayServer:
 
     def _produce(self) -> None:
         gens = [self._source_packets(k, s) for k, s in enumerate(self.sources)]
-        pending: list[deque[bytes]] = [deque() for _ in gens]
+        pending: list[deque[tuple[bytes, bool]]] = [deque() for _ in gens]
         live = list(range(len(gens)))
         error: BaseException | None = None
         try:
@@ -493,7 +504,7 @@ class ReplayServer:
                 n = min((len(pending[k]) for k in live), default=0)
                 if n == 0:
                     continue
-                chunk = [[(k, pending[k].popleft()) for k in live] for _ in range(n)]
+                chunk = [[(k, *pending[k].popleft()) for k in live] for _ in range(n)]
                 if not self._put(chunk):
                     return
                 time.sleep(0)  # let the sender thread take the GIL if it is waiting
@@ -585,8 +596,8 @@ class ReplayServer:
                             stopped = True
                             break
                         self._jitter.add(now - due)
-                    for avatar, packet in tick:
-                        for out in injector.apply(avatar, packet):
+                    for avatar, packet, reorderable in tick:
+                        for out in injector.apply(avatar, packet, reorderable):
                             self._emit(out)
                         self._frames_played += 1
                     self._t_last = time.perf_counter_ns()

@@ -114,7 +114,7 @@ def _mcap_batches(path: Path) -> Iterator[np.ndarray]:
 
 def _pose_batches(motion: Any, size: int) -> Iterator[list]:
     batch: list = []
-    for pose in motion.to_poses():
+    for pose in motion.to_poses(batch_size=size):
         batch.append(pose)
         if len(batch) >= size:
             yield batch
@@ -145,15 +145,17 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
     if kind == "bvh":
         from ..capture.bvh_file import read_bvh
 
-        motion = read_bvh(path)
-        n = int(np.asarray(motion.values).shape[0])
-        if n == 0:
-            raise CaptureError(f"{path}: the BVH file holds no frames")
+        motion = read_bvh(path, load=False)  # header now, values streamed
         frame_time = float(motion.frame_time)
+        it = _pose_batches(motion, batch_frames)
+        first = next(it, None)  # reads the first frames: a bad one fails here
+        if not first:
+            raise CaptureError(f"{path}: the BVH file holds no frames")
         src = Source(str(path), "poses", 1.0 / frame_time if frame_time > 0 else None,
                      "BVH Frame Time" if frame_time > 0 else None,
-                     lambda: _pose_batches(motion, batch_frames))
-        src.info.update(frames=n, frame_time=frame_time, motion=motion)
+                     lambda: _pose_batches(motion, batch_frames), first=first, rest=it)
+        src.info.update(frames=motion.n_frames, frame_time=frame_time,
+                        skeleton=first[0].skeleton)
         return src
 
     if kind == "csv":

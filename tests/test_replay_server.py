@@ -1,0 +1,228 @@
+"""ReplayServer over real loopback sockets, received with plain sockets and the codecs."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import socket
+
+import numpy as np
+import pytest
+
+from mocapstream.codecs import calc
+from mocapstream.record import FRAME_DTYPE
+from mocapstream.replay import CaptureError, FaultConfig, ReplayError, ReplayServer
+from mocapstream.replay.packets import calc_masks
+from mocapstream.synth import generate
+
+
+class UdpSink(asyncio.DatagramProtocol):
+    """Collects datagrams; ``wait(n)`` waits for n of them (with a timeout, never a sleep)."""
+
+    def __init__(self) -> None:
+        self.packets: list[bytes] = []
+        self._tasks: set[asyncio.Future] = set()
+        self._cond = asyncio.Condition()
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.packets.append(data)
+        self._tasks.add(asyncio.ensure_future(self._notify()))
+
+    async def _notify(self) -> None:
+        async with self._cond:
+            self._cond.notify_all()
+        self._tasks = {t for t in self._tasks if not t.done()}
+
+    async def wait(self, n: int, timeout: float = 10.0) -> list[bytes]:
+        async with self._cond:
+            await asyncio.wait_for(self._cond.wait_for(lambda: len(self.packets) >= n), timeout)
+        return self.packets
+
+
+@pytest.fixture
+async def udp_sink():
+    loop = asyncio.get_running_loop()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+    sock.bind(("127.0.0.1", 0))
+    transport, sink = await loop.create_datagram_endpoint(UdpSink, sock=sock)
+    sink.address = sock.getsockname()
+    yield sink
+    transport.close()
+
+
+def _decode_all(packets: list[bytes]) -> np.ndarray:
+    return np.concatenate([calc.decode(p) for p in packets])
+
+
+async def test_udp_calc_packets_are_the_codec_bytes(udp_sink):
+    frames = generate(120, 240.0, seed=1)
+    async with ReplayServer(frames, udp=udp_sink.address, fps=1000) as srv:
+        summary = await srv.wait_done(10)
+    packets = await udp_sink.wait(120)
+    assert len(packets) == 120
+    masks = calc_masks(frames)
+    expected = [calc.encode(frames[i], field_mask=int(masks[i])) for i in range(120)]
+    assert packets == expected
+    got = _decode_all(packets)
+    np.testing.assert_array_equal(got["frame"], frames["frame"])
+    np.testing.assert_array_equal(got["lost"], frames["lost"])
+    for name in ("sensor_quat", "bone_quat", "joint_posi"):
+        np.testing.assert_array_equal(got[name], frames[name])
+    assert summary["frames"] == summary["frames_sent"] == summary["packets_sent"] == 120
+    assert summary["rate_hz"] == 1000 and summary["rate_origin"] == "option"
+    assert summary["ended"] == "end of capture"
+    assert summary["jitter"]["count"] == 120
+
+
+async def test_rate_from_recv_times_else_default_with_a_note(udp_sink):
+    frames = generate(30, 60.0)
+    frames["recv_mono_ns"] = 10**9 + np.arange(30) * (10**9 // 500)  # recorded at 500 Hz
+    async with ReplayServer(frames, udp=udp_sink.address) as srv:
+        s = await srv.wait_done(10)
+    assert s["rate_hz"] == 500.0 and s["rate_origin"] == "recv times" and not s["notes"]
+    async with ReplayServer(generate(3), udp=udp_sink.address, max_speed=True) as srv:
+        s = await srv.wait_done(10)
+    assert s["rate_hz"] == 60.0 and s["rate_origin"] == "default"
+    assert "does not say its rate" in s["notes"][0]
+
+
+async def test_absent_fields_are_left_out_not_sent_as_nan(udp_sink):
+    frames = generate(4, 60.0)
+    frames["joint_velo"] = np.nan
+    frames["lost"][1, 3] = 255
+    async with ReplayServer(frames, udp=udp_sink.address, max_speed=True) as srv:
+        await srv.wait_done(10)
+    got = _decode_all(await udp_sink.wait(4))
+    assert np.isnan(got["joint_velo"]).all()
+    np.testing.assert_array_equal(got["bone_quat"], frames["bone_quat"])
+    assert (got["lost"][1] == 255).all() and (got["lost"][0] == frames["lost"][0]).all()
+
+
+async def test_several_captures_go_out_as_one_avatar_each(udp_sink):
+    a, b = generate(50, 60.0, seed=1), generate(30, 60.0, seed=2)
+    async with ReplayServer([a, b], udp=udp_sink.address, max_speed=True) as srv:
+        s = await srv.wait_done(10)
+    got = _decode_all(await udp_sink.wait(80))
+    assert s["performers"] == 2 and s["frames"] == 80 and s["ticks"] == 50
+    for avatar, src in ((0, a), (1, b)):
+        mine = got[got["avatar"] == avatar]
+        np.testing.assert_array_equal(mine["frame"], src["frame"])
+        np.testing.assert_array_equal(mine["bone_quat"], src["bone_quat"])
+    # both performers of a tick go out together: avatar 1's frame k right after avatar 0's
+    assert list(got["avatar"][:6]) == [0, 1, 0, 1, 0, 1]
+
+
+async def test_start_frames_and_loop_continue(udp_sink):
+    frames = generate(10, 60.0)
+    async with ReplayServer(frames, udp=udp_sink.address, max_speed=True, loop=True, start=7,
+                            frames=8) as srv:
+        s = await srv.wait_done(10)
+    got = _decode_all(await udp_sink.wait(8))
+    # plays 7, 8, 9, then loops from the start frame with numbers that keep increasing
+    assert list(got["frame"]) == [7, 8, 9, 10, 11, 12, 13, 14]
+    np.testing.assert_array_equal(got["bone_quat"][3], frames["bone_quat"][7])
+    assert s["loops"] == 2 and s["frames"] == 8
+
+
+async def test_loop_restart_sends_the_capture_numbers_again(udp_sink):
+    frames = generate(4, 60.0)
+    async with ReplayServer(frames, udp=udp_sink.address, max_speed=True, loop=True,
+                            loop_frames="restart", frames=10) as srv:
+        await srv.wait_done(10)
+    got = _decode_all(await udp_sink.wait(10))
+    assert list(got["frame"]) == [0, 1, 2, 3, 0, 1, 2, 3, 0, 1]
+
+
+async def test_duration_bounds_the_schedule(udp_sink):
+    frames = generate(100, 60.0)
+    async with ReplayServer(frames, udp=udp_sink.address, fps=200, duration=0.1) as srv:
+        s = await srv.wait_done(10)
+    assert s["frames"] == 20 and s["ended"] == "duration"
+    assert len(await udp_sink.wait(20)) == 20
+
+
+async def test_injected_faults_match_what_a_receiver_sees(udp_sink):
+    frames = generate(400, 60.0)
+    cfg = FaultConfig(drop=0.05, duplicate=0.05, reorder=0.05, truncate=0.05, corrupt=0.05,
+                      restart_every=150, seed=11)
+    async with ReplayServer(frames, udp=udp_sink.address, max_speed=True, faults=cfg) as srv:
+        s = await srv.wait_done(10)
+    f = s["faults"]
+    packets = await udp_sink.wait(s["packets_sent"])
+    assert len(packets) == s["packets_sent"] == 400 - f["dropped"] + f["duplicated"]
+    good, bad = [], 0
+    for p in packets:
+        try:
+            good.append(calc.decode(p)[0])
+        except Exception:
+            bad += 1
+    assert bad == f["truncated"] + f["corrupted"]
+    nums = [int(g["frame"]) for g in good]
+    keys = [(int(g["frame"]), g["bone_quat"].tobytes()) for g in good]
+    assert len(keys) - len(set(keys)) == f["duplicated"]
+    assert len(set(keys)) == s["frames_sent"]
+    restarts = sum(1 for x, y in itertools.pairwise(nums) if y < x - 100)
+    assert restarts == f["restarts"] == 2
+    assert all(v > 0 for v in f.values()), f
+
+
+async def test_tcp_clients_each_get_the_stream_and_a_stalled_one_harms_nobody():
+    frames = generate(600, 60.0)
+    async with ReplayServer(frames, tcp_listen=("127.0.0.1", 0), max_speed=True,
+                            wait_for_clients=2, tcp_client_buffer=64 << 10) as srv:
+        host, port = srv.tcp_address
+        assert port != 0
+        stalled = socket.socket()
+        stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        stalled.connect((host, port))  # never reads
+        reader, writer = await asyncio.open_connection(host, port)
+        data = await asyncio.wait_for(reader.readexactly(600 * 5256), 20)
+        s = await srv.wait_done(10)
+        writer.close()
+        stalled.close()
+    got = np.concatenate([calc.decode(data[i : i + 5256]) for i in range(0, len(data), 5256)])
+    np.testing.assert_array_equal(got["frame"], frames["frame"])
+    clients = s["tcp"]["clients"]
+    assert s["tcp"]["clients_total"] == 2
+    assert sorted(c["dropped"] > 0 for c in clients) == [False, True]
+    slow = next(c for c in clients if c["dropped"])
+    assert slow["packets"] + slow["dropped"] == 600
+
+
+async def test_tcp_client_that_joins_late_starts_at_a_packet_boundary():
+    frames = generate(20, 60.0)
+    async with ReplayServer(frames, tcp_listen=("127.0.0.1", 0), fps=100, loop=True) as srv:
+        reader, writer = await asyncio.open_connection(*srv.tcp_address)
+        data = await asyncio.wait_for(reader.readexactly(30 * 5256), 10)
+        writer.close()
+    got = np.concatenate([calc.decode(data[i : i + 5256]) for i in range(0, len(data), 5256)])
+    assert (np.diff(got["frame"]) == 1).all()
+
+
+async def test_port_in_use_and_unknown_host_fail_before_sending():
+    blocker = socket.socket()
+    blocker.bind(("127.0.0.1", 0))
+    blocker.listen()
+    with pytest.raises(ReplayError, match=r"cannot listen on TCP 127\.0\.0\.1:"):
+        async with ReplayServer(generate(2), tcp_listen=blocker.getsockname()):
+            pass
+    blocker.close()
+    with pytest.raises(ReplayError, match=r"cannot resolve host 'no-such-host\.invalid'"):
+        async with ReplayServer(generate(2), udp=("no-such-host.invalid", 7012)):
+            pass
+
+
+async def test_bad_captures_fail_before_sending(tmp_path, udp_sink):
+    with pytest.raises(CaptureError, match="unknown kind of capture"):
+        async with ReplayServer(tmp_path / "x.txt", udp=udp_sink.address):
+            pass
+    with pytest.raises(CaptureError, match="no such file"):
+        async with ReplayServer(tmp_path / "x.csv", udp=udp_sink.address):
+            pass
+    with pytest.raises(CaptureError, match="no frames"):
+        async with ReplayServer(np.zeros(0, FRAME_DTYPE), udp=udp_sink.address):
+            pass
+    with pytest.raises(ValueError, match="unknown format"):
+        ReplayServer(generate(2), format="nope")
+    assert udp_sink.packets == []
