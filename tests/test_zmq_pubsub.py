@@ -38,7 +38,6 @@ async def read_all(sub, n: int, timeout: float = 5.0) -> np.ndarray:
     parts, have = [], 0
     while have < n:
         b = await sub.read(n - have, timeout=timeout)
-        assert len(b), f"timed out after {have} of {n} frames"
         parts.append(b)
         have += len(b)
     return np.concatenate(parts)
@@ -85,7 +84,8 @@ def test_blocking_subscriber(pub: Publisher) -> None:
             if len(got) == 10:
                 break
         assert got == list(range(10))
-        assert len(sub.read(10, timeout=0.05)) == 0  # nothing more: empty on timeout
+        with pytest.raises(TimeoutError):  # nothing more
+            sub.read(10, timeout=0.05)
         assert sub.stats()["received"] == 10
 
 
@@ -98,8 +98,10 @@ async def test_avatar_selection_does_not_match_longer_indices(pub: Publisher) ->
     got = await read_all(sub, 8)
     assert set(got["avatar"].tolist()) == {1}
     assert got["frame"].tolist() == list(range(8))
-    assert len(await sub.read(10, timeout=0.1)) == 0
+    with pytest.raises(TimeoutError):
+        await sub.read(10, timeout=0.1)
     sub.close()
+    assert len(await sub.read(10)) == 0  # closed: empty, as the in-process subscription
 
 
 async def test_gap_accounting_is_exact(pub: Publisher) -> None:
@@ -201,9 +203,7 @@ def test_publisher_splits_batches_and_mixed_avatars(pub: Publisher) -> None:
     assert sent == 4  # two avatars x (256 + 44)
     got = []
     while sum(map(len, got)) < 600:
-        b = sub.read(1000, timeout=5)
-        assert len(b)
-        got.append(b)
+        got.append(sub.read(1000, timeout=5))
     g = np.concatenate(got)
     for a in (0, 1):
         assert g[g["avatar"] == a]["frame"].tolist() == list(range(300))
@@ -220,8 +220,6 @@ print("ready", flush=True)
 n = 0
 while n < int(sys.argv[2]):
     b = sub.read(4096, timeout=20)
-    if not len(b):
-        break
     n += len(b)
     last = int(b["frame"][-1])
 print(json.dumps({"n": n, "last": last, **sub.stats()}), flush=True)

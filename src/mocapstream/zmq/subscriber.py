@@ -187,9 +187,18 @@ class Subscription:
         return True
 
     async def read(self, n: int = 1024, timeout: float | None = None) -> np.ndarray:
-        """Wait for at least one frame (up to ``timeout`` s) and return up to ``n`` frames."""
-        if not await self._fill(timeout):
+        """Wait for at least one frame and return 1..n (as the in-process ``Subscription``).
+
+        ``TimeoutError`` when ``timeout`` s pass with nothing; an empty array once closed.
+        """
+        if self._closed:
             return np.empty(0, dtype=FRAME_DTYPE)
+        try:
+            filled = await self._fill(timeout)
+        except StopAsyncIteration:
+            return np.empty(0, dtype=FRAME_DTYPE)
+        if not filled:
+            raise TimeoutError(f"no frame from {self._core.url} within {timeout} s")
         if self._core._buffered < n:
             self._core.drain()
         return self._core.take(n)
@@ -260,9 +269,11 @@ class BlockingSubscription:
         return True
 
     def read(self, n: int = 1024, timeout: float | None = None) -> np.ndarray:
-        """Up to ``n`` frames, waiting up to ``timeout`` s for the first (empty on timeout)."""
-        if not self._fill(timeout):
+        """1..n frames, waiting up to ``timeout`` s for the first (else ``TimeoutError``)."""
+        if self._closed:
             return np.empty(0, dtype=FRAME_DTYPE)
+        if not self._fill(timeout):
+            raise TimeoutError(f"no frame from {self._core.url} within {timeout} s")
         if self._core._buffered < n:
             self._core.drain()
         return self._core.take(n)

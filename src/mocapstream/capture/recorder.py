@@ -1,0 +1,444 @@
+"""Record a live stream to disk without losing frames and without blocking the event loop.
+
+The event loop only moves batches from a subscription (the receiver's ``block`` policy, or a
+ZeroMQ subscription) into a bounded queue; a writer thread formats and writes them (a 240-row
+CSV chunk takes 70-185 ms: far longer than a socket buffer lasts). Nothing the recorder was given
+is dropped: when the queue is full the loop stops reading, the receiver's block policy keeps the
+frames in its spill, and only if that overflows too does the receiver skip frames; the recorder
+then says so loudly (log error) and counts them in ``skipped_by_receiver``.
+
+The writer flushes whole rows / whole MCAP messages at least every ``flush_interval`` s (0.5 s by
+default), so a SIGKILL loses at most that much, and never leaves a torn row or record.
+
+Sinks (one per output format):
+
+- ``McapSink``: one ``.mcap`` file, a channel per avatar (``capture.mcap``);
+- ``CsvSink``: the dataset CSV, one file per avatar. The first avatar seen writes ``--out``
+  exactly; any other avatar ``k`` writes ``<stem>.avatar<k><suffix>`` next to it (``take.csv.gz``
+  -> ``take.avatar1.csv.gz``). The summary lists the file of each avatar.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from ..errors import MocapstreamError
+
+log = logging.getLogger("mocapstream.record")
+
+#: Frames the writer queue holds before the loop stops reading (about 4 s of 10 performers at
+#: 240 Hz, 48 MB); beyond it the receiver's own block spill takes over.
+DEFAULT_QUEUE_FRAMES = 10_000
+DEFAULT_FLUSH_INTERVAL = 0.5
+
+
+class RecorderError(MocapstreamError):
+    """The recording could not go on (the writer failed: disk full, permissions...)."""
+
+
+class Sink(Protocol):
+    def write(self, frames: np.ndarray) -> None: ...
+    def flush(self) -> None: ...
+    def close(self, summary: Mapping[str, Any]) -> None: ...
+    def files(self) -> dict[int, str]: ...
+
+
+def _suffix(path: Path) -> tuple[str, str]:
+    name = path.name
+    for ext in (".csv.gz", ".csv", ".mcap"):
+        if name.lower().endswith(ext):
+            return name[: -len(ext)], name[-len(ext) :]
+    return path.stem, path.suffix
+
+
+def output_format(path: str | os.PathLike[str]) -> str:
+    """``"csv"`` (``.csv``, ``.csv.gz``) or ``"mcap"`` from the file name."""
+    _, ext = _suffix(Path(path))
+    if ext.lower() in (".csv", ".csv.gz"):
+        return "csv"
+    if ext.lower() == ".mcap":
+        return "mcap"
+    raise ValueError(f"{path}: unknown output format (use .csv, .csv.gz or .mcap)")
+
+
+def avatar_path(out: Path, avatar: int) -> Path:
+    """Where CSV recording puts an avatar other than the first one seen."""
+    stem, ext = _suffix(out)
+    return out.with_name(f"{stem}.avatar{int(avatar)}{ext}")
+
+
+class McapSink:
+    def __init__(
+        self,
+        out: str | os.PathLike[str],
+        *,
+        metadata: Mapping[str, str] | None = None,
+        overwrite: bool = False,
+        names: Callable[[], Mapping[int, str]] | None = None,
+    ) -> None:
+        from .mcap import McapWriter
+
+        self.path = Path(out)
+        self._w = McapWriter(self.path, metadata=metadata, overwrite=overwrite)
+        self._names = names
+        self._seen: set[int] = set()
+
+    def write(self, frames: np.ndarray) -> None:
+        if self._names is not None:
+            new = set(np.unique(frames["avatar"]).tolist()) - self._seen
+            if new:
+                names = self._names() or {}
+                for a in new:
+                    self._w.set_name(a, names.get(a, ""))
+                self._seen |= new
+        self._w.write(frames)
+
+    def flush(self) -> None:
+        self._w.flush()
+
+    def close(self, summary: Mapping[str, Any]) -> None:
+        self._w.close(summary)
+
+    def files(self) -> dict[int, str]:
+        return {a: str(self.path) for a in self._w.per_avatar}
+
+
+class CsvSink:
+    def __init__(self, out: str | os.PathLike[str], *, overwrite: bool = False) -> None:
+        self.out = Path(out)
+        self.overwrite = overwrite
+        if self.out.exists() and not overwrite:
+            raise FileExistsError(f"{self.out} exists (pass --overwrite to replace it)")
+        self._writers: dict[int, Any] = {}
+        self._paths: dict[int, Path] = {}
+
+    def _writer(self, avatar: int) -> Any:
+        from .csv import CsvWriter
+
+        path = self.out if not self._paths else avatar_path(self.out, avatar)
+        if path.exists() and not self.overwrite:
+            raise FileExistsError(f"{path} exists (pass --overwrite to replace it)")
+        w = CsvWriter(path)
+        if hasattr(w, "__enter__"):
+            w = w.__enter__()
+        self._paths[avatar] = path
+        self._writers[avatar] = w
+        log.info("recording avatar %d to %s", avatar, path)
+        return w
+
+    def write(self, frames: np.ndarray) -> None:
+        avatars = frames["avatar"]
+        first = int(avatars[0])
+        if not np.any(avatars != first):
+            (self._writers.get(first) or self._writer(first)).write(frames)
+            return
+        for a in np.unique(avatars).tolist():
+            (self._writers.get(a) or self._writer(a)).write(frames[avatars == a])
+
+    def flush(self) -> None:
+        for w in self._writers.values():
+            w.flush()
+
+    def close(self, summary: Mapping[str, Any]) -> None:
+        for w in self._writers.values():
+            w.close()
+
+    def files(self) -> dict[int, str]:
+        return {a: str(p) for a, p in self._paths.items()}
+
+
+def open_sink(
+    out: str | os.PathLike[str],
+    *,
+    overwrite: bool = False,
+    metadata: Mapping[str, str] | None = None,
+    names: Callable[[], Mapping[int, str]] | None = None,
+) -> Sink:
+    """The sink for ``out`` by its extension; refuses an existing file unless ``overwrite``."""
+    if output_format(out) == "mcap":
+        return McapSink(out, metadata=metadata, overwrite=overwrite, names=names)
+    return CsvSink(out, overwrite=overwrite)
+
+
+_STOP = object()
+
+
+class _WriterThread(threading.Thread):
+    """Takes batches off a bounded queue (bounded in frames) and writes them to the sink."""
+
+    def __init__(self, sink: Sink, max_frames: int, flush_interval: float) -> None:
+        super().__init__(name="mocapstream-recorder", daemon=True)
+        self.sink = sink
+        self.max_frames = max_frames
+        self.flush_interval = flush_interval
+        self._q: deque[Any] = deque()
+        self._queued = 0
+        self._cv = threading.Condition()
+        self._space_cb: Callable[[], None] | None = None
+        self.written = 0
+        self.flushed = 0  # frames handed to the OS by the last flush
+        self.flushes = 0
+        self.error: BaseException | None = None
+        self.max_queued = 0
+
+    def try_put(self, batch: np.ndarray) -> bool:
+        with self._cv:
+            if self._queued and self._queued + len(batch) > self.max_frames:
+                return False
+            self._q.append(batch)
+            self._queued += len(batch)
+            self.max_queued = max(self.max_queued, self._queued)
+            self._cv.notify()
+            return True
+
+    def on_space(self, callback: Callable[[], None] | None) -> None:
+        with self._cv:
+            self._space_cb = callback
+
+    def stop(self) -> None:
+        with self._cv:
+            self._q.append(_STOP)
+            self._cv.notify()
+
+    @property
+    def queued(self) -> int:
+        return self._queued
+
+    def run(self) -> None:
+        sink = self.sink
+        last_flush = time.monotonic()
+        try:
+            while True:
+                with self._cv:
+                    if not self._q:
+                        left = self.flush_interval - (time.monotonic() - last_flush)
+                        self._cv.wait(max(left, 0.001))
+                    item = self._q.popleft() if self._q else None
+                    if item is not None and item is not _STOP:
+                        self._queued -= len(item)
+                    cb, self._space_cb = self._space_cb, None
+                if cb is not None:
+                    cb()
+                if item is _STOP:
+                    break
+                if item is not None:
+                    sink.write(item)
+                    self.written += len(item)
+                now = time.monotonic()
+                if now - last_flush >= self.flush_interval:
+                    if self.written != self.flushed:
+                        sink.flush()
+                        self.flushes += 1
+                        self.flushed = self.written
+                    last_flush = now
+            sink.flush()
+            self.flushed = self.written
+        except BaseException as exc:  # reported to the loop side, which stops the recording
+            self.error = exc
+            cb = self._space_cb
+            if cb is not None:
+                cb()
+
+
+async def record(
+    source: Any,
+    sink: Sink,
+    *,
+    frames: int | None = None,
+    duration: float | None = None,
+    stop: asyncio.Event | None = None,
+    flush_interval: float = DEFAULT_FLUSH_INTERVAL,
+    max_queue_frames: int = DEFAULT_QUEUE_FRAMES,
+    batch: int = 4096,
+    summary_extra: Callable[[], Mapping[str, Any]] | None = None,
+    on_progress: Callable[[dict], None] | None = None,
+) -> dict:
+    """Move frames from ``source`` (``await source.read(n, timeout)``) into ``sink`` until
+    ``frames`` are written, ``duration`` s pass, ``stop`` is set or the source closes.
+
+    Returns the summary (also stored in the sink on close, for MCAP).
+    """
+    loop = asyncio.get_running_loop()
+    writer = _WriterThread(sink, max_queue_frames, flush_interval)
+    writer.start()
+    started = time.monotonic()
+    deadline = None if duration is None else started + duration
+    stop = stop or asyncio.Event()
+    taken = 0
+    skipped = 0
+    backpressure = 0
+    last_warn = 0.0
+    per_avatar: dict[int, int] = {}
+    reason = "source closed"
+    space = asyncio.Event()
+    overrun_types = _overrun_types()
+    try:
+        while True:
+            if stop.is_set():
+                reason = "stopped"
+                break
+            if frames is not None and taken >= frames:
+                reason = "frame count reached"
+                break
+            now = time.monotonic()
+            if deadline is not None and now >= deadline:
+                reason = "duration reached"
+                break
+            if writer.error is not None:
+                raise RecorderError(f"writing failed: {writer.error}") from writer.error
+            timeout = 0.25 if deadline is None else max(0.001, min(0.25, deadline - now))
+            want = batch if frames is None else min(batch, frames - taken)
+            try:
+                got = await source.read(want, timeout=timeout)
+            except TimeoutError:
+                continue
+            except overrun_types as exc:
+                lost = int(getattr(exc, "lost", 0))
+                skipped += lost
+                log.error(
+                    "RECORDING LOST %d FRAMES: the disk did not keep up and the receiver had to "
+                    "skip them (%s)",
+                    lost,
+                    exc,
+                )
+                continue
+            if len(got) == 0:
+                break
+            if frames is not None and len(got) > frames - taken:
+                got = got[: frames - taken]
+            if not got.flags.writeable or got.base is not None:
+                got = got.copy()  # the writer thread must own it
+            while not writer.try_put(got):
+                if writer.error is not None:
+                    raise RecorderError(f"writing failed: {writer.error}") from writer.error
+                backpressure += 1
+                if time.monotonic() - last_warn > 2.0:
+                    last_warn = time.monotonic()
+                    log.warning(
+                        "recorder: the disk is not keeping up (%d frames queued for writing); "
+                        "frames now wait in the receiver's spill",
+                        writer.queued,
+                    )
+                space.clear()
+                writer.on_space(lambda: loop.call_soon_threadsafe(space.set))
+                try:
+                    await asyncio.wait_for(space.wait(), 0.5)
+                except asyncio.TimeoutError:
+                    pass
+            taken += len(got)
+            avatars = got["avatar"]
+            a0 = int(avatars[0])
+            if not np.any(avatars != a0):
+                per_avatar[a0] = per_avatar.get(a0, 0) + len(got)
+            else:
+                for a, c in zip(*np.unique(avatars, return_counts=True), strict=True):
+                    per_avatar[int(a)] = per_avatar.get(int(a), 0) + int(c)
+            if on_progress is not None:
+                on_progress({"frames": taken, "queued": writer.queued})
+    finally:
+        writer.stop()
+        await asyncio.to_thread(writer.join)
+    if writer.error is not None:
+        raise RecorderError(f"writing failed: {writer.error}") from writer.error
+    summary = {
+        "frames_written": writer.written,
+        "stop_reason": reason,
+        "duration_s": round(time.monotonic() - started, 3),
+        "skipped_by_receiver": skipped,
+        "disk_backpressure_waits": backpressure,
+        "max_queued_frames": writer.max_queued,
+        "flushes": writer.flushes,
+        "per_avatar": {str(a): {"frames": n} for a, n in sorted(per_avatar.items())},
+    }
+    if summary_extra is not None:
+        extra = dict(summary_extra())
+        for a, info in (extra.pop("per_avatar", None) or {}).items():
+            summary["per_avatar"].setdefault(str(a), {"frames": 0}).update(info)
+        summary.update(extra)
+    for a, path in sink.files().items():
+        summary["per_avatar"].setdefault(str(a), {"frames": 0})["file"] = path
+    await asyncio.to_thread(sink.close, summary)
+    if skipped:
+        log.error("recording is missing %d frames the receiver had to skip", skipped)
+    return summary
+
+
+def _overrun_types() -> tuple[type[BaseException], ...]:
+    try:
+        from ..live.subscription import SubscriberOverrun
+    except ImportError:  # pragma: no cover - receiver not installed
+        return ()
+    return (SubscriberOverrun,)
+
+
+def source_summary(stats: Mapping[str, Any]) -> dict:
+    """Loss counters of a source's ``stats()`` (a ``Receiver`` or a ZeroMQ subscription), in
+    the recorder summary's shape: totals plus ``per_avatar``."""
+    per: dict[str, dict] = {}
+    if "streams" in stats:  # mocapstream.Receiver
+        for a, s in stats["streams"].items():
+            per[str(a)] = {
+                "name": s.get("name", ""),
+                "received": s.get("frames", 0),
+                "gaps": s.get("gaps", 0),
+                "duplicates": s.get("duplicates", 0),
+                "restarts": s.get("restarts", 0),
+                "lost_pct": s.get("lost_pct"),
+            }
+        rx = stats.get("receiver", {})
+        return {
+            "gaps": sum(p["gaps"] for p in per.values()),
+            "malformed": rx.get("malformed_total", 0),
+            "malformed_by_kind": rx.get("malformed", {}),
+            "per_avatar": per,
+        }
+    if "avatars" in stats:  # mocapstream.zmq subscription
+        for a, s in stats["avatars"].items():
+            per[str(a)] = {
+                "name": s.get("name", ""),
+                "received": s.get("received", 0),
+                "gaps": s.get("gaps", 0),
+                "dropped_by_zeromq": s.get("dropped", 0),
+                "duplicates": s.get("duplicates", 0),
+                "restarts": s.get("restarts", 0),
+            }
+        return {
+            "gaps": stats.get("gaps", 0),
+            "dropped_by_zeromq": stats.get("dropped", 0),
+            "malformed": stats.get("malformed", 0),
+            "malformed_by_kind": stats.get("malformed_by_kind", {}),
+            "per_avatar": per,
+        }
+    return {}
+
+
+def source_names(stats: Mapping[str, Any]) -> dict[int, str]:
+    """Avatar index -> name from a source's ``stats()``."""
+    table = stats.get("streams") or stats.get("avatars") or {}
+    return {int(a): s.get("name", "") or "" for a, s in table.items()}
+
+
+__all__ = [
+    "DEFAULT_FLUSH_INTERVAL",
+    "DEFAULT_QUEUE_FRAMES",
+    "CsvSink",
+    "McapSink",
+    "RecorderError",
+    "Sink",
+    "avatar_path",
+    "open_sink",
+    "output_format",
+    "record",
+    "source_names",
+    "source_summary",
+]

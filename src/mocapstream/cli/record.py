@@ -1,0 +1,173 @@
+"""``mocapstream record``: receive (UDP, TCP or ZeroMQ) and write CSV or MCAP until stopped."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+HELP = "Record a live stream to CSV (a file per avatar) or MCAP until Ctrl-C, --frames, --duration."
+
+
+def host_port(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[v6]:PORT``, or ``:PORT`` for all interfaces) for argparse."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    host = host.strip("[]") or "0.0.0.0"
+    return host, int(port)
+
+
+def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
+    src = parser.add_mutually_exclusive_group()
+    src.add_argument(
+        "--udp", type=host_port, metavar="HOST:PORT", help="listen for UDP (default 0.0.0.0:7012)"
+    )
+    src.add_argument("--tcp", type=host_port, metavar="HOST:PORT", help="connect to a TCP server")
+    if zmq:
+        src.add_argument("--zmq", metavar="URL", help="subscribe to a mocapstream publisher")
+    parser.add_argument(
+        "--format",
+        default="calc",
+        help="wire format: calc, calc-legacy, bvh, bvh-legacy, bvh-string (default calc)",
+    )
+    parser.add_argument(
+        "--skeleton", default="axis_studio", help="segment order: axis_studio or legacy"
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_source_arguments(parser, zmq=True)
+    parser.add_argument(
+        "--out", required=True, metavar="PATH", help="output file: .csv, .csv.gz or .mcap"
+    )
+    parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
+    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing output")
+    parser.add_argument("--json", action="store_true", help="print the final summary as JSON")
+    parser.add_argument(
+        "--flush-interval",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="flush to the OS at least every S seconds (default 0.5, at most 1)",
+    )
+
+
+def source_label(args: argparse.Namespace) -> str:
+    if getattr(args, "zmq", None):
+        return args.zmq
+    if args.tcp:
+        return f"tcp://{args.tcp[0]}:{args.tcp[1]}"
+    host, port = args.udp or ("0.0.0.0", 7012)
+    return f"udp://{host}:{port}"
+
+
+def install_stop_signals(stop: Any) -> None:
+    """Ctrl-C and SIGTERM set ``stop`` (an asyncio.Event): the recording ends cleanly."""
+    import asyncio
+    import signal
+
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+        except (NotImplementedError, RuntimeError):  # pragma: no cover - Windows
+            signal.signal(sig, lambda *_: loop.call_soon_threadsafe(stop.set))
+
+
+async def _main(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from mocapstream import __version__
+    from mocapstream.capture.recorder import (
+        open_sink,
+        output_format,
+        record,
+        source_names,
+        source_summary,
+    )
+
+    try:
+        kind = output_format(args.out)
+    except ValueError as exc:
+        print(f"mocapstream record: {exc}", file=sys.stderr)
+        return 2
+    if args.flush_interval <= 0 or args.flush_interval > 1.0:
+        print("mocapstream record: --flush-interval must be in (0, 1] s", file=sys.stderr)
+        return 2
+    label = source_label(args)
+    session = {
+        "source": label,
+        "wire_format": "mocapstream-zmq" if getattr(args, "zmq", None) else args.format,
+        "skeleton": args.skeleton,
+        "software": f"mocapstream {__version__}",
+        "command": " ".join(sys.argv[1:]) or "record",
+    }
+    stop = asyncio.Event()
+    install_stop_signals(stop)
+
+    async def go(source: Any, stats: Any) -> dict:
+        try:
+            sink = open_sink(
+                args.out,
+                overwrite=args.overwrite,
+                metadata=session,
+                names=lambda: source_names(stats()),
+            )
+        except FileExistsError as exc:
+            raise SystemExit(f"mocapstream record: {exc}") from None
+        return await record(
+            source,
+            sink,
+            frames=args.frames,
+            duration=args.duration,
+            stop=stop,
+            flush_interval=args.flush_interval,
+            summary_extra=lambda: source_summary(stats()),
+        )
+
+    if getattr(args, "zmq", None):
+        from mocapstream.zmq import subscribe
+
+        async with subscribe(args.zmq) as sub:
+            summary = await go(sub, sub.stats)
+    else:
+        from mocapstream import Receiver
+
+        kwargs: dict[str, Any] = {"format": args.format, "skeleton": args.skeleton}
+        if args.tcp:
+            kwargs["tcp"] = args.tcp
+        else:
+            kwargs["udp"] = args.udp or ("0.0.0.0", 7012)
+        async with Receiver(**kwargs) as rx:
+            sub = rx.subscribe(policy="block")
+            summary = await go(sub, rx.stats)
+    summary = {"out": args.out, "format": kind, "source": label, **summary}
+    if args.json:
+        print(json.dumps(summary), flush=True)
+    else:
+        print(_human(summary), file=sys.stderr)
+    return 1 if summary.get("skipped_by_receiver") else 0
+
+
+def _human(s: dict) -> str:
+    lines = [
+        f"recorded {s['frames_written']} frames to {s['out']} in {s['duration_s']} s "
+        f"({s['stop_reason']}); gaps {s.get('gaps', 0)}, malformed {s.get('malformed', 0)}"
+        + (f", LOST {s['skipped_by_receiver']} (disk too slow)" if s["skipped_by_receiver"] else "")
+    ]
+    for a, p in s["per_avatar"].items():
+        name = f" {p['name']!r}" if p.get("name") else ""
+        lines.append(
+            f"  avatar {a}{name}: {p.get('frames', 0)} frames, gaps {p.get('gaps', 0)}"
+            + (f" -> {p['file']}" if p.get("file") else "")
+        )
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mocapstream.live import run as run_loop
+
+    return run_loop(_main(args))
