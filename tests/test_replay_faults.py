@@ -119,13 +119,15 @@ def test_frame_numbering_restarts_every_n_per_avatar():
     assert [plain.number(0, f) for f in (5, 6, 9)] == [5, 6, 9]
 
 
-def test_the_frame_before_a_restart_is_never_reordered():
+def test_frames_around_a_restart_are_known():
     num = FrameNumbering(restart_every=3)
-    flags = []
+    before, restarted = [], []
     for f in range(7):
         num.number(0, f)
-        flags.append(num.before_restart(0))
-    assert flags == [False, False, True, False, False, True, False]
+        before.append(num.before_restart(0))
+        restarted.append(num.restarted)
+    assert before == [False, False, True, False, False, True, False]
+    assert restarted == [False, False, False, True, False, False, True]
     inj = FaultInjector(FaultConfig(reorder=1.0), _corrupt)
-    assert inj.apply(0, b"a", reorderable=False) == [b"a"]
+    assert inj.apply(0, b"a", faultable=False) == [b"a"]
     assert inj.counts["reordered"] == 0

@@ -14,6 +14,12 @@ dropped packet is not also counted as corrupted. What each fault looks like on t
   so that the packet is malformed in a way any decoder detects (a damaged float would not be).
 - restart: every ``restart_every`` frames of an avatar's stream the frame counter starts again at
   0, as when the sender restarts (applied before encoding; the others work on the bytes).
+
+PROTECTED frames get no fault, because no receiver could count it: an avatar's first and last
+frame (a loss there is no gap), and the frames on either side of a counter restart (a loss or a
+reorder there looks like part of the restart). With those excluded, a receiver's gaps equal
+dropped + truncated + corrupted, its duplicates and reorders the injected ones, exactly. (When
+a run ends by ``duration`` or by being stopped, its last frame may still carry a fault.)
 """
 
 from __future__ import annotations
@@ -69,20 +75,21 @@ class FrameNumbering:
     def __init__(self, restart_every: int | None = None) -> None:
         self.restart_every = restart_every
         self.restarts = 0
+        self.restarted = False  # whether the last ``number`` call restarted the counter
         self._count: dict[int, int] = {}
         self._offset: dict[int, int] = {}
 
     def number(self, avatar: int, frame: int) -> int:
         n = self._count.get(avatar, 0)
-        if self.restart_every is not None and n > 0 and n % self.restart_every == 0:
+        self.restarted = self.restart_every is not None and n > 0 and n % self.restart_every == 0
+        if self.restarted:
             self._offset[avatar] = frame
             self.restarts += 1
         self._count[avatar] = n + 1
         return frame - self._offset.get(avatar, 0)
 
     def before_restart(self, avatar: int) -> bool:
-        """Whether the next frame of ``avatar`` restarts the counter (so this one must not be
-        reordered across it: a receiver could not tell that from a restart)."""
+        """Whether the next frame of ``avatar`` restarts the counter."""
         every = self.restart_every
         return every is not None and self._count.get(avatar, 0) % every == 0
 
@@ -101,16 +108,16 @@ class FaultInjector:
         self._held: dict[int, bytes] = {}
         self.counts = dict.fromkeys(self._KINDS, 0)
 
-    def apply(self, avatar: int, packet: bytes, reorderable: bool = True) -> list[bytes]:
+    def apply(self, avatar: int, packet: bytes, faultable: bool = True) -> list[bytes]:
         """The packets to put on the wire now, in order, for this packet of ``avatar``.
 
-        ``reorderable`` False (the frame before a counter restart) makes a reorder draw send
-        the packet unfaulted.
+        ``faultable`` False sends the packet as it is, without a draw: the server passes it
+        for frames whose fault no receiver could see (see ``PROTECTED``).
         """
         held = self._held.pop(avatar, None)
         if held is not None:
             return [packet, held]  # the packet after a reordered one goes out unfaulted
-        if not self._any:
+        if not self._any or not faultable:
             return [packet]
         u = self._rng.random()
         kind = int(np.searchsorted(self._edges, u, side="right"))
@@ -120,7 +127,7 @@ class FaultInjector:
         if kind == 1:
             self.counts["duplicated"] += 1
             return [packet, packet]
-        if kind == 2 and reorderable:
+        if kind == 2:
             self.counts["reordered"] += 1
             self._held[avatar] = packet
             return []
@@ -130,7 +137,7 @@ class FaultInjector:
         if kind == 4:
             self.counts["corrupted"] += 1
             return [self._corrupt(packet)]
-        return [packet]  # a reorder draw on an unreorderable packet, or a 1-byte truncate
+        return [packet]  # a truncate draw on a 1-byte packet
 
     def flush(self) -> list[bytes]:
         """Packets still held back at the end of the stream.

@@ -160,6 +160,10 @@ def _captures(captures: Any) -> list:
     return out
 
 
+def _pairs(packets: list[bytes], flags: list[bool]) -> list[list]:
+    return [[p, f] for p, f in zip(packets, flags, strict=True)]
+
+
 class ReplayServer:
     """Streams one or more captures (paths of CSV / .csv.gz / MCAP / BVH files, or FRAME_DTYPE
     arrays) to a UDP target and/or to TCP clients; capture ``k`` goes out as avatar ``k``.
@@ -422,16 +426,33 @@ class ReplayServer:
 
     # --- producer thread: captures -> numbered, encoded packets -----------------------------
 
-    def _number(self, k: int, frames: list[int], offset: int) -> tuple[list[int], list[bool]]:
-        """Wire frame numbers, and for each whether it may be reordered (not before a restart)."""
+    def _number(self, k: int, frames: list[int], offset: int, first_protected: bool
+                ) -> tuple[list[int], list[bool]]:
+        """Wire frame numbers, and for each whether it may carry a fault (faults.PROTECTED)."""
         num = self._numbering
         nums, flags = [], []
         for f in frames:
             nums.append(num.number(k, f + offset))
-            flags.append(not num.before_restart(k))
+            flags.append(not (first_protected or num.restarted or num.before_restart(k)))
+            first_protected = False
         return nums, flags
 
-    def _source_packets(self, k: int, src: Source) -> Iterator[list[tuple[bytes, bool]]]:
+    def _source_packets(self, k: int, src: Source) -> Iterator[list[list]]:
+        """Chunks of [packet, faultable]; the last frame of each pass is held back one chunk so
+        that it can be marked unfaultable (the end of the stream, or a loop restart)."""
+        held: list[list] | None = None
+        for chunk, pass_end in self._pass_packets(k, src):
+            if pass_end:
+                if held:
+                    held[-1][1] = False
+                continue
+            if held is not None:
+                yield held
+            held = chunk
+        if held is not None:
+            yield held
+
+    def _pass_packets(self, k: int, src: Source) -> Iterator[tuple[list[list], bool]]:
         pk = self._packetizers[k]
         start = self.start
         limit = self.frames
@@ -439,6 +460,7 @@ class ReplayServer:
         offset = 0
         if limit == 0:
             return
+        fresh = False
         while True:
             first = last = None
             pose_pos = 0
@@ -457,11 +479,13 @@ class ReplayServer:
                         batch = batch[: limit - emitted]
                     batch = batch.copy()
                     batch["avatar"] = k
-                    nums, flags = self._number(k, batch["frame"].tolist(), offset)
+                    nums, flags = self._number(k, batch["frame"].tolist(), offset,
+                                               emitted == 0 or fresh)
+                    fresh = False
                     batch["frame"] = nums
                     for i in range(0, len(batch), CHUNK_TICKS):
                         packets = pk.records(batch[i : i + CHUNK_TICKS])
-                        yield list(zip(packets, flags[i : i + CHUNK_TICKS], strict=True))
+                        yield _pairs(packets, flags[i : i + CHUNK_TICKS]), False
                 else:
                     pos0 = pose_pos
                     pose_pos += len(batch)
@@ -473,16 +497,21 @@ class ReplayServer:
                     last = keep[-1][1]
                     if limit is not None:
                         keep = keep[: limit - emitted]
-                    nums, flags = self._number(k, [pos for _, pos in keep], offset)
+                    nums, flags = self._number(k, [pos for _, pos in keep], offset,
+                                               emitted == 0 or fresh)
+                    fresh = False
                     batch = renumber_poses([p for p, _ in keep], k, nums)
                     for i in range(0, len(batch), CHUNK_TICKS):
                         packets = pk.poses(batch[i : i + CHUNK_TICKS])
-                        yield list(zip(packets, flags[i : i + CHUNK_TICKS], strict=True))
+                        yield _pairs(packets, flags[i : i + CHUNK_TICKS]), False
                 emitted += len(batch)
                 if limit is not None and emitted >= limit:
+                    yield [], True
                     return
+            yield [], True
             if first is None or not self.loop:
                 return
+            fresh = self.loop_frames == "restart"  # the new pass's first frame restarts
             if k == 0:
                 self._loops += 1
             if self.loop_frames == "continue":
@@ -596,8 +625,8 @@ class ReplayServer:
                             stopped = True
                             break
                         self._jitter.add(now - due)
-                    for avatar, packet, reorderable in tick:
-                        for out in injector.apply(avatar, packet, reorderable):
+                    for avatar, packet, faultable in tick:
+                        for out in injector.apply(avatar, packet, faultable):
                             self._emit(out)
                         self._frames_played += 1
                     self._t_last = time.perf_counter_ns()
