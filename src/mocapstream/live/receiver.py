@@ -83,7 +83,7 @@ class _Format:
                     data, skeleton=self.skeleton, allow_nonfinite=self.allow_nonfinite
                 )
             else:
-                frames = mod.decode(data)
+                frames = mod.decode(data, allow_nonfinite=self.allow_nonfinite)
             names = {int(frames["avatar"][0]): _name(data[14:46])} if len(frames) else {}
             return frames, names
         if name in ("bvh", "bvh-legacy"):

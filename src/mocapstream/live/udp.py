@@ -105,9 +105,10 @@ def open_udp_socket(
             if sys.platform == "win32":
                 bind_host = "::" if family == socket.AF_INET6 else ""
             if family == socket.AF_INET6:
-                sock.bind((bind_host, sockaddr[1], 0, sockaddr[3] if len(sockaddr) > 3 else 0))
+                ifindex = _interface_index(multicast_interface) or sockaddr[3]
+                sock.bind((bind_host.split("%", 1)[0], sockaddr[1], 0, ifindex))
                 mreq = socket.inet_pton(socket.AF_INET6, group.split("%", 1)[0]) + struct.pack(
-                    "@I", _interface_index(multicast_interface)
+                    "@I", ifindex
                 )
                 sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_JOIN_GROUP, mreq)
             else:
