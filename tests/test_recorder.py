@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from mocapstream.capture.mcap import open_mcap
+from mocapstream.capture.mcap import open_mcap, read_mcap
 from mocapstream.capture.recorder import (
     McapSink,
     RecorderError,
@@ -149,3 +149,38 @@ async def test_records_a_zeromq_stream_to_mcap(tmp_path) -> None:
         np.testing.assert_array_equal(g["joint_posi"], frames(300, a)["joint_posi"])
     assert {c.name for c in cap.channels.values()} == {"Ann", "Ben"}
     assert cap.metadata["mocapstream.summary"]["frames_written"] == "600"
+
+
+async def record_replay(capture, out, n: int) -> dict:
+    """Replay ``capture`` over real UDP into a Receiver and record it with the block policy."""
+    from mocapstream import Receiver, ReplayServer
+
+    async with Receiver(udp=("127.0.0.1", 0)) as rx:
+        sub = rx.subscribe(policy="block")
+        sink = open_sink(out, names=lambda: source_names(rx.stats()))
+        task = asyncio.create_task(
+            record(sub, sink, frames=n, summary_extra=lambda: source_summary(rx.stats()))
+        )
+        async with ReplayServer(capture, udp=rx.bound_address, fps=1000.0) as server:
+            await server.wait_done(timeout=60)
+        return await asyncio.wait_for(task, 30)
+
+
+async def test_replaying_a_recording_and_recording_again_gives_the_same_frames(tmp_path) -> None:
+    from mocapstream.synth import generate
+
+    n = 600
+    source = generate(n, 240.0, seed=3)
+    first, second = tmp_path / "first.mcap", tmp_path / "second.mcap"
+    s1 = await record_replay(source, first, n)
+    s2 = await record_replay(first, second, n)
+    assert s1["frames_written"] == s2["frames_written"] == n
+    assert s1["gaps"] == s2["gaps"] == 0
+    a, b = concat(read_mcap(first)), concat(read_mcap(second))
+    for name in FRAME_DTYPE.names:
+        if name in ("recv_mono_ns", "recv_wall_ns"):
+            assert np.all(a[name] > 0) and np.all(b[name] > 0)  # stamped on arrival
+            continue
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+        if name != "lost":
+            np.testing.assert_array_equal(a[name], source[name], err_msg=name)

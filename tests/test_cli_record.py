@@ -1,0 +1,154 @@
+"""``mocapstream record`` as a real process: SIGKILL safety, clean stops, summaries, end to end."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mocapstream.capture.mcap import McapNotClosedWarning, open_mcap, read_mcap
+from mocapstream.record import concat, empty_frames
+from mocapstream.zmq import Publisher
+
+
+def frames(n: int, start: int = 0, avatar: int = 0) -> np.ndarray:
+    f = empty_frames(n)
+    f["frame"] = np.arange(start, start + n)
+    f["avatar"] = avatar
+    f["recv_wall_ns"] = 1_760_000_000_000_000_000 + f["frame"] * 4_166_667
+    f["lost"] = (f["frame"][:, None] + np.arange(59)) % 2
+    f["joint_posi"] = f["frame"][:, None, None] * 0.5 + np.arange(3)
+    f["bone_quat"] = f["frame"][:, None, None] % 7
+    return f
+
+
+def check_values(got: np.ndarray) -> None:
+    exp = frames(len(got), start=int(got["frame"][0]) if len(got) else 0)
+    for name in ("frame", "avatar", "lost", "joint_posi", "bone_quat", "recv_wall_ns"):
+        np.testing.assert_array_equal(got[name], exp[name], err_msg=name)
+
+
+def recorder(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "mocapstream", "record", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def readable_frames(path: Path) -> int:
+    if not path.exists():
+        return 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", McapNotClosedWarning)
+        return sum(len(b) for b in read_mcap(path))
+
+
+def wait_until(cond, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
+@pytest.fixture
+def pub():
+    p = Publisher("tcp://127.0.0.1:*")
+    yield p
+    p.close(0)
+
+
+def test_sigkill_leaves_every_flushed_frame_whole(tmp_path, pub: Publisher) -> None:
+    out = tmp_path / "take.mcap"
+    proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--flush-interval", "0.2")
+    try:
+        assert pub.wait_for_subscriber(30), proc.stderr.read() if proc.poll() else "no subscriber"
+        sent = 0
+        deadline = time.monotonic() + 60
+        # keep the recorder busy, and wait until at least 2000 frames are known flushed
+        while readable_frames(out) < 2000:
+            assert time.monotonic() < deadline, "recorder did not flush"
+            pub.publish(frames(120, start=sent))
+            sent += 120
+            time.sleep(0.01)
+        flushed = readable_frames(out)
+        for _ in range(5):  # more frames in flight while it dies
+            pub.publish(frames(120, start=sent))
+            sent += 120
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        proc.kill()
+        proc.wait()
+    cap = open_mcap(out)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        got = concat(cap.batches())
+    assert cap.closed is False
+    assert any("not closed" in str(w.message) for w in seen)
+    assert flushed <= len(got) <= sent
+    assert got["frame"].tolist() == list(range(len(got)))  # whole messages, none missing
+    check_values(got)
+    assert cap.session["source"] == pub.endpoint  # metadata was written first
+
+
+def test_sigterm_flushes_and_closes_with_json_summary(tmp_path, pub: Publisher) -> None:
+    out = tmp_path / "take.mcap"
+    proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--json")
+    try:
+        assert pub.wait_for_subscriber(30)
+        pub.publish(frames(500))
+        pub.publish(frames(300, avatar=1), name="Bo")
+        wait_until(lambda: readable_frames(out) == 800, 30, "800 frames on disk")
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, stderr
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["frames_written"] == 800 and summary["stop_reason"] == "stopped"
+    assert summary["gaps"] == 0 and summary["malformed"] == 0
+    assert summary["per_avatar"]["0"]["frames"] == 500
+    assert summary["per_avatar"]["1"] == {
+        **summary["per_avatar"]["1"],
+        "frames": 300,
+        "name": "Bo",
+        "file": str(out),
+    }
+    cap = open_mcap(out)
+    got = concat(cap.batches())
+    assert cap.closed is True and len(got) == 800
+    check_values(got[got["avatar"] == 0])
+
+
+def test_frame_limit_and_no_overwrite(tmp_path, pub: Publisher) -> None:
+    out = tmp_path / "take.mcap"
+    proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--frames", "250", "--json")
+    try:
+        assert pub.wait_for_subscriber(30)
+        pub.publish(frames(400))
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, stderr
+    assert json.loads(stdout)["frames_written"] == 250
+    assert len(concat(read_mcap(out))) == 250
+    before = out.read_bytes()
+    again = subprocess.run(
+        [sys.executable, "-m", "mocapstream", "record", "--zmq", pub.endpoint, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert again.returncode != 0 and "exists" in again.stderr
+    assert out.read_bytes() == before
