@@ -13,7 +13,6 @@ The ``skeleton`` arguments only name segments in messages.
 from __future__ import annotations
 
 import struct
-import warnings
 from collections import namedtuple
 from functools import lru_cache
 from typing import NamedTuple
@@ -140,14 +139,6 @@ assert [_FIELD_OFFSETS[n] for n in ("frame", "recv_mono_ns", "recv_wall_ns", "av
     16,
     24,
 ]
-_ZEROS = np.zeros(_FLOAT_WORDS, dtype=np.float32)
-
-# A gather of a non-finite float times 0.0 is how we test finiteness in one BLAS call; the
-# "invalid value" warning it raises for inf is the expected signal, not a problem.
-warnings.filterwarnings(
-    "ignore", message="invalid value encountered in dot", category=RuntimeWarning,
-    module=r"mocapstream\.codecs\.calc",
-)
 
 
 class _Plan(NamedTuple):
@@ -388,11 +379,15 @@ def _raise_nonfinite(plan: _Plan, wire_words: np.ndarray, skeleton: Skeleton, ex
                 )
 
 
+_FULL_PLAN = _plan(DEVICE_PNS, PNS_FULL_MASK, N_SEGMENTS, DEFAULT_VERSION)
+_FULL_LEN = HEADER_SIZE + N_SEGMENTS * _FULL_PLAN.block_size
+_FULL_KEY = (START_VALUE, END_VALUE, DEVICE_PNS, PNS_FULL_MASK, _FULL_LEN - HEADER_SIZE)
+
+
 def _write(data, off, h, plan, b, wf, j, recv_mono_ns, recv_wall_ns, skeleton, allow_nonfinite):
     """Write one validated frame into record j, given flat u8 and float32 views of ``out``.
 
     Floats move as float32 words by index (bit patterns, NaN payloads included, are kept).
-    Finiteness: the dot product with zeros is 0 unless some value is NaN or infinite.
     """
     n, bw = plan.n, plan.block_words
     wire = np.frombuffer(data, np.float32, n * bw, off + HEADER_SIZE)
@@ -400,13 +395,13 @@ def _write(data, off, h, plan, b, wf, j, recv_mono_ns, recv_wall_ns, skeleton, a
     region = wf[w0:w0 + _FLOAT_WORDS]
     if plan.full:
         np.take(wire, plan.src, out=region, mode="wrap")
-        if not allow_nonfinite and region.dot(_ZEROS):
+        if not allow_nonfinite and not np.isfinite(region).all():
             _raise_nonfinite(plan, wire, skeleton)
     else:
         region[:] = np.nan
         if len(plan.src):
             g = wire[plan.src]
-            if not allow_nonfinite and g.dot(_ZEROS[: len(g)]):
+            if not allow_nonfinite and not np.isfinite(g).all():
                 _raise_nonfinite(plan, wire, skeleton)
             region[plan.dst] = g
     b0 = j * _ITEM + _LOST_BYTE0
@@ -435,6 +430,16 @@ def decode_into(
     returned, so a ring must not advance. The receive times are stamped into every frame.
     Raises ``ValueError`` (not a DecodeError) when ``out`` has room for fewer frames.
     """
+    if len(data) == _FULL_LEN and out.dtype == FRAME_DTYPE and out.flags.c_contiguous and len(
+        out
+    ):
+        # One full PNS frame, the common datagram: same checks as _check, fewer calls.
+        h = _HEADER.unpack_from(data, 0)
+        if (h[0], h[13], h[9], h[10], h[5]) == _FULL_KEY and h[4] >= 2 and out.ndim == 1:
+            b = out[:1].view(np.uint8)
+            _write(data, 0, h, _FULL_PLAN, b, b.view(np.float32), 0, recv_mono_ns,
+                   recv_wall_ns, skeleton, allow_nonfinite)
+            return 1
     frames = _scan(data, skeleton)
     k = len(frames)
     if out.dtype != FRAME_DTYPE or out.ndim != 1:
@@ -462,6 +467,10 @@ def decode(
 
     Fields a frame does not carry are NaN, Lost not carried is LOST_UNKNOWN; receive times 0.
     """
+    if len(data) == _FULL_LEN:
+        out = np.zeros(1, FRAME_DTYPE)
+        decode_into(data, out, skeleton=skeleton, allow_nonfinite=allow_nonfinite)
+        return out
     frames = _scan(data, skeleton)
     out = np.zeros(len(frames), FRAME_DTYPE)
     b = out.view(np.uint8)
