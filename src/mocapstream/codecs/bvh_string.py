@@ -6,9 +6,10 @@ its Poses have ``frame_index`` None. Known only from community decoders (Noitom'
 rejects the format), so most of this is our reading; see docs/PROTOCOL.md, section bvh-string.
 
 Avatar names with spaces: the value count is one of four known counts, so the decoder takes as
-the name whatever tokens precede the values, choosing the shortest name whose remaining tokens
-are all numbers of a known count; runs of whitespace inside a name come back as one space.
-The encoder refuses names holding ``||`` or line breaks, which would break the framing.
+the name whatever tokens precede the values, choosing the shortest name (at most 32 UTF-8 bytes,
+as the binary AvatarName field) whose remaining tokens are all numbers of a known count; runs of
+whitespace inside a name come back as one space. The encoder refuses names holding ``||`` or line
+breaks, which would break the framing, and names longer than the binary codec allows.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ from .bvh import (
 from .errors import BadText, NonFiniteValue, Oversized
 
 DELIMITER = b"||"
+#: Longest avatar name, in UTF-8 bytes: the binary header's AvatarName field.
+MAX_NAME = 32
 #: Longest text frame we accept: 360 values of 32 characters, a name and slack.
 MAX_TEXT = 16384
 
@@ -74,7 +77,7 @@ def _decode_one(frame: str, order: str, skeleton_name: str, with_disp: bool | No
     values = None
     for count in sorted(counts, reverse=True):
         k = len(rest) - count
-        if k < 0:
+        if k < 0 or len(" ".join(rest[:k]).encode()) > MAX_NAME:
             continue
         try:
             values = np.array([float(t) for t in rest[k:]], dtype=np.float32)
@@ -146,9 +149,11 @@ def encode(
     name = pose.avatar_name
     if "||" in name or "\n" in name or "\r" in name:
         raise ValueError("a BVH string avatar name cannot hold '||' or line breaks")
+    if len(name.encode()) > MAX_NAME - 1:
+        raise ValueError(f"avatar name is {len(name.encode())} bytes in UTF-8; at most 31 fit")
     values = payload_values(pose, with_disp=with_disp, with_reference=with_reference)
     head = f"{int(pose.avatar_index)} {name} " if name.strip() else f"{int(pose.avatar_index)} "
     return (head + _format(values, decimals) + " ||").encode("utf-8")
 
 
-__all__ = ["DELIMITER", "MAX_TEXT", "decode", "encode"]
+__all__ = ["DELIMITER", "MAX_NAME", "MAX_TEXT", "decode", "encode"]
