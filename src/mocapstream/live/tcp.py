@@ -128,6 +128,7 @@ class TcpClient:
         self.bytes = 0
         self.reads = 0
         self.skipped_bytes = 0
+        self._framer_skipped = 0
         self.backoff = backoff_initial
         self._state_event = asyncio.Event()
 
@@ -192,7 +193,16 @@ class TcpClient:
         for kind, n in self._framer_errors.delta(getattr(framer, "errors", None)).items():
             self._malformed(kind, f"TCP stream resynchronised after {kind} bytes", n)
         skipped = int(getattr(framer, "skipped_bytes", 0))
-        self.skipped_bytes += max(0, skipped - getattr(self, "_framer_skipped", 0))
+        new = max(0, skipped - self._framer_skipped)
+        if new and not self.skipped_bytes:
+            log.warning(
+                "tcp %s:%d: skipped %d bytes that are not a frame (resynchronised); further "
+                "skipped bytes are counted in stats (skipped_bytes), not logged",
+                self.host,
+                self.port,
+                new,
+            )
+        self.skipped_bytes += new
         self._framer_skipped = skipped
 
     # -- connection loop ----------------------------------------------------------------------
@@ -221,6 +231,8 @@ class TcpClient:
             self._transport = None
             transport.abort()
             self.disconnects += 1
+            if self._closing:
+                break
             held = int(getattr(self._framer, "buffered", 0) or 0)
             if held:
                 self.cut_mid_frame += 1
@@ -228,8 +240,6 @@ class TcpClient:
                     "cut-mid-frame", f"TCP connection ended with {held} bytes of a frame held", 1
                 )
             self._account_framer()
-            if self._closing:
-                break
             if self._got_data:
                 self.backoff = self.backoff_initial
             self._set_state("lost", reason)

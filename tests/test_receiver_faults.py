@@ -1,0 +1,201 @@
+"""Bad input over real sockets: every fault is counted by kind, logged once, and survived."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import struct
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from mocapstream.codecs import calc
+from mocapstream.errors import DecodeError
+from mocapstream.live import Receiver
+
+from .receiver_helpers import Sender, assert_frames_equal, make_frames, packets
+
+LOCAL = ("127.0.0.1", 0)
+
+
+def kind_of(data: bytes) -> str:
+    try:
+        calc.decode(data)
+    except DecodeError as exc:
+        return exc.kind
+    raise AssertionError("expected a malformed packet")
+
+
+def faulty_packets() -> dict[str, bytes]:
+    frames = make_frames(2)
+    good = calc.encode(frames[0])
+    nan = frames[1].copy()
+    nan["bone_quat"][5, 2] = np.nan
+    wrong_count = bytearray(good)
+    struct.pack_into("<I", wrong_count, 6, 5191)
+    huge_count = bytearray(good)
+    struct.pack_into("<I", huge_count, 6, 60 * 88)
+    bad_end = bytearray(good)
+    bad_end[62:64] = b"\x00\x00"
+    return {
+        "truncated header": good[:30],
+        "truncated payload": good[:2000],
+        "oversized (trailing bytes)": good + bytes(300),
+        "oversized (too many segments)": bytes(huge_count) + bytes(88),
+        "wrong start token": b"\x00\x00" + good[2:],
+        "wrong end token": bytes(bad_end),
+        "wrong count": bytes(wrong_count),
+        "garbage": np.random.default_rng(7).integers(0, 256, 4000, dtype=np.uint8).tobytes(),
+        "empty": b"",
+        "nan": calc.encode(nan, allow_nonfinite=True),
+    }
+
+
+async def test_every_udp_fault_is_counted_by_kind_logged_once_and_survived(caplog) -> None:
+    faults = faulty_packets()
+    expected = Counter(kind_of(p) for p in faults.values())
+    assert {"too-short", "bad-data-count", "bad-start-token", "bad-end-token", "non-finite",
+            "too-many-segments"} <= set(expected)
+    good = make_frames(3, start=100)
+    with caplog.at_level(logging.WARNING, logger="mocapstream.live"):
+        async with Receiver(udp=LOCAL) as rx:
+            with Sender(rx.bound_address) as tx:
+                for _ in range(3):  # three rounds: logged once per kind, counted every time
+                    tx.send(*faults.values())
+                tx.send(*packets(good))
+            await rx.wait_for_frames(3, timeout=5)
+            stats = rx.stats()
+            got = rx.latest(3)
+    assert_frames_equal(got, good)
+    assert stats["receiver"]["malformed"] == {k: 3 * n for k, n in expected.items()}
+    assert stats["receiver"]["internal_errors"] == 0
+    warned = [r.getMessage() for r in caplog.records if "malformed packet" in r.getMessage()]
+    assert sorted(w.split("(")[1].split(")")[0] for w in warned) == sorted(expected)
+    assert stats["streams"][0]["frames"] == 3
+
+
+async def test_nan_frames_are_kept_when_allowed() -> None:
+    frame = make_frames(1)
+    frame["joint_posi"][0, 3] = np.nan
+    async with Receiver(udp=LOCAL, allow_nonfinite=True) as rx:
+        with Sender(rx.bound_address) as tx:
+            tx.send(calc.encode(frame[0], allow_nonfinite=True))
+        await rx.wait_for_frames(1, timeout=5)
+        assert_frames_equal(rx.latest(1), frame)
+        assert rx.stats()["receiver"]["malformed"] == {}
+
+
+async def test_two_frames_in_one_datagram_take_the_generic_path() -> None:
+    sent = make_frames(2)
+    other = make_frames(1, avatar=3, start=7)
+    async with Receiver(udp=LOCAL) as rx:
+        with Sender(rx.bound_address) as tx:
+            tx.send(b"".join(packets(sent)) + packets(other)[0])
+        await rx.wait_for_frames(3, timeout=5)
+        assert_frames_equal(rx.latest(2, avatar=0), sent)
+        assert_frames_equal(rx.latest(1, avatar=3), other)
+        assert rx.stats()["receiver"]["udp"]["datagrams"] == 1
+
+
+async def _serve_once(payload: bytes, *, then_close: bool = True):
+    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        writer.write(payload)
+        await writer.drain()
+        if then_close:
+            writer.close()
+        else:
+            await reader.read()
+
+    server = await asyncio.start_server(handle, "127.0.0.1", 0)
+    return server, server.sockets[0].getsockname()[1]
+
+
+async def test_tcp_stream_cut_mid_frame_is_counted_and_whole_frames_kept() -> None:
+    sent = make_frames(3)
+    data = b"".join(packets(sent))
+    server, port = await _serve_once(data[: 2 * 5256 + 1000])  # two frames and a piece
+    states: list[tuple[str, str]] = []
+    lost = asyncio.Event()
+
+    def on_state(state: str, reason: str) -> None:
+        states.append((state, reason))
+        if state == "lost":
+            lost.set()
+
+    async with server:
+        async with Receiver(tcp=("127.0.0.1", port), on_state=on_state) as rx:
+            await rx.wait_for_frames(2, timeout=5)
+            await asyncio.wait_for(lost.wait(), 5)
+            stats = rx.stats()
+            got = rx.latest(10)
+    assert_frames_equal(got, sent[:2])
+    assert stats["receiver"]["malformed"] == {"cut-mid-frame": 1}
+    assert stats["receiver"]["tcp"]["cut_mid_frame"] == 1
+    assert ("lost", "server closed the connection") in states
+
+
+async def test_tcp_garbage_between_frames_resyncs() -> None:
+    sent = make_frames(4)
+    p = packets(sent)
+    junk = np.random.default_rng(3).integers(0, 256, 777, dtype=np.uint8).tobytes()
+    junk = junk.replace(b"\xcf\xdc", b"\x00\x00")
+    data = p[0] + junk + p[1] + p[3]
+    server, port = await _serve_once(data, then_close=False)
+    async with server:
+        async with Receiver(tcp=("127.0.0.1", port)) as rx:
+            await rx.wait_for_frames(3, timeout=5)
+            got = rx.latest(10)
+            tcp = rx.stats()["receiver"]["tcp"]
+            malformed = rx.stats()["receiver"]["malformed"]
+    assert_frames_equal(got, sent[[0, 1, 3]])
+    assert tcp["skipped_bytes"] == len(junk)
+    assert "cut-mid-frame" not in malformed
+
+
+async def test_server_that_accepts_and_sends_nothing_times_out_and_reconnects() -> None:
+    accepted = 0
+
+    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        nonlocal accepted
+        accepted += 1
+        await reader.read()  # say nothing until the client gives up
+
+    server = await asyncio.start_server(handle, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    lost: list[str] = []
+    twice = asyncio.Event()
+
+    def on_state(state: str, reason: str) -> None:
+        if state == "lost":
+            lost.append(reason)
+            if len(lost) >= 2:
+                twice.set()
+
+    async with server:
+        async with Receiver(
+            tcp=("127.0.0.1", port), idle_timeout=0.1, backoff_initial=0.01, on_state=on_state
+        ) as rx:
+            await asyncio.wait_for(twice.wait(), 10)
+            tcp = rx.stats()["receiver"]["tcp"]
+    assert lost[0] == "idle: server accepted but sent nothing for 0.1 s"
+    assert tcp["idle_timeouts"] >= 2 and tcp["connects"] >= 2
+    assert accepted >= 2
+
+
+@pytest.mark.parametrize("policy", ["ring", "latest", "block"])
+async def test_callback_and_subscriber_survive_malformed_bursts(policy: str) -> None:
+    sent = make_frames(10)
+    bad = faulty_packets()["garbage"]
+    async with Receiver(udp=LOCAL) as rx:
+        sub = rx.subscribe(policy)
+        with Sender(rx.bound_address) as tx:
+            for p in packets(sent):
+                tx.send(bad, p)
+        await rx.wait_for_frames(10, timeout=5)
+        got = sub.read_nowait(100)
+        assert rx.stats()["receiver"]["malformed_total"] == 10
+    if policy == "latest":
+        assert got["frame"].tolist() == [9]
+    else:
+        assert_frames_equal(got, sent)
