@@ -33,7 +33,7 @@ def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
         help="wire format: calc, calc-legacy, bvh, bvh-legacy, bvh-string (default calc)",
     )
     parser.add_argument(
-        "--skeleton", default="axis_studio", help="segment order: axis_studio or legacy"
+        "--skeleton", default="axis-studio", help="segment order: axis-studio or legacy"
     )
 
 

@@ -1,0 +1,133 @@
+"""``mocapstream publish``: receive a stream and publish every frame on a ZeroMQ socket."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+from .record import add_source_arguments, install_stop_signals, source_label
+
+HELP = "Receive a stream (UDP or TCP) and publish every frame over ZeroMQ (msgpack envelopes)."
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_source_arguments(parser, zmq=False)
+    parser.add_argument(
+        "--bind",
+        default="tcp://127.0.0.1:7020",
+        metavar="URL",
+        help="ZeroMQ endpoint to bind (default tcp://127.0.0.1:7020)",
+    )
+    parser.add_argument(
+        "--bind-any",
+        action="store_true",
+        help="allow binding a non-loopback address (no authentication: trusted networks only)",
+    )
+    parser.add_argument(
+        "--hwm",
+        type=int,
+        default=None,
+        metavar="N",
+        help="send high-water mark in messages per subscriber (default 20000)",
+    )
+    parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
+    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    parser.add_argument("--json", action="store_true", help="print one JSON stats line a second")
+    parser.add_argument("--quiet", action="store_true", help="no periodic stats")
+
+
+async def _main(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from mocapstream import Receiver
+    from mocapstream.capture.recorder import source_names
+    from mocapstream.zmq import DEFAULT_HWM, Publisher
+
+    try:
+        pub = Publisher(
+            args.bind,
+            hwm=args.hwm or DEFAULT_HWM,
+            allow_remote=args.bind_any,
+        )
+    except (ValueError, OSError) as exc:
+        print(f"mocapstream publish: {exc}", file=sys.stderr)
+        return 2
+    kwargs: dict[str, Any] = {"format": args.format, "skeleton": args.skeleton}
+    if args.tcp:
+        kwargs["tcp"] = args.tcp
+    else:
+        kwargs["udp"] = args.udp or ("0.0.0.0", 7012)
+    stop = asyncio.Event()
+    install_stop_signals(stop)
+    started = time.monotonic()
+    deadline = None if args.duration is None else started + args.duration
+    skipped = 0
+    try:
+        async with Receiver(**kwargs) as rx:
+            sub = rx.subscribe(policy="block")
+            print(
+                f"mocapstream publish: {source_label(args)} -> {pub.endpoint} (SNDHWM {pub.hwm})",
+                file=sys.stderr,
+                flush=True,
+            )
+            names: dict[int, str] = {}
+            next_report = time.monotonic() + 1.0
+            last_sent = 0
+            while not stop.is_set():
+                now = time.monotonic()
+                if deadline is not None and now >= deadline:
+                    break
+                if args.frames is not None and pub.frames_sent >= args.frames:
+                    break
+                if now >= next_report:
+                    names = source_names(rx.stats())
+                    if not args.quiet:
+                        _report(args, pub, rx.stats(), pub.frames_sent - last_sent)
+                    last_sent = pub.frames_sent
+                    next_report = now + 1.0
+                try:
+                    batch = await sub.read(4096, timeout=0.25)
+                except TimeoutError:
+                    continue
+                except Exception as exc:  # SubscriberOverrun: publishing fell behind
+                    lost = int(getattr(exc, "lost", 0))
+                    if not lost:
+                        raise
+                    skipped += lost
+                    print(f"mocapstream publish: {exc}", file=sys.stderr)
+                    continue
+                if not len(batch):
+                    break
+                if args.frames is not None:
+                    batch = batch[: args.frames - pub.frames_sent]
+                if not names or int(batch["avatar"][0]) not in names:
+                    names = source_names(rx.stats())
+                pub.publish(batch, name=names)
+            final = {"published": pub.stats(), "skipped": skipped, **rx.stats()}
+    finally:
+        pub.close()
+    if args.json:
+        print(json.dumps(final, default=str), flush=True)
+    return 0
+
+
+def _report(args: argparse.Namespace, pub: Any, stats: dict, sent: int) -> None:
+    if args.json:
+        print(json.dumps({"published": pub.stats(), **stats}, default=str), flush=True)
+        return
+    parts = [f"published {pub.frames_sent} ({sent}/s)"]
+    for a, s in stats.get("streams", {}).items():
+        parts.append(f"avatar {a}: {s.get('rate_hz', 0):.0f} Hz gaps {s.get('gaps', 0)}")
+    malformed = stats.get("receiver", {}).get("malformed_total", 0)
+    if malformed:
+        parts.append(f"malformed {malformed}")
+    print("  ".join(parts), file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mocapstream.live import run as run_loop
+
+    return run_loop(_main(args))
