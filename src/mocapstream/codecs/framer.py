@@ -67,6 +67,7 @@ class Framer:
         self._buf = bytearray()
         self._pos = 0
         self._discard = 0  # bytes of an unsupported frame still to skip
+        self._overflow = False  # text: inside an over-long frame, skipping to its "||"
         self.skipped_bytes = 0
         self.unsupported_frames = 0
         self.unsupported_bytes = 0
@@ -82,11 +83,12 @@ class Framer:
         self._buf.clear()
         self._pos = 0
         self._discard = 0
+        self._overflow = False
 
     def split(self, datagram: bytes) -> list[bytes]:
         """Frames of one datagram on its own: a partial frame at its end is skipped, not kept."""
-        saved = (self._buf, self._pos, self._discard)
-        self._buf, self._pos, self._discard = bytearray(), 0, 0
+        saved = (self._buf, self._pos, self._discard, self._overflow)
+        self._buf, self._pos, self._discard, self._overflow = bytearray(), 0, 0, False
         try:
             out = self.feed(datagram)
             rest = bytes(self._buf[self._pos:])
@@ -97,7 +99,7 @@ class Framer:
                 self.skipped_bytes += len(rest)
             return out
         finally:
-            self._buf, self._pos, self._discard = saved
+            self._buf, self._pos, self._discard, self._overflow = saved
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[bytes]:
         """Add bytes; return every frame completed by them, in order."""
@@ -194,13 +196,19 @@ class Framer:
             i = buf.find(TEXT_DELIMITER, self._pos)
             if i < 0:
                 break
+            if self._overflow:  # the tail of an over-long frame: drop it with its delimiter
+                self._skip(i + 2 - self._pos)
+                self._overflow = False
+                continue
             frame = bytes(buf[self._pos:i]).strip()
             self._pos = i + 2
             if frame:
                 out.append(frame)
-        if self.buffered > self.max_buffer:
+        if self.buffered > self.max_buffer or (self._overflow and self.buffered > 1):
             # No delimiter in max_buffer bytes: not a frame. Keep one byte (a possible "|").
-            self.errors[Oversized.kind] += 1
+            if not self._overflow:
+                self.errors[Oversized.kind] += 1
+                self._overflow = True
             self._skip(self.buffered - 1)
 
     def _compact(self) -> None:
