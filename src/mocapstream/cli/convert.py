@@ -1,0 +1,212 @@
+"""``mocapstream convert IN OUT``: MCAP capture <-> dataset CSV (and MCAP -> MCAP, CSV -> CSV).
+
+CSV output follows ``record``'s rule: the first avatar writes OUT exactly, any other avatar k
+writes ``<stem>.avatar<k><suffix>`` next to it. CSV input carries no avatar index in the dataset
+layout; ``--avatar`` sets it for the MCAP channel.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+HELP = "Convert a capture between MCAP and CSV (.csv, .csv.gz), with a progress bar."
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("input", help="capture to read: .mcap, .csv or .csv.gz")
+    parser.add_argument("output", help="file to write: .mcap, .csv or .csv.gz")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing output")
+    parser.add_argument(
+        "--progress",
+        action="store_true",
+        help="show the progress bar even when stderr is not a terminal",
+    )
+    parser.add_argument("--avatar", type=int, metavar="N", help="avatar index for CSV input")
+    parser.add_argument(
+        "--rate",
+        type=float,
+        default=60.0,
+        metavar="HZ",
+        help="MCAP log-time spacing for frames without receive times (default 60)",
+    )
+    parser.add_argument("--json", action="store_true", help="print a JSON summary")
+
+
+class Progress:
+    """A one-line progress bar on a stream (no dependency), redrawn at most 10 times a second."""
+
+    def __init__(self, total: int | None, stream: IO[str], enabled: bool, unit: str = "frames"):
+        self.total = total
+        self.stream = stream
+        self.enabled = enabled
+        self.unit = unit
+        self.done = 0
+        self.started = time.monotonic()
+        self._drawn = 0.0
+
+    def update(self, n: int) -> None:
+        self.done += n
+        now = time.monotonic()
+        if self.enabled and now - self._drawn >= 0.1:
+            self._drawn = now
+            self._draw(now)
+
+    def _draw(self, now: float) -> None:
+        rate = self.done / max(now - self.started, 1e-9)
+        text = f"{self.done:,} {self.unit} {rate:,.0f}/s"
+        if self.total:
+            frac = min(self.done / self.total, 1.0)
+            width = 30
+            fill = int(frac * width)
+            text = f"[{'#' * fill}{'.' * (width - fill)}] {100 * frac:3.0f}% {text}"
+        self.stream.write("\r\x1b[K" + text)
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            if self.total and self.done < self.total:
+                self.total = self.done  # the estimate was high: end at 100 %
+            self._draw(time.monotonic())
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _kind(path: str) -> str:
+    from mocapstream.capture.recorder import output_format
+
+    return output_format(path)
+
+
+def _batches(path: str, avatar: int | None) -> tuple[Iterator[np.ndarray], int | None, Any]:
+    """Input batches, an estimate of the frame count (for the bar), and the MCAP capture."""
+    if _kind(path) == "mcap":
+        from mocapstream.capture.mcap import open_mcap
+
+        cap = open_mcap(path)
+        from mocapstream.record import FRAME_DTYPE
+
+        estimate = os.path.getsize(path) // (FRAME_DTYPE.itemsize + 31)
+        return cap.batches(4096), estimate, cap
+    from mocapstream.capture.csv import read_csv
+
+    def csv_batches() -> Iterator[np.ndarray]:
+        for b in read_csv(path, batch_size=1024):
+            if avatar is not None:
+                b["avatar"] = avatar
+            yield b
+
+    return csv_batches(), None, None
+
+
+def convert(
+    src: str,
+    dst: str,
+    *,
+    overwrite: bool = False,
+    avatar: int | None = None,
+    rate_hz: float = 60.0,
+    progress: Progress | None = None,
+) -> dict:
+    """Convert ``src`` to ``dst`` by their extensions; returns a summary dict."""
+    from mocapstream.capture.recorder import CsvSink
+
+    if Path(src).resolve() == Path(dst).resolve():
+        raise ValueError("input and output are the same file")
+    batches, estimate, cap = _batches(src, avatar)
+    if progress is not None:
+        progress.total = estimate
+    out_kind = _kind(dst)
+    per_avatar: dict[int, int] = {}
+    metadata: dict[str, str] = {"converted_from": os.path.basename(src)}
+    if cap is not None:
+        # the source's session metadata travels along (first batch reads it)
+        first = next(batches, None)
+        metadata.update({f"source.{k}": v for k, v in cap.session.items()})
+        batches = _chain(first, batches)
+    if out_kind == "mcap":
+        from mocapstream.capture.mcap import McapWriter
+
+        # frames without receive times (a dataset CSV) get log times spaced at ``rate_hz``
+        sink: Any = McapWriter(
+            dst, metadata=metadata, overwrite=overwrite, fallback_rate_hz=rate_hz
+        )
+        if cap is not None:
+            for ch in cap.channels.values():
+                if ch.avatar is not None and ch.name:
+                    sink.set_name(ch.avatar, ch.name)
+    else:
+        sink = CsvSink(dst, overwrite=overwrite)
+    n = 0
+    try:
+        for b in batches:
+            sink.write(b)
+            n += len(b)
+            for a, c in zip(*np.unique(b["avatar"], return_counts=True), strict=True):
+                per_avatar[int(a)] = per_avatar.get(int(a), 0) + int(c)
+            if progress is not None:
+                progress.update(len(b))
+    finally:
+        summary = {
+            "input": src,
+            "output": dst,
+            "frames": n,
+            "per_avatar": {str(a): c for a, c in sorted(per_avatar.items())},
+        }
+        sink.close(summary)
+    if out_kind == "csv":
+        summary["files"] = {str(a): p for a, p in sink.files().items()}
+    else:
+        summary["files"] = {str(a): dst for a in per_avatar}
+    if cap is not None:
+        summary["input_closed"] = cap.closed
+    return summary
+
+
+def _chain(first: np.ndarray | None, rest: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
+    if first is not None:
+        yield first
+    yield from rest
+
+
+def run(args: argparse.Namespace) -> int:
+    import warnings
+
+    from mocapstream.capture.mcap import McapNotClosedWarning
+    from mocapstream.errors import MocapstreamError
+
+    enabled = args.progress or sys.stderr.isatty()
+    bar = Progress(None, sys.stderr, enabled)
+    try:
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always", McapNotClosedWarning)
+            summary = convert(
+                args.input,
+                args.output,
+                overwrite=args.overwrite,
+                avatar=args.avatar,
+                rate_hz=args.rate,
+                progress=bar,
+            )
+    except (FileExistsError, FileNotFoundError, ValueError, MocapstreamError) as exc:
+        if bar.done:
+            bar.close()
+        print(f"mocapstream convert: {exc}", file=sys.stderr)
+        return 2
+    bar.close()
+    for w in seen:
+        print(f"mocapstream convert: warning: {w.message}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        files = ", ".join(sorted(set(summary["files"].values()))) or args.output
+        print(f"converted {summary['frames']} frames: {args.input} -> {files}", file=sys.stderr)
+    return 0
