@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import gzip
 import io
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -357,6 +358,7 @@ def _read_values(f, motion: BvhMotion, batch_size: int) -> Iterator[np.ndarray]:
     while remaining > 0:
         want = min(batch_size, remaining)
         rows: list[list[str]] = []
+        numbers: list[int] = []
         for _ in range(want):
             text = lines.next()
             if text is None:
@@ -366,19 +368,18 @@ def _read_values(f, motion: BvhMotion, batch_size: int) -> Iterator[np.ndarray]:
             if len(tokens) != n_ch:
                 raise lines.error(f"frame has {len(tokens)} values, the HIERARCHY has {n_ch}")
             rows.append(tokens)
+            numbers.append(lines.line)
         try:
             batch = np.array(
                 [float(t) for row in rows for t in row], dtype=np.float64
             ).astype(np.float32).reshape(len(rows), n_ch)
         except ValueError:
-            first = lines.line - len(rows) + 1
-            for k, row in enumerate(rows):
+            for number, row in zip(numbers, rows, strict=True):
                 try:
                     [float(t) for t in row]
                 except ValueError:
                     raise BvhFormatError(
-                        "frame has a value that is not a number",
-                        path=motion.path, line=first + k,
+                        "frame has a value that is not a number", path=motion.path, line=number
                     ) from None
             raise
         remaining -= len(rows)
@@ -408,7 +409,7 @@ def read_bvh(path: str | Path, *, load: bool = True) -> BvhMotion:
                     np.concatenate(batches) if batches
                     else np.empty((0, motion.n_channels), np.float32)
                 )
-        except (OSError, EOFError, gzip.BadGzipFile) as exc:
+        except (OSError, EOFError, zlib.error) as exc:
             raise BvhFormatError(f"cannot read: {exc}", path=path, line=lines.line) from None
     return motion
 
