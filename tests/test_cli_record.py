@@ -152,3 +152,94 @@ def test_frame_limit_and_no_overwrite(tmp_path, pub: Publisher) -> None:
     )
     assert again.returncode != 0 and "exists" in again.stderr
     assert out.read_bytes() == before
+
+
+def csv_rows(path: Path) -> int:
+    """Complete data rows on disk (lines after the header)."""
+    if not path.exists():
+        return 0
+    return max(0, path.read_bytes().count(b"\n") - 1)
+
+
+def test_sigkill_leaves_whole_csv_rows(tmp_path, pub: Publisher) -> None:
+    from mocapstream.capture.csv import read_csv
+
+    out = tmp_path / "take.csv"
+    proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--flush-interval", "0.2")
+    try:
+        assert pub.wait_for_subscriber(30)
+        sent = 0
+        deadline = time.monotonic() + 60
+        while csv_rows(out) < 1000:
+            assert time.monotonic() < deadline, "recorder did not flush"
+            pub.publish(frames(60, start=sent))
+            sent += 60
+            time.sleep(0.01)
+        flushed = csv_rows(out)
+        pub.publish(frames(240, start=sent))
+        sent += 240
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        proc.kill()
+        proc.wait()
+    data = out.read_bytes()
+    assert data.endswith(b"\n")  # no torn row
+    got = concat(read_csv(out))
+    assert flushed <= len(got) <= sent
+    assert got["frame"].tolist() == list(range(len(got)))
+    exp = frames(len(got))
+    for name in ("lost", "joint_posi", "bone_quat"):
+        np.testing.assert_array_equal(got[name], exp[name], err_msg=name)
+
+
+def test_csv_one_file_per_avatar(tmp_path, pub: Publisher) -> None:
+    from mocapstream.capture.csv import read_csv
+
+    out = tmp_path / "take.csv.gz"
+    proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--frames", "300", "--json")
+    try:
+        assert pub.wait_for_subscriber(30)
+        pub.publish(frames(100, avatar=4))
+        pub.publish(frames(200, avatar=1))
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, stderr
+    summary = json.loads(stdout)
+    second = tmp_path / "take.avatar1.csv.gz"
+    assert summary["per_avatar"]["4"]["file"] == str(out)  # the first avatar seen: --out
+    assert summary["per_avatar"]["1"]["file"] == str(second)
+    assert len(concat(read_csv(out))) == 100
+    got = concat(read_csv(second))
+    assert got["frame"].tolist() == list(range(200))
+    np.testing.assert_array_equal(got["joint_posi"], frames(200)["joint_posi"])
+
+
+def test_convert_mcap_to_csv_and_back(tmp_path) -> None:
+    from mocapstream.capture.mcap import McapWriter
+
+    src = tmp_path / "a.mcap"
+    f = frames(500)
+    with McapWriter(src) as w:
+        w.write(f)
+    csv_path, back = tmp_path / "a.csv", tmp_path / "b.mcap"
+    for a, b in ((src, csv_path), (csv_path, back)):
+        r = subprocess.run(
+            [sys.executable, "-m", "mocapstream", "convert", str(a), str(b), "--json"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["frames"] == 500
+    got = concat(read_mcap(back))
+    for name in ("frame", "lost", "joint_posi", "bone_quat", "sensor_quat"):
+        np.testing.assert_array_equal(got[name], f[name], err_msg=name)
+    r = subprocess.run(
+        [sys.executable, "-m", "mocapstream", "convert", str(src), str(csv_path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2 and "exists" in r.stderr

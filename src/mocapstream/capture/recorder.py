@@ -114,9 +114,12 @@ class McapSink:
 
 
 class CsvSink:
-    def __init__(self, out: str | os.PathLike[str], *, overwrite: bool = False) -> None:
+    def __init__(
+        self, out: str | os.PathLike[str], *, overwrite: bool = False, skeleton: Any = None
+    ) -> None:
         self.out = Path(out)
         self.overwrite = overwrite
+        self.skeleton = skeleton or "axis-studio"
         if self.out.exists() and not overwrite:
             raise FileExistsError(f"{self.out} exists (pass --overwrite to replace it)")
         self._writers: dict[int, Any] = {}
@@ -126,11 +129,10 @@ class CsvSink:
         from .csv import CsvWriter
 
         path = self.out if not self._paths else avatar_path(self.out, avatar)
-        if path.exists() and not self.overwrite:
-            raise FileExistsError(f"{path} exists (pass --overwrite to replace it)")
-        w = CsvWriter(path)
-        if hasattr(w, "__enter__"):
-            w = w.__enter__()
+        try:
+            w = CsvWriter(path, overwrite=self.overwrite, skeleton=self.skeleton)
+        except FileExistsError:
+            raise FileExistsError(f"{path} exists (pass --overwrite to replace it)") from None
         self._paths[avatar] = path
         self._writers[avatar] = w
         log.info("recording avatar %d to %s", avatar, path)
@@ -163,11 +165,12 @@ def open_sink(
     overwrite: bool = False,
     metadata: Mapping[str, str] | None = None,
     names: Callable[[], Mapping[int, str]] | None = None,
+    skeleton: Any = None,
 ) -> Sink:
     """The sink for ``out`` by its extension; refuses an existing file unless ``overwrite``."""
     if output_format(out) == "mcap":
         return McapSink(out, metadata=metadata, overwrite=overwrite, names=names)
-    return CsvSink(out, overwrite=overwrite)
+    return CsvSink(out, overwrite=overwrite, skeleton=skeleton)
 
 
 _STOP = object()

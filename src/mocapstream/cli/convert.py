@@ -98,13 +98,7 @@ def _batches(path: str, avatar: int | None) -> tuple[Iterator[np.ndarray], int |
         return cap.batches(4096), estimate, cap
     from mocapstream.capture.csv import read_csv
 
-    def csv_batches() -> Iterator[np.ndarray]:
-        for b in read_csv(path, batch_size=1024):
-            if avatar is not None:
-                b["avatar"] = avatar
-            yield b
-
-    return csv_batches(), None, None
+    return iter(read_csv(path, batch_size=1024, avatar=avatar or 0)), None, None
 
 
 def convert(

@@ -115,6 +115,7 @@ async def _main(args: argparse.Namespace) -> int:
                 overwrite=args.overwrite,
                 metadata=session,
                 names=lambda: source_names(stats()),
+                skeleton=args.skeleton,
             )
         except FileExistsError as exc:
             raise SystemExit(f"mocapstream record: {exc}") from None
