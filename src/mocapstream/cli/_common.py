@@ -1,0 +1,60 @@
+"""Pieces the commands share: ``HOST:PORT`` parsing and the live stats view.
+
+Light on purpose (imported by ``--help``): the view lives in ``mocapstream.live.view`` and is
+imported on first use.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+
+class AddressError(ValueError):
+    """A ``HOST:PORT`` that does not parse; the message is one line for the user."""
+
+
+def parse_host_port(text: str, *, default_host: str = "0.0.0.0", what: str = "address") -> tuple[
+    str, int
+]:
+    """``HOST:PORT``, ``[IPv6]:PORT``, ``:PORT`` (default host) or ``PORT`` -> (host, port)."""
+    raw = text.strip()
+    if raw.isdigit():
+        host, port = default_host, raw
+    elif raw.startswith("["):
+        close = raw.find("]")
+        if close < 0 or raw[close + 1 : close + 2] != ":":
+            raise AddressError(f"bad {what} {text!r}: expected [IPv6]:PORT")
+        host, port = raw[1:close], raw[close + 2 :]
+    else:
+        host, sep, port = raw.rpartition(":")
+        if not sep:
+            raise AddressError(f"bad {what} {text!r}: expected HOST:PORT")
+        if ":" in host:
+            raise AddressError(f"bad {what} {text!r}: write an IPv6 host as [addr]:PORT")
+        host = host or default_host
+    if not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise AddressError(f"bad {what} {text!r}: port must be a number 0-65535")
+    return host, int(port)
+
+
+def host_port_type(default_host: str = "0.0.0.0") -> Any:
+    """``parse_host_port`` as an argparse ``type=``."""
+
+    def parse(text: str) -> tuple[str, int]:
+        try:
+            return parse_host_port(text, default_host=default_host)
+        except AddressError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    return parse
+
+
+def live_view(out: Any = None, *, json_lines: bool = False, title: str | None = None) -> Any:
+    """A ``mocapstream.live.view.LiveView``: ``.update(stats)`` once a second, ``.final(stats)``."""
+    from ..live.view import LiveView
+
+    return LiveView(out, json_lines=json_lines, title=title)
+
+
+__all__ = ["AddressError", "host_port_type", "live_view", "parse_host_port"]

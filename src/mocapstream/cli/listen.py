@@ -1,0 +1,141 @@
+"""``mocapstream listen``: receive a live stream and show what arrives, per avatar."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+HELP = "Receive a live stream (UDP or TCP) and show per-avatar rate, gaps, Lost % and latency."
+
+DEFAULT_UDP = "0.0.0.0:7012"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..codecs import FORMATS
+
+    src = parser.add_mutually_exclusive_group()
+    src.add_argument(
+        "--udp", metavar="HOST:PORT",
+        help=f"listen for UDP datagrams (default {DEFAULT_UDP}; a multicast group address joins "
+        "the group; [v6]:PORT for IPv6)",
+    )
+    src.add_argument(
+        "--tcp", metavar="HOST:PORT",
+        help="connect to a TCP server (Axis Studio's demos: port 7001); reconnects with backoff",
+    )
+    parser.add_argument("--format", choices=list(FORMATS), default="calc",
+                        help="wire format (default calc)")
+    parser.add_argument("--skeleton", choices=["axis-studio", "legacy"], default="axis-studio",
+                        help="segment order the sender uses (default axis-studio)")
+    parser.add_argument("--rotation-order", default="YXZ",
+                        help="Euler order of a BVH broadcast (default YXZ)")
+    parser.add_argument("--json", action="store_true",
+                        help="print one JSON stats line per interval instead of the view")
+    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
+    parser.add_argument("--interval", type=float, default=1.0, metavar="S",
+                        help="refresh interval (default 1 s)")
+    parser.add_argument("--source", action="append", metavar="HOST",
+                        help="accept UDP datagrams only from this sender (repeatable)")
+    parser.add_argument("--multicast-interface", metavar="IF",
+                        help="interface for a multicast group (IPv4 address; IPv6 name/index)")
+    parser.add_argument("--capacity", type=int, default=4096,
+                        help="ring frames per avatar (default 4096)")
+    parser.add_argument("--rcvbuf", type=int, default=8 << 20,
+                        help="UDP receive buffer to ask for, bytes (default 8 MiB)")
+    parser.add_argument("--idle-timeout", type=float, default=5.0, metavar="S",
+                        help="TCP: reconnect after S seconds without data (default 5)")
+
+
+def _fail(message: str) -> int:
+    print(f"mocapstream listen: {message}", file=sys.stderr)
+    return 2
+
+
+async def _main(args: argparse.Namespace, udp, tcp) -> int:
+    import asyncio
+    import contextlib
+    import signal
+
+    from ..live import Receiver
+    from ..live.view import LiveView
+
+    rx = Receiver(
+        udp=udp,
+        tcp=tcp,
+        format=args.format,
+        skeleton=args.skeleton,
+        capacity=args.capacity,
+        rcvbuf=args.rcvbuf,
+        sources=args.source,
+        multicast_interface=args.multicast_interface,
+        rotation_order=args.rotation_order,
+        idle_timeout=args.idle_timeout,
+    )
+    try:
+        await rx.start()
+    except OSError as exc:
+        await rx.close()
+        where = f"UDP {udp[0]}:{udp[1]}" if udp else f"TCP {tcp[0]}:{tcp[1]}"
+        return _fail(f"cannot listen on {where}: {exc.strerror or exc}")
+    rx.on_frame(lambda frames: None)  # delivery latency is measured at the callback
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    waiters = []
+    if args.frames:
+        waiters.append(asyncio.ensure_future(rx.wait_for_frames(args.frames)))
+    view = LiveView(json_lines=args.json, title="mocapstream listen")
+    start = loop.time()
+    try:
+        while not stop.is_set():
+            timeout = args.interval
+            if args.duration is not None:
+                timeout = min(timeout, max(0.0, start + args.duration - loop.time()))
+            stopper = asyncio.ensure_future(stop.wait())
+            done, _ = await asyncio.wait([stopper, *waiters], timeout=timeout,
+                                         return_when=asyncio.FIRST_COMPLETED)
+            stopper.cancel()
+            if any(w in done for w in waiters) or (
+                args.duration is not None and loop.time() - start >= args.duration
+            ):
+                break
+            if not stop.is_set():
+                view.update(rx.stats())
+    finally:
+        for w in waiters:
+            w.cancel()
+        stats = rx.stats()
+        await rx.close()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.remove_signal_handler(sig)
+    view.final(stats)
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    from ._common import AddressError, parse_host_port
+
+    udp = tcp = None
+    try:
+        if args.tcp:
+            tcp = parse_host_port(args.tcp, default_host="127.0.0.1", what="--tcp address")
+        else:
+            udp = parse_host_port(args.udp or DEFAULT_UDP, what="--udp address")
+    except AddressError as exc:
+        return _fail(str(exc))
+    if args.interval <= 0:
+        return _fail("--interval must be positive")
+    import socket
+
+    from ..live import run as run_loop
+
+    try:
+        return run_loop(_main(args, udp, tcp))
+    except socket.gaierror as exc:
+        return _fail(f"cannot resolve {(udp or tcp)[0]!r}: {exc.strerror or exc}")
+    except KeyboardInterrupt:  # a signal before the handlers were installed
+        return 0
