@@ -1,0 +1,1 @@
+"""Capture files: the dataset's CSV (``csv``), MCAP, BVH motion files, and the recorder."""

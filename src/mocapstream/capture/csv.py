@@ -1,0 +1,620 @@
+"""The dataset's capture CSV: a streaming reader and a fast writer for FRAME_DTYPE records.
+
+Layout: ``Frame-No``, then for each of the 59 segments in index order ``<Id>-Sensor-Lost`` and
+its 20 float components (:mod:`.csv_columns`); 1240 columns.
+
+Reading (:func:`read_csv`) streams batches with bounded memory, from ``.csv`` or gzip (found by
+its magic bytes, whatever the name). Columns are mapped by header name, in any order. Accepted:
+Axis Studio's frame-count first line (checked against the rows at the end), a header without
+``Frame-No`` (frame number = 0-based row index), CRLF, a UTF-8 BOM, a last line without newline,
+blank lines at the very end, and a trailing comma on every line *when the header has one too*.
+An empty Lost field means unknown (``LOST_UNKNOWN``, an extension: the writer writes it for
+streams that do not carry Lost). Anything else raises :class:`CsvFormatError` naming the file,
+the 1-based physical line and the column; nothing is filled in. A header without rows gives
+zero batches; an empty file is an error.
+
+Speed: rows in the writer's own fixed layout are checked and decoded by byte arithmetic
+(:func:`.csv_text.parse_fixed`); other rows go through ``numpy.loadtxt`` on a whole chunk; only
+a chunk that fails there is re-read line by line, field by field, to name the bad place.
+
+Writing (:func:`write_csv`, :class:`CsvWriter`) formats whole batches with numpy
+(:func:`.csv_text.format_rows`): 9 significant digits, so the reader gives back bit-identical
+float32 values, frame numbers and Lost flags. ``recv_*_ns`` and ``avatar`` are not part of the
+layout and are not written (the reader sets them to 0 and to its ``avatar`` argument).
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import itertools
+import os
+import re
+import zlib
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import CsvFormatError
+from ..record import FRAME_DTYPE, LOST_UNKNOWN, as_frames
+from ..skeleton import AXIS_STUDIO, Skeleton
+from ..skeleton import get as get_skeleton
+from .csv_columns import FIELD_SLICES, ColumnMap, header_line, map_header
+from .csv_text import format_rows, parse_fixed
+
+PathLike = str | os.PathLike
+
+_GZIP_MAGIC = b"\x1f\x8b"
+_BOM = b"\xef\xbb\xbf"
+_READ_SIZE = 1 << 20
+#: A line longer than this is not a capture row (1240 columns are ~20 KB).
+MAX_LINE_BYTES = 16 << 20
+#: Stands in for empty fields before numpy parses a chunk: not a valid Lost, Frame-No or
+#: float32 value, so wherever it lands outside a Lost column the checks reject it.
+_EMPTY = b"-7e300"
+_EMPTY_VALUE = -7e300
+_FLOAT_RE = re.compile(rb"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|(?i:nan|inf|infinity))")
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def _open_bytes(path: PathLike) -> tuple[Any, Any]:
+    """(raw file, byte stream): gzip when the file starts with gzip's magic bytes."""
+    raw = open(path, "rb")
+    try:
+        magic = raw.read(2)
+        raw.seek(0)
+        if magic == _GZIP_MAGIC:
+            return raw, gzip.GzipFile(fileobj=raw, mode="rb")
+        return raw, raw
+    except BaseException:
+        raw.close()
+        raise
+
+
+class _Lines:
+    """Whole lines from a byte stream, ``k`` at a time, with their 1-based line numbers.
+
+    Holds at most one chunk plus one read. Blank lines are only allowed at the end of the
+    file (an exported file may end with several newlines); one in the middle is an error.
+    """
+
+    def __init__(self, stream: Any, path: str) -> None:
+        self._stream = stream
+        self._path = path
+        self._buf = b""
+        self._pos = 0  # start of the unconsumed bytes in _buf
+        self._eof = False
+        self._line_bytes = 0  # typical line length seen so far, to size reads
+        self.next_line = 1  # number of the next line to hand out
+
+    def _fill(self, want: int = 0) -> bool:
+        """Read at least ``want`` more bytes (or a block); False when nothing was added."""
+        if self._eof:
+            return False
+        try:
+            data = self._stream.read(max(_READ_SIZE, want))
+        except (EOFError, OSError, zlib.error) as exc:
+            raise CsvFormatError(
+                f"cannot read the file ({exc})", path=self._path, line=self.next_line
+            ) from None
+        rest = self._buf[self._pos :]
+        self._pos = 0
+        if not data:
+            self._eof = True
+            if rest and not rest.endswith(b"\n"):
+                self._buf = rest + b"\n"  # last line without newline
+                return True
+            self._buf = rest
+            return False
+        self._buf = rest + data
+        return True
+
+    def _skip_blank(self) -> None:
+        """Drop blank lines at the front; error unless only blank lines follow to the end."""
+        first_blank = None
+        while True:
+            buf, pos = self._buf, self._pos
+            if len(buf) - pos < 2 and self._fill():
+                continue
+            head = buf[pos : pos + 2]
+            if head[:1] == b"\n" or head == b"\r\n":
+                if first_blank is None:
+                    first_blank = self.next_line
+                self._pos += 1 if head[:1] == b"\n" else 2
+                self.next_line += 1
+                continue
+            break
+        if first_blank is not None and self._pos < len(self._buf):
+            raise CsvFormatError("empty line inside the data", path=self._path, line=first_blank)
+
+    def take(self, k: int) -> tuple[bytes, int, int]:
+        """(chunk of up to ``k`` whole non-blank lines, their count, number of the first line).
+
+        An empty chunk means the end of the file.
+        """
+        self._skip_blank()
+        first = self.next_line
+        start = pos = self._pos
+        buf = self._buf
+        count = 0
+        while count < k:
+            j = buf.find(b"\n", pos)
+            if j < 0:
+                if len(buf) - pos > MAX_LINE_BYTES:
+                    raise CsvFormatError(
+                        f"line longer than {MAX_LINE_BYTES} bytes",
+                        path=self._path,
+                        line=first + count,
+                    )
+                self._pos = start
+                if not self._fill((k - count) * self._line_bytes + self._line_bytes // 2):
+                    break
+                buf = self._buf
+                pos -= start
+                start = 0
+                continue
+            if j == pos or (j == pos + 1 and buf[pos] == 13):  # blank line: ends this chunk
+                break
+            pos = j + 1
+            count += 1
+        self._pos = pos
+        self.next_line += count
+        if count:
+            self._line_bytes = max(self._line_bytes, (pos - start) // count)
+        return buf[start:pos], count, first
+
+
+def _frame_count_line(line: bytes) -> int | None:
+    text = line.strip().rstrip(b",").strip()
+    return int(text) if text.isdigit() else None
+
+
+class CsvReader:
+    """Iterator over FRAME_DTYPE batches of one capture CSV (what :func:`read_csv` returns).
+
+    The header is read and checked when the reader is made. Attributes: ``path``,
+    ``columns`` (the file's :class:`ColumnMap`), ``skeleton``, ``declared_frames`` (the
+    frame-count first line, or None), ``rows_read``. Closes its file at the end, on error, or
+    via ``close()`` / ``with``.
+    """
+
+    def __init__(
+        self,
+        path: PathLike,
+        *,
+        batch_size: int = 1024,
+        skeleton: Skeleton | str | None = None,
+        avatar: int = 0,
+        check_count: bool = True,
+    ) -> None:
+        if batch_size < 1:
+            raise ValueError("batch_size must be >= 1")
+        self.path = str(path)
+        self.batch_size = int(batch_size)
+        self.avatar = int(avatar)
+        self.check_count = check_count
+        self.rows_read = 0
+        self.declared_frames: int | None = None
+        self._raw, stream = _open_bytes(path)
+        self._closed = False
+        try:
+            self._lines = _Lines(stream, self.path)
+            self.columns = self._read_header(None if skeleton is None else get_skeleton(skeleton))
+        except BaseException:
+            self.close()
+            raise
+        self.skeleton = self.columns.skeleton
+        self._trailing_comma = self._header_trailing_comma
+        self._is_lost = self.columns.is_lost()
+
+    # -- header ---------------------------------------------------------------------------------
+    def _read_header(self, skeleton: Skeleton | None) -> ColumnMap:
+        chunk, n, line = self._lines.take(1)
+        if n == 0:
+            raise CsvFormatError("empty file: no header", path=self.path, line=line)
+        if chunk.startswith(_BOM):
+            chunk = chunk[len(_BOM) :]
+        count = _frame_count_line(chunk)
+        if count is not None:
+            self.declared_frames = count
+            chunk, n, line = self._lines.take(1)
+            if n == 0:
+                raise CsvFormatError(
+                    "no header after the frame-count line", path=self.path, line=line
+                )
+        self.header_line = line
+        try:
+            text = chunk.rstrip(b"\r\n").decode("utf-8")
+        except UnicodeDecodeError:
+            raise CsvFormatError(
+                "the header is not UTF-8 text", path=self.path, line=line
+            ) from None
+        names = [_unquote(x.strip()) for x in text.split(",")]
+        self._header_trailing_comma = len(names) > 1 and names[-1] == ""
+        if self._header_trailing_comma:
+            names.pop()
+        return map_header(names, skeleton=skeleton, path=self.path, line=line)
+
+    # -- iteration ------------------------------------------------------------------------------
+    def __iter__(self) -> CsvReader:
+        return self
+
+    def __next__(self) -> np.ndarray:
+        if self._closed:
+            raise StopIteration
+        try:
+            chunk, n, first = self._lines.take(self.batch_size)
+            if n == 0:
+                self._finish()
+                raise StopIteration
+            out = self._parse(chunk, n, first)
+        except BaseException:
+            self.close()
+            raise
+        self.rows_read += n
+        return out
+
+    def _finish(self) -> None:
+        self.close()
+        if (
+            self.check_count
+            and self.declared_frames is not None
+            and self.declared_frames != self.rows_read
+        ):
+            raise CsvFormatError(
+                f"the first line declares {self.declared_frames} frames but the file holds "
+                f"{self.rows_read} rows",
+                path=self.path,
+                line=1,
+            )
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._raw.close()
+
+    def __enter__(self) -> CsvReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- parsing --------------------------------------------------------------------------------
+    def _parse(self, chunk: bytes, n: int, first: int) -> np.ndarray:
+        cm = self.columns
+        if cm.canonical and not self._trailing_comma:
+            out = parse_fixed(chunk, n)
+            if out is not None:
+                out["avatar"] = self.avatar
+                return out
+            # Frame-No gaining a digit changes the row length: parse each run of equal lengths
+            ends = np.flatnonzero(np.frombuffer(chunk, dtype=np.uint8) == 10)
+            if len(ends) == n and n > 1:
+                lengths = np.diff(ends, prepend=-1)
+                cuts = np.flatnonzero(lengths[1:] != lengths[:-1]) + 1
+                if 0 < len(cuts) <= 8:
+                    parts = []
+                    bounds = [0, *cuts.tolist(), n]
+                    for a, b in itertools.pairwise(bounds):
+                        lo = int(ends[a - 1]) + 1 if a else 0
+                        part = chunk[lo : int(ends[b - 1]) + 1]
+                        parts.append(self._parse_general(part, b - a, first + a))
+                    return np.concatenate(parts)
+        return self._parse_general(chunk, n, first, fixed_tried=True)
+
+    def _parse_general(
+        self, chunk: bytes, n: int, first: int, fixed_tried: bool = False
+    ) -> np.ndarray:
+        if not fixed_tried and self.columns.canonical and not self._trailing_comma:
+            out = parse_fixed(chunk, n)
+            if out is not None:
+                out["avatar"] = self.avatar
+                return out
+        vals = self._parse_numpy(chunk, n)
+        if vals is not None:
+            out = self._records(vals, None)
+            if out is not None:
+                return out
+        frames, vals = self._parse_slow(chunk, n, first)
+        out = self._records(vals, frames)
+        if out is None:  # the slow pass checks everything the vectorised checks do
+            raise AssertionError("CSV checks disagree")  # pragma: no cover
+        return out
+
+    def _parse_numpy(self, chunk: bytes, n: int) -> np.ndarray | None:
+        """The chunk as an (n, columns) float64 array via numpy's C parser; None if it fails."""
+        text = chunk
+        if b"\r" in text:
+            text = text.replace(b"\r\n", b"\n")
+        if self._trailing_comma:
+            text = text.replace(b",\n", b"\n")
+        vals = _loadtxt(text)
+        if vals is None and _EMPTY not in text:
+            # empty fields (unknown Lost): give them a stand-in value the checks can place
+            t = b"\n" + text
+            t = t.replace(b"\n,", b"\n" + _EMPTY + b",")
+            while b",," in t:
+                t = t.replace(b",,", b"," + _EMPTY + b",")
+            t = t.replace(b",\n", b"," + _EMPTY + b"\n")
+            if len(t) != len(text) + 1:
+                vals = _loadtxt(t[1:])
+        if vals is None or vals.shape != (n, self.columns.n_columns):
+            return None
+        return vals
+
+    def _records(self, vals: np.ndarray, frames: np.ndarray | None) -> np.ndarray | None:
+        """FRAME_DTYPE records from parsed values; None when a value breaks a rule."""
+        cm = self.columns
+        n = len(vals)
+        out = np.zeros(n, dtype=FRAME_DTYPE)
+        if cm.frame is None:
+            out["frame"] = np.arange(self.rows_read, self.rows_read + n)
+        elif frames is not None:
+            out["frame"] = frames
+        else:
+            f = vals[:, cm.frame]
+            if not ((f >= 0) & (f <= 2.0**53) & (np.floor(f) == f)).all():
+                return None
+            out["frame"] = f
+        lost = vals[:, cm.lost]
+        unknown = lost == _EMPTY_VALUE
+        if not ((lost == 0) | (lost == 1) | unknown).all():
+            return None
+        lost_u8 = np.where(unknown, LOST_UNKNOWN, lost).astype(np.uint8)
+        out["lost"] = lost_u8
+        fl = vals[:, cm.floats]
+        with np.errstate(over="ignore"):
+            f32 = fl.astype(np.float32)
+        big = np.isinf(f32)
+        if big.any() and np.isfinite(fl[big]).any():
+            return None
+        for name, first, count in FIELD_SLICES:
+            out[name] = f32[:, :, first : first + count]
+        out["avatar"] = self.avatar
+        return out
+
+    def _parse_slow(self, chunk: bytes, n: int, first: int) -> tuple[np.ndarray | None, np.ndarray]:
+        """Line by line, field by field: raises CsvFormatError at the first bad field."""
+        cm = self.columns
+        ncols = cm.n_columns
+        vals = np.empty((n, ncols), dtype=np.float64)
+        frames = np.empty(n, dtype=np.int64) if cm.frame is not None else None
+        is_lost = self._is_lost
+        lines = chunk.split(b"\n")
+        for i in range(n):
+            line_no = first + i
+            line = lines[i]
+            if line.endswith(b"\r"):
+                line = line[:-1]
+            if self._trailing_comma and line.endswith(b","):
+                line = line[:-1]
+            fields = line.split(b",")
+            if len(fields) != ncols:
+                short = len(fields) < ncols
+                col = len(fields) if short else ncols
+                raise CsvFormatError(
+                    f"{'short' if short else 'long'} row: {len(fields)} fields, the header has "
+                    f"{ncols}",
+                    path=self.path,
+                    line=line_no,
+                    column=cm.name(col),
+                )
+            row = vals[i]
+            for j, raw in enumerate(fields):
+                text = raw.strip()
+                if j == cm.frame:
+                    frames[i] = self._frame_value(text, line_no, j)  # type: ignore[index]
+                    row[j] = 0.0
+                elif is_lost[j]:
+                    row[j] = self._lost_value(text, line_no, j)
+                else:
+                    row[j] = self._float_value(text, line_no, j)
+        return frames, vals
+
+    def _error(self, message: str, line: int, column: int) -> CsvFormatError:
+        return CsvFormatError(message, path=self.path, line=line, column=self.columns.name(column))
+
+    def _frame_value(self, text: bytes, line: int, j: int) -> int:
+        if text.isdigit():
+            return int(text)
+        if _FLOAT_RE.fullmatch(text):
+            v = float(text)
+            if v >= 0 and v.is_integer():
+                return int(v)
+        what = "empty" if not text else repr(text.decode("utf-8", "replace"))
+        raise self._error(f"Frame-No must be a non-negative integer, got {what}", line, j)
+
+    def _lost_value(self, text: bytes, line: int, j: int) -> float:
+        if not text:
+            return _EMPTY_VALUE
+        if _FLOAT_RE.fullmatch(text) and float(text) in (0.0, 1.0):
+            return float(text)
+        raise self._error(
+            f"Lost must be 0 or 1 (or empty: unknown), got {text.decode('utf-8', 'replace')!r}",
+            line,
+            j,
+        )
+
+    def _float_value(self, text: bytes, line: int, j: int) -> float:
+        if not text:
+            raise self._error("empty value", line, j)
+        if not _FLOAT_RE.fullmatch(text):
+            raise self._error(f"non-numeric value {text.decode('utf-8', 'replace')!r}", line, j)
+        v = float(text)
+        if abs(v) > _F32_MAX and np.isfinite(v) and np.isinf(np.float32(v)):
+            raise self._error(f"value {text.decode()} is beyond the float32 range", line, j)
+        return v
+
+
+def _unquote(name: str) -> str:
+    if len(name) >= 2 and name[0] == name[-1] == '"':
+        return name[1:-1].strip()
+    return name
+
+
+def _loadtxt(text: bytes) -> np.ndarray | None:
+    try:
+        return np.loadtxt(
+            io.BytesIO(text),
+            delimiter=",",
+            comments=None,
+            dtype=np.float64,
+            ndmin=2,
+            encoding="latin-1",
+        )
+    except ValueError:
+        return None
+
+
+def read_csv(
+    path: PathLike,
+    *,
+    batch_size: int = 1024,
+    skeleton: Skeleton | str | None = None,
+    avatar: int = 0,
+    check_count: bool = True,
+) -> CsvReader:
+    """Stream a capture CSV (``.csv`` or gzip) as FRAME_DTYPE batches of at most ``batch_size``.
+
+    ``skeleton``: the segment names to expect (default: LEGACY if the header names Spine3 and
+    no Neck1, else AXIS_STUDIO). ``avatar`` goes into every record's avatar field.
+    ``check_count``: compare Axis Studio's frame-count first line with the rows read (raises
+    at the end of the file on a mismatch). The header is checked before this returns.
+    """
+    return CsvReader(
+        path, batch_size=batch_size, skeleton=skeleton, avatar=avatar, check_count=check_count
+    )
+
+
+# ---- writing ---------------------------------------------------------------------------------
+
+
+class CsvWriter:
+    """Append FRAME_DTYPE batches to a capture CSV; ``.gz`` paths are gzip-compressed.
+
+    The file only ever receives whole rows: rows are formatted per ``write`` call and handed to
+    the OS in whole-row buffers (about 1 MiB), so a reader or a crash sees complete rows.
+    ``flush(fsync=False)`` hands everything over now (and, with ``fsync``, to the disk).
+    An existing file raises FileExistsError unless ``overwrite``. Not thread-safe: use one
+    writer from one thread (a recorder's writer thread, off the event loop).
+    """
+
+    _BUFFER_BYTES = 1 << 20
+
+    def __init__(
+        self,
+        path: PathLike,
+        *,
+        overwrite: bool = False,
+        skeleton: Skeleton | str = AXIS_STUDIO,
+        compresslevel: int = 1,
+    ) -> None:
+        self.path = Path(path)
+        self.skeleton = get_skeleton(skeleton)
+        self.frames_written = 0
+        self._raw = open(self.path, "wb" if overwrite else "xb", buffering=0)
+        self._gz: gzip.GzipFile | None = None
+        if self.path.name.lower().endswith(".gz"):
+            # no name and mtime 0 in the gzip header: same frames, same bytes
+            self._gz = gzip.GzipFile(
+                filename="", mode="wb", fileobj=self._raw, compresslevel=compresslevel, mtime=0
+            )
+        self._pending: list[Any] = []
+        self._pending_bytes = 0
+        self._closed = False
+        self._append(np.frombuffer(header_line(self.skeleton), dtype=np.uint8))
+
+    def write(self, frames: np.ndarray) -> None:
+        """Format and queue whole rows (written out once about 1 MiB is pending)."""
+        if self._closed:
+            raise ValueError("write to a closed CsvWriter")
+        batch = as_frames(frames)
+        if len(batch) == 0:
+            return
+        self._append(format_rows(batch))
+        self.frames_written += len(batch)
+
+    def _append(self, rows: np.ndarray) -> None:
+        self._pending.append(rows)
+        self._pending_bytes += rows.nbytes
+        if self._pending_bytes >= self._BUFFER_BYTES:
+            self._drain()
+
+    def _drain(self) -> None:
+        pending, self._pending, self._pending_bytes = self._pending, [], 0
+        for rows in pending:
+            if self._gz is not None:
+                self._gz.write(rows)
+                continue
+            view = memoryview(rows).cast("B")
+            while view:
+                done = self._raw.write(view)
+                view = view[done:]
+
+    def flush(self, fsync: bool = False) -> None:
+        """Hand every whole row written so far to the OS (a gzip stream gets a sync flush)."""
+        if self._closed:
+            return
+        self._drain()
+        if self._gz is not None:
+            self._gz.flush()
+        if fsync:
+            os.fsync(self._raw.fileno())
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        try:
+            self._drain()
+            if self._gz is not None:
+                self._gz.close()
+        finally:
+            self._closed = True
+            self._raw.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> CsvWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def write_csv(
+    path: PathLike,
+    frames: np.ndarray | Iterable[np.ndarray],
+    *,
+    skeleton: Skeleton | str = AXIS_STUDIO,
+    overwrite: bool = False,
+    compresslevel: int = 6,
+) -> int:
+    """Write records (one array, or an iterable of batches) as a capture CSV; returns the count.
+
+    An existing file raises FileExistsError unless ``overwrite``.
+    """
+    batches: Iterable[np.ndarray]
+    if isinstance(frames, np.ndarray | np.void):
+        batches = (frames,)
+    else:
+        batches = frames
+    with CsvWriter(path, overwrite=overwrite, skeleton=skeleton, compresslevel=compresslevel) as w:
+        for batch in batches:
+            w.write(batch)
+        return w.frames_written
+
+
+def csv_info(
+    path: PathLike, *, rate_hz: float | None = None, skeleton: Skeleton | str | None = None
+) -> dict[str, Any]:
+    """Summary of a capture (streams it): see :func:`mocapstream.capture.csv_info.csv_info`."""
+    from .csv_info import csv_info as _csv_info
+
+    return _csv_info(path, rate_hz=rate_hz, skeleton=skeleton)
+
+
+__all__ = ["CsvReader", "CsvWriter", "csv_info", "read_csv", "write_csv"]

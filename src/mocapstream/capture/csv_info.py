@@ -1,0 +1,122 @@
+"""What ``mocapstream info`` says about a capture CSV, computed in one streaming pass.
+
+The dataset's CSV has no timestamps, so the frame rate cannot be measured from it: it is the
+``rate_hz`` argument when given, else a rate in the file name (``walk-60hz.csv.gz``, the
+fixtures' convention), else unknown, and then there is no duration either. Gaps are jumps of
+more than one in Frame-No; a step back or a repeat counts as out of order.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..record import LOST_UNKNOWN
+from ..skeleton import Skeleton
+
+_RATE_IN_NAME = re.compile(r"(?<![\d.])(\d+(?:\.\d+)?)\s*hz(?![a-z])", re.IGNORECASE)
+#: Gaps listed individually in the summary (all are counted).
+MAX_GAPS_LISTED = 20
+
+
+def rate_from_name(path: str | os.PathLike) -> float | None:
+    """A rate written in the file name, e.g. ``walk-240hz-lost.csv.gz`` -> 240.0."""
+    m = _RATE_IN_NAME.search(Path(path).name)
+    if not m:
+        return None
+    rate = float(m.group(1))
+    return rate if rate > 0 else None
+
+
+def csv_info(
+    path: str | os.PathLike,
+    *,
+    rate_hz: float | None = None,
+    skeleton: Skeleton | str | None = None,
+    batch_size: int = 4096,
+) -> dict[str, Any]:
+    """Frames, frame numbers, gaps, rate, duration and Lost per segment, as a JSON-able dict.
+
+    Keys: path, skeleton, frames, declared_frames (Axis Studio's count line or None),
+    has_frame_column, first_frame, last_frame, rate_hz, rate_source ("argument", "file name"
+    or None), duration_s (None without a rate), gaps (count of jumps), missing_frames, gap_list
+    ([after, next] pairs, the first few), out_of_order, lost_percent ({segment: percent of the
+    frames whose Lost is known, or None}), lost_percent_all, lost_unknown_frames.
+    """
+    from .csv import read_csv
+
+    reader = read_csv(path, batch_size=batch_size, skeleton=skeleton, check_count=False)
+    names = reader.skeleton.names
+    frames = 0
+    first = last = None
+    gaps = missing = out_of_order = 0
+    gap_list: list[list[int]] = []
+    lost_count = np.zeros(len(names), dtype=np.int64)
+    known_count = np.zeros(len(names), dtype=np.int64)
+    unknown_frames = 0
+    with reader:
+        for batch in reader:
+            fr = batch["frame"]
+            if first is None:
+                first = int(fr[0])
+            seq = fr if last is None else np.concatenate([np.array([last], np.int64), fr])
+            steps = np.diff(seq)
+            jumps = np.flatnonzero(steps > 1)
+            if jumps.size:
+                gaps += int(jumps.size)
+                missing += int((steps[jumps] - 1).sum())
+                for j in jumps[: max(0, MAX_GAPS_LISTED - len(gap_list))]:
+                    gap_list.append([int(seq[j]), int(seq[j + 1])])
+            out_of_order += int((steps <= 0).sum())
+            last = int(fr[-1])
+            lost = batch["lost"]
+            known = lost != LOST_UNKNOWN
+            lost_count += (lost == 1).sum(axis=0)
+            known_count += known.sum(axis=0)
+            unknown_frames += int((~known).any(axis=1).sum())
+            frames += len(batch)
+    source = None
+    if rate_hz is not None:
+        if not rate_hz > 0:
+            raise ValueError("rate_hz must be > 0")
+        source = "argument"
+    else:
+        rate_hz = rate_from_name(path)
+        source = "file name" if rate_hz is not None else None
+    duration = None
+    if rate_hz is not None and frames:
+        span = (last - first + 1) if (out_of_order == 0 and last is not None) else frames
+        duration = span / rate_hz
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pct = np.where(known_count > 0, 100.0 * lost_count / np.maximum(known_count, 1), np.nan)
+    total_known = int(known_count.sum())
+    return {
+        "path": str(path),
+        "skeleton": reader.skeleton.name,
+        "frames": frames,
+        "declared_frames": reader.declared_frames,
+        "has_frame_column": reader.columns.frame is not None,
+        "first_frame": first,
+        "last_frame": last,
+        "rate_hz": rate_hz,
+        "rate_source": source,
+        "duration_s": duration,
+        "gaps": gaps,
+        "missing_frames": missing,
+        "gap_list": gap_list,
+        "out_of_order": out_of_order,
+        "lost_percent": {
+            n: None if np.isnan(p) else round(float(p), 4) for n, p in zip(names, pct, strict=True)
+        },
+        "lost_percent_all": (
+            round(100.0 * int(lost_count.sum()) / total_known, 4) if total_known else None
+        ),
+        "lost_unknown_frames": unknown_frames,
+    }
+
+
+__all__ = ["MAX_GAPS_LISTED", "csv_info", "rate_from_name"]
