@@ -304,7 +304,7 @@ def test_fixture_sizes(make_fixtures) -> None:
     from mocapstream.fixtures import path
 
     total = sum(path(name).stat().st_size for name in make_fixtures.FIXTURES)
-    assert total < 5_000_000
+    assert total < 4_500_000
 
 
 def test_make_fixtures_is_byte_reproducible(make_fixtures, tmp_path) -> None:

@@ -22,12 +22,13 @@ from mocapstream import synth
 
 FIXTURES_DIR = Path(__file__).resolve().parents[1] / "fixtures"
 
-#: name -> arguments of ``synth.generate``. Kept short: a frame of 1240 columns gzips to ~4 KB.
+#: name -> arguments of ``synth.generate``. Kept short: a frame of 1240 columns gzips to ~5 KB,
+#: so the two files together stay under 4 MB.
 FIXTURES: dict[str, dict] = {
-    # The demo's bundled capture: 8 s of walking at Axis Studio's default rate, a few Lost bursts.
-    "walk-60hz.csv.gz": {"n_frames": 480, "rate_hz": 60.0, "seed": 1},
-    # 2 s at the suit's top rate with more Lost bursts (3 per second over the suit, seed 5 gives 5).
-    "walk-240hz-lost.csv.gz": {"n_frames": 480, "rate_hz": 240.0, "seed": 5, "bursts_per_s": 3.0},
+    # The demo's bundled capture: 6 s of walking at Axis Studio's default rate, 4 Lost bursts.
+    "walk-60hz.csv.gz": {"n_frames": 360, "rate_hz": 60.0, "seed": 6},
+    # 1.5 s at the suit's top rate, more Lost (4 bursts/s over the suit; seed 7 gives 5 bursts).
+    "walk-240hz-lost.csv.gz": {"n_frames": 360, "rate_hz": 240.0, "seed": 7, "bursts_per_s": 4.0},
 }
 
 
