@@ -1,0 +1,97 @@
+"""``mocapstream info PATH``: frames, rate, duration, gaps and Lost per segment of a capture CSV."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+HELP = "summarise a capture CSV (.csv / .csv.gz): frames, rate, duration, gaps, Lost per segment"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("path", metavar="PATH", help="capture CSV (.csv or .csv.gz)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--rate",
+        type=float,
+        metavar="HZ",
+        default=None,
+        help="frame rate of the capture (the CSV does not store one; default: a rate written "
+        "in the file name such as walk-60hz.csv.gz, else unknown)",
+    )
+    parser.add_argument(
+        "--skeleton",
+        choices=("axis-studio", "legacy"),
+        default=None,
+        help="segment names to expect (default: detected from the header)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..capture.csv_info import csv_info
+    from ..errors import CsvFormatError
+
+    if args.rate is not None and not args.rate > 0:
+        print("mocapstream info: --rate must be > 0", file=sys.stderr)
+        return 2
+    try:
+        info = csv_info(args.path, rate_hz=args.rate, skeleton=args.skeleton)
+    except CsvFormatError as exc:
+        print(f"mocapstream info: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"mocapstream info: {args.path}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(info))
+    else:
+        print(format_info(info))
+    return 0
+
+
+def format_info(info: dict[str, Any]) -> str:
+    """The human summary: a few labelled lines, then Lost per segment in three columns."""
+    lines = [info["path"]]
+
+    def row(label: str, value: str) -> None:
+        lines.append(f"  {label:<10} {value}")
+
+    row("skeleton", info["skeleton"])
+    frames = f"{info['frames']}"
+    if info["frames"]:
+        frames += f" (Frame-No {info['first_frame']} .. {info['last_frame']}"
+        frames += ")" if info["has_frame_column"] else ", row numbers: no Frame-No column)"
+    if info["declared_frames"] is not None and info["declared_frames"] != info["frames"]:
+        frames += f"; the first line declares {info['declared_frames']}"
+    row("frames", frames)
+    if info["rate_hz"] is None:
+        row("rate", "unknown (the CSV stores none; give --rate HZ)")
+        row("duration", "unknown")
+    else:
+        row("rate", f"{info['rate_hz']:g} Hz (from the {info['rate_source']})")
+        row("duration", f"{info['duration_s']:.3f} s" if info["duration_s"] is not None else "-")
+    if info["gaps"]:
+        shown = ", ".join(f"{a}->{b}" for a, b in info["gap_list"][:5])
+        more = " ..." if info["gaps"] > 5 else ""
+        row("gaps", f"{info['gaps']} ({info['missing_frames']} frames missing): {shown}{more}")
+    else:
+        row("gaps", "none")
+    if info["out_of_order"]:
+        row("order", f"{info['out_of_order']} steps back or repeated frame numbers")
+    if info["lost_percent_all"] is None:
+        row("Lost", "unknown in every frame (empty Lost fields)")
+        return "\n".join(lines)
+    lost = f"{info['lost_percent_all']:.2f} % of segment-frames"
+    if info["lost_unknown_frames"]:
+        lost += f"; {info['lost_unknown_frames']} frames with unknown Lost"
+    row("Lost", lost + "; per segment (%):")
+    cells = [
+        f"{name:<18}{'-' if pct is None else f'{pct:.1f}':>6}"
+        for name, pct in info["lost_percent"].items()
+    ]
+    per_col = -(-len(cells) // 3)
+    for r in range(per_col):
+        lines.append("    " + "   ".join(cells[r::per_col]).rstrip())
+    return "\n".join(lines)
