@@ -45,6 +45,10 @@ from .sources import DEFAULT_RATE_HZ, CaptureError, Source, open_source
 #: Ticks (one packet per performer each) per queue item, and queue items held ahead.
 CHUNK_TICKS = 16
 QUEUE_CHUNKS = 32
+#: The producer starts a unit of work this long after a send (the send itself is done by then).
+GATE_AFTER_NS = 150_000
+#: Longest wait for the packet queue to fill before the first frame (start-up within 1 s).
+PREFILL_S = 0.3
 #: Bytes a TCP client may have pending in user space before its packets are dropped.
 TCP_CLIENT_BUFFER = 4 << 20
 
@@ -243,6 +247,7 @@ class ReplayServer:
         self._udp_sock: socket.socket | None = None
         self._udp_addr: Any = None
         self._listen_sock: socket.socket | None = None
+        self._tcp_bound: tuple[str, int] | None = None
         self._accept_task: asyncio.Task | None = None
         self._new_clients: queue.SimpleQueue[_TcpClient] = queue.SimpleQueue()
         self._clients: list[_TcpClient] = []
@@ -266,6 +271,7 @@ class ReplayServer:
         self._t_first: int | None = None
         self._t_last: int | None = None
         self._ended = "running"
+        self._next_due_ns: int | None = None
 
     # --- lifecycle ------------------------------------------------------------------------
 
@@ -332,9 +338,7 @@ class ReplayServer:
     @property
     def tcp_address(self) -> tuple[str, int] | None:
         """The listening socket's actual (host, port), e.g. the port chosen for port 0."""
-        if self._listen_sock is None:
-            return None
-        return self._listen_sock.getsockname()[:2]
+        return self._tcp_bound
 
     @property
     def udp_target(self) -> tuple[str, int] | None:
@@ -408,6 +412,7 @@ class ReplayServer:
                 ) from None
             s.setblocking(False)
             self._listen_sock = s
+            self._tcp_bound = tuple(s.getsockname()[:2])
 
     async def _accept(self) -> None:
         assert self._loop is not None and self._listen_sock is not None
@@ -526,6 +531,7 @@ class ReplayServer:
             while live and not self._stop.is_set():
                 for k in list(live):
                     if not pending[k]:
+                        self._gate()
                         try:
                             pending[k].extend(next(gens[k]))
                         except StopIteration:
@@ -536,11 +542,21 @@ class ReplayServer:
                 chunk = [[(k, *pending[k].popleft()) for k in live] for _ in range(n)]
                 if not self._put(chunk):
                     return
-                time.sleep(0)  # let the sender thread take the GIL if it is waiting
             # performers whose captures are longer than the others' go on alone
         except BaseException as exc:  # a reader's error further on: stop with its message
             error = exc
         self._put(_End(error))
+
+    def _gate(self) -> None:
+        """Start each unit of producer work (a read and an encode: up to a few ms of the GIL)
+        just after a send, unless the queue runs low. Reading or encoding while a deadline falls
+        would delay that send by as long (the sender needs the GIL); right after a send the
+        work has a whole frame period to itself."""
+        due = self._next_due_ns
+        if due is None or self._queue.qsize() < QUEUE_CHUNKS // 4:
+            return
+        if due > time.perf_counter_ns():
+            wait_until(due + GATE_AFTER_NS, self._stop)
 
     def _put(self, item: Any) -> bool:
         while not self._stop.is_set():
@@ -584,6 +600,18 @@ class ReplayServer:
             self._take_clients()
         return True
 
+    def _wait_prefill(self) -> bool:
+        """Let the producer fill its queue (at most ``PREFILL_S``) before the clock starts, so
+        that its start-up burst does not compete with the first sends."""
+        end = time.monotonic() + PREFILL_S
+        while not self._queue.full() and self._producer_alive() and time.monotonic() < end:
+            if self._stop.wait(0.005):
+                return False
+        return True
+
+    def _producer_alive(self) -> bool:
+        return bool(self._threads) and self._threads[0].is_alive()
+
     def _send(self) -> None:
         injector = self._injector
         assert injector is not None
@@ -604,7 +632,7 @@ class ReplayServer:
                 for tick in item:
                     self._take_clients()
                     if schedule is None:
-                        if not self._wait_for_clients():
+                        if not self._wait_for_clients() or not self._wait_prefill():
                             stopped = True
                             break
                         schedule = Schedule(rate, self.speed)
@@ -620,6 +648,7 @@ class ReplayServer:
                             break
                     if not self.max_speed:
                         due = schedule.deadline_ns(i)
+                        self._next_due_ns = due
                         now = wait_until(due, self._stop)
                         if self._stop.is_set():
                             stopped = True

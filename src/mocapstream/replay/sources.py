@@ -21,8 +21,9 @@ from ..record import FRAME_DTYPE, as_frames
 
 #: Rate used when neither an option nor the capture says: Axis Studio's common broadcast rate.
 DEFAULT_RATE_HZ = 60.0
-#: Rows per batch read from a file: small enough that the first one is ready well within 1 s.
-BATCH_FRAMES = 512
+#: Rows per batch read from a file: the first is ready at once, and parsing one holds the GIL
+#: (which the sender thread needs at its deadlines) for a couple of milliseconds at most.
+BATCH_FRAMES = 32
 #: Rates this close (relative) to a whole number of Hz are taken as that number.
 _SNAP = 0.005
 

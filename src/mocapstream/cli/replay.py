@@ -1,0 +1,220 @@
+"""``mocapstream replay``: stream captures as Axis Studio would broadcast them (UDP or TCP)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+HELP = "Stream captures (CSV, MCAP, BVH) as Axis Studio would: UDP target or TCP server."
+
+DEFAULT_FIXTURE = "walk-60hz.csv.gz"
+
+
+def host_port(default_host: str):
+    """argparse type for ``HOST:PORT`` (``[v6]:PORT``; ``:PORT`` means ``default_host``)."""
+
+    def parse(text: str) -> tuple[str, int]:
+        host, sep, port = text.rpartition(":")
+        if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+        return host.strip("[]") or default_host, int(port)
+
+    return parse
+
+
+def probability(text: str) -> float:
+    try:
+        p = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a probability, got {text!r}") from None
+    if not 0.0 <= p <= 1.0:
+        raise argparse.ArgumentTypeError(f"a probability is between 0 and 1, got {text}")
+    return p
+
+
+def positive(kind: type):
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not v > 0:
+            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+        return v
+
+    return parse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "captures", nargs="*", metavar="CAPTURE",
+        help="CSV / .csv.gz / MCAP / BVH files; several go out as one avatar each "
+        f"(default: the bundled {DEFAULT_FIXTURE})",
+    )
+    to = parser.add_mutually_exclusive_group()
+    to.add_argument("--udp", type=host_port("127.0.0.1"), metavar="HOST:PORT",
+                    help="send UDP datagrams there (default 127.0.0.1:7012)")
+    to.add_argument("--tcp-listen", type=host_port("0.0.0.0"), metavar="HOST:PORT",
+                    help="serve TCP clients on this address (port 0: any free port)")
+    parser.add_argument("--format", default="calc",
+                        help="calc (default), calc-legacy, bvh, bvh-legacy, bvh-string")
+    parser.add_argument("--skeleton", default="axis-studio",
+                        help="segment order for BVH from records: axis-studio or legacy")
+    pace = parser.add_argument_group("pacing")
+    pace.add_argument("--fps", type=positive(float), metavar="N",
+                      help="frames per second (default: the capture's rate, else 60)")
+    pace.add_argument("--speed", type=positive(float), default=1.0, metavar="X",
+                      help="speed factor (default 1)")
+    pace.add_argument("--max", action="store_true", dest="max_speed",
+                      help="as fast as possible")
+    pace.add_argument("--loop", action="store_true", help="start again at the end")
+    pace.add_argument("--loop-frames", choices=("continue", "restart"), default="continue",
+                      help="frame numbers on a loop: keep increasing (default) or restart as "
+                      "a repeated playback does")
+    pace.add_argument("--start", type=int, metavar="FRAME", help="first frame number to send")
+    pace.add_argument("--frames", type=int, metavar="N", help="stop after N frames per avatar")
+    pace.add_argument("--duration", type=positive(float), metavar="S",
+                      help="stop after S seconds")
+    pace.add_argument("--wait-clients", type=int, default=0, metavar="N",
+                      help="with --tcp-listen: start once N clients are connected")
+    faults = parser.add_argument_group("fault injection (per packet, seeded)")
+    for name, what in (("drop", "drop"), ("duplicate", "send twice"),
+                       ("reorder", "swap with the next"), ("truncate", "cut short"),
+                       ("corrupt", "damage the start token")):
+        faults.add_argument(f"--{name}", type=probability, default=0.0, metavar="P",
+                            help=f"{what} a fraction P of packets")
+    faults.add_argument("--restart-every", type=positive(int), metavar="N",
+                        help="restart the frame counter at 0 every N frames")
+    faults.add_argument("--seed", type=int, default=0, metavar="S", help="fault seed (default 0)")
+    parser.add_argument("--json", action="store_true",
+                        help="print the final summary as one JSON object")
+    parser.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+
+
+def _err(msg: str) -> None:
+    print(f"mocapstream replay: {msg}", file=sys.stderr)
+
+
+def _target(srv: Any) -> str:
+    parts = []
+    if srv.udp_target is not None:
+        parts.append(f"udp {srv.udp_target[0]}:{srv.udp_target[1]}")
+    if srv.tcp_address is not None:
+        parts.append(f"tcp clients on {srv.tcp_address[0]}:{srv.tcp_address[1]}")
+    return " and ".join(parts)
+
+
+def format_summary(s: dict) -> str:
+    """Human-readable summary lines (the dict itself with --json)."""
+    j = s["jitter"]
+    lines = [
+        f"frames {s['frames']} played, {s['frames_sent']} sent intact, "
+        f"{s['packets_sent']} packets ({s['bytes_sent']} bytes), {s['performers']} performer(s)"
+        + (f", {s['loops']} loop(s)" if s["loops"] else ""),
+        f"rate {s['rate_hz']:g} Hz ({s['rate_origin']}) x {s['speed']:g}"
+        + (" (max speed)" if s["max_speed"] else "")
+        + (f", achieved {s['send_rate_hz']:g} frames/s" if s["send_rate_hz"] else "")
+        + (f" over {s['duration_s']:.3f} s" if s["duration_s"] else ""),
+    ]
+    if j["count"] and not s["max_speed"]:
+        lines.append(f"send jitter p50 {j['p50_us']:g} us, p99 {j['p99_us']:g} us, "
+                     f"max {j['max_us']:g} us; drift at end {j['drift_us']:g} us")
+    injected = {k: v for k, v in s["faults"].items() if v}
+    if injected:
+        lines.append(f"faults injected (seed {s['seed']}): "
+                     + ", ".join(f"{k} {v}" for k, v in injected.items()))
+    if "tcp" in s:
+        t = s["tcp"]
+        dropped = sum(c["dropped"] for c in t["clients"])
+        lines.append(f"tcp: {t['clients_total']} client(s) served, {dropped} packets dropped "
+                     "for clients that lagged")
+    if "udp" in s and s["udp"]["send_errors"]:
+        lines.append(f"udp: {s['udp']['send_errors']} send errors")
+    lines.append(f"ended: {s['ended']}")
+    return "\n".join(lines)
+
+
+async def _main(args: argparse.Namespace) -> int:
+    import asyncio
+    import signal
+
+    from ..errors import MocapstreamError
+    from ..replay import FaultConfig, ReplayServer
+    from ..skeleton import get as get_skeleton
+
+    captures = list(args.captures)
+    if not captures:
+        from ..fixtures import path as fixture_path
+
+        captures = [fixture_path(DEFAULT_FIXTURE)]
+        if not args.quiet:
+            _err(f"no capture given: replaying the bundled {DEFAULT_FIXTURE}")
+    try:
+        faults = FaultConfig(drop=args.drop, duplicate=args.duplicate, reorder=args.reorder,
+                             truncate=args.truncate, corrupt=args.corrupt,
+                             restart_every=args.restart_every, seed=args.seed)
+        skeleton = get_skeleton(args.skeleton.replace("_", "-"))
+        kwargs: dict[str, Any] = {}
+        if args.tcp_listen is not None:
+            kwargs["tcp_listen"] = args.tcp_listen
+        else:
+            kwargs["udp"] = args.udp or ("127.0.0.1", 7012)
+        server = ReplayServer(
+            captures, format=args.format, fps=args.fps, speed=args.speed,
+            max_speed=args.max_speed, loop=args.loop, loop_frames=args.loop_frames,
+            start=args.start, frames=args.frames, duration=args.duration, faults=faults,
+            skeleton=skeleton, wait_for_clients=args.wait_clients, **kwargs,
+        )
+    except (ValueError, KeyError) as exc:
+        _err(str(exc).strip("'\""))
+        return 2
+
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+        except (NotImplementedError, RuntimeError):  # pragma: no cover - Windows
+            pass
+    error: BaseException | None = None
+    try:
+        async with server:
+            for note in server.notes:
+                if not args.quiet:
+                    _err(note)
+            if not args.quiet:
+                _err(f"replaying {len(server.sources)} capture(s) as {args.format} to "
+                     f"{_target(server)} at {server.rate_hz:g} Hz x {args.speed:g}"
+                     + (" (max speed)" if args.max_speed else "")
+                     + ("; Ctrl-C stops" if args.loop or sys.stderr.isatty() else ""))
+            done = asyncio.ensure_future(server.wait_done())
+            stopper = asyncio.ensure_future(stop.wait())
+            await asyncio.wait({done, stopper}, return_when=asyncio.FIRST_COMPLETED)
+            stopper.cancel()
+            if done.done():
+                try:
+                    done.result()
+                except (MocapstreamError, ValueError, OSError) as exc:
+                    error = exc
+            else:
+                done.cancel()
+    except (MocapstreamError, ValueError, OSError) as exc:
+        _err(str(exc))
+        return 1
+    summary = server.summary()
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(format_summary(summary))
+    if error is not None:
+        _err(str(error))
+        return 1
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    return asyncio.run(_main(args))
