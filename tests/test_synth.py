@@ -307,7 +307,11 @@ def test_fixture_sizes(make_fixtures) -> None:
     assert total < 4_500_000
 
 
-def test_make_fixtures_is_byte_reproducible(make_fixtures, tmp_path) -> None:
+def test_make_fixtures_is_byte_reproducible(make_fixtures, tmp_path, monkeypatch) -> None:
+    """Same script, same bytes (short captures here; ``make_fixtures.py --check`` does the real
+    ones against the committed files)."""
+    small = {name: {**spec, "n_frames": 40} for name, spec in make_fixtures.FIXTURES.items()}
+    monkeypatch.setattr(make_fixtures, "FIXTURES", small)
     first = make_fixtures.write_all(tmp_path / "a")
     second = make_fixtures.write_all(tmp_path / "b")
     for a, b in zip(first, second, strict=True):
