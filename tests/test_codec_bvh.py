@@ -259,6 +259,9 @@ def test_decode_into_fills_pose_dtype_and_matches_decode():
         np.testing.assert_array_equal(rec["translation"], pose.translation)
         np.testing.assert_allclose(rec["quat"], pose.quat, atol=1e-7)
     assert out["frame"][2] == 0  # untouched
+    fast = np.zeros(2, bvh.POSE_DTYPE)
+    assert bvh.decode_into(a + b, fast, rotation_order="ZYX", with_quat=False) == 2
+    assert np.isnan(fast["quat"]).all() and np.array_equal(fast["euler"], out["euler"][:2])
     with pytest.raises(ValueError, match="out holds 1 poses, data has 2 frames"):
         bvh.decode_into(a + b, np.zeros(1, bvh.POSE_DTYPE))
     before = out.copy()

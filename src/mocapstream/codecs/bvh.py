@@ -484,12 +484,18 @@ def decode(
 
 
 def decode_into(
-    data: bytes | bytearray | memoryview, out: np.ndarray, rotation_order: str = "YXZ"
+    data: bytes | bytearray | memoryview,
+    out: np.ndarray,
+    rotation_order: str = "YXZ",
+    *,
+    with_quat: bool = True,
 ) -> int:
     """Write every frame of ``data`` into ``out`` (POSE_DTYPE, at least as long); return the count.
 
     Nothing is written unless the whole of ``data`` decodes. Receive times are left as they are
-    (the caller stamps them); quaternions are computed vectorised over the frames.
+    (the caller stamps them). Quaternions are computed vectorised over the frames; most of the
+    cost of a one-frame call, so ``with_quat=False`` leaves them NaN for consumers that use the
+    Euler angles only.
     """
     order = _check_order(rotation_order)
     frames = _frames(data)
@@ -500,14 +506,13 @@ def decode_into(
         raise ValueError(f"out holds {len(out)} poses, data has {n} frames")
     parts = [(_split(_payload(data, off, h), h), h) for off, h, _ in frames]
     dest = out[:n]
-    for i, ((translation, euler, _), h) in enumerate(parts):
-        rec = dest[i]
-        rec["avatar"] = h.avatar_index
-        rec["frame"] = -1 if h.frame_index is None else h.frame_index
-        rec["timecode"] = h.timecode
-        rec["translation"] = translation
-        rec["euler"] = euler
-    dest["quat"] = euler_to_quat(dest["euler"], order)
+    euler = np.stack([p[0][1] for p in parts])
+    dest["euler"] = euler
+    dest["translation"] = np.stack([p[0][0] for p in parts])
+    dest["avatar"] = [h.avatar_index for _, h in parts]
+    dest["frame"] = [-1 if h.frame_index is None else h.frame_index for _, h in parts]
+    dest["timecode"] = [h.timecode for _, h in parts]
+    dest["quat"] = euler_to_quat(euler, order) if with_quat else np.nan
     return n
 
 
@@ -570,13 +575,24 @@ _EULER_MATRICES = {order: _euler_matrix(order) for order in ROTATION_ORDERS}
 
 def euler_to_quat(angles_deg: np.ndarray, order: str) -> np.ndarray:
     """Same as ``quat.from_euler`` (q_a1 * q_a2 * q_a3), as one matrix product: fast for BVH."""
-    half = np.radians(np.asarray(angles_deg, dtype=np.float64)) * 0.5
-    cs = np.stack((np.cos(half), np.sin(half)))  # (2, ..., 3)
-    a, b, c = cs[..., 0], cs[..., 1], cs[..., 2]  # (2, ...)
-    mono = a[:, None, None] * b[None, :, None] * c[None, None, :]  # (2, 2, 2, ...)
-    mono = mono.reshape(8, -1)
-    q = _EULER_MATRICES[_check_order(order)].T @ mono  # (4, n)
-    return q.T.reshape(*np.shape(angles_deg)[:-1], 4)
+    matrix = _EULER_MATRICES.get(order)
+    if matrix is None:
+        matrix = _EULER_MATRICES[_check_order(order)]
+    angles = np.asarray(angles_deg)
+    lead = angles.shape[:-1]
+    flat = angles.reshape(-1, 3).T  # (3, n)
+    n = flat.shape[1]
+    cs = np.empty((2, 3, n))  # cos, sin of the half angles, float64
+    np.multiply(flat, _HALF_RADIANS, out=cs[1], dtype=np.float64)
+    np.add(cs[1], _QUARTER_TURN, out=cs[0])
+    np.sin(cs, out=cs)
+    pair = (cs[:, None, 0] * cs[None, :, 1]).reshape(4, 1, n)
+    mono = (pair * cs[None, :, 2]).reshape(8, n)
+    return (matrix.T @ mono).T.reshape(*lead, 4)
+
+
+_HALF_RADIANS = np.pi / 360.0
+_QUARTER_TURN = np.pi / 2.0
 
 
 # --- encode ---------------------------------------------------------------------------------
