@@ -56,7 +56,8 @@ MAX_LINE_BYTES = 16 << 20
 _EMPTY = b"-7e300"
 _EMPTY_VALUE = -7e300
 _FLOAT_RE = re.compile(rb"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|(?i:nan|inf|infinity))")
-_F32_MAX = float(np.finfo(np.float32).max)
+#: Finite values from here on round to float32 infinity (float32 max plus half an ulp).
+_F32_OVERFLOW = 2.0**128 - 2.0**103
 
 
 def _open_bytes(path: PathLike) -> tuple[Any, Any]:
@@ -443,7 +444,7 @@ class CsvReader:
         if not _FLOAT_RE.fullmatch(text):
             raise self._error(f"non-numeric value {text.decode('utf-8', 'replace')!r}", line, j)
         v = float(text)
-        if abs(v) > _F32_MAX and np.isfinite(v) and np.isinf(np.float32(v)):
+        if _F32_OVERFLOW <= abs(v) < float("inf"):
             raise self._error(f"value {text.decode()} is beyond the float32 range", line, j)
         return v
 
