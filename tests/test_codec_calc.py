@@ -510,7 +510,7 @@ def records(draw):
     mask=st.integers(1, 0xFF),
     n=st.integers(1, 59),
     lost_as=st.sampled_from(["u32", "f32"]),
-    name=st.text(max_size=12),
+    name=st.text(st.characters(blacklist_characters="\0"), max_size=12),
 )
 def test_roundtrip_pns(f, mask, n, lost_as, name):
     data = calc.encode(f, field_mask=mask, n_segments=n, lost_as=lost_as, avatar_name=name)

@@ -172,7 +172,8 @@ def test_encode_refuses_nonfinite():
 
 @settings(max_examples=50, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 59), frame=st.integers(0, 2**32 - 1),
-       avatar=st.integers(0, 2**32 - 1), name=st.text(max_size=10))
+       avatar=st.integers(0, 2**32 - 1),
+       name=st.text(st.characters(blacklist_characters="\0"), max_size=10))
 def test_roundtrip(seed, n, frame, avatar, name):
     rng = np.random.default_rng(seed)
     f = empty_frames(1)

@@ -142,17 +142,23 @@ assert [_FIELD_OFFSETS[n] for n in ("frame", "recv_mono_ns", "recv_wall_ns", "av
 
 
 class _Plan(NamedTuple):
+    """How one (device, mask, block count) maps between wire words and record words."""
+
     device: int
     mask: int
     n: int
     block_size: int  # bytes
     block_words: int
     layout: tuple  # ((name, first word in block, words, kind), ...) carried fields
-    src: np.ndarray  # wire word index per carried record float word (intp), ordered by dst
-    dst: np.ndarray  # record float word index (relative to the float run)
-    full: bool  # dst covers every record float word
+    # decode: for each of the record's float words, its wire word (n * block_words = the NaN
+    # word appended to the wire when the plan is not full)
+    src: np.ndarray
+    full: bool  # every record float word comes from the wire: no NaN word needed
+    check: tuple  # (start, stop) runs of carried float words in the record's float run
     lost_col: int | None  # word of the Lost word within a block
     time_kind: int
+    # encode: for each wire word, its word in [record words, 59 Lost words, a zero word]
+    enc: np.ndarray
 
 
 def _layout(device: int) -> tuple[tuple[int, str, int, str], ...]:
@@ -219,26 +225,36 @@ def _plan(device: int, mask: int, n: int, version: tuple) -> _Plan:
 def _make_plan(device: int, mask: int, n: int, time_ok: bool) -> _Plan:
     layout = block_layout(device, mask)
     bw = sum(w for _, _, w, _ in layout)
-    src, dst = [], []
+    src = np.full(_FLOAT_WORDS, n * bw, dtype=np.intp)
+    zero = _REC_WORDS + N_SEGMENTS
+    enc = np.full(n * bw, zero, dtype=np.intp)
+    runs = []
     lost_col = None
+    seg = np.arange(n)[:, None]
     for name, word, words, kind in layout:
         if kind == "f":
             base = _FIELD_BASE[name]
-            seg = np.arange(n)[:, None]
             comp = np.arange(words)[None, :]
-            src.append((seg * bw + word + comp).ravel())
-            dst.append((base + seg * words + comp).ravel())
+            wire_i = (seg * bw + word + comp).ravel()
+            rec_i = (base + seg * words + comp).ravel()
+            src[rec_i] = wire_i
+            enc[wire_i] = _FLOAT_WORD0 + rec_i
+            runs.append([base, base + n * words])
         elif kind == "lost":
             lost_col = word
-    src_a = np.concatenate(src).astype(np.intp) if src else np.empty(0, np.intp)
-    dst_a = np.concatenate(dst).astype(np.intp) if dst else np.empty(0, np.intp)
-    order = np.argsort(dst_a, kind="stable")
-    src_a, dst_a = src_a[order], dst_a[order]
-    full = len(dst_a) == _FLOAT_WORDS
+            enc[np.arange(n) * bw + word] = _REC_WORDS + np.arange(n)
+    merged: list[list[int]] = []
+    for a, b in sorted(runs):
+        if merged and merged[-1][1] == a:
+            merged[-1][1] = b
+        else:
+            merged.append([a, b])
+    full = bool((src < n * bw).all())
     time_kind = TIME_NONE
     if device == DEVICE_PNL and time_ok:
         time_kind = (TIME_SMPTE if mask & 0x100 else 0) | (TIME_WALL if mask & 0x200 else 0)
-    return _Plan(device, mask, n, 4 * bw, bw, layout, src_a, dst_a, full, lost_col, time_kind)
+    return _Plan(device, mask, n, 4 * bw, bw, layout, src, full,
+                 tuple((a, b) for a, b in merged), lost_col, time_kind, enc)
 
 
 def _hex2(b: bytes) -> str:
@@ -387,7 +403,8 @@ _FULL_KEY = (START_VALUE, END_VALUE, DEVICE_PNS, PNS_FULL_MASK, _FULL_LEN - HEAD
 def _write(data, off, h, plan, b, wf, j, recv_mono_ns, recv_wall_ns, skeleton, allow_nonfinite):
     """Write one validated frame into record j, given flat u8 and float32 views of ``out``.
 
-    Floats move as float32 words by index (bit patterns, NaN payloads included, are kept).
+    Floats move as float32 words by one index gather (bit patterns, NaN payloads included,
+    are kept); fields the plan does not carry gather the NaN word appended to the wire.
     """
     n, bw = plan.n, plan.block_words
     wire = np.frombuffer(data, np.float32, n * bw, off + HEADER_SIZE)
@@ -395,15 +412,15 @@ def _write(data, off, h, plan, b, wf, j, recv_mono_ns, recv_wall_ns, skeleton, a
     region = wf[w0:w0 + _FLOAT_WORDS]
     if plan.full:
         np.take(wire, plan.src, out=region, mode="wrap")
-        if not allow_nonfinite and not np.isfinite(region).all():
-            _raise_nonfinite(plan, wire, skeleton)
     else:
-        region[:] = np.nan
-        if len(plan.src):
-            g = wire[plan.src]
-            if not allow_nonfinite and not np.isfinite(g).all():
+        ext = np.empty(n * bw + 1, np.float32)
+        ext[:-1] = wire
+        ext[-1] = np.nan
+        np.take(ext, plan.src, out=region, mode="wrap")
+    if not allow_nonfinite:
+        for a, z in plan.check:
+            if not np.isfinite(region[a:z]).all():
                 _raise_nonfinite(plan, wire, skeleton)
-            region[plan.dst] = g
     b0 = j * _ITEM + _LOST_BYTE0
     if plan.lost_col is None:
         b[b0:b0 + N_SEGMENTS] = LOST_UNKNOWN
@@ -614,39 +631,42 @@ def encode(
     if lost_as not in ("u32", "f32"):
         raise ValueError(f"lost_as must be 'u32' or 'f32', not {lost_as!r}")
     plan = _plan(dev, field_mask, n_segments, version)
-    n, bw = plan.n, plan.block_words
-    buf = bytearray(HEADER_SIZE + plan.block_size * n)
-    wire = np.frombuffer(buf, np.uint32, n * bw, HEADER_SIZE)
-    words = rec.view(np.uint32)
-    if len(plan.src):
-        g = words[_FLOAT_WORD0 + plan.dst]
-        if not allow_nonfinite:
-            f = g.view(np.float32)
-            if not np.isfinite(f).all():
-                bad = int(plan.dst[np.flatnonzero(~np.isfinite(f))[0]])
+    n = plan.n
+    if not allow_nonfinite:
+        recf = rec.view(np.float32)
+        for a, z in plan.check:
+            run = recf[_FLOAT_WORD0 + a:_FLOAT_WORD0 + z]
+            if not np.isfinite(run).all():
+                bad = a + int(np.flatnonzero(~np.isfinite(run))[0])
                 name = next(x for x in reversed(FLOAT_FIELDS) if _FIELD_BASE[x] <= bad)
                 k = (bad - _FIELD_BASE[name]) // _FIELD_COMPS[name]
                 raise ValueError(
                     f"calc encode: segment {k}: {name} is not finite (allow_nonfinite=True "
                     "to send it, or a field mask without it)"
                 )
-        wire[plan.src] = g
+    ext = np.empty(_REC_WORDS + N_SEGMENTS + 1, np.uint32)
+    ext[:_REC_WORDS] = rec.view(np.uint32)
+    ext[-1] = 0
     if plan.lost_col is not None:
-        lost = rec["lost"][0, :n]
-        if lost.max() > 1:
+        lost = rec["lost"][0]
+        if lost[:n].max() > 1:
+            lost = lost.copy()
             unknown = lost == LOST_UNKNOWN
-            if (~unknown & (lost > 1)).any():
+            if (~unknown & (lost > 1))[:n].any():
                 raise ValueError("calc encode: Lost values must be 0, 1 or LOST_UNKNOWN")
-            if unknown_lost is None:
+            if unknown[:n].any() and unknown_lost is None:
                 raise ValueError(
                     "calc encode: Lost is unknown (255) and cannot be written; use a field "
                     "mask without bit 0, or unknown_lost=0"
                 )
-            lost = np.where(unknown, np.uint8(unknown_lost != 0), lost)
-        lw = lost.astype(np.uint32)
+            lost[unknown] = 1 if unknown_lost else 0
+        lw = ext[_REC_WORDS:_REC_WORDS + N_SEGMENTS]
+        lw[:] = lost
         if lost_as == "f32":
             lw *= LOST_F32_ONE
-        wire[plan.lost_col::bw] = lw
+    buf = bytearray(HEADER_SIZE + plan.block_size * n)
+    wire = np.frombuffer(buf, np.uint32, n * plan.block_words, HEADER_SIZE)
+    np.take(ext, plan.enc, out=wire, mode="wrap")
     if extras is not None:
         blocks = np.frombuffer(buf, block_dtype(dev, field_mask), n, HEADER_SIZE)
         for name in ("sensor_id", "compass", "temperature", "time", "unread0", "unread2",
@@ -658,6 +678,8 @@ def encode(
                 ):
                     raise ValueError(f"calc encode: extras {name} is not finite")
                 blocks[name] = v
+    if "\0" in avatar_name:
+        raise ValueError("calc encode: an avatar name cannot hold NUL (the field is NUL-padded)")
     # At most 32 bytes, cut at a character boundary.
     name_b = avatar_name.encode("utf-8")[:32].decode("utf-8", "ignore").encode("utf-8")
     _HEADER.pack_into(

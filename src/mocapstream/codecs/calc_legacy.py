@@ -244,6 +244,8 @@ def encode(
     buf = bytearray(HEADER_SIZE + 4 * FLOATS_PER_SEGMENT * n)
     wire = np.frombuffer(buf, np.float32, FLOATS_PER_SEGMENT * n, HEADER_SIZE)
     wire[src] = g
+    if "\0" in avatar_name:
+        raise ValueError("calc-legacy encode: an avatar name cannot hold NUL")
     name_b = avatar_name.encode("utf-8")[:32].decode("utf-8", "ignore").encode("utf-8")
     _HEADER.pack_into(
         buf, 0, START_VALUE, version[3], version[2], version[1], version[0],
