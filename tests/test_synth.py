@@ -220,8 +220,16 @@ def test_frames_avatar_and_times() -> None:
 def test_start_frame_continues_the_motion() -> None:
     whole = synth.generate(200, 60.0, seed=4, lost_bursts=False)
     tail = synth.generate(100, 60.0, seed=4, lost_bursts=False, start_frame=100)
-    for field in FLOAT_FIELDS:
-        np.testing.assert_array_equal(whole[field][100:], tail[field])
+    for field in FLOAT_FIELDS:  # equal up to the rounding of the phase split t0 + tau
+        np.testing.assert_allclose(whole[field][100:], tail[field], rtol=1e-5, atol=1e-5)
+
+
+def test_high_start_frame_keeps_the_physics() -> None:
+    """A frame number near the wire's u32 limit (t ~ 2e7 s) costs no derivative precision."""
+    start = 2**32 - 100
+    frames = synth.generate(1200, 240.0, seed=9, start_frame=start)
+    np.testing.assert_array_equal(frames["frame"], start + np.arange(1200))
+    check_physics(frames, 240.0)
 
 
 def test_deterministic() -> None:

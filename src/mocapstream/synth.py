@@ -12,7 +12,8 @@ What ``generate`` models, and the choices it makes where the seed is silent:
   is an analytic, smooth function of time. The seed varies speed, cadence, phase, amplitudes,
   radius, direction and the finger rhythm.
 - **Time.** Frame ``k`` is at ``t = (start_frame + k) / rate_hz``, so the motion itself is a
-  function of the absolute frame number (Lost bursts are drawn per call).
+  function of the absolute frame number (Lost bursts are drawn per call); phases are reduced so
+  that a start frame near 2**32 keeps the derivatives exact.
 - **Bone and joint fields.** ``bone_quat`` is the global segment orientation (identity in the
   T-pose); ``joint_posi`` the joint where the segment meets its parent (Hips: the root);
   ``joint_velo`` its time derivative, by central differences of the analytic motion over
@@ -205,14 +206,25 @@ def _bump(x: np.ndarray, kappa: float) -> np.ndarray:
     return np.exp(kappa * (np.cos(x) - 1.0))
 
 
-def _pose(t: np.ndarray, g: _Gait, skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray]:
-    """Root position (M, 3) and local rotations (59, M, 4), segment-major, at times t (M,)."""
-    m = t.shape[0]
-    phi = 2 * np.pi * g.cadence * t + g.phase
+def _pose(
+    t0: float, tau: np.ndarray, g: _Gait, skeleton: Skeleton
+) -> tuple[np.ndarray, np.ndarray]:
+    """Root position (M, 3) and local rotations (59, M, 4), segment-major, at times t0 + tau.
+
+    Every phase is ``(w * t0 + c) mod 2 pi + w * tau``: a large ``t0`` (a high start frame) then
+    costs a constant phase offset, not the precision of the differences over ``_H``.
+    """
+    m = tau.shape[0]
+
+    def angle(w: float, c: float) -> np.ndarray:
+        return (w * t0 + c) % (2 * np.pi) + w * tau
+
+    phi = angle(2 * np.pi * g.cadence, g.phase)
     # Arc length with a small forward-speed ripple at the step frequency (integrated exactly).
     ripple = 0.03
-    s = g.speed * t - ripple * g.speed / (4 * np.pi * g.cadence) * np.cos(2 * phi)
-    theta = g.theta0 + g.direction * s / g.radius
+    theta = angle(g.direction * g.speed / g.radius, g.theta0) - (
+        g.direction * ripple * g.speed / (4 * np.pi * g.cadence * g.radius) * np.cos(2 * phi)
+    )
     heading = -theta + (0.0 if g.direction > 0 else np.pi)  # yaw that faces along the path
     right = np.stack((-np.cos(heading), np.zeros(m), np.sin(heading)), -1)
     root = np.stack((g.radius * np.cos(theta), np.zeros(m), g.radius * np.sin(theta)), -1)
@@ -224,7 +236,7 @@ def _pose(t: np.ndarray, g: _Gait, skeleton: Skeleton) -> tuple[np.ndarray, np.n
 
     def put(name: str, yaw=0.0, pitch=0.0, roll=0.0) -> None:
         if name in index:
-            euler[index[name]] = np.stack(np.broadcast_arrays(yaw, pitch, roll, t)[:3])
+            euler[index[name]] = np.stack(np.broadcast_arrays(yaw, pitch, roll, tau)[:3])
 
     def put_sides(name: str, fn) -> None:
         """fn(side phase, side sign) -> (yaw, pitch, roll) for the right side; left mirrors."""
@@ -264,7 +276,8 @@ def _pose(t: np.ndarray, g: _Gait, skeleton: Skeleton) -> tuple[np.ndarray, np.n
     for side, sign, cphase in (("Right", 1.0, g.curl_phase_r), ("Left", -1.0, g.curl_phase_l)):
         for k, digit in enumerate(_DIGITS):
             # Fist closes and opens, pinky leading: 0 open .. 1 closed.
-            fist = 0.5 * (1 - np.cos(2 * np.pi * g.curl_rate * t + cphase - 0.25 * k)) * g.amp_curl
+            rhythm = angle(2 * np.pi * g.curl_rate, cphase) - 0.25 * k
+            fist = 0.5 * (1 - np.cos(rhythm)) * g.amp_curl
             if digit == "Thumb":
                 put(f"{side}HandThumb1", sign * (-15 - 20 * fist), 0.0, sign * (10 + 15 * fist))
                 put(f"{side}HandThumb2", 0.0, 0.0, sign * (10 + 25 * fist))
@@ -383,9 +396,10 @@ def generate(
     s_acce = np.empty((n_frames, n_seg, 3))
     for lo in range(0, n_frames, _BLOCK):
         hi = min(n_frames, lo + _BLOCK)
-        t = (start_frame + np.arange(lo, hi, dtype=np.float64)) / rate_hz
+        tau = np.arange(lo, hi, dtype=np.float64) / rate_hz
         m = hi - lo
-        root, local = _pose(np.concatenate((t - _H, t, t + _H)), gait, skeleton)
+        tau3 = np.concatenate((tau - _H, tau, tau + _H))
+        root, local = _pose(start_frame / rate_hz, tau3, gait, skeleton)
         q, p = _forward_kinematics(root, local, parents, offsets)
         q_now = q[:, m : 2 * m]
         p_prev, p_now, p_next = p[:, :m], p[:, m : 2 * m], p[:, 2 * m :]
