@@ -266,6 +266,19 @@ def payload_floats(with_disp: bool, with_reference: bool) -> int:
 _COUNTS = {(d, r): payload_floats(d, r) for d in (False, True) for r in (False, True)}
 
 
+_NAMES: dict[bytes, str] = {}
+
+
+def _name_of(raw: bytes) -> str:
+    """The NUL-padded name as text, remembered (names rarely change; the cache is bounded)."""
+    nul = raw.find(b"\0")
+    text = (raw if nul < 0 else raw[:nul]).decode("utf-8", "replace")
+    if len(_NAMES) >= 1024:
+        _NAMES.clear()
+    _NAMES[raw] = text
+    return text
+
+
 def parse_header(buf: bytes | bytearray | memoryview, offset: int = 0) -> BvhHeader:
     """Check and read one 64-byte header; the DataCount must match WithDisp / WithReference."""
     held = len(buf) - offset
@@ -296,8 +309,9 @@ def parse_header(buf: bytes | bytearray | memoryview, offset: int = 0) -> BvhHea
             f"BVH DataCount {count} does not match WithDisp={int(disp)} "
             f"WithReference={int(ref)} ({_COUNTS[disp, ref]} floats)"
         )
-    nul = name.find(b"\0")
-    avatar_name = (name if nul < 0 else name[:nul]).decode("utf-8", "replace")
+    avatar_name = _NAMES.get(name)
+    if avatar_name is None:
+        avatar_name = _name_of(name)
     return BvhHeader(
         version, layout, count, disp, ref, avatar, avatar_name, frame_index, timecode, flags
     )
@@ -462,17 +476,24 @@ def decode(
     """Every frame held by ``data`` (whole frames back to back) as Poses."""
     order = rotation_order if rotation_order in ROTATION_ORDERS else _check_order(rotation_order)
     skeleton_name = skeleton.name if isinstance(skeleton, Skeleton) else get_skeleton(skeleton).name
+    total = len(data)
+    if total == 0:
+        raise TooShort(f"BVH header needs {HEADER_SIZE} bytes, got 0")
     poses = []
-    for offset, header, _end in _frames(data):
-        values = _payload(data, offset, header)
-        translation, euler, reference = _split(values, header)
-        bodies, grounding = [], None
-        if header.layout == "2.x":
-            bodies, grounding = _trailer(data, offset + HEADER_SIZE + 4 * header.data_count,
-                                         header.flags)
-        kind = None
+    offset = 0
+    while offset < total:  # inlined _frames: this loop is the hot path
+        header = parse_header(data, offset)
+        end = offset + HEADER_SIZE + 4 * header.data_count
+        if end > total:
+            raise TooShort(f"BVH frame needs {end - offset} bytes, got {total - offset}")
+        translation, euler, reference = _split(_payload(data, offset, header), header)
+        bodies, grounding, kind = [], None, None
         if header.timecode:
             kind = "wall" if header.flags & FLAG_WALL_TIME else "smpte"
+        if header.layout == "2.x":
+            trailer_end = _trailer_end(data, end, header.flags, need_more=TrailerTooShort)
+            bodies, grounding = _trailer(data, end, header.flags)
+            end = trailer_end
         poses.append(
             Pose(
                 header.avatar_index, header.avatar_name, header.frame_index, translation, euler,
@@ -480,6 +501,7 @@ def decode(
                 header.version, skeleton_name,
             )
         )
+        offset = end
     return poses
 
 
