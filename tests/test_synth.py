@@ -14,6 +14,8 @@ import importlib.util
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mocapstream import quat, synth
 from mocapstream.record import FLOAT_FIELDS, FRAME_DTYPE
@@ -24,12 +26,13 @@ from .conftest import REPO
 SOURCES = synth.sensor_sources()
 SENSORS = synth.sensor_segments()
 
-# Largest errors seen over seeds 0-4 and 7 (60 Hz, 600 frames / 240 Hz, 1200 frames); the limits
-# are about three times those. At 240 Hz the float32 rounding of positions a few metres from the
-# origin dominates (the analytic values are exact to ~1e-8).
-#   velocity, 5-point stencil:            2.6e-3 / 8.4e-5 m/s      (|v| up to 5 m/s)
-#   gyro, mean rate vs trapezoid:         4.3e-2 / 2.8e-3 rad/s    (|w| up to 7.6 rad/s)
-#   acceleration, 5-point / 3-point:      3.2e-2 / 5.1e-2 m/s^2    (|a| up to 34 m/s^2)
+# Largest errors seen over 150 random seeds and start frames (60 Hz, 240 frames / 240 Hz, 480
+# frames); the limits are a bit over twice those. At 240 Hz the float32 rounding of positions a
+# few metres from the origin dominates (the generator's own derivatives are exact to ~1e-8).
+#   velocity, 5-point stencil:            3.3e-3 / 8.4e-5 m/s      (|v| up to 5 m/s)
+#   gyro, mean rate vs trapezoid:         5.1e-2 / 3.2e-3 rad/s    (|w| up to 7.6 rad/s)
+#   acceleration, 5-point / 3-point:      4.7e-2 / 6.5e-2 m/s^2    (|a| up to 34 m/s^2)
+#   bone length spread 9.5e-7 m, mounting rotation spread 1.3e-7 (float32 rounding).
 TOLERANCES = {
     60.0: {"velocity": 8e-3, "gyro": 0.12, "acce": 0.1},
     240.0: {"velocity": 2.5e-4, "gyro": 8e-3, "acce": 0.15},
@@ -160,6 +163,16 @@ def test_physics(capture) -> None:
 def test_physics_over_seeds(seed: int) -> None:
     for rate, n in ((60.0, 600), (240.0, 1200)):
         check_physics(synth.generate(n, rate, seed=seed), rate)
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**63 - 1), start=st.integers(0, 2**32))
+def test_physics_any_seed(seed: int, start: int) -> None:
+    for rate, n in ((60.0, 240), (240.0, 480)):
+        frames = synth.generate(n, rate, seed=seed, start_frame=start)
+        check_physics(frames, rate)
+        check_copies(frames)
+        check_lost_bursts(frames, rate)
 
 
 def test_sensor_copies(capture) -> None:
