@@ -172,7 +172,8 @@ class Pose:
 
     ``translation`` rows of joints the wire does not carry (WithDisp = 0: all but Hips) are NaN.
     ``quat`` (x, y, z, w) is q_a1(angle1) * q_a2(angle2) * q_a3(angle3) for rotation order
-    a1a2a3, computed from ``euler`` on first access unless given.
+    a1a2a3, computed from ``euler`` on first access unless given. Decoded from ``bytes``, the
+    arrays are read-only views of those (immutable) bytes; from other buffers they are copies.
     """
 
     avatar_index: int
