@@ -239,7 +239,8 @@ def _pose(
             euler[index[name]] = np.stack(np.broadcast_arrays(yaw, pitch, roll, tau)[:3])
 
     def put_sides(name: str, fn) -> None:
-        """fn(side phase, side sign) -> (yaw, pitch, roll) for the right side; left mirrors."""
+        """fn(side's gait phase, side) -> right-side (yaw, pitch, roll); the left side is the
+        mirror image (x -> -x negates yaw and roll) half a stride later."""
         for side, shift, sign in (("Right", 0.0, 1.0), ("Left", np.pi, -1.0)):
             yaw, pitch, roll = fn(phi + shift, side)
             put(side + name, sign * yaw, pitch, sign * roll)
@@ -275,7 +276,7 @@ def _pose(
 
     for side, sign, cphase in (("Right", 1.0, g.curl_phase_r), ("Left", -1.0, g.curl_phase_l)):
         for k, digit in enumerate(_DIGITS):
-            # Fist closes and opens, pinky leading: 0 open .. 1 closed.
+            # Fist closes and opens (0 open .. 1 closed), thumb first, pinky last.
             rhythm = angle(2 * np.pi * g.curl_rate, cphase) - 0.25 * k
             fist = 0.5 * (1 - np.cos(rhythm)) * g.amp_curl
             if digit == "Thumb":
