@@ -66,3 +66,12 @@ def test_jitter_beyond_the_histogram_keeps_an_exact_max():
     d = j.as_dict()
     assert d["max_us"] == 10 * HIST_US
     assert d["p50_us"] == HIST_US - 1
+
+
+def test_trend_is_zero_for_steady_lateness_and_the_overshoot_for_a_growing_one():
+    steady, growing = JitterStats(), JitterStats()
+    for i in range(100):
+        steady.add(50_000 + (i % 3) * 1000)
+        growing.add(50_000 + i * 80_000)  # 80 us more every frame: a sleep-after-send loop
+    assert abs(steady.trend_ns_per_frame()) < 100
+    assert growing.trend_ns_per_frame() == pytest.approx(80_000)

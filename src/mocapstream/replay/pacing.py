@@ -73,9 +73,16 @@ class JitterStats:
         self.max_ns = 0
         self.last_ns = 0
         self.sum_ns = 0
+        # least-squares trend of lateness over the frame index (drift shows as a slope)
+        self._si = self._sii = self._sl = self._sil = 0.0
 
     def add(self, late_ns: int) -> None:
         late_ns = max(0, late_ns)
+        i = float(self.count)
+        self._si += i
+        self._sii += i * i
+        self._sl += late_ns
+        self._sil += i * late_ns
         us = late_ns // 1000
         self.hist[us if us < HIST_US else HIST_US - 1] += 1
         self.count += 1
@@ -83,6 +90,15 @@ class JitterStats:
         self.last_ns = late_ns
         if late_ns > self.max_ns:
             self.max_ns = late_ns
+
+    def trend_ns_per_frame(self) -> float | None:
+        """Slope of lateness against frame index: 0 for an absolute schedule, the per-frame
+        overshoot for a sleep-after-send loop."""
+        n = self.count
+        den = n * self._sii - self._si * self._si
+        if n < 3 or den == 0:
+            return None
+        return (n * self._sil - self._si * self._sl) / den
 
     def percentile_us(self, q: float) -> float | None:
         if self.count == 0:

@@ -689,6 +689,12 @@ class ReplayServer:
             if time.monotonic() > end or self._stop.wait(0.005):
                 break
 
+    def _trend_us_per_min(self) -> float | None:
+        slope = self._jitter.trend_ns_per_frame()
+        if slope is None or self.max_speed or not self.rate_hz:
+            return None
+        return round(slope * self.rate_hz * self.speed * 60 / 1000, 3)
+
     # --- results --------------------------------------------------------------------------
 
     def summary(self) -> dict:
@@ -727,6 +733,7 @@ class ReplayServer:
                              if elapsed and self._ticks > 1 else None),
             "jitter": self._jitter.as_dict(),
             "drift_us": self._jitter.as_dict()["drift_us"],
+            "drift_trend_us_per_min": self._trend_us_per_min(),
             "ended": self._ended,
             "error": None if self._error is None else str(self._error),
             "notes": list(self.notes),

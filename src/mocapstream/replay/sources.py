@@ -178,8 +178,12 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
             break
     if first is None:
         raise CaptureError(f"{path}: the capture holds no frames")
-    rate = infer_rate(first)
-    return Source(str(path), "records", rate, "recv times" if rate else None, opener,
+    rate, origin = infer_rate(first), "recv times"
+    if rate is None and kind == "csv":
+        from ..capture.csv_info import rate_from_name
+
+        rate, origin = rate_from_name(path), "file name"
+    return Source(str(path), "records", rate, origin if rate else None, opener,
                   first=first, rest=it)
 
 

@@ -1,0 +1,170 @@
+"""``mocapstream demo``: the main job on its bundled default, no suit needed.
+
+A replay server streams the bundled capture over loopback as Axis Studio broadcasts it, a
+receiver decodes it live (the same view as ``mocapstream listen``), and a summary compares what
+was sent with what arrived. Exit status 0 only when every frame sent arrived, with no gaps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+HELP = "Replay the bundled capture to a receiver on loopback and show it live, then a summary."
+
+DEFAULT_FIXTURE = "walk-60hz.csv.gz"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seconds", type=float, default=5.0, metavar="S",
+                        help="how long to stream (default 5; Ctrl-C stops earlier)")
+    parser.add_argument("--format", default="calc",
+                        help="wire format: calc (default), calc-legacy, bvh, bvh-legacy, "
+                        "bvh-string")
+    parser.add_argument("--capture", default=None, metavar="PATH",
+                        help=f"stream this capture instead of the bundled {DEFAULT_FIXTURE}")
+    parser.add_argument("--interval", type=float, default=1.0, metavar="S",
+                        help="live view refresh (default 1 s)")
+    parser.add_argument("--json", action="store_true",
+                        help="no live view; print the summary as one JSON object")
+
+
+def _fail(message: str) -> int:
+    print(f"mocapstream demo: {message}", file=sys.stderr)
+    return 2
+
+
+def summarize(replay: dict, stats: dict, skeleton_names: tuple[str, ...]) -> dict:
+    """Sent vs received, gaps and Lost rates: what the demo's exit status is decided on."""
+    streams = stats.get("streams", {})
+    received = sum(s["frames"] for s in streams.values())
+    gaps = sum(s["gaps"] for s in streams.values())
+    duplicates = sum(s["duplicates"] for s in streams.values())
+    malformed = stats.get("receiver", {}).get("malformed_total", 0)
+    lost_pct = None
+    worst: list[tuple[str, float]] = []
+    for s in streams.values():
+        if s.get("lost_pct") is not None:
+            lost_pct = s["lost_pct"]
+        rates = s.get("lost_rate") or []
+        pairs = [(skeleton_names[i], 100.0 * r) for i, r in enumerate(rates)
+                 if r is not None and r > 0]
+        worst = sorted(pairs, key=lambda p: -p[1])[:5]
+    sent = replay["frames_sent"]
+    ok = sent > 0 and received == sent and gaps == 0 and malformed == 0
+    return {
+        "ok": ok,
+        "frames_sent": sent,
+        "frames_received": received,
+        "gaps": gaps,
+        "duplicates": duplicates,
+        "malformed": malformed,
+        "lost_pct": lost_pct,
+        "lost_pct_by_segment": {name: round(p, 3) for name, p in worst},
+        "format": replay["format"],
+        "rate_hz": replay["rate_hz"],
+        "send_jitter_us": {k: replay["jitter"][k] for k in ("p50_us", "p99_us", "max_us")},
+        "latency_us": next(iter(streams.values()), {}).get("latency") if streams else None,
+    }
+
+
+def format_result(r: dict, *, where: str, capture: str) -> str:
+    j = r["send_jitter_us"]
+    lines = [
+        f"replayed {capture} as {r['format']} at {r['rate_hz']:g} Hz to {where}",
+        f"frames sent {r['frames_sent']}, received {r['frames_received']}, gaps {r['gaps']}, "
+        f"duplicates {r['duplicates']}, malformed {r['malformed']}",
+    ]
+    if r["lost_pct"] is None:
+        lines.append(f"Lost: not carried by {r['format']}")
+    else:
+        most = ", ".join(f"{n} {p:.1f} %" for n, p in r["lost_pct_by_segment"].items())
+        lines.append(f"Lost: {r['lost_pct']:.2f} % of segment-frames"
+                     + (f"; most: {most}" if most else ""))
+    if j["p50_us"] is not None:
+        lines.append(f"send jitter p50 {j['p50_us']:g} us, p99 {j['p99_us']:g} us")
+    lat = r.get("latency_us") or {}
+    if lat.get("p50_us") is not None:
+        lines.append(f"receive-to-delivery latency p50 {lat['p50_us']:g} us, "
+                     f"p99 {lat['p99_us']:g} us")
+    lines.append("OK: every frame sent was received, no gaps" if r["ok"] else
+                 "FAILED: frames sent and received differ, or gaps / malformed packets")
+    return "\n".join(lines)
+
+
+async def _main(args: argparse.Namespace) -> int:
+    import asyncio
+    import contextlib
+    import signal
+
+    from ..errors import MocapstreamError
+    from ..fixtures import path as fixture_path
+    from ..live import Receiver
+    from ..live.view import LiveView
+    from ..replay import ReplayServer
+    from ..skeleton import AXIS_STUDIO
+
+    capture: Any = args.capture or fixture_path(DEFAULT_FIXTURE)
+    label = args.capture or DEFAULT_FIXTURE
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    view = None if args.json else LiveView(title="mocapstream demo")
+    try:
+        rx = Receiver(udp=("127.0.0.1", 0), format=args.format, capacity=8192)
+    except ValueError as exc:
+        return _fail(str(exc))
+    try:
+        await rx.start()
+    except OSError as exc:
+        await rx.close()
+        return _fail(f"cannot listen on UDP 127.0.0.1: {exc.strerror or exc}")
+    rx.on_frame(lambda frames: None)  # delivery latency is measured at the callback
+    try:
+        server = ReplayServer(capture, udp=rx.bound_address, format=args.format, loop=True,
+                              duration=args.seconds)
+        async with server:
+            done = asyncio.ensure_future(server.wait_done())
+            while not done.done() and not stop.is_set():
+                stopper = asyncio.ensure_future(stop.wait())
+                await asyncio.wait({done, stopper}, timeout=args.interval,
+                                   return_when=asyncio.FIRST_COMPLETED)
+                stopper.cancel()
+                if view is not None and not done.done() and not stop.is_set():
+                    view.update(rx.stats())
+            if not done.done():
+                done.cancel()
+            elif done.exception() is not None:
+                raise done.exception()
+        replay = server.summary()
+        # everything sent is on loopback already: wait (bounded) until it has been read
+        with contextlib.suppress(TimeoutError):
+            await rx.wait_for_frames(replay["frames_sent"], timeout=2.0)
+        stats = rx.stats()
+    except (MocapstreamError, ValueError, OSError) as exc:
+        return _fail(str(exc))
+    finally:
+        host, port = rx.bound_address or ("127.0.0.1", 0)
+        await rx.close()
+    result = summarize(replay, stats, AXIS_STUDIO.names)
+    if args.json:
+        print(json.dumps({**result, "replay": replay, "receiver": stats}, default=str))
+    else:
+        assert view is not None
+        view.final(stats)
+        print(format_result(result, where=f"UDP {host}:{port} (loopback)", capture=label))
+    return 0 if result["ok"] else 1
+
+
+def run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    if not args.seconds > 0:
+        return _fail("--seconds must be positive")
+    if not args.interval > 0:
+        return _fail("--interval must be positive")
+    return asyncio.run(_main(args))

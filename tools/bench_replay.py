@@ -1,0 +1,138 @@
+#!/usr/bin/env python3
+"""Replay server benchmark: send-time jitter against the schedule, drift, and the highest
+sustained send rate, each next to a baseline measured in the same run.
+
+- Baseline pacing: the naive loop ``send(); time.sleep(1 / fps)``, measured against the same
+  absolute schedule (its lateness grows every frame: drift).
+- ReplayServer at 240 Hz (1 performer), at 960 frames/s (4 performers at 240 Hz), and at 240 Hz
+  from a CSV file (the streaming reader working in the same process).
+- Highest sustained rate: ReplayServer with ``max_speed`` (encode + faults + send per frame),
+  against a bare loop that only sends pre-encoded packets.
+
+Packets go over loopback UDP to a socket nobody reads (the kernel drops what overflows), so the
+figures are the sender's own. The machine is shared and noisy: compare within one run.
+Default run about 45 s; ``--seconds`` sets each paced run's length.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import socket
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+from mocapstream.codecs import calc
+from mocapstream.replay import ReplayServer
+from mocapstream.replay.pacing import JitterStats
+from mocapstream.synth import generate
+
+
+def sink() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+def naive(fps: float, seconds: float, packets_per_tick: int, target) -> dict:
+    """``send(); sleep(1/fps)``: lateness against t0 + i/fps."""
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    pkt = calc.encode(generate(1)[0])
+    j = JitterStats()
+    n = int(fps * seconds)
+    t0 = time.perf_counter_ns()
+    period = 1e9 / fps
+    for i in range(n):
+        now = time.perf_counter_ns()
+        j.add(now - (t0 + round(i * period)))
+        for _ in range(packets_per_tick):
+            tx.sendto(pkt, target)
+        time.sleep(1 / fps)
+    tx.close()
+    d = j.as_dict()
+    slope = j.trend_ns_per_frame() or 0.0
+    d["drift_trend_us_per_min"] = round(slope * fps * 60 / 1000, 1)
+    return d
+
+
+async def server(captures, fps: float, seconds: float, *, max_speed: bool = False,
+                 target) -> dict:
+    async with ReplayServer(captures, udp=target, fps=fps, loop=True, duration=seconds,
+                            max_speed=max_speed) as srv:
+        s = await srv.wait_done()
+    out = dict(s["jitter"])
+    out["drift_trend_us_per_min"] = s["drift_trend_us_per_min"]
+    out["frames"] = s["frames"]
+    out["send_rate_hz"] = s["send_rate_hz"]
+    out["frames_per_s"] = round(s["frames"] / s["duration_s"], 1) if s["duration_s"] else None
+    return out
+
+
+def bare_send(seconds: float, target) -> float:
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    pkt = calc.encode(generate(1)[0])
+    n = 0
+    end = time.perf_counter() + seconds
+    t0 = time.perf_counter()
+    while time.perf_counter() < end:
+        for _ in range(100):
+            tx.sendto(pkt, target)
+        n += 100
+    tx.close()
+    return n / (time.perf_counter() - t0)
+
+
+def row(name: str, d: dict) -> str:
+    return (f"{name:<44} p50 {d['p50_us']:>7} us  p99 {d['p99_us']:>7} us  "
+            f"max {d['max_us']:>8} us  end {d['drift_us']:>8} us  "
+            f"trend {d['drift_trend_us_per_min']!s:>9} us/min")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=6.0, help="length of each paced run")
+    ap.add_argument("--max-seconds", type=float, default=3.0, help="length of max-speed runs")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    rx = sink()
+    target = rx.getsockname()
+    res: dict = {}
+    one = generate(240 * 2, 240.0, seed=1)
+    four = [generate(240 * 2, 240.0, seed=k, avatar=k) for k in range(4)]
+    csv = Path(__file__).resolve().parents[1] / "fixtures" / "walk-240hz-lost.csv.gz"
+
+    res["naive_240"] = naive(240, args.seconds, 1, target)
+    res["server_240"] = asyncio.run(server(one, 240, args.seconds, target=target))
+    res["naive_960"] = naive(240, args.seconds, 4, target)
+    res["server_960_4x240"] = asyncio.run(server(four, 240, args.seconds, target=target))
+    if csv.is_file():
+        res["server_240_csv"] = asyncio.run(server(csv, 240, args.seconds, target=target))
+    res["bare_send_per_s"] = round(bare_send(args.max_seconds, target))
+    res["server_max"] = asyncio.run(server(one, 240, args.max_seconds, max_speed=True,
+                                           target=target))
+    rx.close()
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    print("send-time lateness against the absolute schedule (same run, same machine):")
+    print(row("baseline: send; sleep(1/240)      240 Hz", res["naive_240"]))
+    print(row("ReplayServer, 1 performer         240 Hz", res["server_240"]))
+    print(row("baseline: 4 sends; sleep(1/240)   960/s", res["naive_960"]))
+    print(row("ReplayServer, 4 performers x 240  960/s", res["server_960_4x240"]))
+    if "server_240_csv" in res:
+        print(row("ReplayServer, CSV file (streamed) 240 Hz", res["server_240_csv"]))
+    b, m = res["bare_send_per_s"], res["server_max"]["frames_per_s"]
+    print(f"highest sustained send rate: ReplayServer --max {m:,.0f} frames/s (calc, encode + "
+          f"send); bare sendto loop of one pre-encoded packet {b:,.0f}/s; ratio {m / b:.2f}")
+    n, s = res["naive_240"], res["server_240"]
+    print(f"p99 ratio server/baseline at 240 Hz: {s['p99_us'] / max(n['p99_us'], 1):.2f}; "
+          f"drift at end: server {s['drift_us']} us vs baseline {n['drift_us']} us")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
