@@ -528,6 +528,14 @@ def decode_into(
     if len(out) < n:
         raise ValueError(f"out holds {len(out)} poses, data has {n} frames")
     parts = [(_split(_payload(data, off, h), h), h) for off, h, _ in frames]
+    if n == 1:  # the common datagram: skip the stacking
+        (translation, euler, _), h = parts[0]
+        rec = out[0]
+        rec["avatar"], rec["timecode"] = h.avatar_index, h.timecode
+        rec["frame"] = -1 if h.frame_index is None else h.frame_index
+        rec["translation"], rec["euler"] = translation, euler
+        rec["quat"] = euler_to_quat(euler, order) if with_quat else np.nan
+        return 1
     dest = out[:n]
     euler = np.stack([p[0][1] for p in parts])
     dest["euler"] = euler
