@@ -130,7 +130,9 @@ class CsvSink:
 
         path = self.out if not self._paths else avatar_path(self.out, avatar)
         try:
-            w = CsvWriter(path, overwrite=self.overwrite, skeleton=self.skeleton)
+            # gzip level 1: 4x faster than the default 6 (5.9k against 1.4k frames/s here) for
+            # files about 25 % larger; a recorder must keep up in real time
+            w = CsvWriter(path, overwrite=self.overwrite, skeleton=self.skeleton, compresslevel=1)
         except FileExistsError:
             raise FileExistsError(f"{path} exists (pass --overwrite to replace it)") from None
         self._paths[avatar] = path
@@ -144,7 +146,8 @@ class CsvSink:
         if not np.any(avatars != first):
             (self._writers.get(first) or self._writer(first)).write(frames)
             return
-        for a in np.unique(avatars).tolist():
+        uniq, first_at = np.unique(avatars, return_index=True)
+        for a in uniq[np.argsort(first_at)].tolist():  # in order of appearance
             (self._writers.get(a) or self._writer(a)).write(frames[avatars == a])
 
     def flush(self) -> None:

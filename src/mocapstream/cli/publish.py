@@ -64,51 +64,57 @@ async def _main(args: argparse.Namespace) -> int:
     install_stop_signals(stop)
     started = time.monotonic()
     deadline = None if args.duration is None else started + args.duration
-    skipped = 0
+    names: dict[int, str] = {}
+    errors: list[BaseException] = []
     try:
         async with Receiver(**kwargs) as rx:
-            sub = rx.subscribe(policy="block")
+            done = asyncio.Event()
+
+            def on_frames(frames: Any) -> None:
+                """Runs in the receiver, once per receive batch: every frame, no queue between
+                (a subscription adds wake-ups and a copy per frame; the publisher copies anyway)."""
+                if done.is_set():
+                    return
+                if args.frames is not None:
+                    frames = frames[: args.frames - pub.frames_sent]
+                    if pub.frames_sent + len(frames) >= args.frames:
+                        done.set()
+                try:
+                    pub.publish(frames, name=names)
+                except Exception as exc:  # a callback error must reach the user, not vanish
+                    errors.append(exc)
+                    done.set()
+                    raise
+
+            remove = rx.on_frame(on_frames)
             print(
                 f"mocapstream publish: {source_label(args)} -> {pub.endpoint} (SNDHWM {pub.hwm})",
                 file=sys.stderr,
                 flush=True,
             )
-            names: dict[int, str] = {}
-            next_report = time.monotonic() + 1.0
             last_sent = 0
-            while not stop.is_set():
+            while not stop.is_set() and not done.is_set():
                 now = time.monotonic()
-                if deadline is not None and now >= deadline:
+                wait = 1.0 if deadline is None else min(1.0, deadline - now)
+                if wait <= 0:
                     break
-                if args.frames is not None and pub.frames_sent >= args.frames:
-                    break
-                if now >= next_report:
-                    names = source_names(rx.stats())
-                    if not args.quiet:
-                        _report(args, pub, rx.stats(), pub.frames_sent - last_sent)
-                    last_sent = pub.frames_sent
-                    next_report = now + 1.0
-                try:
-                    batch = await sub.read(4096, timeout=0.25)
-                except TimeoutError:
-                    continue
-                except Exception as exc:  # SubscriberOverrun: publishing fell behind
-                    lost = int(getattr(exc, "lost", 0))
-                    if not lost:
-                        raise
-                    skipped += lost
-                    print(f"mocapstream publish: {exc}", file=sys.stderr)
-                    continue
-                if not len(batch):
-                    break
-                if args.frames is not None:
-                    batch = batch[: args.frames - pub.frames_sent]
-                if not names or int(batch["avatar"][0]) not in names:
-                    names = source_names(rx.stats())
-                pub.publish(batch, name=names)
-            final = {"published": pub.stats(), "skipped": skipped, **rx.stats()}
+                stop_task = asyncio.ensure_future(stop.wait())
+                done_task = asyncio.ensure_future(done.wait())
+                await asyncio.wait({stop_task, done_task}, timeout=wait)
+                stop_task.cancel()
+                done_task.cancel()
+                stats = rx.stats()
+                names.update(source_names(stats))
+                if not args.quiet:
+                    _report(args, pub, stats, pub.frames_sent - last_sent)
+                last_sent = pub.frames_sent
+            remove()
+            final = {"published": pub.stats(), **rx.stats()}
     finally:
         pub.close()
+    if errors:
+        print(f"mocapstream publish: publishing failed: {errors[0]}", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(final, default=str), flush=True)
     return 0

@@ -20,6 +20,7 @@ message, so a hostile or broken message cannot make us allocate more than about
 from __future__ import annotations
 
 import json
+import struct
 from dataclasses import dataclass
 
 import msgpack
@@ -53,6 +54,9 @@ _UNPACK_LIMITS = {
     "max_ext_len": 0,
 }
 _REQUIRED = ("v", "avatar", "frame", "n", "data")
+_HEAD = struct.Struct("<qqqI")  # frame, recv_mono_ns, recv_wall_ns, avatar (FRAME_DTYPE head)
+_AVATAR_OFFSET = FRAME_DTYPE.fields["avatar"][1]
+_U32 = struct.Struct("<I")
 
 
 class EnvelopeVersionError(MocapstreamError):
@@ -101,29 +105,35 @@ def pack(
     seq: int = -1,
 ) -> bytes:
     """The payload of one message: a batch of one avatar's frames (1..MAX_FRAMES_PER_MESSAGE)."""
-    arr = np.asarray(frames)
+    arr = frames if isinstance(frames, np.ndarray) else np.asarray(frames)
     if arr.dtype != FRAME_DTYPE:
         raise TypeError(f"expected FRAME_DTYPE records, got dtype {arr.dtype}")
-    arr = arr.reshape(-1)
+    if arr.ndim != 1:
+        arr = arr.reshape(-1)
     n = len(arr)
     if not 0 < n <= MAX_FRAMES_PER_MESSAGE:
         raise ValueError(f"a message carries 1..{MAX_FRAMES_PER_MESSAGE} frames, got {n}")
-    first = arr[0]
-    if avatar is None:
-        avatar = int(first["avatar"])
+    # small batches: a copy (0.1 us) is cheaper than exporting a structured array's buffer (2 us)
+    if n <= 32 or not arr.flags.c_contiguous:
+        data: bytes | memoryview = arr.tobytes()
+    else:
+        data = arr.view(np.uint8).data
+    # the first record's leading fields straight from its bytes (field access on a numpy
+    # structured scalar costs a microsecond each)
+    frame, mono, wall, first_avatar = _HEAD.unpack_from(data)
     return _packer.pack(
         {
             "v": FORMAT_VERSION,
             "pub": pub,
             "seq": seq,
-            "avatar": int(avatar),
+            "avatar": first_avatar if avatar is None else int(avatar),
             "name": name,
-            "frame": int(first["frame"]),
+            "frame": frame,
             "n": n,
-            "recv_mono_ns": int(first["recv_mono_ns"]),
-            "recv_wall_ns": int(first["recv_wall_ns"]),
+            "recv_mono_ns": mono,
+            "recv_wall_ns": wall,
             "dtype": DTYPE_DESCR,
-            "data": arr.data if arr.flags.c_contiguous else arr.tobytes(),
+            "data": data,
         }
     )
 
@@ -182,12 +192,17 @@ def unpack(payload: bytes | memoryview, *, copy: bool = True) -> Envelope:
     if not isinstance(name, str) or len(name) > MAX_NAME_LEN:
         raise MalformedEnvelope("bad-field", "envelope field 'name' is not a short string")
     # bytearray: a writable byte-exact copy (ndarray.copy() leaves struct padding undefined)
-    frames = np.frombuffer(bytearray(data) if copy else data, dtype=FRAME_DTYPE)
     pub, seq = obj.get("pub", 0), obj.get("seq", -1)
     if not isinstance(pub, int) or not isinstance(seq, int):
         raise MalformedEnvelope("bad-field", "envelope fields 'pub' / 'seq' are not integers")
-    if np.any(frames["avatar"] != avatar):
+    if n == 1:
+        mismatch = _U32.unpack_from(data, _AVATAR_OFFSET)[0] != avatar
+    else:
+        avatars = np.ndarray((n,), "<u4", data, _AVATAR_OFFSET, (FRAME_DTYPE.itemsize,))
+        mismatch = bool((avatars != avatar).any())
+    if mismatch:
         raise MalformedEnvelope("bad-field", "records' avatar differs from the envelope's")
+    frames = np.frombuffer(bytearray(data) if copy else data, dtype=FRAME_DTYPE)
     return Envelope(avatar=avatar, name=name, frames=frames, pub=pub, seq=seq)
 
 

@@ -77,14 +77,16 @@ class GapCounter:
             else:
                 c.dropped += seq - c._next_seq
             c._next_seq = seq + n
-        numbers = frames["frame"]
         if n == 0:
             return
-        if n > 1 and (c.last_frame is None or int(numbers[0]) == c.last_frame + 1):
-            if np.all(np.diff(numbers) == 1):  # the usual case: a contiguous batch
-                c.last_frame = int(numbers[-1])
+        numbers = frames["frame"].tolist()
+        first = numbers[0]
+        last = c.last_frame
+        if last is None or first == last + 1:
+            if n == 1 or numbers == list(range(first, first + n)):  # the usual case
+                c.last_frame = numbers[-1]
                 return
-        for f in numbers.tolist():
+        for f in numbers:
             self._step(c, f)
 
     @staticmethod

@@ -1,0 +1,434 @@
+"""Fan-out and recording throughput, each next to a baseline measured in the same run.
+
+1. ZeroMQ end to end, three processes: a paced UDP sender of Calc packets (pre-encoded; the
+   replay server itself paces about 25k frames/s here) ->
+   ``mocapstream publish`` (receiver + publisher) -> a subscriber process counting frames,
+   gaps (frame numbers) and ZeroMQ drops (publisher sequence). Paced at increasing rates; the
+   figure is the highest rate delivered with zero gaps. Baseline: raw pyzmq PUB -> SUB of the
+   same 4.8 KB bytes between two processes (no receiver, no envelope).
+2. Recording: the ``mcap`` package's own unchunked writer storing the same bytes per frame
+   (baseline, no logic of ours) against ``McapWriter`` and against the whole recorder (queue,
+   writer thread, flushes) writing MCAP and CSV. CSV goal: 10 performers x 240 Hz = 2400 /s.
+
+Usage: ``python tools/bench_fanout.py [--rates 20000,50000,80000] [--seconds 3] [--quick]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import select
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+MOCAP = [sys.executable, "-m", "mocapstream"]
+
+
+# ---- subscriber process ------------------------------------------------------------------------
+
+
+def subscriber_main(url: str, expect: int, idle: float) -> None:
+    """Count frames of the measured run (after a 'warm-up' frame from another range)."""
+    from mocapstream.zmq import subscribe_blocking
+
+    sub = subscribe_blocking(url)
+    print("ready", flush=True)
+    n = 0
+    t_first = t_last = None
+    first_frame = None
+    while n < expect:
+        try:
+            b = sub.read(8192, timeout=idle if n else 60)
+        except TimeoutError:
+            break
+        now = time.perf_counter()
+        if int(b["frame"][0]) >= 10_000_000:  # warm-up frames: announce, don't count
+            print("warm", flush=True)
+            continue
+        if t_first is None:
+            t_first = now
+            first_frame = int(b["frame"][0])
+            base = sub.stats()
+        n += len(b)
+        t_last = now
+    s = sub.stats()
+    out = {
+        "frames": n,
+        "first_frame": first_frame,
+        "seconds": (t_last - t_first) if t_first else 0.0,
+        "gaps": s["gaps"] - base["gaps"] if t_first else 0,
+        "dropped": s["dropped"] - base["dropped"] if t_first else 0,
+        "malformed": s["malformed"],
+    }
+    print(json.dumps(out), flush=True)
+
+
+def raw_subscriber_main(url: str, expect: int) -> None:
+    import zmq
+
+    sock = zmq.Context.instance().socket(zmq.SUB)
+    sock.setsockopt(zmq.RCVHWM, 100_000)
+    sock.connect(url)
+    sock.setsockopt(zmq.SUBSCRIBE, b"")
+    print("ready", flush=True)
+    n = 0
+    t0 = None
+    while n < expect:
+        if not sock.poll(3000):
+            break
+        parts = sock.recv_multipart()
+        if parts[0] == b"warm":
+            print("warm", flush=True)
+            continue
+        if t0 is None:
+            t0 = time.perf_counter()
+        n += 1
+    dt = time.perf_counter() - t0 if t0 else 0.0
+    print(json.dumps({"frames": n, "seconds": dt}), flush=True)
+
+
+def sender_main(port: int, rate: float, n: int) -> None:
+    """Paced UDP sender of pre-encoded Calc frames (the replay server paces ~25k/s here)."""
+    import struct
+
+    from mocapstream.codecs import calc
+    from mocapstream.synth import generate
+
+    frames = generate(240, 240.0, seed=4)
+    templates = [bytearray(calc.encode(f)) for f in frames]
+    offset = calc.encode(generate(1, 240.0, start_frame=0x0A0B0C0D)[0]).find(
+        struct.pack("<I", 0x0A0B0C0D)
+    )
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+    addr = ("127.0.0.1", port)
+    pack_into = struct.pack_into
+    send = sock.sendto
+    t0 = time.perf_counter()
+    for i in range(n):
+        pkt = templates[i % 240]
+        pack_into("<I", pkt, offset, i)
+        send(pkt, addr)
+        if i & 31 == 31:
+            ahead = (i + 1) / rate - (time.perf_counter() - t0)
+            if ahead > 0.0005:
+                time.sleep(ahead)
+    dt = time.perf_counter() - t0
+    print(json.dumps({"frames_sent": n, "seconds": dt, "send_rate": n / dt}), flush=True)
+
+
+# ---- helpers -----------------------------------------------------------------------------------
+
+
+def free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_line(proc: subprocess.Popen, want: str, timeout: float = 60) -> str:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"process ended before {want!r}")
+        if want in line:
+            return line
+    raise RuntimeError(f"timed out waiting for {want!r}")
+
+
+def capture_file(tmp: Path, n: int = 2400) -> Path:
+    from mocapstream.capture.mcap import McapWriter
+    from mocapstream.synth import generate
+
+    path = tmp / "source.mcap"
+    with McapWriter(path, overwrite=True) as w:
+        w.write(generate(n, 240.0, seed=1))
+    return path
+
+
+# ---- 1. ZeroMQ end to end ----------------------------------------------------------------------
+
+
+def zmq_end_to_end(tmp: Path, capture: Path, rate: int, seconds: float) -> dict:
+    udp = free_port(socket.SOCK_DGRAM)
+    url = f"tcp://127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    n = int(rate * seconds)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    pub = subprocess.Popen(
+        [*MOCAP, "publish", "--udp", f"127.0.0.1:{udp}", "--bind", url, "--quiet"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    sub = subprocess.Popen(
+        [sys.executable, __file__, "--_subscriber", url, str(n)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    try:
+        line = pub.stderr.readline()
+        if "->" not in line:
+            raise RuntimeError(f"publisher did not start: {line}{pub.stderr.read()}")
+        wait_line(sub, "ready")
+        # warm-up: replay a few frames from another number range until the subscriber sees one
+        # (PUB/SUB drops everything sent before the subscription reached the publisher)
+        for _ in range(50):
+            _warm(udp)
+            ready, _, _ = select.select([sub.stdout], [], [], 0.3)
+            if ready and "warm" in sub.stdout.readline():
+                break
+        else:
+            raise RuntimeError("subscriber never joined")
+        t0 = time.perf_counter()
+        rep = subprocess.run(
+            [sys.executable, __file__, "--_sender", str(udp), str(rate), str(n)],
+            capture_output=True,
+            text=True,
+            env=env,
+        )
+        send_s = time.perf_counter() - t0
+        while True:
+            line = sub.stdout.readline()
+            if not line or line.startswith("{"):
+                break
+        result = json.loads(line) if line else {"frames": 0, "seconds": 0}
+    finally:
+        for p in (sub, pub):
+            p.terminate()
+        for p in (sub, pub):
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    replay = {}
+    if rep.returncode == 0 and rep.stdout.strip():
+        replay = json.loads(rep.stdout.strip().splitlines()[-1])
+    result["target_rate"] = rate
+    result["expected"] = n
+    result["sent"] = replay.get("frames_sent", 0)
+    result["send_rate"] = replay.get("send_rate", 0.0)
+    result["send_seconds"] = round(send_s, 2)
+    result["rate"] = result["frames"] / result["seconds"] if result["seconds"] else 0.0
+    result["missing"] = n - result["frames"]
+    return result
+
+
+def _warm(udp: int) -> None:
+    """A few Calc frames numbered 10,000,000+ straight over UDP (the subscriber skips them)."""
+    from mocapstream.codecs import calc
+    from mocapstream.synth import generate
+
+    f = generate(1, 240.0, start_frame=10_000_000)
+    pkt = calc.encode(f[0])
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(pkt, ("127.0.0.1", udp))
+
+
+def zmq_raw_baseline(count: int) -> dict:
+    import zmq
+
+    from mocapstream.record import FRAME_DTYPE
+
+    sock = zmq.Context.instance().socket(zmq.PUB)
+    sock.setsockopt(zmq.SNDHWM, 100_000)
+    sock.bind("tcp://127.0.0.1:*")
+    url = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+    sub = subprocess.Popen(
+        [sys.executable, __file__, "--_raw_subscriber", url, str(count)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        wait_line(sub, "ready")
+        while True:
+            sock.send_multipart([b"warm", b""])
+            ready, _, _ = select.select([sub.stdout], [], [], 0.05)
+            if ready and "warm" in sub.stdout.readline():
+                break
+        payload = bytes(FRAME_DTYPE.itemsize)
+        topic = b"avatar.0."
+        for _ in range(count):
+            sock.send_multipart([topic, payload])
+        while True:
+            line = sub.stdout.readline()
+            if not line or line.startswith("{"):
+                break
+        out = json.loads(line)
+    finally:
+        sub.kill()
+        sock.close(0)
+    out["rate"] = out["frames"] / out["seconds"] if out["seconds"] else 0.0
+    out["lost"] = count - out["frames"]
+    return out
+
+
+# ---- 2. recording ------------------------------------------------------------------------------
+
+
+def mcap_baseline(frames: np.ndarray, path: Path) -> float:
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    datas = [frames[i : i + 1].tobytes() for i in range(len(frames))]
+    times = frames["recv_wall_ns"].tolist()
+    t0 = time.perf_counter()
+    with open(path, "wb") as fh:
+        w = Writer(
+            fh,
+            use_chunking=False,
+            compression=CompressionType.NONE,
+            index_types=IndexType.METADATA,
+        )
+        w.start()
+        s = w.register_schema("frame", "x", b"")
+        c = w.register_channel("/avatar/0", "x", s)
+        for i, d in enumerate(datas):
+            w.add_message(c, times[i], d, times[i])
+            if i % 2000 == 1999:
+                fh.flush()
+        w.finish()
+    return len(frames) / (time.perf_counter() - t0)
+
+
+def mcap_ours(frames: np.ndarray, path: Path) -> float:
+    from mocapstream.capture.mcap import McapWriter
+
+    t0 = time.perf_counter()
+    with McapWriter(path, overwrite=True) as w:
+        for i in range(0, len(frames), 240):
+            w.write(frames[i : i + 240])
+    return len(frames) / (time.perf_counter() - t0)
+
+
+class _ListSource:
+    def __init__(self, frames: np.ndarray, batch: int) -> None:
+        self.frames, self.batch, self.pos = frames, batch, 0
+
+    async def read(self, n: int = 1024, timeout: float | None = None) -> np.ndarray:
+        b = self.frames[self.pos : self.pos + min(n, self.batch)]
+        self.pos += len(b)
+        return b.copy()
+
+
+def recorder_rate(frames: np.ndarray, path: Path) -> float:
+    from mocapstream.capture.recorder import open_sink, record
+
+    if path.exists():
+        path.unlink()
+    for p in path.parent.glob(path.name.split(".")[0] + ".avatar*"):
+        p.unlink()
+    sink = open_sink(path, overwrite=True)
+    t0 = time.perf_counter()
+    summary = asyncio.run(record(_ListSource(frames, 240), sink))
+    dt = time.perf_counter() - t0
+    assert summary["frames_written"] == len(frames)
+    return len(frames) / dt
+
+
+# ---- main --------------------------------------------------------------------------------------
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rates", default="20000,50000,70000", help="paced rates to try (frames/s)")
+    ap.add_argument("--seconds", type=float, default=3.0, help="seconds per paced rate")
+    ap.add_argument("--record-frames", type=int, default=40_000)
+    ap.add_argument("--quick", action="store_true", help="one rate, fewer frames")
+    ap.add_argument("--_subscriber", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--_raw_subscriber", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--_sender", nargs=3, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args._subscriber:
+        subscriber_main(args._subscriber[0], int(args._subscriber[1]), idle=3.0)
+        return 0
+    if args._sender:
+        sender_main(int(args._sender[0]), float(args._sender[1]), int(args._sender[2]))
+        return 0
+    if args._raw_subscriber:
+        raw_subscriber_main(args._raw_subscriber[0], int(args._raw_subscriber[1]))
+        return 0
+    rates = [int(r) for r in args.rates.split(",")]
+    if args.quick:
+        rates, args.seconds, args.record_frames = [50_000], 2.0, 15_000
+    import logging
+
+    from mocapstream.synth import generate
+
+    # the recording benchmark's source is infinitely fast: the recorder's "disk is not keeping
+    # up" warnings are expected there
+    logging.getLogger("mocapstream.record").setLevel(logging.ERROR)
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="bench_fanout_") as d:
+        tmp = Path(d)
+        capture = capture_file(tmp)
+        print("== ZeroMQ: UDP sender -> receiver + publisher -> subscriber process ==")
+        base = zmq_raw_baseline(100_000)
+        print(
+            f"baseline raw pyzmq PUB->SUB, 4808-byte messages: {base['rate']:,.0f} msg/s "
+            f"({base['lost']} lost of 100000)"
+        )
+        best = 0.0
+        for rate in rates:
+            r = zmq_end_to_end(tmp, capture, rate, args.seconds)
+            ok = r["gaps"] == 0 and r["dropped"] == 0 and r["missing"] == 0
+            if ok:
+                best = max(best, r["rate"])
+            print(
+                f"paced {rate:>7,}/s (sent at {r['send_rate']:,.0f}/s): delivered "
+                f"{r['frames']:,} of {r['expected']:,} "
+                f"at {r['rate']:,.0f} frames/s; gaps {r['gaps']}, zmq dropped {r['dropped']}, "
+                f"missing {r['missing']} {'OK' if ok else 'LOSS'} (ratio to raw baseline "
+                f"{r['rate'] / base['rate']:.2f})"
+            )
+        print(f"highest zero-gap rate through ZeroMQ: {best:,.0f} frames/s (goal >= 50,000)")
+
+        print("== recording (to a temporary directory) ==")
+        n = args.record_frames
+        frames = generate(min(n, 4800), 240.0, seed=2)
+        reps = -(-n // len(frames))
+        frames = np.concatenate([frames] * reps)[:n]
+        frames["frame"] = np.arange(n)
+        frames["recv_wall_ns"] = time.time_ns() + np.arange(n) * 416_667
+        # alternate baseline and ours three times; medians (the machine is noisy)
+        runs: dict[str, list[float]] = {"base": [], "ours": [], "rec": []}
+        for _ in range(3):
+            runs["base"].append(mcap_baseline(frames, tmp / "base.mcap"))
+            runs["ours"].append(mcap_ours(frames, tmp / "ours.mcap"))
+            runs["rec"].append(recorder_rate(frames, tmp / "rec.mcap"))
+        base_mcap, ours_mcap, rec = (float(np.median(runs[k])) for k in ("base", "ours", "rec"))
+        print(f"baseline mcap.Writer unchunked, same bytes: {base_mcap:,.0f} frames/s")
+        print(
+            f"McapWriter:                                 {ours_mcap:,.0f} frames/s "
+            f"({ours_mcap / base_mcap:.2f} of baseline; goal >= 0.80)"
+        )
+        print(
+            f"recorder -> MCAP (queue + writer thread):   {rec:,.0f} frames/s "
+            f"({rec / base_mcap:.2f} of baseline)"
+        )
+        ncsv = min(n, 12_000)
+        csv_rate = recorder_rate(frames[:ncsv], tmp / "rec.csv")
+        print(
+            f"recorder -> CSV:                            {csv_rate:,.0f} frames/s "
+            f"({csv_rate / 2400:.1f}x real time for 10 performers at 240 Hz; goal >= 1)"
+        )
+        csvgz = recorder_rate(frames[: ncsv // 2], tmp / "rec.csv.gz")
+        print(
+            f"recorder -> CSV.gz:                         {csvgz:,.0f} frames/s "
+            f"({csvgz / 2400:.1f}x real time)"
+        )
+    print(f"(total {time.perf_counter() - started:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
