@@ -249,3 +249,33 @@ def test_unreadable_files(tmp_path):
     broken.write_bytes(packed[: len(packed) // 2])
     with pytest.raises(BvhFormatError, match="cannot read"):
         read_bvh(broken)
+
+
+def test_reference_root_fills_pose_reference(tmp_path):
+    def channels(name: str) -> list[str]:
+        return ["Yrotation", "Xrotation", "Zrotation"] + (
+            ["Xposition", "Yposition", "Zposition"] if name == "Hips" else []
+        )
+
+    values = np.arange(2 * 180, dtype=np.float32).reshape(2, 180)
+    path = write_bvh(tmp_path / "plain.bvh", AXIS_STUDIO, channels, values)
+    text = path.read_text()
+    text = text.replace(
+        "ROOT Hips\n",
+        "ROOT Reference\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition "
+        "Yrotation Xrotation Zrotation\nJOINT Hips\n",
+    ).replace("MOTION\n", "}\nMOTION\n")
+    head, rows = text.split("Frame Time: 0.01\n")
+    rows = "".join(f"1 2 3 4 5 6 {row}\n" for row in rows.splitlines())
+    ref_path = tmp_path / "ref.bvh"
+    ref_path.write_text(head + "Frame Time: 0.01\n" + rows)
+    motion = read_bvh(ref_path)
+    assert motion.names[0] == "Reference" and motion.parents[1] == 0
+    (first, second) = list(motion.to_poses())
+    assert first.reference.tolist() == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    assert first.euler[0].tolist() == [0.0, 1.0, 2.0]  # Hips Y X Z after the reference
+    assert first.translation[0].tolist() == [3.0, 4.0, 5.0]
+    data = bvh.encode(second, with_disp=False, with_reference=True)
+    (back,) = bvh.decode(data)
+    assert back.reference.tolist() == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    assert np.array_equal(back.euler, second.euler)

@@ -548,18 +548,24 @@ def decode_into(
 
 
 def poses_to_array(poses: Iterable[Pose]) -> np.ndarray:
-    """Poses as a POSE_DTYPE array (frame -1 where the pose has no frame index)."""
+    """Poses as a POSE_DTYPE array (frame -1 where the pose has no frame index); quaternions
+    not yet computed are computed in one batch."""
     poses = list(poses)
     out = np.zeros(len(poses), dtype=POSE_DTYPE)
-    for rec, p in zip(out, poses, strict=True):
-        rec["avatar"] = p.avatar_index
-        rec["frame"] = -1 if p.frame_index is None else p.frame_index
-        rec["timecode"] = p.timecode
-        rec["recv_mono_ns"] = p.recv_mono_ns
-        rec["recv_wall_ns"] = p.recv_wall_ns
-        rec["translation"] = p.translation
-        rec["euler"] = p.euler
-        rec["quat"] = p.quat
+    if not poses:
+        return out
+    out["avatar"] = [p.avatar_index for p in poses]
+    out["frame"] = [-1 if p.frame_index is None else p.frame_index for p in poses]
+    out["timecode"] = [p.timecode for p in poses]
+    out["recv_mono_ns"] = [p.recv_mono_ns for p in poses]
+    out["recv_wall_ns"] = [p.recv_wall_ns for p in poses]
+    out["translation"] = np.stack([p.translation for p in poses])
+    out["euler"] = np.stack([p.euler for p in poses])
+    orders = {p.rotation_order for p in poses}
+    if len(orders) == 1 and all(p._quat is None for p in poses):
+        out["quat"] = euler_to_quat(out["euler"], orders.pop())
+    else:
+        out["quat"] = np.stack([p.quat for p in poses])
     return out
 
 
