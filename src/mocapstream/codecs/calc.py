@@ -122,7 +122,6 @@ _FLOAT_BYTE0 = _FIELD_OFFSETS[FLOAT_FIELDS[0]]
 _FLOAT_WORD0 = _FLOAT_BYTE0 // 4
 _FLOAT_WORDS = sum(N_SEGMENTS * c for c in _FIELD_COMPS.values())
 _REC_WORDS = FRAME_DTYPE.itemsize // 4
-_LOST_BYTE0 = _FIELD_OFFSETS["lost"]
 _ITEM = FRAME_DTYPE.itemsize
 _FIELD_BASE: dict[str, int] = {}
 _pos = 0
@@ -132,13 +131,12 @@ for _name in FLOAT_FIELDS:
     _FIELD_BASE[_name] = _pos
     _pos += N_SEGMENTS * _FIELD_COMPS[_name]
 assert _pos == _FLOAT_WORDS and _FLOAT_BYTE0 % 4 == 0 and _ITEM % 8 == 0
-_FIXED = struct.Struct("<qqqI")  # frame, recv_mono_ns, recv_wall_ns, avatar at offset 0
-assert [_FIELD_OFFSETS[n] for n in ("frame", "recv_mono_ns", "recv_wall_ns", "avatar")] == [
-    0,
-    8,
-    16,
-    24,
-]
+# frame, recv_mono_ns, recv_wall_ns, avatar, then the 59 Lost bytes: the record's first 87 bytes
+_FIXED = struct.Struct(f"<qqqI{N_SEGMENTS}s")
+_UNKNOWN_LOST = bytes([LOST_UNKNOWN]) * N_SEGMENTS
+_LOST_OK = b"\x00\x01"
+assert [_FIELD_OFFSETS[n] for n in ("frame", "recv_mono_ns", "recv_wall_ns", "avatar", "lost")
+        ] == [0, 8, 16, 24, 28]
 
 
 class _Plan(NamedTuple):
@@ -400,35 +398,48 @@ _FULL_LEN = HEADER_SIZE + N_SEGMENTS * _FULL_PLAN.block_size
 _FULL_KEY = (START_VALUE, END_VALUE, DEVICE_PNS, PNS_FULL_MASK, _FULL_LEN - HEADER_SIZE)
 
 
-def _write(data, off, h, plan, b, wf, j, recv_mono_ns, recv_wall_ns, skeleton, allow_nonfinite):
-    """Write one validated frame into record j, given flat u8 and float32 views of ``out``.
+def _lost_bytes(data: bytes, p0: int, plan: _Plan, skeleton: Skeleton) -> bytes:
+    """The 59 Lost bytes of the frame whose payload starts at ``p0``."""
+    n = plan.n
+    if plan.lost_col is None:
+        return _UNKNOWN_LOST
+    step = 4 * plan.block_words
+    s0 = p0 + 4 * plan.lost_col
+    stop = p0 + step * n
+    lo = data[s0:stop:step]
+    # u32 0/1, the usual case, checked on the bytes themselves: high bytes zero, low 0 or 1
+    if (data[s0 + 1:stop:step] == data[s0 + 2:stop:step] == data[s0 + 3:stop:step] == bytes(n)
+            and not lo.translate(None, _LOST_OK)):
+        return lo + _UNKNOWN_LOST[n:]
+    bw = plan.block_words
+    words = np.frombuffer(data, np.uint32, n * bw, p0)[plan.lost_col::bw]
+    return _lost_u8(words, skeleton).astype(np.uint8).tobytes() + _UNKNOWN_LOST[n:]
+
+
+def _write(data: bytes, off: int, h: tuple, plan: _Plan, out: np.ndarray, j: int,
+           recv_mono_ns: int, recv_wall_ns: int, skeleton: Skeleton, allow_nonfinite: bool):
+    """Write one validated frame into record j of the C-contiguous FRAME_DTYPE array ``out``.
 
     Floats move as float32 words by one index gather (bit patterns, NaN payloads included,
     are kept); fields the plan does not carry gather the NaN word appended to the wire.
     """
     n, bw = plan.n, plan.block_words
-    wire = np.frombuffer(data, np.float32, n * bw, off + HEADER_SIZE)
-    w0 = j * _REC_WORDS + _FLOAT_WORD0
-    region = wf[w0:w0 + _FLOAT_WORDS]
+    p0 = off + HEADER_SIZE
+    wire = np.frombuffer(data, np.float32, n * bw, p0)
+    region = np.frombuffer(out, np.float32, _FLOAT_WORDS, j * _ITEM + _FLOAT_BYTE0)
     if plan.full:
-        np.take(wire, plan.src, out=region, mode="wrap")
+        wire.take(plan.src, out=region, mode="wrap")
     else:
         ext = np.empty(n * bw + 1, np.float32)
         ext[:-1] = wire
         ext[-1] = np.nan
-        np.take(ext, plan.src, out=region, mode="wrap")
+        ext.take(plan.src, out=region, mode="wrap")
     if not allow_nonfinite:
         for a, z in plan.check:
             if not np.isfinite(region[a:z]).all():
                 _raise_nonfinite(plan, wire, skeleton)
-    b0 = j * _ITEM + _LOST_BYTE0
-    if plan.lost_col is None:
-        b[b0:b0 + N_SEGMENTS] = LOST_UNKNOWN
-    else:
-        b[b0:b0 + n] = _lost_u8(wire.view(np.uint32)[plan.lost_col::bw], skeleton)
-        if n < N_SEGMENTS:
-            b[b0 + n:b0 + N_SEGMENTS] = LOST_UNKNOWN
-    _FIXED.pack_into(b, j * _ITEM, h[8], recv_mono_ns, recv_wall_ns, h[6])
+    _FIXED.pack_into(out, j * _ITEM, h[8], recv_mono_ns, recv_wall_ns, h[6],
+                     _lost_bytes(data, p0, plan, skeleton))
 
 
 def decode_into(
@@ -447,15 +458,16 @@ def decode_into(
     returned, so a ring must not advance. The receive times are stamped into every frame.
     Raises ``ValueError`` (not a DecodeError) when ``out`` has room for fewer frames.
     """
+    if type(data) is not bytes:
+        data = bytes(data)  # a few hundred ns for a frame; slicing bytes below is cheapest
     if len(data) == _FULL_LEN and out.dtype == FRAME_DTYPE and out.flags.c_contiguous and len(
         out
     ):
         # One full PNS frame, the common datagram: same checks as _check, fewer calls.
         h = _HEADER.unpack_from(data, 0)
         if (h[0], h[13], h[9], h[10], h[5]) == _FULL_KEY and h[4] >= 2 and out.ndim == 1:
-            b = out[:1].view(np.uint8)
-            _write(data, 0, h, _FULL_PLAN, b, b.view(np.float32), 0, recv_mono_ns,
-                   recv_wall_ns, skeleton, allow_nonfinite)
+            _write(data, 0, h, _FULL_PLAN, out, 0, recv_mono_ns, recv_wall_ns, skeleton,
+                   allow_nonfinite)
             return 1
     frames = _scan(data, skeleton)
     k = len(frames)
@@ -469,10 +481,8 @@ def decode_into(
                     skeleton=skeleton, allow_nonfinite=allow_nonfinite)
         out[:k] = tmp
         return k
-    b = out[:k].view(np.uint8)
-    wf = b.view(np.float32)
     for j, (off, h, plan) in enumerate(frames):
-        _write(data, off, h, plan, b, wf, j, recv_mono_ns, recv_wall_ns, skeleton,
+        _write(data, off, h, plan, out, j, recv_mono_ns, recv_wall_ns, skeleton,
                allow_nonfinite)
     return k
 
@@ -484,16 +494,16 @@ def decode(
 
     Fields a frame does not carry are NaN, Lost not carried is LOST_UNKNOWN; receive times 0.
     """
+    if type(data) is not bytes:
+        data = bytes(data)
     if len(data) == _FULL_LEN:
         out = np.zeros(1, FRAME_DTYPE)
         decode_into(data, out, skeleton=skeleton, allow_nonfinite=allow_nonfinite)
         return out
     frames = _scan(data, skeleton)
     out = np.zeros(len(frames), FRAME_DTYPE)
-    b = out.view(np.uint8)
-    wf = b.view(np.float32)
     for j, (off, h, plan) in enumerate(frames):
-        _write(data, off, h, plan, b, wf, j, 0, 0, skeleton, allow_nonfinite)
+        _write(data, off, h, plan, out, j, 0, 0, skeleton, allow_nonfinite)
     return out
 
 
@@ -504,13 +514,13 @@ def decode_pnl(
 
     Works for PNS frames too (their extras carry only the unread tail word).
     """
+    if type(data) is not bytes:
+        data = bytes(data)
     frames = _scan(data, skeleton)
     out = np.zeros(len(frames), FRAME_DTYPE)
-    b = out.view(np.uint8)
-    wf = b.view(np.float32)
     extras = np.zeros(len(frames), PNL_EXTRAS_DTYPE)
     for j, (off, h, plan) in enumerate(frames):
-        _write(data, off, h, plan, b, wf, j, 0, 0, skeleton, allow_nonfinite)
+        _write(data, off, h, plan, out, j, 0, 0, skeleton, allow_nonfinite)
         e = extras[j]
         e["frame"], e["avatar"], e["device"] = h[8], h[6], plan.device
         e["time_kind"], e["n_segments"] = plan.time_kind, plan.n
@@ -666,7 +676,7 @@ def encode(
             lw *= LOST_F32_ONE
     buf = bytearray(HEADER_SIZE + plan.block_size * n)
     wire = np.frombuffer(buf, np.uint32, n * plan.block_words, HEADER_SIZE)
-    np.take(ext, plan.enc, out=wire, mode="wrap")
+    ext.take(plan.enc, out=wire, mode="wrap")
     if extras is not None:
         blocks = np.frombuffer(buf, block_dtype(dev, field_mask), n, HEADER_SIZE)
         for name in ("sensor_id", "compass", "temperature", "time", "unread0", "unread2",

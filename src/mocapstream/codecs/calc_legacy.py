@@ -15,9 +15,17 @@ from collections import namedtuple
 
 import numpy as np
 
-from ..record import FRAME_DTYPE, LOST_UNKNOWN, as_frames
+from ..record import FRAME_DTYPE, as_frames
 from ..skeleton import LEGACY, N_SEGMENTS, Skeleton
-from .calc import _FIELD_BASE, _FIXED, _FLOAT_WORD0, _FLOAT_WORDS, _ITEM, _LOST_BYTE0, _REC_WORDS
+from .calc import (
+    _FIELD_BASE,
+    _FIXED,
+    _FLOAT_BYTE0,
+    _FLOAT_WORD0,
+    _FLOAT_WORDS,
+    _ITEM,
+    _UNKNOWN_LOST,
+)
 from .errors import (
     BadDataCount,
     BadEndToken,
@@ -71,6 +79,17 @@ def _make_index(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 _INDEX = [None] + [_make_index(n) for n in range(1, N_SEGMENTS + 1)]
+
+
+def _make_src(n: int) -> np.ndarray:
+    """For each record float word, its wire float (n * 16 = the NaN appended to the wire)."""
+    src = np.full(_FLOAT_WORDS, n * FLOATS_PER_SEGMENT, np.intp)
+    s, d = _INDEX[n]
+    src[d] = s
+    return src
+
+
+_SRC = [None] + [_make_src(n) for n in range(1, N_SEGMENTS + 1)]
 
 
 def _hex2(b) -> str:
@@ -153,7 +172,7 @@ def _scan(data) -> list[tuple[int, tuple, int]]:
             return frames
 
 
-def _write(data, off, h, n, b, wf, j, recv_mono_ns, recv_wall_ns, skeleton, allow_nonfinite):
+def _write(data, off, h, n, out, j, recv_mono_ns, recv_wall_ns, skeleton, allow_nonfinite):
     wire = np.frombuffer(data, np.float32, n * FLOATS_PER_SEGMENT, off + HEADER_SIZE)
     if not allow_nonfinite and not np.isfinite(wire).all():
         bad = ~np.isfinite(wire.reshape(n, FLOATS_PER_SEGMENT))
@@ -162,14 +181,13 @@ def _write(data, off, h, n, b, wf, j, recv_mono_ns, recv_wall_ns, skeleton, allo
         name = WIRE_NAMES[[0, 0, 0, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 4, 4, 4][col]]
         label = skeleton.names[k] if k < len(skeleton.names) else "?"
         raise NonFiniteValue(f"calc-legacy: segment {k} ({label}): {name} is not finite")
-    src, dst = _INDEX[n]
-    w0 = j * _REC_WORDS + _FLOAT_WORD0
-    region = wf[w0:w0 + _FLOAT_WORDS]
-    region[:] = np.nan
-    region[dst] = wire[src]
-    b0 = j * _ITEM + _LOST_BYTE0
-    b[b0:b0 + N_SEGMENTS] = LOST_UNKNOWN
-    _FIXED.pack_into(b, j * _ITEM, h[8], recv_mono_ns, recv_wall_ns, h[6])
+    src = _SRC[n]
+    region = np.frombuffer(out, np.float32, _FLOAT_WORDS, j * _ITEM + _FLOAT_BYTE0)
+    ext = np.empty(n * FLOATS_PER_SEGMENT + 1, np.float32)
+    ext[:-1] = wire
+    ext[-1] = np.nan
+    ext.take(src, out=region, mode="wrap")
+    _FIXED.pack_into(out, j * _ITEM, h[8], recv_mono_ns, recv_wall_ns, h[6], _UNKNOWN_LOST)
 
 
 def decode_into(
@@ -182,6 +200,8 @@ def decode_into(
     allow_nonfinite: bool = False,
 ) -> int:
     """Decode every frame in ``data`` into ``out[0:k]``; returns k (contract as calc's)."""
+    if type(data) is not bytes:
+        data = bytes(data)
     frames = _scan(data)
     k = len(frames)
     if out.dtype != FRAME_DTYPE or out.ndim != 1:
@@ -194,21 +214,19 @@ def decode_into(
                     skeleton=skeleton, allow_nonfinite=allow_nonfinite)
         out[:k] = tmp
         return k
-    b = out[:k].view(np.uint8)
-    wf = b.view(np.float32)
     for j, (off, h, n) in enumerate(frames):
-        _write(data, off, h, n, b, wf, j, recv_mono_ns, recv_wall_ns, skeleton, allow_nonfinite)
+        _write(data, off, h, n, out, j, recv_mono_ns, recv_wall_ns, skeleton, allow_nonfinite)
     return k
 
 
 def decode(data, *, skeleton: Skeleton = LEGACY, allow_nonfinite: bool = False) -> np.ndarray:
     """Every frame in ``data`` as FRAME_DTYPE records (mapping in the module docstring)."""
+    if type(data) is not bytes:
+        data = bytes(data)
     frames = _scan(data)
     out = np.zeros(len(frames), FRAME_DTYPE)
-    b = out.view(np.uint8)
-    wf = b.view(np.float32)
     for j, (off, h, n) in enumerate(frames):
-        _write(data, off, h, n, b, wf, j, 0, 0, skeleton, allow_nonfinite)
+        _write(data, off, h, n, out, j, 0, 0, skeleton, allow_nonfinite)
     return out
 
 
