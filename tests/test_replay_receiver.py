@@ -132,3 +132,26 @@ async def test_stop_early_leaves_nothing_running():
         assert srv.done and srv.summary()["ended"] == "stopped"
         assert all(not t.is_alive() for t in srv._threads)
         await asyncio.sleep(0)
+
+
+async def test_a_two_avatar_mcap_recording_replays_as_two_performers(tmp_path):
+    from mocapstream.capture.mcap import McapWriter
+
+    a, b = generate(120, 100.0, seed=1, avatar=3), generate(120, 100.0, seed=2, avatar=7)
+    for f in (a, b):  # recorded at 100 Hz
+        f["recv_mono_ns"] = 5 * 10**9 + np.arange(120) * 10_000_000
+        f["recv_wall_ns"] = 1_700_000_000 * 10**9 + np.arange(120) * 10_000_000
+    inter = np.empty(240, a.dtype)
+    inter[0::2], inter[1::2] = a, b
+    path = tmp_path / "session.mcap"
+    with McapWriter(path) as w:
+        w.write(inter)
+    async with Receiver(udp=("127.0.0.1", 0)) as rx:
+        async with ReplayServer(path, udp=rx.bound_address, speed=10) as srv:
+            s = await srv.wait_done(10)
+        await _settle(rx, 240)
+        assert s["performers"] == 2 and s["rate_hz"] == 100.0 and s["rate_origin"] == "recv times"
+        for avatar, src in ((0, a), (1, b)):  # avatars in ascending order of the recording's
+            got = rx.latest(120, avatar=avatar)
+            np.testing.assert_array_equal(got["frame"], src["frame"])
+            np.testing.assert_array_equal(got["bone_quat"], src["bone_quat"])

@@ -226,3 +226,38 @@ async def test_bad_captures_fail_before_sending(tmp_path, udp_sink):
     with pytest.raises(ValueError, match="unknown format"):
         ReplayServer(generate(2), format="nope")
     assert udp_sink.packets == []
+
+
+async def test_csv_streams_with_bounded_read_ahead(tmp_path, udp_sink):
+    from mocapstream.capture.csv import write_csv
+    from mocapstream.replay.server import CHUNK_TICKS, QUEUE_CHUNKS
+    from mocapstream.replay.sources import BATCH_FRAMES
+
+    n = 3000
+    path = tmp_path / "long.csv"
+    write_csv(path, generate(n, 60.0))
+    async with ReplayServer(path, udp=udp_sink.address, fps=50) as srv:
+        await udp_sink.wait(1)  # the first frame is out while most of the file is unread
+        reader = srv.sources[0].current
+        # what was read is bounded by the queue ahead of the schedule, not the file's size
+        bound = QUEUE_CHUNKS * CHUNK_TICKS + 4 * BATCH_FRAMES + len(udp_sink.packets)
+        assert reader.rows_read <= bound < n
+    assert srv.summary()["ended"] == "stopped"
+
+
+async def test_a_tcp_client_that_leaves_does_not_disturb_the_other():
+    frames = generate(400, 60.0)
+    async with ReplayServer(frames, tcp_listen=("127.0.0.1", 0), fps=400,
+                            wait_for_clients=2) as srv:
+        leaver = socket.create_connection(srv.tcp_address)
+        reader, writer = await asyncio.open_connection(*srv.tcp_address)
+        first = await asyncio.wait_for(reader.readexactly(10 * 5256), 10)
+        leaver.close()  # goes away mid-stream
+        rest = await asyncio.wait_for(reader.readexactly(390 * 5256), 20)
+        s = await srv.wait_done(10)
+        writer.close()
+    data = first + rest
+    got = np.concatenate([calc.decode(data[i : i + 5256]) for i in range(0, len(data), 5256)])
+    np.testing.assert_array_equal(got["frame"], frames["frame"])
+    closed = [c for c in s["tcp"]["clients"] if c["closed"]]
+    assert len(closed) == 1 and "send failed" in closed[0]["closed"]

@@ -40,7 +40,7 @@ from ..skeleton import AXIS_STUDIO, Skeleton
 from .faults import FAULT_KINDS, FaultConfig, FaultInjector, FrameNumbering
 from .pacing import JitterStats, Schedule, wait_until
 from .packets import BVH_FORMATS, Packetizer, check_format, renumber_poses
-from .sources import DEFAULT_RATE_HZ, CaptureError, Source, open_source
+from .sources import DEFAULT_RATE_HZ, CaptureError, Source, open_sources
 
 #: Ticks (one packet per performer each) per queue item, and queue items held ahead.
 CHUNK_TICKS = 16
@@ -352,7 +352,7 @@ class ReplayServer:
 
     def _open_sources(self) -> None:
         for capture in self._captures:
-            self.sources.append(open_source(capture))
+            self.sources.extend(open_sources(capture))
         kinds = {s.kind for s in self.sources}
         if "poses" in kinds and self.format not in BVH_FORMATS:
             bvh = next(s.name for s in self.sources if s.kind == "poses")

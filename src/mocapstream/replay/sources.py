@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import MocapstreamError
-from ..record import FRAME_DTYPE, as_frames
+from ..record import as_frames
 
 #: Rate used when neither an option nor the capture says: Axis Studio's common broadcast rate.
 DEFAULT_RATE_HZ = 60.0
@@ -47,23 +47,27 @@ class Source:
     first: Batch | None = None
     rest: Iterator[Batch] | None = None
     info: dict = field(default_factory=dict)
+    current: Any = None  # the reader in use (for introspection: rows read so far)
 
     def batches(self) -> Iterator[Batch]:
         """The capture from its start; the first call reuses the batch read while opening."""
         if self.rest is not None:
             first, rest = self.first, self.rest
             self.first = self.rest = None
+            self.current = rest
             if first is not None:
                 yield first
             yield from rest
         else:
-            yield from self.opener()
+            self.current = self.opener()
+            yield from self.current
 
     def close(self) -> None:
         rest, self.rest, self.first = self.rest, None, None
-        close = getattr(rest, "close", None)
-        if close is not None:
-            close()
+        for it in (rest, self.current):
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()
 
 
 def infer_rate(frames: np.ndarray) -> float | None:
@@ -103,14 +107,15 @@ def _array_batches(frames: np.ndarray, size: int) -> Iterator[np.ndarray]:
         yield frames[i : i + size]
 
 
-def _mcap_batches(path: Path) -> Iterator[np.ndarray]:
+def _mcap_batches(path: Path, size: int, avatar: int | None = None) -> Iterator[np.ndarray]:
     from ..capture.mcap import read_mcap
 
-    for item in read_mcap(path):
-        arr = np.asarray(item)
-        if arr.dtype != FRAME_DTYPE:
-            raise CaptureError(f"{path}: MCAP messages are not frame records ({arr.dtype})")
-        yield arr.reshape(-1)
+    for item in read_mcap(path, batch_size=size):
+        arr = as_frames(np.asarray(item))
+        if avatar is not None:
+            arr = arr[arr["avatar"] == avatar]
+        if len(arr):
+            yield arr
 
 
 def _pose_batches(motion: Any, size: int) -> Iterator[list]:
@@ -124,6 +129,44 @@ def _pose_batches(motion: Any, size: int) -> Iterator[list]:
         yield batch
 
 
+def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES
+                 ) -> list[Source]:
+    """The performers in one capture: one, except for a recording (MCAP, array) that holds
+    several avatars, which becomes one source per avatar (ascending), each reading its own."""
+    src = open_source(capture, batch_frames=batch_frames)
+    if src.kind != "records" or isinstance(capture, np.ndarray) or src.first is None:
+        if isinstance(capture, np.ndarray):
+            avatars = np.unique(as_frames(capture)["avatar"])
+            if len(avatars) > 1:
+                frames = as_frames(capture)
+                return [_array_source(frames[frames["avatar"] == a], batch_frames,
+                                      f"array avatar {a}") for a in avatars.tolist()]
+        return [src]
+    avatars = np.unique(src.first["avatar"]).tolist()
+    if len(avatars) == 1:
+        return [src]
+    src.close()
+    path = Path(capture)
+    out = []
+    for a in avatars:
+        it = _mcap_batches(path, batch_frames, a)
+        first = next(it)
+        rate = infer_rate(first)
+        out.append(Source(f"{path} avatar {a}", "records", rate, "recv times" if rate else None,
+                          lambda a=a: _mcap_batches(path, batch_frames, a), first=first,
+                          rest=it))
+    return out
+
+
+def _array_source(frames: np.ndarray, batch_frames: int, name: str = "array") -> Source:
+    src = Source(name, "records", infer_rate(frames), None,
+                 lambda: _array_batches(frames, batch_frames))
+    if src.rate_hz is not None:
+        src.rate_origin = "recv times"
+    src.info["frames"] = len(frames)
+    return src
+
+
 def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES
                 ) -> Source:
     """Open and check one capture (reads its first batch). Raises the reader's error."""
@@ -131,12 +174,7 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
         frames = as_frames(capture)
         if len(frames) == 0:
             raise CaptureError("the capture array holds no frames")
-        src = Source("array", "records", infer_rate(frames), None,
-                     lambda: _array_batches(frames, batch_frames))
-        if src.rate_hz is not None:
-            src.rate_origin = "recv times"
-        src.info["frames"] = len(frames)
-        return src
+        return _array_source(frames, batch_frames)
 
     path = Path(capture)
     kind = _kind_of(path)
@@ -167,7 +205,7 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
     else:
 
         def opener() -> Iterator[np.ndarray]:
-            return _mcap_batches(path)
+            return _mcap_batches(path, batch_frames)
 
     it = opener()
     first = None
@@ -188,4 +226,4 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
 
 
 __all__ = ["BATCH_FRAMES", "DEFAULT_RATE_HZ", "CaptureError", "Source", "infer_rate",
-           "open_source"]
+           "open_source", "open_sources"]
