@@ -482,6 +482,27 @@ def test_large_file_streams_in_bounded_batches(tmp_path: Path) -> None:
         assert batch["frame"][0] == last + 1
         last = int(batch["frame"][-1])
         # the reader holds one chunk plus one read block, never the file
-        assert len(reader._lines._buf) <= 256 * 20_000 + (4 << 20)
+        assert reader._lines.buffered <= 256 * 20_000 + (4 << 20)
     assert max(sizes) == 256 and sum(sizes) == n and all(s == 256 for s in sizes[:-1])
     assert last == n - 1 and reader.rows_read == n
+
+
+def test_all_lost_unknown_layout(tmp_path: Path) -> None:
+    """Streams without Lost (BVH) write empty Lost fields everywhere; they read back, fast."""
+    frames = random_frames(50, 4)
+    frames["lost"] = LOST_UNKNOWN
+    frames["sensor_gyro"][::3] = np.nan
+    p = tmp_path / "bvh.csv"
+    write_csv(p, frames)
+    assert_same(read_all(p, batch_size=20), frames)
+    frames["sensor_gyro"] = 0.5
+    q = tmp_path / "bvh2.csv"
+    write_csv(q, frames)
+    assert_same(read_all(q), frames)
+    lines = q.read_text().splitlines()
+    p2 = write_variant(tmp_path, set_field(lines, 9, "Head-Bone-Quat-z", "1,5"), "b2.csv")
+    e = error_of(p2)
+    assert e.line == 10 and "long row" in str(e)
+    p3 = write_variant(tmp_path, set_field(lines, 9, "Head-Sensor-Lost", "3"), "b3.csv")
+    e = error_of(p3)
+    assert (e.line, e.column) == (10, "Head-Sensor-Lost")

@@ -42,7 +42,7 @@ from ..record import FRAME_DTYPE, LOST_UNKNOWN, as_frames
 from ..skeleton import AXIS_STUDIO, Skeleton
 from ..skeleton import get as get_skeleton
 from .csv_columns import FIELD_SLICES, ColumnMap, header_line, map_header
-from .csv_text import format_rows, parse_fixed
+from .csv_text import format_rows, looks_fixed, parse_fixed
 
 PathLike = str | os.PathLike
 
@@ -51,9 +51,7 @@ _BOM = b"\xef\xbb\xbf"
 _READ_SIZE = 1 << 20
 #: A line longer than this is not a capture row (1240 columns are ~20 KB).
 MAX_LINE_BYTES = 16 << 20
-#: Stands in for empty fields before numpy parses a chunk: not a valid Lost, Frame-No or
-#: float32 value, so wherever it lands outside a Lost column the checks reject it.
-_EMPTY = b"-7e300"
+#: What an empty Lost field parses to before the checks turn it into LOST_UNKNOWN.
 _EMPTY_VALUE = -7e300
 _FLOAT_RE = re.compile(rb"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|(?i:nan|inf|infinity))")
 #: Finite values from here on round to float32 infinity (float32 max plus half an ulp).
@@ -77,94 +75,108 @@ def _open_bytes(path: PathLike) -> tuple[Any, Any]:
 class _Lines:
     """Whole lines from a byte stream, ``k`` at a time, with their 1-based line numbers.
 
-    Holds at most one chunk plus one read. Blank lines are only allowed at the end of the
-    file (an exported file may end with several newlines); one in the middle is an error.
+    Reads straight into one reused buffer (``readinto``, no copies) that grows to about one
+    chunk plus one read, whatever the file's size. Chunks are memoryviews into it, valid until
+    the next ``take``. Blank lines are only allowed at the end of the file (an exported file
+    may end with several newlines); one in the middle is an error.
     """
 
     def __init__(self, stream: Any, path: str) -> None:
         self._stream = stream
         self._path = path
-        self._buf = b""
-        self._pos = 0  # start of the unconsumed bytes in _buf
+        self._buf = bytearray()
+        self._start = 0  # unconsumed bytes are _buf[_start:_end]
+        self._end = 0
         self._eof = False
-        self._line_bytes = 0  # typical line length seen so far, to size reads
+        self._line_bytes = 0  # longest average line length seen, to size reads
         self.next_line = 1  # number of the next line to hand out
+
+    @property
+    def buffered(self) -> int:
+        """Bytes of buffer held (for tests of bounded memory)."""
+        return len(self._buf)
 
     def _fill(self, want: int = 0) -> bool:
         """Read at least ``want`` more bytes (or a block); False when nothing was added."""
         if self._eof:
             return False
+        buf, start, end = self._buf, self._start, self._end
+        rest = end - start
+        if start:
+            buf[:rest] = buf[start:end]
+            self._start, self._end = 0, rest
+        size = max(_READ_SIZE, want)
+        if len(buf) < rest + size:
+            buf.extend(bytes(rest + size - len(buf)))
         try:
-            data = self._stream.read(max(_READ_SIZE, want))
+            with memoryview(buf) as mv:
+                got = self._stream.readinto(mv[rest : rest + size])
         except (EOFError, OSError, zlib.error) as exc:
             raise CsvFormatError(
                 f"cannot read the file ({exc})", path=self._path, line=self.next_line
             ) from None
-        rest = self._buf[self._pos :]
-        self._pos = 0
-        if not data:
+        if not got:
             self._eof = True
-            if rest and not rest.endswith(b"\n"):
-                self._buf = rest + b"\n"  # last line without newline
+            if rest and buf[rest - 1] != 10:
+                buf[rest : rest + 1] = b"\n"  # last line without newline
+                self._end = rest + 1
                 return True
-            self._buf = rest
             return False
-        self._buf = rest + data
+        self._end = rest + got
         return True
 
     def _skip_blank(self) -> None:
         """Drop blank lines at the front; error unless only blank lines follow to the end."""
         first_blank = None
         while True:
-            buf, pos = self._buf, self._pos
-            if len(buf) - pos < 2 and self._fill():
+            if self._end - self._start < 2 and self._fill():
                 continue
-            head = buf[pos : pos + 2]
+            head = bytes(self._buf[self._start : min(self._start + 2, self._end)])
             if head[:1] == b"\n" or head == b"\r\n":
                 if first_blank is None:
                     first_blank = self.next_line
-                self._pos += 1 if head[:1] == b"\n" else 2
+                self._start += 1 if head[:1] == b"\n" else 2
                 self.next_line += 1
                 continue
             break
-        if first_blank is not None and self._pos < len(self._buf):
+        if first_blank is not None and self._start < self._end:
             raise CsvFormatError("empty line inside the data", path=self._path, line=first_blank)
 
-    def take(self, k: int) -> tuple[bytes, int, int]:
+    def take(self, k: int) -> tuple[memoryview, int, int]:
         """(chunk of up to ``k`` whole non-blank lines, their count, number of the first line).
 
         An empty chunk means the end of the file.
         """
         self._skip_blank()
         first = self.next_line
-        start = pos = self._pos
         buf = self._buf
+        pos = self._start
         count = 0
         while count < k:
-            j = buf.find(b"\n", pos)
+            j = buf.find(b"\n", pos, self._end)
             if j < 0:
-                if len(buf) - pos > MAX_LINE_BYTES:
+                if self._end - pos > MAX_LINE_BYTES:
                     raise CsvFormatError(
                         f"line longer than {MAX_LINE_BYTES} bytes",
                         path=self._path,
                         line=first + count,
                     )
-                self._pos = start
+                shift = self._start
                 if not self._fill((k - count) * self._line_bytes + self._line_bytes // 2):
                     break
+                pos -= shift - self._start
                 buf = self._buf
-                pos -= start
-                start = 0
                 continue
             if j == pos or (j == pos + 1 and buf[pos] == 13):  # blank line: ends this chunk
                 break
             pos = j + 1
             count += 1
-        self._pos = pos
+        start = self._start
+        self._start = pos
         self.next_line += count
         if count:
             self._line_bytes = max(self._line_bytes, (pos - start) // count)
-        return buf[start:pos], count, first
+        return memoryview(buf)[start:pos], count, first
 
 
 def _frame_count_line(line: bytes) -> int | None:
@@ -212,7 +224,8 @@ class CsvReader:
 
     # -- header ---------------------------------------------------------------------------------
     def _read_header(self, skeleton: Skeleton | None) -> ColumnMap:
-        chunk, n, line = self._lines.take(1)
+        view, n, line = self._lines.take(1)
+        chunk = bytes(view)
         if n == 0:
             raise CsvFormatError("empty file: no header", path=self.path, line=line)
         if chunk.startswith(_BOM):
@@ -220,7 +233,8 @@ class CsvReader:
         count = _frame_count_line(chunk)
         if count is not None:
             self.declared_frames = count
-            chunk, n, line = self._lines.take(1)
+            view, n, line = self._lines.take(1)
+            chunk = bytes(view)
             if n == 0:
                 raise CsvFormatError(
                     "no header after the frame-count line", path=self.path, line=line
@@ -283,36 +297,32 @@ class CsvReader:
         self.close()
 
     # -- parsing --------------------------------------------------------------------------------
-    def _parse(self, chunk: bytes, n: int, first: int) -> np.ndarray:
-        cm = self.columns
-        if cm.canonical and not self._trailing_comma:
+    def _parse(self, chunk: memoryview, n: int, first: int) -> np.ndarray:
+        fixed = self.columns.canonical and not self._trailing_comma
+        if fixed:
             out = parse_fixed(chunk, n)
             if out is not None:
                 out["avatar"] = self.avatar
                 return out
-            # Frame-No gaining a digit changes the row length: parse each run of equal lengths
-            ends = np.flatnonzero(np.frombuffer(chunk, dtype=np.uint8) == 10)
-            if len(ends) == n and n > 1:
+            if looks_fixed(chunk) and n > 1:
+                # Frame-No gaining a digit changes the row length: parse each run of equal length
+                ends = np.flatnonzero(np.frombuffer(chunk, dtype=np.uint8) == 10)
                 lengths = np.diff(ends, prepend=-1)
                 cuts = np.flatnonzero(lengths[1:] != lengths[:-1]) + 1
-                if 0 < len(cuts) <= 8:
+                if len(ends) == n and 0 < len(cuts) <= 8:
                     parts = []
-                    bounds = [0, *cuts.tolist(), n]
-                    for a, b in itertools.pairwise(bounds):
-                        lo = int(ends[a - 1]) + 1 if a else 0
-                        part = chunk[lo : int(ends[b - 1]) + 1]
-                        parts.append(self._parse_general(part, b - a, first + a))
+                    for a, b in itertools.pairwise([0, *cuts.tolist(), n]):
+                        part = chunk[int(ends[a - 1]) + 1 if a else 0 : int(ends[b - 1]) + 1]
+                        rows = parse_fixed(part, b - a)
+                        if rows is None:
+                            rows = self._parse_general(bytes(part), b - a, first + a)
+                        else:
+                            rows["avatar"] = self.avatar
+                        parts.append(rows)
                     return np.concatenate(parts)
-        return self._parse_general(chunk, n, first, fixed_tried=True)
+        return self._parse_general(bytes(chunk), n, first)
 
-    def _parse_general(
-        self, chunk: bytes, n: int, first: int, fixed_tried: bool = False
-    ) -> np.ndarray:
-        if not fixed_tried and self.columns.canonical and not self._trailing_comma:
-            out = parse_fixed(chunk, n)
-            if out is not None:
-                out["avatar"] = self.avatar
-                return out
+    def _parse_general(self, chunk: bytes, n: int, first: int) -> np.ndarray:
         vals = self._parse_numpy(chunk, n)
         if vals is not None:
             out = self._records(vals, None)
@@ -332,15 +342,9 @@ class CsvReader:
         if self._trailing_comma:
             text = text.replace(b",\n", b"\n")
         vals = _loadtxt(text)
-        if vals is None and _EMPTY not in text:
-            # empty fields (unknown Lost): give them a stand-in value the checks can place
-            t = b"\n" + text
-            t = t.replace(b"\n,", b"\n" + _EMPTY + b",")
-            while b",," in t:
-                t = t.replace(b",,", b"," + _EMPTY + b",")
-            t = t.replace(b",\n", b"," + _EMPTY + b"\n")
-            if len(t) != len(text) + 1:
-                vals = _loadtxt(t[1:])
+        if vals is None:
+            # empty Lost fields (unknown): Python converters for those 59 columns only
+            vals = _loadtxt(text, {int(j): _lost_field for j in self.columns.lost})
         if vals is None or vals.shape != (n, self.columns.n_columns):
             return None
         return vals
@@ -455,7 +459,21 @@ def _unquote(name: str) -> str:
     return name
 
 
-def _loadtxt(text: bytes) -> np.ndarray | None:
+def _lost_field(text: str) -> float:
+    """Lost as loadtxt converter: empty is unknown; anything odd fails the 0/1 check later."""
+    v = _LOST_TEXT.get(text.strip())
+    if v is not None:
+        return v
+    try:
+        return float(text)
+    except ValueError:
+        return 2.0
+
+
+_LOST_TEXT = {"0": 0.0, "1": 1.0, "": _EMPTY_VALUE}
+
+
+def _loadtxt(text: bytes, converters: dict | None = None) -> np.ndarray | None:
     try:
         return np.loadtxt(
             io.BytesIO(text),
@@ -464,6 +482,7 @@ def _loadtxt(text: bytes) -> np.ndarray | None:
             dtype=np.float64,
             ndmin=2,
             encoding="latin-1",
+            converters=converters,
         )
     except ValueError:
         return None
@@ -503,6 +522,8 @@ class CsvWriter:
     """
 
     _BUFFER_BYTES = 1 << 20
+    #: Rows formatted at a time: bounds the temporaries (~20 KB a row) whatever ``write`` gets.
+    _ROWS_PER_FORMAT = 256
 
     def __init__(
         self,
@@ -532,10 +553,10 @@ class CsvWriter:
         if self._closed:
             raise ValueError("write to a closed CsvWriter")
         batch = as_frames(frames)
-        if len(batch) == 0:
-            return
-        self._append(format_rows(batch))
-        self.frames_written += len(batch)
+        for i in range(0, len(batch), self._ROWS_PER_FORMAT):
+            part = batch[i : i + self._ROWS_PER_FORMAT]
+            self._append(format_rows(part))
+            self.frames_written += len(part)
 
     def _append(self, rows: np.ndarray) -> None:
         self._pending.append(rows)

@@ -244,31 +244,36 @@ def _format_rows(frames: np.ndarray, digits: np.ndarray) -> np.ndarray:
 
 # ---- fixed-layout parse ---------------------------------------------------------------------
 
-_TEMPLATES: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+_TEMPLATES: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 
 _FIELD_LO = np.frombuffer(b"+0.00000000e+00,", dtype=np.uint8).copy()
 _FIELD_HI = np.frombuffer(b"-9.99999999e-99,", dtype=np.uint8).copy()
 
 
-def _template(wf: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-byte (low, span) bounds, in ``byte - 48`` space, of a row with ``wf`` frame digits."""
-    t = _TEMPLATES.get(wf)
+def _template(wf: int, lost_width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-byte (low, span) bounds, in ``byte - 48`` space, of a row with ``wf`` frame digits.
+
+    ``lost_width`` 1: Lost is 0 or 1 in every segment; 0: Lost is empty (unknown) in all.
+    """
+    t = _TEMPLATES.get((wf, lost_width))
     if t is not None:
         return t
-    lo = np.empty(wf + 1 + N_SEGMENTS * SEGMENT_WIDTH, dtype=np.uint8)
+    sw = SEGMENT_WIDTH - 1 + lost_width
+    lo = np.empty(wf + 1 + N_SEGMENTS * sw, dtype=np.uint8)
     hi = np.empty_like(lo)
     lo[:wf], hi[:wf] = ord("0"), ord("9")
     lo[wf] = hi[wf] = ord(",")
-    seg_lo = lo[wf + 1 :].reshape(N_SEGMENTS, SEGMENT_WIDTH)
-    seg_hi = hi[wf + 1 :].reshape(N_SEGMENTS, SEGMENT_WIDTH)
-    seg_lo[:, 0], seg_hi[:, 0] = ord("0"), ord("1")
-    seg_lo[:, 1] = seg_hi[:, 1] = ord(",")
-    seg_lo[:, 2:] = np.tile(_FIELD_LO, FLOATS)
-    seg_hi[:, 2:] = np.tile(_FIELD_HI, FLOATS)
+    seg_lo = lo[wf + 1 :].reshape(N_SEGMENTS, sw)
+    seg_hi = hi[wf + 1 :].reshape(N_SEGMENTS, sw)
+    if lost_width:
+        seg_lo[:, 0], seg_hi[:, 0] = ord("0"), ord("1")
+    seg_lo[:, lost_width] = seg_hi[:, lost_width] = ord(",")
+    seg_lo[:, lost_width + 1 :] = np.tile(_FIELD_LO, FLOATS)
+    seg_hi[:, lost_width + 1 :] = np.tile(_FIELD_HI, FLOATS)
     lo[-1] = hi[-1] = ord("\n")
     lo48 = (lo.astype(np.int16) - 48).astype(np.uint8)
     span = (hi.astype(np.int16) - lo.astype(np.int16)).astype(np.uint8)
-    _TEMPLATES[wf] = (lo48, span)
+    _TEMPLATES[(wf, lost_width)] = (lo48, span)
     return lo48, span
 
 
@@ -317,7 +322,23 @@ def _decode_fields(f: np.ndarray, out: np.ndarray) -> bool:
     return not np.isinf(out).any()
 
 
-def parse_fixed(chunk: bytes, n_lines: int) -> np.ndarray | None:
+def _frame_width(chunk: bytes | memoryview) -> int:
+    return bytes(chunk[: MAX_FRAME_DIGITS + 1]).find(b",")
+
+
+def looks_fixed(chunk: bytes | memoryview) -> bool:
+    """Whether the first line has a fixed layout's length (cheap pre-check)."""
+    wf = _frame_width(chunk)
+    if wf < 1:
+        return False
+    for sw in (SEGMENT_WIDTH, SEGMENT_WIDTH - 1):
+        end = wf + N_SEGMENTS * sw
+        if len(chunk) > end and chunk[end] == 10:
+            return True
+    return False
+
+
+def parse_fixed(chunk: bytes | memoryview, n_lines: int) -> np.ndarray | None:
     """Records from ``n_lines`` whole rows in exactly the writer's layout, or None if not so.
 
     The rows must share one length and Frame-No width; every byte is checked against the
@@ -327,11 +348,16 @@ def parse_fixed(chunk: bytes, n_lines: int) -> np.ndarray | None:
     if n_lines <= 0 or len(chunk) % n_lines:
         return None
     line_len = len(chunk) // n_lines
-    wf = chunk.find(b",", 0, MAX_FRAME_DIGITS + 1)
-    if wf < 1 or line_len != wf + 1 + N_SEGMENTS * SEGMENT_WIDTH:
+    wf = _frame_width(chunk)
+    if wf < 1:
         return None
+    lost_width = line_len - (wf + 1 + N_SEGMENTS * (SEGMENT_WIDTH - 1))
+    if lost_width not in (0, N_SEGMENTS):
+        return None
+    lost_width //= N_SEGMENTS
+    sw = SEGMENT_WIDTH - 1 + lost_width
     a = np.frombuffer(chunk, dtype=np.uint8).reshape(n_lines, line_len)
-    lo48, span = _template(wf)
+    lo48, span = _template(wf, lost_width)
     out = np.zeros(n_lines, dtype=FRAME_DTYPE)
     vals = np.empty((BLOCK_ROWS, N_SEGMENTS, FLOATS), dtype=np.float32)
     d = np.empty((BLOCK_ROWS, line_len), dtype=np.uint8)
@@ -344,16 +370,16 @@ def parse_fixed(chunk: bytes, n_lines: int) -> np.ndarray | None:
         np.subtract(dk, lo48, out=ck)
         if not (ck <= span).all():
             return None
-        seg = dk[:, wf + 1 :].reshape(k, N_SEGMENTS, SEGMENT_WIDTH)
-        f = seg[:, :, 2:].reshape(k, N_SEGMENTS, FLOATS, FLOAT_WIDTH)
+        seg = dk[:, wf + 1 :].reshape(k, N_SEGMENTS, sw)
+        f = seg[:, :, lost_width + 1 :].reshape(k, N_SEGMENTS, FLOATS, FLOAT_WIDTH)
         if not _decode_fields(f, vk):
             return None
         blk = out[i0 : i0 + k]
         blk["frame"] = dk[:, :wf].astype(np.int64) @ powers
-        blk["lost"] = seg[:, :, 0]
+        blk["lost"] = seg[:, :, 0] if lost_width else LOST_UNKNOWN
         for name, first, count in FIELD_SLICES:
             blk[name] = vk[:, :, first : first + count]
     return out
 
 
-__all__ = ["check_writable", "format_floats", "format_rows", "parse_fixed"]
+__all__ = ["check_writable", "format_floats", "format_rows", "looks_fixed", "parse_fixed"]
