@@ -135,6 +135,10 @@ assert _pos == _FLOAT_WORDS and _FLOAT_BYTE0 % 4 == 0 and _ITEM % 8 == 0
 _FIXED = struct.Struct(f"<qqqI{N_SEGMENTS}s")
 _UNKNOWN_LOST = bytes([LOST_UNKNOWN]) * N_SEGMENTS
 _LOST_OK = b"\x00\x01"
+_LOST_OFF = 28
+_ZERO_WORD = bytes(4)
+_LOST_F32 = np.array([0, LOST_F32_ONE], dtype=np.uint32)
+_FRAME_AVATAR = struct.Struct("<q16xI")  # frame, (recv times), avatar
 assert [_FIELD_OFFSETS[n] for n in ("frame", "recv_mono_ns", "recv_wall_ns", "avatar", "lost")
         ] == [0, 8, 16, 24, 28]
 
@@ -155,7 +159,7 @@ class _Plan(NamedTuple):
     check: tuple  # (start, stop) runs of carried float words in the record's float run
     lost_col: int | None  # word of the Lost word within a block
     time_kind: int
-    # encode: for each wire word, its word in [record words, 59 Lost words, a zero word]
+    # encode: for each wire word, its word in [record words, a zero word]
     enc: np.ndarray
 
 
@@ -224,8 +228,7 @@ def _make_plan(device: int, mask: int, n: int, time_ok: bool) -> _Plan:
     layout = block_layout(device, mask)
     bw = sum(w for _, _, w, _ in layout)
     src = np.full(_FLOAT_WORDS, n * bw, dtype=np.intp)
-    zero = _REC_WORDS + N_SEGMENTS
-    enc = np.full(n * bw, zero, dtype=np.intp)
+    enc = np.full(n * bw, _REC_WORDS, dtype=np.intp)  # the zero word after the record
     runs = []
     lost_col = None
     seg = np.arange(n)[:, None]
@@ -239,8 +242,7 @@ def _make_plan(device: int, mask: int, n: int, time_ok: bool) -> _Plan:
             enc[wire_i] = _FLOAT_WORD0 + rec_i
             runs.append([base, base + n * words])
         elif kind == "lost":
-            lost_col = word
-            enc[np.arange(n) * bw + word] = _REC_WORDS + np.arange(n)
+            lost_col = word  # written after the gather, from the Lost bytes
     merged: list[list[int]] = []
     for a, b in sorted(runs):
         if merged and merged[-1][1] == a:
@@ -611,17 +613,20 @@ def encode(
     PNL_EXTRAS_DTYPE element; its ``time_kind`` adds bit 8 or 9); sensor ids come from
     ``extras`` (0 without).
     """
-    rec = np.ascontiguousarray(as_frames(frame))
+    rec = as_frames(frame)
     if len(rec) != 1:
         raise ValueError(f"encode takes one frame, got {len(rec)}")
     dev = _device_code(device)
     if version is None:
         version = DEFAULT_VERSION
-    if len(version) != 4 or not all(0 <= int(x) <= 255 for x in version):
-        raise ValueError(f"version must be 4 bytes (major, minor, revision, build), not {version}")
-    version = tuple(int(x) for x in version)
-    if version[0] < 2:
-        raise ValueError(f"version {_version_str(version)}: Calc needs major 2 or more")
+    else:
+        if len(version) != 4 or not all(0 <= int(x) <= 255 for x in version):
+            raise ValueError(
+                f"version must be 4 bytes (major, minor, revision, build), not {version}"
+            )
+        version = tuple(int(x) for x in version)
+        if version[0] < 2:
+            raise ValueError(f"version {_version_str(version)}: Calc needs major 2 or more")
     if extras is not None:
         extras = np.asarray(extras).reshape(-1)[0]
     if field_mask is None:
@@ -642,10 +647,10 @@ def encode(
         raise ValueError(f"lost_as must be 'u32' or 'f32', not {lost_as!r}")
     plan = _plan(dev, field_mask, n_segments, version)
     n = plan.n
+    raw = rec.tobytes()
     if not allow_nonfinite:
-        recf = rec.view(np.float32)
         for a, z in plan.check:
-            run = recf[_FLOAT_WORD0 + a:_FLOAT_WORD0 + z]
+            run = np.frombuffer(raw, np.float32, z - a, _FLOAT_BYTE0 + 4 * a)
             if not np.isfinite(run).all():
                 bad = a + int(np.flatnonzero(~np.isfinite(run))[0])
                 name = next(x for x in reversed(FLOAT_FIELDS) if _FIELD_BASE[x] <= bad)
@@ -654,29 +659,24 @@ def encode(
                     f"calc encode: segment {k}: {name} is not finite (allow_nonfinite=True "
                     "to send it, or a field mask without it)"
                 )
-    ext = np.empty(_REC_WORDS + N_SEGMENTS + 1, np.uint32)
-    ext[:_REC_WORDS] = rec.view(np.uint32)
-    ext[-1] = 0
+    buf = bytearray(HEADER_SIZE + plan.block_size * n)
+    wire = np.frombuffer(buf, np.uint32, n * plan.block_words, HEADER_SIZE)
+    np.frombuffer(raw + _ZERO_WORD, np.uint32).take(plan.enc, out=wire, mode="wrap")
     if plan.lost_col is not None:
-        lost = rec["lost"][0]
-        if lost[:n].max() > 1:
-            lost = lost.copy()
-            unknown = lost == LOST_UNKNOWN
-            if (~unknown & (lost > 1))[:n].any():
+        lost = raw[_LOST_OFF:_LOST_OFF + n]
+        if lost.translate(None, _LOST_OK):
+            arr = np.frombuffer(lost, np.uint8)
+            unknown = arr == LOST_UNKNOWN
+            if (~unknown & (arr > 1)).any():
                 raise ValueError("calc encode: Lost values must be 0, 1 or LOST_UNKNOWN")
-            if unknown[:n].any() and unknown_lost is None:
+            if unknown_lost is None:
                 raise ValueError(
                     "calc encode: Lost is unknown (255) and cannot be written; use a field "
                     "mask without bit 0, or unknown_lost=0"
                 )
-            lost[unknown] = 1 if unknown_lost else 0
-        lw = ext[_REC_WORDS:_REC_WORDS + N_SEGMENTS]
-        lw[:] = lost
-        if lost_as == "f32":
-            lw *= LOST_F32_ONE
-    buf = bytearray(HEADER_SIZE + plan.block_size * n)
-    wire = np.frombuffer(buf, np.uint32, n * plan.block_words, HEADER_SIZE)
-    ext.take(plan.enc, out=wire, mode="wrap")
+            lost = np.where(unknown, np.uint8(1 if unknown_lost else 0), arr).tobytes()
+        lw = np.frombuffer(lost, np.uint8)
+        wire[plan.lost_col::plan.block_words] = _LOST_F32[lw] if lost_as == "f32" else lw
     if extras is not None:
         blocks = np.frombuffer(buf, block_dtype(dev, field_mask), n, HEADER_SIZE)
         for name in ("sensor_id", "compass", "temperature", "time", "unread0", "unread2",
@@ -688,14 +688,19 @@ def encode(
                 ):
                     raise ValueError(f"calc encode: extras {name} is not finite")
                 blocks[name] = v
-    if "\0" in avatar_name:
-        raise ValueError("calc encode: an avatar name cannot hold NUL (the field is NUL-padded)")
-    # At most 32 bytes, cut at a character boundary.
-    name_b = avatar_name.encode("utf-8")[:32].decode("utf-8", "ignore").encode("utf-8")
+    name_b = b""
+    if avatar_name:
+        if "\0" in avatar_name:
+            raise ValueError(
+                "calc encode: an avatar name cannot hold NUL (the field is NUL-padded)"
+            )
+        # At most 32 bytes, cut at a character boundary.
+        name_b = avatar_name.encode("utf-8")[:32].decode("utf-8", "ignore").encode("utf-8")
+    number, avatar = _FRAME_AVATAR.unpack_from(raw, 0)
     _HEADER.pack_into(
         buf, 0, START_VALUE, version[3], version[2], version[1], version[0],
-        plan.block_size * n, int(rec["avatar"][0]), name_b, int(rec["frame"][0]) & 0xFFFFFFFF,
-        dev, field_mask, 0, 0, END_VALUE,
+        plan.block_size * n, avatar, name_b, number & 0xFFFFFFFF, dev, field_mask, 0, 0,
+        END_VALUE,
     )
     return bytes(buf)
 
