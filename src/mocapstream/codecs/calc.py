@@ -136,7 +136,7 @@ _FIXED = struct.Struct(f"<qqqI{N_SEGMENTS}s")
 _UNKNOWN_LOST = bytes([LOST_UNKNOWN]) * N_SEGMENTS
 _LOST_OK = b"\x00\x01"
 _LOST_OFF = 28
-_ZERO_WORD = bytes(4)
+_ZERO_TAIL = bytes(4 * (N_SEGMENTS + 1))
 _LOST_F32 = np.array([0, LOST_F32_ONE], dtype=np.uint32)
 _FRAME_AVATAR = struct.Struct("<q16xI")  # frame, (recv times), avatar
 assert [_FIELD_OFFSETS[n] for n in ("frame", "recv_mono_ns", "recv_wall_ns", "avatar", "lost")
@@ -159,7 +159,8 @@ class _Plan(NamedTuple):
     check: tuple  # (start, stop) runs of carried float words in the record's float run
     lost_col: int | None  # word of the Lost word within a block
     time_kind: int
-    # encode: for each wire word, its word in [record words, a zero word]
+    # encode: for each wire word, its word in [record words, 59 Lost words, a zero word]
+    # (replay.packets.encode_calc_batch relies on this layout)
     enc: np.ndarray
 
 
@@ -228,7 +229,8 @@ def _make_plan(device: int, mask: int, n: int, time_ok: bool) -> _Plan:
     layout = block_layout(device, mask)
     bw = sum(w for _, _, w, _ in layout)
     src = np.full(_FLOAT_WORDS, n * bw, dtype=np.intp)
-    enc = np.full(n * bw, _REC_WORDS, dtype=np.intp)  # the zero word after the record
+    zero = _REC_WORDS + N_SEGMENTS
+    enc = np.full(n * bw, zero, dtype=np.intp)
     runs = []
     lost_col = None
     seg = np.arange(n)[:, None]
@@ -242,7 +244,8 @@ def _make_plan(device: int, mask: int, n: int, time_ok: bool) -> _Plan:
             enc[wire_i] = _FLOAT_WORD0 + rec_i
             runs.append([base, base + n * words])
         elif kind == "lost":
-            lost_col = word  # written after the gather, from the Lost bytes
+            lost_col = word
+            enc[np.arange(n) * bw + word] = _REC_WORDS + np.arange(n)
     merged: list[list[int]] = []
     for a, b in sorted(runs):
         if merged and merged[-1][1] == a:
@@ -661,7 +664,8 @@ def encode(
                 )
     buf = bytearray(HEADER_SIZE + plan.block_size * n)
     wire = np.frombuffer(buf, np.uint32, n * plan.block_words, HEADER_SIZE)
-    np.frombuffer(raw + _ZERO_WORD, np.uint32).take(plan.enc, out=wire, mode="wrap")
+    # [record words, 59 Lost words, zero word]: the Lost words are written after the gather
+    np.frombuffer(raw + _ZERO_TAIL, np.uint32).take(plan.enc, out=wire, mode="wrap")
     if plan.lost_col is not None:
         lost = raw[_LOST_OFF:_LOST_OFF + n]
         if lost.translate(None, _LOST_OK):
