@@ -243,3 +243,58 @@ def test_convert_mcap_to_csv_and_back(tmp_path) -> None:
         timeout=60,
     )
     assert r.returncode == 2 and "exists" in r.stderr
+
+
+async def test_record_udp_from_the_replay_server(tmp_path) -> None:
+    import asyncio
+    import socket
+
+    from mocapstream import ReplayServer
+    from mocapstream.synth import generate
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "udp.mcap"
+    proc = recorder("--udp", f"127.0.0.1:{port}", "--out", str(out), "--frames", "400", "--json")
+    source = generate(400, 240.0, seed=9)
+    try:
+        line = await asyncio.wait_for(asyncio.to_thread(proc.stderr.readline), 30)
+        assert "->" in line, line
+        async with ReplayServer(source, udp=("127.0.0.1", port), fps=800.0) as server:
+            await server.wait_done(timeout=30)
+        stdout, stderr = await asyncio.to_thread(proc.communicate, timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, stderr
+    summary = json.loads(stdout)
+    assert summary["frames_written"] == 400 and summary["gaps"] == 0
+    cap = open_mcap(out)
+    got = concat(cap.batches())
+    assert cap.session["source"] == f"udp://127.0.0.1:{port}"
+    assert cap.session["wire_format"] == "calc" and cap.session["skeleton"] == "axis-studio"
+    np.testing.assert_array_equal(got["frame"], source["frame"])
+    np.testing.assert_array_equal(got["bone_quat"], source["bone_quat"])
+    assert np.all(got["recv_wall_ns"] > 0)
+
+
+def test_record_reports_an_address_in_use(tmp_path) -> None:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        r = subprocess.run(
+            [
+                *[sys.executable, "-m", "mocapstream", "record"],
+                "--udp",
+                f"127.0.0.1:{port}",
+                "--out",
+                str(tmp_path / "x.mcap"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+    assert r.returncode == 2 and "cannot receive" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "x.mcap").exists()  # no empty capture left in the way

@@ -71,5 +71,7 @@ async def test_publish_process_fans_out_every_frame() -> None:
     assert stats["gaps"] == 0 and stats["dropped"] == 0 and stats["malformed"] == 0
     np.testing.assert_array_equal(got["joint_posi"], source["joint_posi"][numbers % 480])
     watched = json.loads(out.strip().splitlines()[-1])
-    assert watched["received"] >= 500 and watched["malformed"] == 0
+    assert watched["receiver"]["frames"] >= 500 and watched["receiver"]["malformed_total"] == 0
+    assert watched["receiver"]["dropped"] == 0
+    assert watched["streams"]["0"]["gaps"] == 0
     assert proc.returncode == 0

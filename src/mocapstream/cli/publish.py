@@ -35,7 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    parser.add_argument("--json", action="store_true", help="print one JSON stats line a second")
+    parser.add_argument(
+        "--json", action="store_true", help="one JSON stats line a second (and a final one)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no periodic stats")
 
 
@@ -45,6 +47,8 @@ async def _main(args: argparse.Namespace) -> int:
     from mocapstream import Receiver
     from mocapstream.capture.recorder import source_names
     from mocapstream.zmq import DEFAULT_HWM, Publisher
+
+    from ._common import live_view
 
     try:
         pub = Publisher(
@@ -87,6 +91,11 @@ async def _main(args: argparse.Namespace) -> int:
                     raise
 
             remove = rx.on_frame(on_frames)
+            view = (
+                None
+                if args.quiet
+                else live_view(sys.stdout if args.json else sys.stderr, json_lines=args.json)
+            )
             print(
                 f"mocapstream publish: {source_label(args)} -> {pub.endpoint} (SNDHWM {pub.hwm})",
                 file=sys.stderr,
@@ -105,8 +114,10 @@ async def _main(args: argparse.Namespace) -> int:
                 done_task.cancel()
                 stats = rx.stats()
                 names.update(source_names(stats))
-                if not args.quiet:
-                    _report(args, pub, stats, pub.frames_sent - last_sent)
+                if view is not None:
+                    sent = pub.frames_sent - last_sent
+                    view.title = f"publish -> {pub.endpoint} {pub.frames_sent} sent ({sent}/s)"
+                    view.update({**stats, "published": pub.stats()})
                 last_sent = pub.frames_sent
             remove()
             final = {"published": pub.stats(), **rx.stats()}
@@ -118,19 +129,6 @@ async def _main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(final, default=str), flush=True)
     return 0
-
-
-def _report(args: argparse.Namespace, pub: Any, stats: dict, sent: int) -> None:
-    if args.json:
-        print(json.dumps({"published": pub.stats(), **stats}, default=str), flush=True)
-        return
-    parts = [f"published {pub.frames_sent} ({sent}/s)"]
-    for a, s in stats.get("streams", {}).items():
-        parts.append(f"avatar {a}: {s.get('rate_hz', 0):.0f} Hz gaps {s.get('gaps', 0)}")
-    malformed = stats.get("receiver", {}).get("malformed_total", 0)
-    if malformed:
-        parts.append(f"malformed {malformed}")
-    print("  ".join(parts), file=sys.stderr, flush=True)
 
 
 def run(args: argparse.Namespace) -> int:

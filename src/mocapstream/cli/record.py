@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
 from typing import Any
 
@@ -11,12 +13,10 @@ HELP = "Record a live stream to CSV (a file per avatar) or MCAP until Ctrl-C, --
 
 
 def host_port(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` (``[v6]:PORT``, or ``:PORT`` for all interfaces) for argparse."""
-    host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    host = host.strip("[]") or "0.0.0.0"
-    return host, int(port)
+    """``HOST:PORT`` (``[v6]:PORT``, ``:PORT`` or ``PORT`` for all interfaces) for argparse."""
+    from ._common import host_port_type
+
+    return host_port_type()(text)
 
 
 def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
@@ -30,10 +30,14 @@ def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
     parser.add_argument(
         "--format",
         default="calc",
-        help="wire format: calc, calc-legacy, bvh, bvh-legacy, bvh-string (default calc)",
+        choices=["calc", "calc-legacy", "bvh", "bvh-legacy", "bvh-string"],
+        help="wire format (default calc)",
     )
     parser.add_argument(
-        "--skeleton", default="axis-studio", help="segment order: axis-studio or legacy"
+        "--skeleton",
+        default="axis-studio",
+        choices=["axis-studio", "legacy"],
+        help="segment order the sender uses (default axis-studio)",
     )
 
 
@@ -108,17 +112,22 @@ async def _main(args: argparse.Namespace) -> int:
     stop = asyncio.Event()
     install_stop_signals(stop)
 
+    stats_of: list[Any] = [dict]  # the source's stats(), once it exists
+    try:
+        sink = open_sink(
+            args.out,
+            overwrite=args.overwrite,
+            metadata=session,
+            names=lambda: source_names(stats_of[0]()),
+            skeleton=args.skeleton,
+        )
+    except FileExistsError as exc:
+        print(f"mocapstream record: {exc}", file=sys.stderr)
+        return 2
+
     async def go(source: Any, stats: Any) -> dict:
-        try:
-            sink = open_sink(
-                args.out,
-                overwrite=args.overwrite,
-                metadata=session,
-                names=lambda: source_names(stats()),
-                skeleton=args.skeleton,
-            )
-        except FileExistsError as exc:
-            raise SystemExit(f"mocapstream record: {exc}") from None
+        stats_of[0] = stats
+        print(f"mocapstream record: {label} -> {args.out}", file=sys.stderr, flush=True)
         return await record(
             source,
             sink,
@@ -129,22 +138,30 @@ async def _main(args: argparse.Namespace) -> int:
             summary_extra=lambda: source_summary(stats()),
         )
 
-    if getattr(args, "zmq", None):
-        from mocapstream.zmq import subscribe
+    try:
+        if getattr(args, "zmq", None):
+            from mocapstream.zmq import subscribe
 
-        async with subscribe(args.zmq) as sub:
-            summary = await go(sub, sub.stats)
-    else:
-        from mocapstream import Receiver
-
-        kwargs: dict[str, Any] = {"format": args.format, "skeleton": args.skeleton}
-        if args.tcp:
-            kwargs["tcp"] = args.tcp
+            async with subscribe(args.zmq) as sub:
+                summary = await go(sub, sub.stats)
         else:
-            kwargs["udp"] = args.udp or ("0.0.0.0", 7012)
-        async with Receiver(**kwargs) as rx:
-            sub = rx.subscribe(policy="block")
-            summary = await go(sub, rx.stats)
+            from mocapstream import Receiver
+
+            kwargs: dict[str, Any] = {"format": args.format, "skeleton": args.skeleton}
+            if args.tcp:
+                kwargs["tcp"] = args.tcp
+            else:
+                kwargs["udp"] = args.udp or ("0.0.0.0", 7012)
+            async with Receiver(**kwargs) as rx:
+                sub = rx.subscribe(policy="block")
+                summary = await go(sub, rx.stats)
+    except BaseException:
+        if stats_of[0] is dict:  # never started: remove the empty capture again
+            sink.close({"frames_written": 0, "stop_reason": "failed to start"})
+            for path in {*sink.files().values(), str(getattr(sink, "path", ""))} - {""}:
+                with contextlib.suppress(OSError):
+                    os.unlink(path)
+        raise
     summary = {"out": args.out, "format": kind, "source": label, **summary}
     if args.json:
         print(json.dumps(summary), flush=True)
@@ -169,6 +186,16 @@ def _human(s: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from mocapstream.errors import MocapstreamError
     from mocapstream.live import run as run_loop
 
-    return run_loop(_main(args))
+    try:
+        return run_loop(_main(args))
+    except MocapstreamError as exc:  # the writer failed (disk full, ...)
+        print(f"mocapstream record: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # the source: address in use, cannot resolve, ...
+        print(
+            f"mocapstream record: cannot receive from {source_label(args)}: {exc}", file=sys.stderr
+        )
+        return 2

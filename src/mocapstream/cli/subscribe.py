@@ -1,13 +1,17 @@
-"""``mocapstream subscribe URL``: subscribe to a publisher and show per-avatar rate and loss."""
+"""``mocapstream subscribe URL``: subscribe to a publisher and show per-avatar rate and loss.
+
+The view is ``listen``'s (``mocapstream.live.view``): the subscription's counters are put in the
+receiver's stats shape, and ZeroMQ's own losses (frames the publisher sent that never arrived)
+are named in the title line, next to the frame-number gaps in the table.
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 
-HELP = "Subscribe to a mocapstream ZeroMQ publisher and print rate, gaps and drops per avatar."
+HELP = "Subscribe to a mocapstream ZeroMQ publisher and show rate, gaps and drops per avatar."
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -20,21 +24,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="one JSON stats line a second")
 
 
-def view(stats: dict, rates: dict[str, float]) -> str:
-    """One line: received, rate, gaps, ZeroMQ drops per avatar, malformed."""
-    parts = []
+def as_receiver_stats(stats: dict, rates: dict[str, float]) -> dict:
+    """A subscription's ``stats()`` in the shape ``Receiver.stats()`` has (for the live view)."""
+    streams = {}
     for a, s in stats.get("avatars", {}).items():
-        name = f" {s['name']!r}" if s.get("name") else ""
-        parts.append(
-            f"avatar {a}{name}: {s['received']} frames {rates.get(a, 0.0):.0f}/s "
-            f"gaps {s['gaps']} dropped {s['dropped']}"
-            + (f" restarts {s['restarts']}" if s["restarts"] else "")
-        )
-    if not parts:
-        parts.append(f"waiting for frames from {stats.get('url')}")
-    if stats.get("malformed"):
-        parts.append(f"malformed {stats['malformed']}")
-    return "  |  ".join(parts)
+        streams[a] = {
+            "avatar": int(a),
+            "name": s.get("name", ""),
+            "frames": s["received"],
+            "rate_hz": round(rates.get(a, 0.0), 1),
+            "gaps": s["gaps"],
+            "dropped": s["dropped"],
+            "duplicates": s["duplicates"],
+            "reordered": s["reordered"],
+            "restarts": s["restarts"],
+            "last_frame": s["last_frame"],
+        }
+    return {
+        "receiver": {
+            "format": f"zmq {stats.get('url', '')}",
+            "uptime_s": stats.get("elapsed_s", 0.0),
+            "frames": stats.get("received", 0),
+            "malformed": stats.get("malformed_by_kind", {}),
+            "malformed_total": stats.get("malformed", 0),
+            "dropped": stats.get("dropped", 0),
+        },
+        "streams": streams,
+    }
 
 
 async def _main(args: argparse.Namespace) -> int:
@@ -42,34 +58,30 @@ async def _main(args: argparse.Namespace) -> int:
 
     from mocapstream.zmq import EnvelopeVersionError, subscribe
 
+    from ._common import live_view
     from .record import install_stop_signals
 
     stop = asyncio.Event()
     install_stop_signals(stop)
     started = time.monotonic()
     deadline = None if args.duration is None else started + args.duration
-    tty = sys.stderr.isatty() and not args.json
+    view = live_view(sys.stdout if args.json else sys.stderr, json_lines=args.json)
     total = 0
     last: dict[str, int] = {}
     last_t = started
     next_report = started + 1.0
 
-    def report(final: bool = False) -> None:
+    def snapshot() -> dict:
         nonlocal last, last_t
         stats = sub.stats()
         now = time.monotonic()
         dt = max(now - last_t, 1e-9)
-        rates = {
-            a: (s["received"] - last.get(a, 0)) / dt for a, s in stats.get("avatars", {}).items()
-        }
-        last = {a: s["received"] for a, s in stats.get("avatars", {}).items()}
+        avatars = stats.get("avatars", {})
+        rates = {a: (s["received"] - last.get(a, 0)) / dt for a, s in avatars.items()}
+        last = {a: s["received"] for a, s in avatars.items()}
         last_t = now
-        if args.json:
-            print(json.dumps({**stats, "rates_hz": rates}), flush=True)
-        elif tty and not final:
-            print("\r\x1b[K" + view(stats, rates), end="", file=sys.stderr, flush=True)
-        else:
-            print(view(stats, rates), file=sys.stderr, flush=True)
+        view.title = f"subscribe: zeromq dropped {stats.get('dropped', 0)}"
+        return as_receiver_stats(stats, rates)
 
     async with subscribe(args.url, avatars=args.avatar) as sub:
         try:
@@ -80,7 +92,7 @@ async def _main(args: argparse.Namespace) -> int:
                 if args.frames is not None and total >= args.frames:
                     break
                 if now >= next_report:
-                    report()
+                    view.update(snapshot())
                     next_report = now + 1.0
                 try:
                     b = await sub.read(4096, timeout=min(0.25, max(next_report - now, 0.01)))
@@ -88,11 +100,9 @@ async def _main(args: argparse.Namespace) -> int:
                     continue
                 total += len(b)
         except EnvelopeVersionError as exc:
-            print(f"\nmocapstream subscribe: {exc}", file=sys.stderr)
+            print(f"mocapstream subscribe: {exc}", file=sys.stderr)
             return 3
-        if tty:
-            print(file=sys.stderr)
-        report(final=True)
+        view.final(snapshot())
     return 0
 
 
@@ -100,3 +110,6 @@ def run(args: argparse.Namespace) -> int:
     from mocapstream.live import run as run_loop
 
     return run_loop(_main(args))
+
+
+__all__ = ["as_receiver_stats"]
