@@ -19,8 +19,25 @@ from mocapstream.record import FLOAT_FIELDS, FRAME_DTYPE, LOST_UNKNOWN, concat
 from mocapstream.skeleton import AXIS_STUDIO, LEGACY
 
 SPECIALS = np.array(
-    [0.0, -0.0, np.nan, np.inf, -np.inf, 1e-45, -1e-45, 1.1754942e-38, 3.4028235e38,
-     -3.4028235e38, 1.0, -1.0, 0.1, 1e-10, 123456.789, 9.999999e-5, 1e38],
+    [
+        0.0,
+        -0.0,
+        np.nan,
+        np.inf,
+        -np.inf,
+        1e-45,
+        -1e-45,
+        1.1754942e-38,
+        3.4028235e38,
+        -3.4028235e38,
+        1.0,
+        -1.0,
+        0.1,
+        1e-10,
+        123456.789,
+        9.999999e-5,
+        1e38,
+    ],
     dtype=np.float32,
 )
 
@@ -70,11 +87,21 @@ def test_header_has_1240_columns_in_seed_order() -> None:
     names = column_names()
     assert len(names) == N_COLUMNS == 1240
     assert names[:8] == [
-        "Frame-No", "Hips-Sensor-Lost", "Hips-Sensor-Quat-x", "Hips-Sensor-Quat-y",
-        "Hips-Sensor-Quat-z", "Hips-Sensor-Quat-w", "Hips-Sensor-Gyro-x", "Hips-Sensor-Gyro-y",
+        "Frame-No",
+        "Hips-Sensor-Lost",
+        "Hips-Sensor-Quat-x",
+        "Hips-Sensor-Quat-y",
+        "Hips-Sensor-Quat-z",
+        "Hips-Sensor-Quat-w",
+        "Hips-Sensor-Gyro-x",
+        "Hips-Sensor-Gyro-y",
     ]
-    assert names[18:22] == ["Hips-Bone-Quat-x", "Hips-Bone-Quat-y", "Hips-Bone-Quat-z",
-                            "Hips-Bone-Quat-w"]
+    assert names[18:22] == [
+        "Hips-Bone-Quat-x",
+        "Hips-Bone-Quat-y",
+        "Hips-Bone-Quat-z",
+        "Hips-Bone-Quat-w",
+    ]
     assert names[22] == "RightUpLeg-Sensor-Lost"
     assert names[-1] == "LeftHandPinky3-Bone-Quat-w"
     assert "Neck1-Joint-Posi-x" in names
@@ -99,7 +126,10 @@ def test_round_trip_specials_exact(tmp_path: Path) -> None:
     # the special values as the contract spells them
     first_bone = 1 + 17  # Hips-Bone-Quat-x
     assert fields[first_bone : first_bone + 4] == [
-        "+0.00000000e+00", "-0.00000000e+00", "nan", "inf",
+        "+0.00000000e+00",
+        "-0.00000000e+00",
+        "nan",
+        "inf",
     ]
     assert text[4].split(",")[1] == ""  # Lost unknown -> empty field
 
@@ -391,15 +421,20 @@ def test_unknown_column(tmp_path, base_lines) -> None:
 
 
 def test_missing_columns_all_listed(tmp_path, base_lines) -> None:
-    drop = {field_index(n) for n in ("Hips-Sensor-Gyro-y", "LeftFoot-Sensor-Lost",
-                                     "LeftHandPinky3-Bone-Quat-w")}
-    lines = [",".join(f for j, f in enumerate(line.split(",")) if j not in drop)
-             for line in base_lines]
+    drop = {
+        field_index(n)
+        for n in ("Hips-Sensor-Gyro-y", "LeftFoot-Sensor-Lost", "LeftHandPinky3-Bone-Quat-w")
+    }
+    lines = [
+        ",".join(f for j, f in enumerate(line.split(",")) if j not in drop) for line in base_lines
+    ]
     p = write_variant(tmp_path, ["7", *lines])  # with a frame-count line: header on line 2
     e = error_of(p)
     assert e.line == 2 and e.column == "Hips-Sensor-Gyro-y"
-    assert "3 missing columns: Hips-Sensor-Gyro-y, LeftFoot-Sensor-Lost, " \
-           "LeftHandPinky3-Bone-Quat-w" in str(e)
+    assert (
+        "3 missing columns: Hips-Sensor-Gyro-y, LeftFoot-Sensor-Lost, "
+        "LeftHandPinky3-Bone-Quat-w" in str(e)
+    )
 
 
 def test_empty_file_and_count_line_only(tmp_path: Path) -> None:

@@ -92,7 +92,9 @@ def test_info_bad_file_one_line_exit_1(tmp_path: Path) -> None:
     p.write_text("\n".join(lines) + "\n")
     result = subprocess.run(
         [sys.executable, "-m", "mocapstream", "info", str(p)],
-        capture_output=True, text=True, timeout=60,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert result.returncode == 1
     assert result.stdout == ""
@@ -101,7 +103,9 @@ def test_info_bad_file_one_line_exit_1(tmp_path: Path) -> None:
     assert str(p) in err[0] and "line 4" in err[0] and "Hips-Sensor-Quat-x" in err[0]
     missing = subprocess.run(
         [sys.executable, "-m", "mocapstream", "info", str(tmp_path / "nope.csv")],
-        capture_output=True, text=True, timeout=60,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert missing.returncode == 1 and len(missing.stderr.strip().splitlines()) == 1
 

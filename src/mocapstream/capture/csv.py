@@ -42,7 +42,7 @@ from ..record import FRAME_DTYPE, LOST_UNKNOWN, as_frames
 from ..skeleton import AXIS_STUDIO, Skeleton
 from ..skeleton import get as get_skeleton
 from .csv_columns import FIELD_SLICES, ColumnMap, header_line, map_header
-from .csv_text import format_rows, looks_fixed, parse_fixed
+from .csv_text import check_writable, format_rows, looks_fixed, parse_fixed
 
 PathLike = str | os.PathLike
 
@@ -514,9 +514,10 @@ def read_csv(
 class CsvWriter:
     """Append FRAME_DTYPE batches to a capture CSV; ``.gz`` paths are gzip-compressed.
 
-    The file only ever receives whole rows: rows are formatted per ``write`` call and handed to
-    the OS in whole-row buffers (about 1 MiB), so a reader or a crash sees complete rows.
-    ``flush(fsync=False)`` hands everything over now (and, with ``fsync``, to the disk).
+    The file only ever receives whole rows: records are formatted in blocks of up to 256 (small
+    writes are gathered first) and handed to the OS in whole-row buffers of about 1 MiB, so a
+    reader or a crash sees complete rows. ``flush(fsync=False)`` formats and hands over
+    everything written so far (and, with ``fsync``, gets it to the disk).
     An existing file raises FileExistsError unless ``overwrite``. Not thread-safe: use one
     writer from one thread (a recorder's writer thread, off the event loop).
     """
@@ -545,6 +546,8 @@ class CsvWriter:
             )
         self._pending: list[Any] = []
         self._pending_bytes = 0
+        self._hold = np.empty(self._ROWS_PER_FORMAT, dtype=FRAME_DTYPE)
+        self._held = 0
         self._closed = False
         self._append(np.frombuffer(header_line(self.skeleton), dtype=np.uint8))
 
@@ -553,10 +556,27 @@ class CsvWriter:
         if self._closed:
             raise ValueError("write to a closed CsvWriter")
         batch = as_frames(frames)
-        for i in range(0, len(batch), self._ROWS_PER_FORMAT):
-            part = batch[i : i + self._ROWS_PER_FORMAT]
-            self._append(format_rows(part))
-            self.frames_written += len(part)
+        if len(batch):
+            check_writable(batch)  # fail in the caller's write, not in a later flush
+        cap = self._ROWS_PER_FORMAT
+        i = 0
+        while i < len(batch):
+            if self._held == 0 and len(batch) - i >= cap:  # whole blocks: no copy
+                self._append(format_rows(batch[i : i + cap]))
+                i += cap
+            else:  # small writes are gathered so that formatting runs on blocks
+                k = min(cap - self._held, len(batch) - i)
+                self._hold[self._held : self._held + k] = batch[i : i + k]
+                self._held += k
+                i += k
+                if self._held == cap:
+                    self._format_held()
+        self.frames_written += len(batch)
+
+    def _format_held(self) -> None:
+        if self._held:
+            self._append(format_rows(self._hold[: self._held]))
+            self._held = 0
 
     def _append(self, rows: np.ndarray) -> None:
         self._pending.append(rows)
@@ -579,6 +599,7 @@ class CsvWriter:
         """Hand every whole row written so far to the OS (a gzip stream gets a sync flush)."""
         if self._closed:
             return
+        self._format_held()
         self._drain()
         if self._gz is not None:
             self._gz.flush()
@@ -589,6 +610,7 @@ class CsvWriter:
         if self._closed:
             return
         try:
+            self._format_held()
             self._drain()
             if self._gz is not None:
                 self._gz.close()
