@@ -95,7 +95,10 @@ def test_a_bad_line_later_stops_with_the_message(tmp_path: Path):
     assert s["ended"] == "error" and "line 151" in s["error"]
     assert "line 151" in r.stderr
     sent = _drain(rx)
-    assert 0 < len(sent) == s["frames"] < 200
+    # every batch the reader delivered before the bad line went out (batches of BATCH_FRAMES)
+    from mocapstream.replay.sources import BATCH_FRAMES
+
+    assert 149 - BATCH_FRAMES < len(sent) == s["frames"] <= 149
 
 
 def test_port_in_use_and_unknown_host_are_one_line_each():

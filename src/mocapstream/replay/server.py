@@ -446,14 +446,19 @@ class ReplayServer:
         """Chunks of [packet, faultable]; the last frame of each pass is held back one chunk so
         that it can be marked unfaultable (the end of the stream, or a loop restart)."""
         held: list[list] | None = None
-        for chunk, pass_end in self._pass_packets(k, src):
-            if pass_end:
-                if held:
-                    held[-1][1] = False
-                continue
-            if held is not None:
+        try:
+            for chunk, pass_end in self._pass_packets(k, src):
+                if pass_end:
+                    if held:
+                        held[-1][1] = False
+                    continue
+                if held is not None:
+                    yield held
+                held = chunk
+        except Exception:
+            if held is not None:  # a bad line further on: what came before it still goes out
                 yield held
-            held = chunk
+            raise
         if held is not None:
             yield held
 
