@@ -261,3 +261,28 @@ async def test_a_tcp_client_that_leaves_does_not_disturb_the_other():
     np.testing.assert_array_equal(got["frame"], frames["frame"])
     closed = [c for c in s["tcp"]["clients"] if c["closed"]]
     assert len(closed) == 1 and "send failed" in closed[0]["closed"]
+
+
+async def test_ipv6_udp_target_and_tcp_listen():
+    if not socket.has_ipv6:
+        pytest.skip("no IPv6 on this machine")
+    rx = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
+    try:
+        rx.bind(("::1", 0))
+    except OSError as exc:
+        rx.close()
+        pytest.skip(f"no IPv6 loopback: {exc}")
+    rx.settimeout(10)
+    frames = generate(3, 60.0)
+    async with ReplayServer(frames, udp=("::1", rx.getsockname()[1]), max_speed=True) as srv:
+        await srv.wait_done(10)
+    got = [calc.decode(await asyncio.to_thread(rx.recv, 65536))[0] for _ in range(3)]
+    rx.close()
+    assert [int(g["frame"]) for g in got] == [0, 1, 2]
+    async with ReplayServer(frames, tcp_listen=("::1", 0), max_speed=True,
+                            wait_for_clients=1) as srv:
+        assert srv.tcp_address[0] == "::1"
+        reader, writer = await asyncio.open_connection(*srv.tcp_address)
+        data = await asyncio.wait_for(reader.readexactly(3 * 5256), 10)
+        writer.close()
+    assert calc.decode(data)["frame"].tolist() == [0, 1, 2]
