@@ -184,3 +184,29 @@ async def test_replaying_a_recording_and_recording_again_gives_the_same_frames(t
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
         if name != "lost":
             np.testing.assert_array_equal(a[name], source[name], err_msg=name)
+
+
+async def test_disk_too_slow_is_loud_and_counts_what_the_receiver_skipped(caplog) -> None:
+    from mocapstream import Receiver, ReplayServer
+    from mocapstream.synth import generate
+
+    sink = SlowSink(delay=0.02)  # a "disk" of about 50 writes a second
+    n = 3000
+    stop = asyncio.Event()
+    async with Receiver(udp=("127.0.0.1", 0), capacity=64, spill=64) as rx:
+        sub = rx.subscribe(policy="block")
+        task = asyncio.create_task(record(sub, sink, max_queue_frames=64, batch=16, stop=stop))
+        async with ReplayServer(generate(n, 240.0), udp=rx.bound_address, fps=3000.0) as server:
+            await server.wait_done(timeout=30)
+        await rx.wait_for_frames(n, timeout=10)
+        deadline = time.monotonic() + 60
+        while sub.available() and time.monotonic() < deadline:  # the recorder catches up
+            await asyncio.sleep(0.05)
+        stop.set()
+        summary = await asyncio.wait_for(task, 60)
+    written = concat(sink.got)
+    assert summary["skipped_by_receiver"] > 0
+    assert summary["frames_written"] + summary["skipped_by_receiver"] == n  # all accounted for
+    assert len(written) == summary["frames_written"]
+    assert np.all(np.diff(written["frame"]) > 0)  # in order, none twice
+    assert any("LOST" in r.getMessage() for r in caplog.records if r.levelname == "ERROR")
