@@ -575,3 +575,35 @@ def test_block_dtype_matches_layout():
     assert blocks["joint_posi"][5].tolist() == list(seg_values(5)["joint_posi"])
     assert calc.block_dtype(2, 0x3FF).itemsize == 72
     assert calc.block_size(2, 0x300) == 4 and calc.block_size(1, 0) == 0
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), lost_as=st.sampled_from(["u32", "f32"]),
+       n=st.integers(1, 59), name=st.sampled_from(["", "Bob", "é" * 20]))
+def test_encode_batch_matches_encode(seed, lost_as, n, name):
+    rng = np.random.default_rng(seed)
+    frames = np.concatenate([full_record(int(s)) for s in rng.integers(0, 1000, 12)])
+    frames["frame"] = np.arange(12) + 2**32 - 3  # wraps modulo 2^32 on the wire
+    masks = rng.choice([0xFF, 0xFE, 0x21, 0x80, 0x7F], size=12)
+    got = calc.encode_batch(frames, field_masks=masks, lost_as=lost_as, n_segments=n,
+                            avatar_name=name)
+    want = [calc.encode(f, field_mask=int(m), lost_as=lost_as, n_segments=n, avatar_name=name)
+            for f, m in zip(frames, masks, strict=True)]
+    assert got == want
+
+
+def test_encode_batch_refusals_and_pnl():
+    frames = np.concatenate([full_record(s) for s in range(4)])
+    assert calc.encode_batch(frames[:0]) == []
+    frames["lost"][2, 5] = LOST_UNKNOWN
+    with pytest.raises(ValueError, match="Lost is unknown"):
+        calc.encode_batch(frames)
+    got = calc.encode_batch(frames, unknown_lost=1)
+    assert calc.decode(got[2])["lost"][0, 5] == 1
+    frames["bone_quat"][3, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="segment 0: bone_quat is not finite"):
+        calc.encode_batch(frames, unknown_lost=1)
+    with pytest.raises(ValueError, match="field mask 0x0100 is not valid"):
+        calc.encode_batch(frames, field_masks=[0xBF, 0xBF, 0x100, 0xBF], unknown_lost=1)
+    pnl = calc.encode_batch(frames, device="pnl")
+    assert pnl == [calc.encode(f, device="pnl") for f in frames]

@@ -23,6 +23,8 @@ import numpy as np
 from mocapstream.codecs import calc, calc_legacy
 from mocapstream.record import FLOAT_FIELDS, FRAME_DTYPE, empty_frames
 
+BATCH = 256  # frames per encode_batch call (rates are per frame)
+
 
 def rate(fn: Callable[[], object], seconds: float, repeat: int) -> float:
     """Calls per second, best of ``repeat`` runs of about ``seconds`` each."""
@@ -78,12 +80,14 @@ def cases() -> list[dict]:
     rows = []
 
     pns = calc.encode(f)
+    batch = np.repeat(f, BATCH)
     dec_b, enc_b = struct_codec(pns, "<" + "I20fI" * 59, "<H4BII32sIIHHIH")
     rows.append(dict(
         name="calc PNS full (5256 B)",
         decode=lambda: calc.decode(pns),
         decode_into=lambda: calc.decode_into(pns, out),
         encode=lambda: calc.encode(f),
+        encode_batch=lambda: calc.encode_batch(batch),
         base_dec=dec_b, base_enc=enc_b,
     ))
     ex = np.zeros(1, calc.PNL_EXTRAS_DTYPE)[0]
@@ -164,11 +168,11 @@ def main(argv: list[str] | None = None) -> int:
     for row in cases():
         base = {"decode": rate(row["base_dec"], args.time, args.repeat),
                 "encode": rate(row["base_enc"], args.time, args.repeat)}
-        for op in ("decode", "decode_into", "decode_extras", "encode"):
+        for op in ("decode", "decode_into", "decode_extras", "encode", "encode_batch"):
             if op not in row:
                 continue
-            r = rate(row[op], args.time, args.repeat)
-            b = base["encode" if op == "encode" else "decode"]
+            r = rate(row[op], args.time, args.repeat) * (BATCH if op == "encode_batch" else 1)
+            b = base["encode" if op.startswith("encode") else "decode"]
             print(f"{row['name']:32s} {op:14s} {r:>12,.0f} ({1e6 / r:6.2f} us) "
                   f"{b:>12,.0f} ({1e6 / b:6.2f} us) {r / b:>6.2f}x")
     print("\ngoal: calc PNS full decode >= 200,000 frames/s (5 us a frame)")

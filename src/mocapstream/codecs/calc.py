@@ -709,6 +709,104 @@ def encode(
     return bytes(buf)
 
 
+def encode_batch(
+    frames: np.ndarray,
+    *,
+    field_masks: int | np.ndarray | None = None,
+    device: str | int = "pns",
+    version: tuple[int, int, int, int] | None = None,
+    avatar_name: str = "",
+    lost_as: str = "u32",
+    n_segments: int = N_SEGMENTS,
+    unknown_lost: int | None = None,
+    allow_nonfinite: bool = False,
+) -> list[bytes]:
+    """``[encode(f, field_mask=m, ...) for f, m in zip(frames, field_masks)]``, byte for byte,
+    with one gather per distinct mask instead of one per frame (for replay at high rates).
+
+    ``field_masks``: None (the device's default without extras), one int, or one per frame.
+    PNL extras are not supported here: use ``encode``.
+    """
+    frames = as_frames(frames)
+    count = len(frames)
+    if count == 0:
+        return []
+    dev = _device_code(device)
+    default = PNS_FULL_MASK if dev == DEVICE_PNS else 0x003F
+    masks = np.broadcast_to(
+        np.asarray(default if field_masks is None else field_masks, dtype=np.int64), (count,)
+    )
+    # One frame through encode() validates every argument (and the first frame) exactly.
+    kw = {"device": dev, "version": version, "avatar_name": avatar_name, "lost_as": lost_as,
+          "n_segments": n_segments, "unknown_lost": unknown_lost,
+          "allow_nonfinite": allow_nonfinite}
+    first = encode(frames[0], field_mask=int(masks[0]), **kw)
+    version = DEFAULT_VERSION if version is None else tuple(int(x) for x in version)
+    name_b = (avatar_name.encode("utf-8")[:32].decode("utf-8", "ignore").encode("utf-8")
+              if avatar_name else b"")
+    out: list[bytes | None] = [None] * count
+    out[0] = first
+    for mask in np.unique(masks[1:]) if count > 1 else ():
+        mask = int(mask)
+        idx = np.flatnonzero(masks == mask)
+        idx = idx[idx > 0]
+        if field_mask_invalid(dev, mask):
+            encode(frames[int(idx[0])], field_mask=mask, **kw)  # raises the exact message
+        plan = _plan(dev, mask, n_segments, version)
+        for start in range(0, len(idx), _BATCH_CHUNK):  # chunks that stay in cache
+            _encode_chunk(frames, idx[start:start + _BATCH_CHUNK], plan, version, name_b,
+                          lost_as, unknown_lost, allow_nonfinite, kw, out)
+    return out  # type: ignore[return-value]
+
+
+_BATCH_CHUNK = 32
+
+
+def _encode_chunk(frames, idx, plan, version, name_b, lost_as, unknown_lost, allow_nonfinite,
+                  kw, out) -> None:
+    mask, n, bw = plan.mask, plan.n, plan.block_words
+    rec = np.ascontiguousarray(frames[idx])
+    m = len(rec)
+    words = rec.view(np.uint32).reshape(m, _REC_WORDS)
+    if not allow_nonfinite:
+        fl = words.view(np.float32)
+        for a, z in plan.check:
+            ok = np.isfinite(fl[:, _FLOAT_WORD0 + a:_FLOAT_WORD0 + z]).all(axis=1)
+            if not ok.all():
+                encode(frames[int(idx[np.flatnonzero(~ok)[0]])], field_mask=mask, **kw)
+    lost = None
+    if plan.lost_col is not None:
+        lost = rec["lost"][:, :n]
+        if (lost > 1).any():
+            if ((lost > 1) & (lost != LOST_UNKNOWN)).any() or unknown_lost is None:
+                bad = np.flatnonzero((lost > 1).any(axis=1))[0]
+                encode(frames[int(idx[bad])], field_mask=mask, **kw)  # raises
+            lost = np.where(lost == LOST_UNKNOWN, np.uint8(1 if unknown_lost else 0), lost)
+    ext = np.zeros((m, _REC_WORDS + N_SEGMENTS + 1), np.uint32)
+    ext[:, :_REC_WORDS] = words
+    payload = ext.take(plan.enc, axis=1, mode="wrap")
+    if lost is not None:
+        payload.reshape(m, n, bw)[:, :, plan.lost_col] = (
+            _LOST_F32[lost] if lost_as == "f32" else lost
+        )
+    numbers = rec["frame"].tolist()
+    avatars = rec["avatar"].tolist()
+    pack = _HEADER.pack
+    v3, v2, v1, v0 = version[3], version[2], version[1], version[0]
+    size = plan.block_size * n
+    dev = plan.device
+    for row, i in enumerate(idx.tolist()):
+        out[i] = pack(
+            START_VALUE, v3, v2, v1, v0, size, avatars[row], name_b,
+            numbers[row] & 0xFFFFFFFF, dev, mask, 0, 0, END_VALUE,
+        ) + payload[row].tobytes()
+
+
+def field_mask_invalid(device: int, mask: int) -> bool:
+    """True when ``mask`` sets bits the device does not define or selects no field."""
+    return bool(mask & ~_VALID_BITS[device]) or block_size(device, mask) == 0
+
+
 __all__ = [
     "DEFAULT_VERSION",
     "DEVICE_PNL",
@@ -729,6 +827,7 @@ __all__ = [
     "decode_timecode",
     "decode_walltime",
     "encode",
+    "encode_batch",
     "encode_timecode",
     "encode_walltime",
     "frame_length",
