@@ -607,3 +607,16 @@ def test_encode_batch_refusals_and_pnl():
         calc.encode_batch(frames, field_masks=[0xBF, 0xBF, 0x100, 0xBF], unknown_lost=1)
     pnl = calc.encode_batch(frames, device="pnl")
     assert pnl == [calc.encode(f, device="pnl") for f in frames]
+
+
+def test_bytes_like_inputs():
+    data = full_pns_golden(frame=3)
+    ref = calc.decode(data)
+    for buf in (bytearray(data), memoryview(data), memoryview(bytearray(b"xx" + data))[2:]):
+        assert calc.decode(buf).tobytes() == ref.tobytes()
+        out = empty_frames(1)
+        assert calc.decode_into(buf, out) == 1 and out.tobytes() == ref.tobytes()
+        assert calc.frame_length(buf) == len(data)
+        assert calc.parse_header(buf).frame_index == 3
+    two = bytearray(data + data)
+    assert len(calc.decode_pnl(memoryview(two))[1]) == 2

@@ -258,3 +258,12 @@ def test_unknown_format_and_bad_max_buffer():
         Framer("xyz")
     with pytest.raises(ValueError, match="max_buffer"):
         Framer("calc", max_buffer=10)
+
+
+def test_feed_accepts_memoryview_and_bytearray():
+    frames = calc_frames(2)
+    stream = bytearray(b"".join(frames))
+    fr = Framer("calc")
+    mv = memoryview(stream)
+    assert fr.feed(mv[:30]) + fr.feed(mv[30:]) == frames
+    assert fr.feed(bytearray(frames[0])) == [frames[0]]

@@ -34,6 +34,9 @@ from .errors import (
     UnknownVersion,
 )
 
+#: What the decoders take: any bytes-like object (non-bytes are copied once, cheaply).
+Buffer = bytes | bytearray | memoryview
+
 HEADER_SIZE = 64
 START_TOKEN = b"\xcf\xdc"  # u16 0xDCCF at offset 0
 END_TOKEN = b"\xcf\xec"  # u16 0xECCF at offset 62
@@ -324,13 +327,13 @@ def _header_tuple(h: tuple, plan: _Plan) -> CalcHeader:
     )
 
 
-def parse_header(buf, offset: int = 0) -> CalcHeader:
+def parse_header(buf: Buffer, offset: int = 0) -> CalcHeader:
     """The header at ``offset``, fully validated (payload bytes are not needed)."""
     h, plan = _check(buf, offset, len(buf) - offset)
     return _header_tuple(h, plan)
 
 
-def frame_length(buf, offset: int = 0) -> int | None:
+def frame_length(buf: Buffer, offset: int = 0) -> int | None:
     """Bytes of the frame starting at ``offset``; None while the header is incomplete.
 
     Raises a DecodeError subclass as soon as the bytes held show the frame is invalid (the
@@ -448,7 +451,7 @@ def _write(data: bytes, off: int, h: tuple, plan: _Plan, out: np.ndarray, j: int
 
 
 def decode_into(
-    data,
+    data: Buffer,
     out: np.ndarray,
     *,
     recv_mono_ns: int = 0,
@@ -493,7 +496,7 @@ def decode_into(
 
 
 def decode(
-    data, *, skeleton: Skeleton = AXIS_STUDIO, allow_nonfinite: bool = False
+    data: Buffer, *, skeleton: Skeleton = AXIS_STUDIO, allow_nonfinite: bool = False
 ) -> np.ndarray:
     """Every frame in ``data`` (one datagram, or frames back to back) as FRAME_DTYPE records.
 
@@ -513,7 +516,7 @@ def decode(
 
 
 def decode_pnl(
-    data, *, skeleton: Skeleton = AXIS_STUDIO, allow_nonfinite: bool = False
+    data: Buffer, *, skeleton: Skeleton = AXIS_STUDIO, allow_nonfinite: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """Records plus PNL_EXTRAS_DTYPE extras (sensor id, compass, temperature, time word).
 

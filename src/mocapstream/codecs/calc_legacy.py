@@ -25,6 +25,7 @@ from .calc import (
     _FLOAT_WORDS,
     _ITEM,
     _UNKNOWN_LOST,
+    Buffer,
 )
 from .errors import (
     BadDataCount,
@@ -122,7 +123,7 @@ def _check(buf, offset: int, avail: int) -> tuple:
     return h, n
 
 
-def parse_header(buf, offset: int = 0) -> LegacyCalcHeader:
+def parse_header(buf: Buffer, offset: int = 0) -> LegacyCalcHeader:
     """The header at ``offset``, validated (payload bytes are not needed)."""
     h, n = _check(buf, offset, len(buf) - offset)
     return LegacyCalcHeader(
@@ -136,7 +137,7 @@ def parse_header(buf, offset: int = 0) -> LegacyCalcHeader:
     )
 
 
-def frame_length(buf, offset: int = 0) -> int | None:
+def frame_length(buf: Buffer, offset: int = 0) -> int | None:
     """Bytes of the frame at ``offset``; None while the header is incomplete (see calc)."""
     avail = len(buf) - offset
     if avail < HEADER_SIZE:
@@ -191,7 +192,7 @@ def _write(data, off, h, n, out, j, recv_mono_ns, recv_wall_ns, skeleton, allow_
 
 
 def decode_into(
-    data,
+    data: Buffer,
     out: np.ndarray,
     *,
     recv_mono_ns: int = 0,
@@ -219,7 +220,9 @@ def decode_into(
     return k
 
 
-def decode(data, *, skeleton: Skeleton = LEGACY, allow_nonfinite: bool = False) -> np.ndarray:
+def decode(
+    data: Buffer, *, skeleton: Skeleton = LEGACY, allow_nonfinite: bool = False
+) -> np.ndarray:
     """Every frame in ``data`` as FRAME_DTYPE records (mapping in the module docstring)."""
     if type(data) is not bytes:
         data = bytes(data)
