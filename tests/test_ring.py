@@ -147,14 +147,28 @@ def cursor(stream: Stream, policy: str, spill: int = 4) -> Cursor:
     return c
 
 
+def take(c: Cursor, n: int) -> np.ndarray | None:
+    """What a subscription does with a cursor's claim: copy the claimed ranges out."""
+    segments: list = []
+    k = c.take(n, segments)
+    if not k:
+        return None
+    out = np.empty(k, FRAME_DTYPE)
+    pos = 0
+    for ring, start, stop, _ in segments:
+        ring.copy_into(start, stop, out[pos : pos + stop - start])
+        pos += stop - start
+    return out
+
+
 def test_ring_policy_reads_everything_while_it_keeps_up() -> None:
     s = make_stream()
     c = cursor(s, "ring")
     write(s, range(5))
-    assert c.take(3)["frame"].tolist() == [0, 1, 2]
+    assert take(c, 3)["frame"].tolist() == [0, 1, 2]
     write(s, range(5, 7))
-    assert c.take(100)["frame"].tolist() == [3, 4, 5, 6]
-    assert c.take(100) is None
+    assert take(c, 100)["frame"].tolist() == [3, 4, 5, 6]
+    assert take(c, 100) is None
     assert (c.overruns, c.overrun_frames) == (0, 0)
 
 
@@ -162,7 +176,7 @@ def test_ring_policy_a_full_ring_behind_skips_to_oldest_and_counts() -> None:
     s = make_stream(capacity=8)
     c = cursor(s, "ring")
     write(s, range(20))  # 20 frames, ring keeps 12..19
-    got = c.take(100)
+    got = take(c, 100)
     assert got["frame"].tolist() == list(range(12, 20))
     assert (c.overruns, c.overrun_frames) == (1, 12)
 
@@ -171,11 +185,11 @@ def test_latest_policy_returns_newest_and_counts_skipped() -> None:
     s = make_stream()
     c = cursor(s, "latest")
     write(s, range(5))
-    assert c.take(10)["frame"].tolist() == [4]
+    assert take(c, 10)["frame"].tolist() == [4]
     assert c.skipped == 4
-    assert c.take(10) is None
+    assert take(c, 10) is None
     write(s, [5])
-    assert c.take(10)["frame"].tolist() == [5]
+    assert take(c, 10)["frame"].tolist() == [5]
     assert c.skipped == 4
 
 
@@ -184,7 +198,7 @@ def test_block_policy_keeps_every_frame_in_its_spill() -> None:
     c = cursor(s, "block", spill=10)
     write(s, range(18))  # 8 in the ring, 10 spilled: nothing lost
     out = []
-    while (part := c.take(5)) is not None:
+    while (part := take(c, 5)) is not None:
         out += part["frame"].tolist()
     assert out == list(range(18))
     assert c.lost == 0
@@ -195,11 +209,11 @@ def test_block_policy_overrun_raises_with_the_count_then_reads_on() -> None:
     c = cursor(s, "block", spill=4)
     write(s, range(20))  # ring 12..19, spill 8..11, lost 0..7
     with pytest.raises(SubscriberOverrun) as info:
-        c.take(100)
+        take(c, 100)
     assert info.value.lost == 8
     assert "lost 8 frames" in str(info.value) and "12 frames" in str(info.value)
     out = []
-    while (part := c.take(3)) is not None:
+    while (part := take(c, 3)) is not None:
         out += part["frame"].tolist()
     assert out == list(range(8, 20))
     assert c.lost == 8
@@ -211,9 +225,9 @@ def test_block_spill_only_for_the_lagging_reader() -> None:
     slow = cursor(s, "block", spill=4)
     for start in range(0, 16, 4):
         write(s, range(start, start + 4))
-        assert fast.take(100)["frame"].tolist() == list(range(start, start + 4))
+        assert take(fast, 100)["frame"].tolist() == list(range(start, start + 4))
     assert fast.spill is None  # never needed one
     with pytest.raises(SubscriberOverrun) as info:  # ring 8..15, spill 4..7, lost 0..3
-        slow.take(100)
+        take(slow, 100)
     assert info.value.lost == 4
-    assert slow.take(100)["frame"].tolist() == list(range(4, 16))
+    assert take(slow, 100)["frame"].tolist() == list(range(4, 16))

@@ -23,6 +23,8 @@ from ..codecs.errors import DecodeError
 from ..record import FRAME_DTYPE
 from ..skeleton import AXIS_STUDIO, Skeleton
 from ..skeleton import get as get_skeleton
+from . import calc_batch
+from .calc_batch import CalcBatch, decode_rows
 from .stats import MalformedCounter
 from .stream import Stream
 from .subscription import Subscription
@@ -37,7 +39,16 @@ _UNSET: Any = object()
 
 # Calc header words at offset 6: u32 DataCount, u32 AvatarIndex, char[32] name, u32 FrameIndex.
 _CALC_PEEK = struct.Struct("<II32xI")
-_CALC_LEGACY_PEEK = _CALC_PEEK  # same offsets; DataCount counts floats there
+_PEEK = calc_batch.PEEK.unpack_from
+_FULL_BYTES = calc_batch.FRAME_BYTES
+_FULL_PAYLOAD = calc_batch.PAYLOAD_BYTES
+_START, _END = calc_batch.START, calc_batch.END
+_FULL_MASK = 0xFF
+#: FRAME_DTYPE's first fields: frame i8 @0, recv_mono_ns i8 @8, recv_wall_ns i8 @16, avatar u4 @24
+_FIXED = struct.Struct("<qqqI")
+assert [FRAME_DTYPE.fields[n][1] for n in ("frame", "recv_mono_ns", "recv_wall_ns", "avatar")] == [
+    0, 8, 16, 24
+]
 
 
 def _name(raw: Any) -> str:
@@ -181,8 +192,13 @@ class Receiver:
             "on_state": on_state,
         }
         self._allow_nonfinite = allow_nonfinite
+        self._itemsize = self.dtype.itemsize
+        self._batch: CalcBatch | None = None
         if self._fmt.fast:
             self._decode_into = self._fmt.module.decode_into
+            self._batch = CalcBatch(
+                min(max_batch, max(1, self.capacity // 2)), allow_nonfinite=allow_nonfinite
+            )
             self._sink = self._on_calc
         else:
             self._sink = self._on_generic
@@ -267,15 +283,39 @@ class Receiver:
 
     # -- hot path -----------------------------------------------------------------------------
     def _new_stream(self, avatar: int) -> Stream:
-        stream = Stream(avatar, self.dtype, self.capacity, **self._stream_opts)
+        scratch = self._batch.max_frames if self._batch is not None else 1
+        stream = Stream(avatar, self.dtype, self.capacity, scratch=scratch, **self._stream_opts)
+        if self._batch is not None:
+            f0 = calc_batch.FLOAT0
+            stream.float_words = stream.words[:, f0 : f0 + calc_batch.N_FLOAT]
         self._streams[avatar] = stream
         for sub in self._any_subs:
             sub._attach(stream)
         return stream
 
     def _on_calc(self, buf: Any, n: int, recv_mono_ns: int, recv_wall_ns: int) -> None:
-        """One Calc datagram (or one TCP frame) of ``n`` bytes at the start of ``buf``."""
+        """One Calc datagram (or one TCP frame) of ``n`` bytes at the start of ``buf``.
+
+        A full-body PNS frame (nearly every live frame) is only checked and staged here; the
+        batch decodes at the end of the receive batch. Anything else decodes now, after the
+        staged frames (so a stream's frames stay in arrival order).
+        """
         try:
+            if n == _FULL_BYTES:
+                h = _PEEK(buf, 0)
+                if (
+                    h[0] == _START
+                    and h[7] == _END
+                    and h[2] == _FULL_PAYLOAD
+                    and h[1] >= 2
+                    and h[5] == 1
+                    and h[6] == _FULL_MASK
+                ):
+                    if self._batch.add(buf, h[3], h[4], recv_mono_ns, recv_wall_ns):
+                        self._decode_batch()
+                    return
+            if self._batch.k:
+                self._decode_batch()
             if n >= 64:
                 count, avatar, number = _CALC_PEEK.unpack_from(buf, 6)
                 if count + 64 == n:
@@ -333,6 +373,142 @@ class Receiver:
             if ring.end - stream.batch_start >= stream.flush_every:
                 self._flush(stream)
 
+    def _decode_batch(self) -> None:
+        """Decode the staged full PNS frames straight into their rings, per avatar in order."""
+        batch = self._batch
+        k = batch.k
+        try:
+            avatars = batch.avatars
+            first = avatars[0]
+            if avatars.count(first) == k:
+                self._write_rows(first, None)
+            else:
+                self._write_mixed()
+        except Exception as exc:
+            self._internal_error(exc)
+        finally:
+            batch.clear()
+
+    def _write_mixed(self) -> None:
+        """Several avatars in one batch (several performers): decode all rows at once into the
+        batch's own scratch, then copy each row into its avatar's ring, in arrival order."""
+        batch = self._batch
+        k = batch.k
+        floats, lost = batch.floats[:k], batch.lost[:k]
+        bad = decode_rows(batch.payload(), floats, lost, allow_nonfinite=self._allow_nonfinite)
+        bad_rows = () if bad is None else set(np.flatnonzero(bad).tolist())
+        pack, item = _FIXED.pack_into, self._itemsize
+        touched = set()
+        for j in range(k):
+            if j in bad_rows:
+                self._reject(batch.frame_bytes(j), batch.mono[j], batch.wall[j])
+                continue
+            avatar = batch.avatars[j]
+            stream = self._streams.get(avatar)
+            if stream is None:
+                stream = self._new_stream(avatar)
+                stream.name = _name(batch.stage[j, 14:46])
+            ring = stream.ring
+            i = ring.end % ring.size
+            stream.float_words[i] = floats[j]
+            stream.lost_field[i] = lost[j]
+            stream.add_lost(lost[j : j + 1])
+            f = batch.frames[j]
+            pack(stream.bytes, i * item, f, batch.mono[j], batch.wall[j], avatar)
+            stream.commit_many(1)
+            fn = stream.numbers
+            if f == fn.last + 1:
+                fn.last = f
+            else:
+                fn.irregular(f)
+            touched.add(stream)
+        for stream in touched:
+            if stream.ring.end - stream.batch_start >= stream.flush_every:
+                self._flush(stream)
+
+    def _reject(self, data: bytes, recv_mono_ns: int, recv_wall_ns: int) -> None:
+        """A staged frame failed a vectorised check: the codec says exactly why."""
+        try:
+            self._generic(data, recv_mono_ns, recv_wall_ns)
+        except DecodeError as exc:
+            self.malformed.add(exc.kind, str(exc))
+
+    def _write_rows(self, avatar: int, rows: list[int] | None) -> None:
+        """Decode staged rows of one avatar into the scratch slots of its ring and commit."""
+        batch = self._batch
+        stream = self._streams.get(avatar)
+        if stream is None:
+            stream = self._new_stream(avatar)
+            stream.name = _name(batch.stage[0 if rows is None else rows[0], 14:46])
+        payload = batch.payload()
+        if rows is None:
+            numbers, mono, wall = batch.frames, batch.mono, batch.wall
+        else:
+            payload = payload[rows]
+            numbers = [batch.frames[j] for j in rows]
+            mono = [batch.mono[j] for j in rows]
+            wall = [batch.wall[j] for j in rows]
+        ring = stream.ring
+        m = len(numbers)
+        i0 = ring.end % ring.size
+        i1 = i0 + m
+        if i1 <= ring.size:
+            bad = decode_rows(
+                payload,
+                stream.float_words[i0:i1],
+                stream.lost_field[i0:i1],
+                allow_nonfinite=self._allow_nonfinite,
+            )
+        else:  # the scratch run wraps around the end of the array
+            cut = ring.size - i0
+            bad0 = decode_rows(
+                payload[:cut],
+                stream.float_words[i0:],
+                stream.lost_field[i0:],
+                allow_nonfinite=self._allow_nonfinite,
+            )
+            bad1 = decode_rows(
+                payload[cut:],
+                stream.float_words[: m - cut],
+                stream.lost_field[: m - cut],
+                allow_nonfinite=self._allow_nonfinite,
+            )
+            if bad0 is not None or bad1 is not None:
+                bad = np.concatenate(
+                    [np.zeros(cut, bool) if bad0 is None else bad0,
+                     np.zeros(m - cut, bool) if bad1 is None else bad1]
+                )
+            else:
+                bad = None
+        if bad is not None:  # rare: let the codec name each bad frame, redo the good ones
+            index = list(range(batch.k)) if rows is None else rows
+            good = [j for j, b in zip(index, bad.tolist(), strict=True) if not b]
+            for j, b in zip(index, bad.tolist(), strict=True):
+                if b:
+                    self._reject(batch.frame_bytes(j), batch.mono[j], batch.wall[j])
+            if good:
+                self._write_rows(avatar, good)
+            return
+        if i1 <= ring.size:
+            stream.add_lost(stream.lost_field[i0:i1])
+        else:
+            stream.add_lost(stream.lost_field[np.arange(i0, i1) % ring.size])
+        # frame, recv_mono_ns, recv_wall_ns, avatar: one C call per frame, no numpy
+        pack, raw, item, size = _FIXED.pack_into, stream.bytes, self._itemsize, ring.size
+        i = i0
+        for f, tm, tw in zip(numbers, mono, wall, strict=True):
+            pack(raw, (i % size) * item, f, tm, tw, avatar)
+            i += 1
+        stream.commit_many(m)
+        fn = stream.numbers
+        for f in numbers:
+            if f == fn.last + 1:
+                fn.last = f
+            else:
+                fn.irregular(f)
+        if ring.end - stream.batch_start >= stream.flush_every:
+            self._flush(stream)
+
     def _internal_error(self, exc: Exception) -> None:
         self.internal_errors += 1
         if self.internal_errors == 1:
@@ -340,6 +516,8 @@ class Receiver:
 
     # -- once per batch -----------------------------------------------------------------------
     def _end_batch(self) -> None:
+        if self._batch is not None and self._batch.k:
+            self._decode_batch()
         try:
             for stream in self._streams.values():
                 if stream.batch_start != stream.ring.end:

@@ -2,9 +2,10 @@
 
 Sequence numbers count every frame a stream ever committed (0, 1, 2, ...), independent of the
 sender's frame numbers, so a reader's cursor is one integer and "how far behind" is a subtraction.
-The ring holds the last ``capacity`` committed frames plus one scratch slot: the decoder writes the
-next frame into the scratch slot, so a packet that fails to decode half way never corrupts a frame
-a reader may still fetch.
+The ring holds the last ``capacity`` committed frames plus ``scratch`` free slots (at least one):
+the decoder writes the next frames there before they are committed, so a packet that fails to
+decode half way never corrupts a frame a reader may still fetch, and a batch of up to ``scratch``
+frames can be decoded straight into place.
 """
 
 from __future__ import annotations
@@ -15,13 +16,14 @@ import numpy as np
 class FrameRing:
     """Frames ``[start, end)`` of a stream, at most ``capacity`` of them, in one numpy array."""
 
-    __slots__ = ("buf", "capacity", "end", "size", "slots", "start")
+    __slots__ = ("buf", "capacity", "end", "scratch", "size", "slots", "start")
 
-    def __init__(self, capacity: int, dtype: np.dtype) -> None:
+    def __init__(self, capacity: int, dtype: np.dtype, *, scratch: int = 1) -> None:
         if capacity < 1:
             raise ValueError(f"ring capacity must be at least 1, got {capacity}")
         self.capacity = int(capacity)
-        self.size = self.capacity + 1
+        self.scratch = max(1, int(scratch))
+        self.size = self.capacity + self.scratch
         self.buf = np.zeros(self.size, dtype=dtype)
         # one 1-element view per slot, made once: decoders write into these without allocating
         self.slots = [self.buf[i : i + 1] for i in range(self.size)]
@@ -43,6 +45,18 @@ class FrameRing:
             self.start += 1
             return self.start - 1
         return -1
+
+    def advance(self, m: int) -> tuple[int, int]:
+        """Commit ``m`` frames written (by the caller) into the next ``m`` slots at once.
+
+        Returns the range of sequence numbers evicted ``(first, stop)``; their slots are still
+        intact until the caller writes the new frames, so spill them first. ``m`` must not
+        exceed ``scratch``.
+        """
+        old_start = self.start
+        self.end += m
+        self.start = max(self.start, self.end - self.capacity)
+        return old_start, self.start
 
     def push(self, record: np.ndarray | np.void) -> int:
         """Copy one record in (the slow path: spills, foreign decoders)."""
@@ -84,6 +98,19 @@ class FrameRing:
         if not parts:
             return self.buf[:0].copy()
         return np.concatenate(parts)
+
+    def copy_into(self, start: int, stop: int, out: np.ndarray) -> None:
+        """Copy frames ``[start, stop)`` into ``out`` (len stop - start). Not bounds-checked:
+        the caller took the range from this ring in the same step."""
+        size = self.size
+        i = start % size
+        n = stop - start
+        if i + n <= size:
+            out[:] = self.buf[i : i + n]
+        else:
+            first = size - i
+            out[:first] = self.buf[i:]
+            out[first:] = self.buf[: n - first]
 
     def last(self, n: int) -> np.ndarray:
         n = max(0, min(int(n), len(self)))

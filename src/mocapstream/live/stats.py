@@ -133,6 +133,10 @@ class LatencyWindow:
 
     def add(self, latencies_ns: np.ndarray) -> None:
         k = len(latencies_ns)
+        if k == 1:
+            self.buf[self.count % self.size] = latencies_ns[0]
+            self.count += 1
+            return
         if k == 0:
             return
         size = self.size

@@ -26,17 +26,29 @@ class Stream:
         *,
         reorder_window: int = 32,
         restart_jump: int = 1_000_000,
+        scratch: int = 1,
     ) -> None:
         self.avatar = int(avatar)
         self.name = ""
-        self.ring = FrameRing(capacity, dtype)
+        self.ring = FrameRing(capacity, dtype, scratch=scratch)
         self.numbers = FrameNumbers(window=reorder_window, restart_jump=restart_jump)
         # field views over the whole ring: per-frame timestamp writes are one item assignment
-        self.mono = self.ring.buf["recv_mono_ns"]
-        self.wall = self.ring.buf["recv_wall_ns"]
+        buf = self.ring.buf
+        self.mono = buf["recv_mono_ns"]
+        self.wall = buf["recv_wall_ns"]
+        self.frame_field = buf["frame"]
+        self.avatar_field = buf["avatar"]
         self.has_lost = "lost" in (dtype.names or ())
+        self.lost_field = buf["lost"] if self.has_lost else None
+        self.words = (
+            buf.view(np.uint32).reshape(self.ring.size, -1) if dtype.itemsize % 4 == 0 else None
+        )
+        self.bytes = memoryview(buf.view(np.uint8).reshape(-1))  # for struct.pack_into
+        self.lost_mark = 0  # Lost tallied for frames before this sequence number
+        self.float_words: np.ndarray | None = None  # set by a receiver that decodes in place
         self.lost_counts = np.zeros(N_SEGMENTS, dtype=np.int64)
         self.lost_known = np.zeros(N_SEGMENTS, dtype=np.int64)
+        self.lost_known_all = 0  # frames whose 59 Lost flags were all known (batched path)
         self.latency = LatencyWindow()
         self.cursors: list[Cursor] = []
         self.block: list[Cursor] = []  # cursors that need evicted frames spilled
@@ -57,26 +69,56 @@ class Stream:
             for cursor in self.block:
                 cursor.spill_one(evicted, record)
 
-    def flush(self) -> bool:
-        """End of a receive batch: per-segment Lost tallies. True if frames arrived since last."""
+    def commit_many(self, m: int) -> None:
+        """Publish ``m`` frames already written into the scratch slots after ``end``; spill what
+        block readers still need from the frames that leave the ring (their slots are not the
+        scratch slots, so they are intact)."""
+        ring = self.ring
+        first, stop = ring.advance(m)
+        if self.block and stop > first:
+            buf = ring.buf
+            for seq in range(first, stop):
+                record = buf[seq % ring.size]
+                for cursor in self.block:
+                    cursor.spill_one(seq, record)
+
+    def add_lost(self, lost: np.ndarray) -> None:
+        """Tally Lost of frames about to be committed (all 59 known), in one reduction."""
+        if self.lost_mark < self.ring.end:
+            self.count_lost()
+        self.lost_counts += lost.sum(axis=0, dtype=np.int64)
+        self.lost_known_all += len(lost)
+        self.lost_mark = self.ring.end + len(lost)
+
+    def count_lost(self) -> None:
+        """Tally Lost of committed frames not yet counted (the codec path)."""
         ring = self.ring
         end = ring.end
-        if end == self.batch_start:
-            return False
+        if self.lost_mark >= end:
+            return
         if self.has_lost:
-            for part in ring.views(max(self.batch_start, ring.start), end):
+            for part in ring.views(max(self.lost_mark, ring.start), end):
                 lost = part["lost"]
                 self.lost_counts += (lost == 1).sum(axis=0)
                 self.lost_known += (lost != LOST_UNKNOWN).sum(axis=0)
+        self.lost_mark = end
+
+    def flush(self) -> bool:
+        """End of a receive batch: per-segment Lost tallies. True if frames arrived since last."""
+        end = self.ring.end
+        if end == self.batch_start:
+            return False
+        self.count_lost()
         self.batch_start = end
         return True
 
     def lost_rates(self) -> list[float | None] | None:
-        if not self.has_lost or not self.lost_known.any():
+        known = self.lost_known + self.lost_known_all
+        if not self.has_lost or not known.any():
             return None
         with np.errstate(invalid="ignore", divide="ignore"):
-            rates = self.lost_counts / self.lost_known
-        pairs = zip(rates, self.lost_known, strict=True)
+            rates = self.lost_counts / known
+        pairs = zip(rates, known, strict=True)
         return [None if k == 0 else round(float(r), 6) for r, k in pairs]
 
     def rate_hz(self, now_ns: int, window_ns: int = 1_000_000_000) -> float:

@@ -102,32 +102,35 @@ class Cursor:
             self.lost += 1
             self.pos = spill.start
 
-    def take(self, n: int) -> np.ndarray | None:
-        """Up to ``n`` frames for this reader (a copy), or None when nothing is new."""
+    def take(self, n: int, segments: list) -> int:
+        """Claim up to ``n`` frames for this reader: appends ``(ring, start, stop, stream)``
+        ranges to ``segments`` (copied out by the caller right away); returns the count."""
         ring = self.stream.ring
         end = ring.end
         if self.policy == "latest":
             if end <= self.pos:
-                return None
+                return 0
             self.skipped += end - self.pos - 1
             self.pos = end
             self.delivered += 1
-            return ring.get(end - 1, end)
+            segments.append((ring, end - 1, end, self.stream))
+            return 1
         if self.policy == "block":
-            return self._take_block(n)
+            return self._take_block(n, segments)
         if self.pos < ring.start:  # ring policy, a full ring behind
             self.overruns += 1
             self.overrun_frames += ring.start - self.pos
             self.pos = ring.start
         if end <= self.pos:
-            return None
+            return 0
         stop = min(end, self.pos + n)
-        out = ring.get(self.pos, stop)
+        segments.append((ring, self.pos, stop, self.stream))
+        k = stop - self.pos
         self.pos = stop
-        self.delivered += len(out)
-        return out
+        self.delivered += k
+        return k
 
-    def _take_block(self, n: int) -> np.ndarray | None:
+    def raise_overrun(self) -> None:
         if self.lost_pending:
             exc = SubscriberOverrun(
                 self.lost_pending,
@@ -138,25 +141,26 @@ class Cursor:
             )
             self.lost_pending = 0
             raise exc
+
+    def _take_block(self, n: int, segments: list) -> int:
+        self.raise_overrun()
         ring = self.stream.ring
-        parts = []
+        start = self.pos
         spill = self.spill
         if spill is not None and len(spill) and self.pos < spill.end:
             stop = min(spill.end, self.pos + n)
-            parts.append(spill.get(self.pos, stop))
+            segments.append((spill, self.pos, stop, self.stream))
             n -= stop - self.pos
             self.pos = stop
-            spill.drop_until(stop)
+            spill.drop_until(stop)  # the slots stay intact until the next frame is spilled
         if n > 0 and ring.end > self.pos:
-            start = max(self.pos, ring.start)
-            stop = min(ring.end, start + n)
-            parts.append(ring.get(start, stop))
+            first = max(self.pos, ring.start)
+            stop = min(ring.end, first + n)
+            segments.append((ring, first, stop, self.stream))
             self.pos = stop
-        if not parts:
-            return None
-        out = parts[0] if len(parts) == 1 else np.concatenate(parts)
-        self.delivered += len(out)
-        return out
+        k = self.pos - start
+        self.delivered += k
+        return k
 
     def stats(self) -> dict:
         spill = self.spill
@@ -225,32 +229,46 @@ class Subscription:
         return sum(max(0, c.pending()) + (len(c.spill) if c.spill else 0) for c in self._cursors)
 
     def read_nowait(self, n: int = 1024) -> np.ndarray:
-        """0..n frames without waiting. Raises :class:`SubscriberOverrun` (block policy only)."""
-        parts: list[np.ndarray] = []
+        """0..n frames without waiting. Raises :class:`SubscriberOverrun` (block policy only).
+
+        With ``avatar=None`` the frames of several avatars come in arrival order.
+        """
         cursors = self._cursors
+        if self.policy == "block":
+            for cursor in cursors:  # before claiming anything, so nothing claimed is dropped
+                cursor.raise_overrun()
+        segments: list = []
         count = len(cursors)
         remaining = int(n)
-        now = 0
+        total = 0
         for k in range(count):
             if remaining <= 0:
                 break
-            cursor = cursors[(self._next + k) % count]
-            part = cursor.take(remaining)
-            if part is None or len(part) == 0:
-                continue
-            if not now:
-                now = time.monotonic_ns()
-            cursor.stream.latency.add(now - part["recv_mono_ns"])
-            parts.append(part)
-            remaining -= len(part)
-        if count:
+            got = cursors[(self._next + k) % count].take(remaining, segments)
+            remaining -= got
+            total += got
+        if count > 1:
             self._next = (self._next + 1) % count
-        if not parts:
+        if not total:
             return np.empty(0, dtype=self._rx.dtype)
-        if len(parts) == 1:
-            return parts[0]
-        out = np.concatenate(parts)
-        return out[np.argsort(out["recv_mono_ns"], kind="stable")]
+        out = np.empty(total, dtype=self._rx.dtype)
+        pos = 0
+        for ring, start, stop, _ in segments:
+            ring.copy_into(start, stop, out[pos : pos + stop - start])
+            pos += stop - start
+        now = time.monotonic_ns()
+        if len(segments) == 1:
+            segments[0][3].latency.add(now - out["recv_mono_ns"])
+            return out
+        stamps = out["recv_mono_ns"]
+        latency = now - stamps
+        pos = 0
+        for _, start, stop, stream in segments:
+            stream.latency.add(latency[pos : pos + stop - start])
+            pos += stop - start
+        if (stamps[1:] < stamps[:-1]).any():
+            out = out[np.argsort(stamps, kind="stable")]
+        return out
 
     async def read(self, n: int = 1024, timeout: float | None = None) -> np.ndarray:
         """Wait for at least one frame, return 1..n. Empty array: the receiver (or this) closed.

@@ -1,0 +1,491 @@
+#!/usr/bin/env python
+"""Benchmark the live receiver against baselines, all measured in the same run.
+
+A sender in a separate process (multiprocessing, spawn) sends real Calc PNS packets (5,256
+bytes, full body, every field) over loopback UDP, paced at a given rate or as fast as it can.
+The receiving side, in this process, is one of:
+
+- ``mocapstream``: ``Receiver`` (decode_into the ring, stats, one ``ring`` subscriber reading
+  batches in a task), on uvloop and on the stock asyncio loop;
+- ``blocking recv_into``: a bare blocking ``sock.recv_into`` loop into one preallocated buffer,
+  "decoding" each datagram as ``np.frombuffer`` views (no copy) - the practical single-thread
+  Python limit;
+- ``blocking + decode_into``: the same loop calling the codec's per-frame ``calc.decode_into``
+  into one preallocated record (what a receiver without batched decoding pays);
+- ``uvloop DatagramProtocol``: uvloop's plain protocol, same ``np.frombuffer`` views.
+
+Every receiver gets the same SO_RCVBUF (8 MiB asked). Figures printed:
+
+1. ramp: the highest paced rate with zero loss (rates step up until a step loses frames; a step
+   is ``--step`` seconds of packets). Loss = packets sent - frames delivered to the subscriber /
+   handler.
+2. flood: the sender at full speed; frames delivered per second and the share delivered.
+3. 960 frames/s (4 performers at 240 Hz, four datagrams per 1/240 s tick) for ``--latency-s``
+   seconds: p50 / p99 latency and the receiving process's CPU share.
+
+Latency is sender-stamp to delivery: before each ``sendto`` the sender writes its
+``time.monotonic_ns()`` (CLOCK_MONOTONIC, the same clock in both processes on Linux) into a
+shared-memory table at index ``frame * 4 + avatar``; the receiver looks the stamp up by the
+decoded frame number and avatar when the frame reaches the subscriber (or the baseline's
+handler). The packets stay genuine Calc frames: nothing is hidden in the name or the padding.
+
+Run: ``python tools/bench_receiver.py`` (about a minute); ``--quick`` for a short smoke run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing as mp
+import os
+import resource
+import socket
+import struct
+import sys
+import time
+from multiprocessing import shared_memory
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+from mocapstream.codecs import calc
+from mocapstream.live import Receiver
+from mocapstream.live.loop import loop_factory, uvloop_available
+from mocapstream.record import FRAME_DTYPE
+
+RCVBUF = 8 << 20
+AVATARS_960 = 4
+RATE_960 = 240.0
+
+# --- sender process --------------------------------------------------------------------------
+
+
+def _template() -> bytes:
+    from mocapstream.synth import generate
+
+    return calc.encode(generate(1, 240.0, seed=1, lost_bursts=False)[0])
+
+
+def sender_main(conn, shm_name: str | None) -> None:
+    """Serve commands: ("paced", port, count, rate, avatars, first) / ("flood", ...) / None."""
+    template = bytearray(_template())
+    stamps = None
+    shm = None
+    if shm_name:
+        shm = shared_memory.SharedMemory(name=shm_name)
+        stamps = np.ndarray((shm.size // 8,), dtype=np.int64, buffer=shm.buf)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+    pack = struct.Struct("<I").pack_into
+    mono = time.monotonic_ns
+    while True:
+        cmd = conn.recv()
+        if cmd is None:
+            break
+        mode, port, count, rate, avatars, first, stamp = cmd
+        dest = ("127.0.0.1", port)
+        sendto = sock.sendto
+        t0 = time.perf_counter()
+        sent = 0
+        ticks = count // avatars
+        period = 0.0 if mode == "flood" else 1.0 / (rate / avatars)
+        for tick in range(ticks):
+            frame = first + tick
+            if period:
+                target = t0 + tick * period
+                delay = target - time.perf_counter()
+                if delay > 0.0005:
+                    time.sleep(delay - 0.0002)
+                while time.perf_counter() < target:
+                    pass
+            pack(template, 46, frame & 0xFFFFFFFF)
+            for a in range(avatars):
+                pack(template, 10, a)
+                if stamp:
+                    stamps[frame * avatars + a] = mono()
+                try:
+                    sendto(template, dest)
+                    sent += 1
+                except OSError:  # ENOBUFS under flood: not sent, not counted
+                    pass
+        elapsed = time.perf_counter() - t0
+        conn.send((sent, elapsed))
+    sock.close()
+    if shm is not None:
+        del stamps
+        shm.close()
+
+
+class Sender:
+    def __init__(self, stamp_slots: int) -> None:
+        ctx = mp.get_context("spawn")
+        self.shm = shared_memory.SharedMemory(create=True, size=8 * stamp_slots)
+        self.stamps = np.ndarray((stamp_slots,), dtype=np.int64, buffer=self.shm.buf)
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=sender_main, args=(child, self.shm.name), daemon=True)
+        self.proc.start()
+
+    def start(self, mode, port, count, rate, avatars=1, first=0, stamp=False) -> None:
+        self.conn.send((mode, port, count, rate, avatars, first, stamp))
+
+    def close(self) -> None:
+        self.conn.send(None)
+        self.proc.join(5)
+        if self.proc.is_alive():
+            self.proc.kill()
+        del self.stamps
+        self.shm.close()
+        self.shm.unlink()
+
+
+def cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def pct(values: list[float] | np.ndarray, q: float) -> float | None:
+    if len(values) == 0:
+        return None
+    return float(np.percentile(np.asarray(values), q))
+
+
+# --- receivers under test ----------------------------------------------------------------------
+
+
+class MocapstreamTarget:
+    """Receiver + one ring subscriber; runs its own event loop (uvloop or asyncio)."""
+
+    def __init__(self, use_uvloop: bool) -> None:
+        self.use_uvloop = use_uvloop
+        self.name = "mocapstream/" + ("uvloop" if use_uvloop else "asyncio")
+
+    def run(self, sender: Sender, plan: list) -> list[dict]:
+        factory = loop_factory(self.use_uvloop)
+        with asyncio.Runner(loop_factory=factory) as runner:
+            return runner.run(self._main(sender, plan))
+
+    async def _main(self, sender: Sender, plan: list) -> list[dict]:
+        results = []
+        async with Receiver(udp=("127.0.0.1", 0), rcvbuf=RCVBUF) as rx:
+            port = rx.bound_address[1]
+            for step in plan:
+                sub = rx.subscribe("ring")
+                state = {"n": 0, "lat": []}
+                stamps = sender.stamps
+                lat = step.get("latency")
+
+                async def reader(sub=sub, state=state, stamps=stamps, lat=lat) -> None:
+                    while True:
+                        frames = await sub.read(4096)
+                        if not len(frames):
+                            return
+                        state["n"] += len(frames)
+                        if lat:
+                            now = time.monotonic_ns()
+                            idx = frames["frame"] * AVATARS_960 + frames["avatar"]
+                            state["lat"].extend((now - stamps[idx]).tolist())
+
+                task = asyncio.create_task(reader())
+                base = rx.stats()["receiver"]["udp"]["datagrams"]
+                c0, w0 = cpu_s(), time.perf_counter()
+                sender.start(step["mode"], port, step["count"], step["rate"],
+                             step.get("avatars", 1), step.get("first", 0), bool(lat))
+                sent, elapsed = await self._sender_done(sender)
+                await self._settle(lambda st=state: st["n"], sent)
+                wall = time.perf_counter() - w0
+                cpu = cpu_s() - c0
+                s = sub.stats()
+                sub.close()
+                task.cancel()
+                rx_stats = rx.stats()
+                results.append(
+                    {
+                        "sent": sent,
+                        "send_s": elapsed,
+                        "delivered": state["n"],
+                        "datagrams": rx_stats["receiver"]["udp"]["datagrams"] - base,
+                        "overrun_frames": s["overrun_frames"],
+                        "malformed": rx_stats["receiver"]["malformed_total"],
+                        "cpu_share": cpu / wall,
+                        "lat_us": np.asarray(state["lat"]) / 1e3,
+                        "recv_to_delivery": rx_stats["streams"].get(0, {}).get("latency"),
+                    }
+                )
+        return results
+
+    @staticmethod
+    async def _sender_done(sender: Sender) -> tuple[int, float]:
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        fd = sender.conn.fileno()
+        loop.add_reader(fd, lambda: fut.done() or fut.set_result(None))
+        try:
+            await fut
+        finally:
+            loop.remove_reader(fd)
+        return sender.conn.recv()
+
+    @staticmethod
+    async def _settle(count, expected: int) -> None:
+        """Until everything sent arrived, or nothing new for 200 ms."""
+        last, quiet = -1, 0.0
+        while count() < expected and quiet < 0.2:
+            await asyncio.sleep(0.02)
+            n = count()
+            quiet = quiet + 0.02 if n == last else 0.0
+            last = n
+
+
+def _socket() -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
+    sock.bind(("127.0.0.1", 0))
+    return sock
+
+
+HEADER_WORDS = struct.Struct("<II32xI")  # DataCount, AvatarIndex, FrameIndex at offset 6
+
+
+def view_decode(data, rec) -> tuple[int, int]:
+    """The baselines' decode: zero-copy views of header words and payload, like a frombuffer
+    parser would take; returns (avatar, frame) for the latency lookup."""
+    np.frombuffer(data, np.uint32, 1298, 64)
+    _, avatar, frame = HEADER_WORDS.unpack_from(data, 6)
+    return avatar, frame
+
+
+def codec_decode(data, rec) -> tuple[int, int]:
+    calc.decode_into(data, rec)
+    return int(rec["avatar"][0]), int(rec["frame"][0])
+
+
+class BlockingTarget:
+    def __init__(self, decode: str = "view") -> None:
+        self.decode = view_decode if decode == "view" else codec_decode
+        self.name = "blocking recv_into" + ("" if decode == "view" else " + decode_into")
+
+    def run(self, sender: Sender, plan: list) -> list[dict]:
+        sock = _socket()
+        port = sock.getsockname()[1]
+        buf = bytearray(65536)
+        mv = memoryview(buf)
+        rec = np.zeros(1, FRAME_DTYPE)
+        decode = self.decode
+        results = []
+        try:
+            for step in plan:
+                lat_on = bool(step.get("latency"))
+                stamps = sender.stamps
+                lats: list[int] = []
+                n_recv = 0
+                c0, w0 = cpu_s(), time.perf_counter()
+                sender.start(step["mode"], port, step["count"], step["rate"],
+                             step.get("avatars", 1), step.get("first", 0), lat_on)
+                sent = None
+                sock.settimeout(0.2)
+                recv_into = sock.recv_into
+                mono = time.monotonic_ns
+                while True:
+                    try:
+                        n = recv_into(buf)
+                    except TimeoutError:
+                        if sent is None and sender.conn.poll():
+                            sent, elapsed = sender.conn.recv()
+                        if sent is not None:
+                            break
+                        continue
+                    avatar, frame = decode(mv[:n], rec)
+                    n_recv += 1
+                    if lat_on:
+                        lats.append(mono() - int(stamps[frame * AVATARS_960 + avatar]))
+                    if sent is None and n_recv % 1024 == 0 and sender.conn.poll():
+                        sent, elapsed = sender.conn.recv()
+                wall = time.perf_counter() - w0 - 0.2  # minus the final quiet timeout
+                results.append({
+                    "sent": sent, "send_s": elapsed, "delivered": n_recv, "datagrams": n_recv,
+                    "overrun_frames": 0, "malformed": 0,
+                    "cpu_share": (cpu_s() - c0) / wall, "lat_us": np.asarray(lats) / 1e3,
+                })
+        finally:
+            sock.close()
+        return results
+
+
+class UvloopProtocolTarget:
+    name = "uvloop DatagramProtocol"
+
+    def run(self, sender: Sender, plan: list) -> list[dict]:
+        import uvloop
+
+        with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+            return runner.run(self._main(sender, plan))
+
+    async def _main(self, sender: Sender, plan: list) -> list[dict]:
+        loop = asyncio.get_running_loop()
+        rec = np.zeros(1, FRAME_DTYPE)
+        state = {"n": 0, "lat": [], "on": False}
+        stamps = sender.stamps
+        mono = time.monotonic_ns
+
+        class Proto(asyncio.DatagramProtocol):
+            def datagram_received(self, data: bytes, addr) -> None:
+                avatar, frame = view_decode(data, rec)
+                state["n"] += 1
+                if state["on"]:
+                    state["lat"].append(mono() - int(stamps[frame * AVATARS_960 + avatar]))
+
+        sock = _socket()
+        port = sock.getsockname()[1]
+        transport, _ = await loop.create_datagram_endpoint(Proto, sock=sock)
+        results = []
+        try:
+            for step in plan:
+                state.update(n=0, lat=[], on=bool(step.get("latency")))
+                c0, w0 = cpu_s(), time.perf_counter()
+                sender.start(step["mode"], port, step["count"], step["rate"],
+                             step.get("avatars", 1), step.get("first", 0), state["on"])
+                sent, elapsed = await MocapstreamTarget._sender_done(sender)
+                await MocapstreamTarget._settle(lambda: state["n"], sent)
+                wall = time.perf_counter() - w0
+                results.append({
+                    "sent": sent, "send_s": elapsed, "delivered": state["n"],
+                    "datagrams": state["n"], "overrun_frames": 0, "malformed": 0,
+                    "cpu_share": (cpu_s() - c0) / wall,
+                    "lat_us": np.asarray(state["lat"]) / 1e3,
+                })
+        finally:
+            transport.close()
+        return results
+
+
+# --- the run -----------------------------------------------------------------------------------
+
+
+def ramp(target, sender: Sender, rates: list[int], step_s: float) -> dict:
+    best, steps = 0, []
+    for rate in rates:
+        count = int(rate * step_s)
+        (r,) = target.run(sender, [{"mode": "paced", "count": count, "rate": rate}])
+        achieved = r["sent"] / r["send_s"] if r["send_s"] else 0.0
+        lost = r["sent"] - r["delivered"]
+        steps.append({"rate": rate, "achieved": round(achieved), "sent": r["sent"],
+                      "lost": lost, "overrun_frames": r["overrun_frames"]})
+        if lost > 0 or r["malformed"]:
+            break
+        best = max(best, round(min(rate, achieved)))
+        if achieved < 0.9 * rate:  # the sender cannot go faster: stop here
+            steps[-1]["sender_limited"] = True
+            break
+    return {"lossless_fps": best, "steps": steps}
+
+
+def flood(target, sender: Sender, count: int) -> dict:
+    (r,) = target.run(sender, [{"mode": "flood", "count": count, "rate": 0}])
+    return {
+        "sent": r["sent"],
+        "send_fps": round(r["sent"] / r["send_s"]),
+        "delivered": r["delivered"],
+        "delivered_share": round(r["delivered"] / max(1, r["sent"]), 4),
+        "delivered_fps": round(r["delivered"] / r["send_s"]),
+    }
+
+
+def at_960(target, sender: Sender, seconds: float) -> dict:
+    count = int(RATE_960 * seconds) * AVATARS_960
+    (r,) = target.run(sender, [{"mode": "paced", "count": count, "rate": RATE_960 * AVATARS_960,
+                                "avatars": AVATARS_960, "latency": True}])
+    lat = r["lat_us"]
+    out = {
+        "sent": r["sent"], "delivered": r["delivered"],
+        "p50_us": round(pct(lat, 50), 1) if len(lat) else None,
+        "p99_us": round(pct(lat, 99), 1) if len(lat) else None,
+        "cpu_pct": round(100 * r["cpu_share"], 1),
+    }
+    if r.get("recv_to_delivery"):
+        out["recv_to_delivery_p99_us"] = r["recv_to_delivery"]["p99_us"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="a short smoke run (~20 s)")
+    p.add_argument("--step", type=float, default=0.4, help="seconds of packets per ramp step")
+    p.add_argument("--latency-s", type=float, default=4.0, help="seconds at 960 frames/s")
+    p.add_argument("--flood", type=int, default=100_000, help="packets in the flood test")
+    p.add_argument("--no-asyncio", action="store_true",
+                   help="skip mocapstream on the stock asyncio loop")
+    p.add_argument("--json", action="store_true", help="also print all figures as JSON")
+    args = p.parse_args(argv)
+    rates = [20_000, 50_000, 75_000, 100_000, 125_000, 150_000, 200_000, 250_000, 300_000]
+    if args.quick:
+        args.step, args.latency_s, args.flood = 0.25, 1.5, 30_000
+        rates = [20_000, 50_000, 100_000, 150_000]
+
+    targets = []
+    if uvloop_available():
+        targets.append(MocapstreamTarget(True))
+    if not args.no_asyncio or not uvloop_available():
+        targets.append(MocapstreamTarget(False))
+    targets.append(BlockingTarget("view"))
+    targets.append(BlockingTarget("codec"))
+    if uvloop_available():
+        targets.append(UvloopProtocolTarget())
+
+    slots = int(RATE_960 * args.latency_s + 10) * AVATARS_960
+    sender = Sender(slots)
+    results: dict[str, dict] = {}
+    t0 = time.perf_counter()
+    try:
+        for target in targets:
+            res = {
+                "ramp": ramp(target, sender, rates, args.step),
+                "flood": flood(target, sender, args.flood),
+                "960fps": at_960(target, sender, args.latency_s),
+            }
+            results[target.name] = res
+            print(f"... {target.name} done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+    finally:
+        sender.close()
+
+    print(f"bench_receiver: Calc PNS packets of {len(_template())} bytes over loopback UDP; "
+          f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs; "
+          f"run took {time.perf_counter() - t0:.0f} s")
+    print(f"{'receiver':<26} {'lossless fps':>12} {'flood fps':>10} {'flood kept':>10} "
+          f"{'p50 us':>8} {'p99 us':>8} {'CPU %':>6}   (last three at 960 frames/s)")
+    for name, r in results.items():
+        ramp_r, fl, lat = r["ramp"], r["flood"], r["960fps"]
+        limited = " (sender-limited)" if ramp_r["steps"][-1].get("sender_limited") else ""
+        print(f"{name:<26} {ramp_r['lossless_fps']:>12} {fl['delivered_fps']:>10} "
+              f"{100 * fl['delivered_share']:>9.1f}% {lat['p50_us']!s:>8} {lat['p99_us']!s:>8} "
+              f"{lat['cpu_pct']:>6}{limited}")
+    ours = results[targets[0].name]
+    base = results.get("blocking recv_into")
+    if base:
+        b = base["ramp"]["lossless_fps"] or 1
+        print(f"ratio {targets[0].name} / blocking recv_into: lossless rate "
+              f"{ours['ramp']['lossless_fps'] / b:.2f}x, flood "
+              f"{ours['flood']['delivered_fps'] / max(1, base['flood']['delivered_fps']):.2f}x")
+    codec = results.get("blocking recv_into + decode_into")
+    if codec:
+        b = codec["ramp"]["lossless_fps"] or 1
+        print(f"ratio {targets[0].name} / blocking + decode_into: lossless rate "
+              f"{ours['ramp']['lossless_fps'] / b:.2f}x")
+    proto = results.get(UvloopProtocolTarget.name)
+    if proto:
+        b = proto["ramp"]["lossless_fps"] or 1
+        print(f"ratio {targets[0].name} / uvloop DatagramProtocol: lossless rate "
+              f"{ours['ramp']['lossless_fps'] / b:.2f}x")
+    goal_rate = ours["ramp"]["lossless_fps"] >= 100_000
+    goal_p99 = (ours["960fps"]["p99_us"] or 1e9) < 1000
+    print(f"goals: zero loss >= 100,000 fps: {'met' if goal_rate else 'NOT met'}; "
+          f"p99 < 1 ms at 960 fps: {'met' if goal_p99 else 'NOT met'}")
+    if args.json:
+        print(json.dumps(results, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
