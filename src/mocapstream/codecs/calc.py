@@ -271,8 +271,11 @@ def _version_str(v: tuple) -> str:
     return ".".join(str(x) for x in v)
 
 
-def _check(buf, offset: int, avail: int) -> tuple:
-    """Validate the header at ``offset``; returns the unpacked tuple and the plan."""
+def _check(buf, offset: int, avail: int) -> tuple[tuple, int, int]:
+    """Validate the header at ``offset``: (unpacked tuple, blocks, block size).
+
+    Builds no plan, so framing a stream of odd (fuzzed) headers stays cheap.
+    """
     if avail < HEADER_SIZE:
         raise TooShort(f"calc: {avail} bytes, a header needs {HEADER_SIZE}")
     h = _HEADER.unpack_from(buf, offset)
@@ -309,10 +312,10 @@ def _check(buf, offset: int, avail: int) -> tuple:
         raise BadDataCount("calc: DataCount 0 (no segment blocks)")
     if n > N_SEGMENTS:
         raise TooManySegments(f"calc: {n} segment blocks, at most {N_SEGMENTS}")
-    return h, _plan(device, mask, n, version)
+    return h, n, bsize
 
 
-def _header_tuple(h: tuple, plan: _Plan) -> CalcHeader:
+def _header_tuple(h: tuple, n: int, bsize: int) -> CalcHeader:
     name = h[7].split(b"\0", 1)[0].decode("utf-8", errors="replace")
     return CalcHeader(
         version=(h[4], h[3], h[2], h[1]),
@@ -322,15 +325,15 @@ def _header_tuple(h: tuple, plan: _Plan) -> CalcHeader:
         frame_index=h[8],
         device_type=h[9],
         field_mask=h[10],
-        block_size=plan.block_size,
-        n_segments=plan.n,
+        block_size=bsize,
+        n_segments=n,
     )
 
 
 def parse_header(buf: Buffer, offset: int = 0) -> CalcHeader:
     """The header at ``offset``, fully validated (payload bytes are not needed)."""
-    h, plan = _check(buf, offset, len(buf) - offset)
-    return _header_tuple(h, plan)
+    h, n, bsize = _check(buf, offset, len(buf) - offset)
+    return _header_tuple(h, n, bsize)
 
 
 def frame_length(buf: Buffer, offset: int = 0) -> int | None:
@@ -346,7 +349,7 @@ def frame_length(buf: Buffer, offset: int = 0) -> int | None:
                 f"calc: start token {_hex2(bytes(buf[offset:offset + 2]))}, expected CF DC"
             )
         return None
-    h, _ = _check(buf, offset, avail)
+    h, _, _ = _check(buf, offset, avail)
     return HEADER_SIZE + h[5]
 
 
@@ -362,13 +365,13 @@ def _scan(data, skeleton: Skeleton) -> list[tuple[int, tuple, _Plan]]:
                 f"calc: DataCount {frames[-1][1][5]} leaves {avail} trailing bytes that are "
                 f"not a frame ({total} bytes held)"
             )
-        h, plan = _check(data, off, avail)
+        h, n, _ = _check(data, off, avail)
         need = HEADER_SIZE + h[5]
         if need > avail:
             raise BadDataCount(
                 f"calc: DataCount {h[5]} needs {need} bytes, the packet holds {avail}"
             )
-        frames.append((off, h, plan))
+        frames.append((off, h, _plan(h[9], h[10], n, (h[4], h[3], h[2], h[1]))))
         off += need
         if off == total:
             return frames
