@@ -40,10 +40,12 @@ from ..skeleton import AXIS_STUDIO, Skeleton
 from .faults import FAULT_KINDS, FaultConfig, FaultInjector, FrameNumbering
 from .pacing import JitterStats, Schedule, wait_until
 from .packets import BVH_FORMATS, Packetizer, check_format, renumber_poses
-from .sources import DEFAULT_RATE_HZ, CaptureError, Source, open_sources
+from .sources import BATCH_FRAMES, DEFAULT_RATE_HZ, CaptureError, Source, open_sources
 
 #: Ticks (one packet per performer each) per queue item, and queue items held ahead.
 CHUNK_TICKS = 16
+#: At max speed nothing waits for a deadline: bigger batches amortise numpy's per-call cost.
+MAX_SPEED_CHUNK = 256
 QUEUE_CHUNKS = 32
 #: The producer starts a unit of work this long after a send (the send itself is done by then).
 GATE_AFTER_NS = 150_000
@@ -352,7 +354,8 @@ class ReplayServer:
 
     def _open_sources(self) -> None:
         for capture in self._captures:
-            self.sources.extend(open_sources(capture))
+            self.sources.extend(open_sources(
+                capture, batch_frames=MAX_SPEED_CHUNK if self.max_speed else BATCH_FRAMES))
         kinds = {s.kind for s in self.sources}
         if "poses" in kinds and self.format not in BVH_FORMATS:
             bvh = next(s.name for s in self.sources if s.kind == "poses")
@@ -464,6 +467,7 @@ class ReplayServer:
 
     def _pass_packets(self, k: int, src: Source) -> Iterator[tuple[list[list], bool]]:
         pk = self._packetizers[k]
+        chunk = MAX_SPEED_CHUNK if self.max_speed else CHUNK_TICKS
         start = self.start
         limit = self.frames
         emitted = 0
@@ -493,9 +497,9 @@ class ReplayServer:
                                                emitted == 0 or fresh)
                     fresh = False
                     batch["frame"] = nums
-                    for i in range(0, len(batch), CHUNK_TICKS):
-                        packets = pk.records(batch[i : i + CHUNK_TICKS])
-                        yield _pairs(packets, flags[i : i + CHUNK_TICKS]), False
+                    for i in range(0, len(batch), chunk):
+                        packets = pk.records(batch[i : i + chunk])
+                        yield _pairs(packets, flags[i : i + chunk]), False
                 else:
                     pos0 = pose_pos
                     pose_pos += len(batch)
@@ -511,9 +515,9 @@ class ReplayServer:
                                                emitted == 0 or fresh)
                     fresh = False
                     batch = renumber_poses([p for p, _ in keep], k, nums)
-                    for i in range(0, len(batch), CHUNK_TICKS):
-                        packets = pk.poses(batch[i : i + CHUNK_TICKS])
-                        yield _pairs(packets, flags[i : i + CHUNK_TICKS]), False
+                    for i in range(0, len(batch), chunk):
+                        packets = pk.poses(batch[i : i + chunk])
+                        yield _pairs(packets, flags[i : i + chunk]), False
                 emitted += len(batch)
                 if limit is not None and emitted >= limit:
                     yield [], True
