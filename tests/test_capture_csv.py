@@ -541,3 +541,24 @@ def test_all_lost_unknown_layout(tmp_path: Path) -> None:
     p3 = write_variant(tmp_path, set_field(lines, 9, "Head-Sensor-Lost", "3"), "b3.csv")
     e = error_of(p3)
     assert (e.line, e.column) == (10, "Head-Sensor-Lost")
+
+
+@pytest.mark.parametrize("n", [1, 255, 256, 257, 3000])
+def test_valid_files_never_take_the_slow_path(tmp_path: Path, monkeypatch, n: int) -> None:
+    """The per-field pass is for naming errors; chunk boundaries must not send rows there."""
+    from mocapstream.capture import csv as csv_module
+
+    def refuse(self, chunk, n_lines, first):
+        raise AssertionError(f"slow path for a valid chunk at line {first}")
+
+    monkeypatch.setattr(csv_module.CsvReader, "_parse_slow", refuse)
+    monkeypatch.setattr(csv_module, "_READ_SIZE", 1 << 16)  # many refills
+    frames = random_frames(n, n, first=9990)  # crosses 10000: Frame-No gains a digit
+    p = tmp_path / "c.csv"
+    write_csv(p, frames)
+    assert_same(read_all(p, batch_size=256), frames)
+    lines = rows_text(frames, tmp_path)
+    rows = [line.split(",") for line in lines]
+    q = tmp_path / "g.csv"  # the loadtxt path too
+    q.write_text("\n".join(",".join(x.lstrip("+") for x in r) for r in rows) + "\n")
+    assert_same(read_all(q, batch_size=256), frames)

@@ -1,6 +1,6 @@
 """Capture CSV speed: our reader and writer next to numpy.loadtxt / numpy.savetxt, same run.
 
-    python tools/bench_csv.py                 # 10,000 frames (about 20 s here)
+    python tools/bench_csv.py                 # 10,000 frames, best of 2 (about 30 s here)
     python tools/bench_csv.py --frames 50000 --repeat 3 --gzip
 
 Builds a capture of random but realistic values (unit quaternions, gyro in rad/s, gravity-sized
@@ -76,7 +76,7 @@ def timed(fn, repeat: int) -> float:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=10_000, help="rows in the capture")
-    parser.add_argument("--repeat", type=int, default=1, help="best of N for each measurement")
+    parser.add_argument("--repeat", type=int, default=2, help="best of N for each measurement")
     parser.add_argument("--gzip", action="store_true", help="also time .csv.gz (level 1) writes")
     parser.add_argument(
         "--dir", type=Path, default=None, help="where to write (default: a tmp dir)"

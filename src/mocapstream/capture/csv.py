@@ -162,10 +162,11 @@ class _Lines:
                         line=first + count,
                     )
                 shift = self._start
-                if not self._fill((k - count) * self._line_bytes + self._line_bytes // 2):
-                    break
-                pos -= shift - self._start
+                more = self._fill((k - count) * self._line_bytes + self._line_bytes // 2)
+                pos -= shift - self._start  # _fill moves the unconsumed bytes to the front
                 buf = self._buf
+                if not more:
+                    break
                 continue
             if j == pos or (j == pos + 1 and buf[pos] == 13):  # blank line: ends this chunk
                 break
