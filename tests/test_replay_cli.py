@@ -89,7 +89,7 @@ def test_a_bad_line_later_stops_with_the_message(tmp_path: Path):
     path.write_text("\n".join(text) + "\n")
     rx = _sink()
     host, port = rx.getsockname()
-    r = _run(str(path), "--udp", f"{host}:{port}", "--max", "--json", "--quiet")
+    r = _run(str(path), "--udp", f"{host}:{port}", "--fps", "2000", "--json", "--quiet")
     assert r.returncode == 1
     s = json.loads(r.stdout)
     assert s["ended"] == "error" and "line 151" in s["error"]
