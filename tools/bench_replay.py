@@ -24,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from mocapstream.codecs import calc
@@ -38,36 +40,62 @@ def sink() -> socket.socket:
     return s
 
 
+class RecordingJitter(JitterStats):
+    """The server's jitter stats, also keeping every value (exact percentiles, drift)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.values: list[int] = []
+
+    def add(self, late_ns: int) -> None:
+        self.values.append(late_ns)
+        super().add(late_ns)
+
+
+def stats(late_ns: list[int] | np.ndarray) -> dict:
+    """Exact lateness figures; drift = median of the last tenth minus median of the first."""
+    a = np.asarray(late_ns, dtype=np.float64) / 1000.0
+    tenth = max(1, len(a) // 10)
+    return {
+        "count": len(a),
+        "p50_us": round(float(np.percentile(a, 50)), 1),
+        "p99_us": round(float(np.percentile(a, 99)), 1),
+        "max_us": round(float(a.max()), 1),
+        "drift_us": round(float(np.median(a[-tenth:]) - np.median(a[:tenth])), 1),
+    }
+
+
 def naive(fps: float, seconds: float, packets_per_tick: int, target) -> dict:
     """``send(); sleep(1/fps)``: lateness against t0 + i/fps."""
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     pkt = calc.encode(generate(1)[0])
-    j = JitterStats()
     n = int(fps * seconds)
+    late = np.empty(n, np.int64)
     t0 = time.perf_counter_ns()
     period = 1e9 / fps
     for i in range(n):
         now = time.perf_counter_ns()
-        j.add(now - (t0 + round(i * period)))
+        late[i] = now - (t0 + round(i * period))
         for _ in range(packets_per_tick):
             tx.sendto(pkt, target)
         time.sleep(1 / fps)
     tx.close()
-    d = j.as_dict()
-    slope = j.trend_ns_per_frame() or 0.0
-    d["drift_trend_us_per_min"] = round(slope * fps * 60 / 1000, 1)
-    return d
+    out = stats(late)
+    sent_at = late + (np.arange(n) * period).round().astype(np.int64)
+    interval_err = np.abs(np.diff(sent_at) - period) / 1000.0
+    out["interval_error_p99_us"] = round(float(np.percentile(interval_err, 99)), 1)
+    return out
 
 
 async def server(captures, fps: float, seconds: float, *, max_speed: bool = False,
                  target) -> dict:
-    async with ReplayServer(captures, udp=target, fps=fps, loop=True, duration=seconds,
-                            max_speed=max_speed) as srv:
+    srv = ReplayServer(captures, udp=target, fps=fps, loop=True, duration=seconds,
+                       max_speed=max_speed)
+    srv._jitter = rec = RecordingJitter()  # bench-only: keep every value
+    async with srv:
         s = await srv.wait_done()
-    out = dict(s["jitter"])
-    out["drift_trend_us_per_min"] = s["drift_trend_us_per_min"]
+    out = stats(rec.values) if rec.values else {}
     out["frames"] = s["frames"]
-    out["send_rate_hz"] = s["send_rate_hz"]
     out["frames_per_s"] = round(s["frames"] / s["duration_s"], 1) if s["duration_s"] else None
     return out
 
@@ -87,9 +115,8 @@ def bare_send(seconds: float, target) -> float:
 
 
 def row(name: str, d: dict) -> str:
-    return (f"{name:<44} p50 {d['p50_us']:>7} us  p99 {d['p99_us']:>7} us  "
-            f"max {d['max_us']:>8} us  end {d['drift_us']:>8} us  "
-            f"trend {d['drift_trend_us_per_min']!s:>9} us/min")
+    return (f"{name:<44} p50 {d['p50_us']:>9} us  p99 {d['p99_us']:>9} us  "
+            f"max {d['max_us']:>9} us  drift {d['drift_us']:>9} us")
 
 
 def main() -> int:
@@ -118,7 +145,8 @@ def main() -> int:
     if args.json:
         print(json.dumps(res))
         return 0
-    print("send-time lateness against the absolute schedule (same run, same machine):")
+    print("send-time lateness against the absolute schedule t0 + i/fps (same run, same machine;"
+          " drift = median lateness of the last tenth of the run minus the first tenth):")
     print(row("baseline: send; sleep(1/240)      240 Hz", res["naive_240"]))
     print(row("ReplayServer, 1 performer         240 Hz", res["server_240"]))
     print(row("baseline: 4 sends; sleep(1/240)   960/s", res["naive_960"]))
@@ -129,8 +157,11 @@ def main() -> int:
     print(f"highest sustained send rate: ReplayServer --max {m:,.0f} frames/s (calc, encode + "
           f"send); bare sendto loop of one pre-encoded packet {b:,.0f}/s; ratio {m / b:.2f}")
     n, s = res["naive_240"], res["server_240"]
-    print(f"p99 ratio server/baseline at 240 Hz: {s['p99_us'] / max(n['p99_us'], 1):.2f}; "
-          f"drift at end: server {s['drift_us']} us vs baseline {n['drift_us']} us")
+    print(f"at 240 Hz: p99 server/baseline {s['p99_us'] / max(n['p99_us'], 1):.4f}; drift over "
+          f"{args.seconds:g} s: server {s['drift_us']} us, baseline {n['drift_us']} us "
+          f"(the baseline's frame-to-frame interval error p99 {n['interval_error_p99_us']} us)")
+    print(f"goal p99 < 1000 us at 240 Hz: {'met' if s['p99_us'] < 1000 else 'NOT met'} in this run "
+          f"({s['p99_us']} us); no long-run drift: server drift {s['drift_us']} us")
     return 0
 
 
