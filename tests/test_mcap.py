@@ -75,6 +75,13 @@ def test_other_mcap_tools_can_list_and_read_it(tmp_path) -> None:
         reader = make_reader(fh)
         summary = reader.get_summary()
         assert summary.statistics.message_count == 50
+        by_topic = {
+            summary.channels[ch].topic: n
+            for ch, n in summary.statistics.channel_message_counts.items()
+        }
+        assert by_topic == {"/avatar/0": 25, "/avatar/1": 25}
+        assert summary.statistics.message_start_time == f["recv_wall_ns"].min()
+        assert summary.statistics.message_end_time == f["recv_wall_ns"].max()
         assert {c.topic for c in summary.channels.values()} == {"/avatar/0", "/avatar/1"}
         (schema,) = summary.schemas.values()
         assert schema.name == SCHEMA_NAME and schema.encoding == SCHEMA_ENCODING
@@ -82,6 +89,7 @@ def test_other_mcap_tools_can_list_and_read_it(tmp_path) -> None:
         assert np.lib.format.descr_to_dtype([tuple(x) for x in spec["descr"]]) == FRAME_DTYPE
         msgs = list(reader.iter_messages())
     assert len(msgs) == 50
+    assert [c.topic for _, c, _ in msgs] == [f"/avatar/{a}" for a in f["avatar"]]
     _, channel, message = msgs[7]
     assert channel.message_encoding == MESSAGE_ENCODING
     rec = np.frombuffer(message.data, dtype=FRAME_DTYPE)[0]

@@ -57,6 +57,19 @@ _ITEMSIZE = FRAME_DTYPE.itemsize
 _MSG_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
 _U16 = struct.Struct("<H")
+_RAW = np.dtype((np.void, _ITEMSIZE))
+#: One MCAP Message record with a frame as its data (packed, 31 + 4808 bytes).
+_MESSAGE_DTYPE = np.dtype(
+    [
+        ("opcode", "u1"),
+        ("length", "<u8"),
+        ("channel", "<u2"),
+        ("sequence", "<u4"),
+        ("log_time", "<u8"),
+        ("publish_time", "<u8"),
+        ("data", _RAW),
+    ]
+)
 
 
 def schema_data() -> bytes:
@@ -124,6 +137,11 @@ class McapWriter:
         )
         self._w.start(profile="", library=_version_text())
         self._schema = self._w.register_schema(SCHEMA_NAME, SCHEMA_ENCODING, schema_data())
+        # The Writer's statistics, to account for the messages this class writes itself; None
+        # (then every message goes through add_message) if a future mcap renames it.
+        self._stats = getattr(self._w, "_Writer__statistics", None)
+        if self._stats is not None and not hasattr(self._stats, "channel_message_counts"):
+            self._stats = None
         self._channels: dict[int, int] = {}
         self._names = dict(names or {})
         self.frames_written = 0
@@ -151,6 +169,7 @@ class McapWriter:
                 self._schema,
                 {"avatar": str(avatar), "name": self._names.get(avatar, "")},
             )
+            self._w.flush()  # the channel record goes out before messages we write directly
             self._channels[avatar] = ch
         return ch
 
@@ -158,7 +177,7 @@ class McapWriter:
         """Name an avatar before its first frame (channel metadata is written once)."""
         self._names.setdefault(int(avatar), name)
 
-    def _log_times(self, arr: np.ndarray) -> list[int]:
+    def _log_times(self, arr: np.ndarray) -> np.ndarray:
         walls = arr["recv_wall_ns"]
         if len(walls) and walls.min() > 0:
             times = walls
@@ -174,7 +193,7 @@ class McapWriter:
                 ).astype(np.int64)
             else:
                 times[missing] = time.time_ns()
-        return times.tolist()
+        return times
 
     def write(self, frames: np.ndarray | np.void) -> int:
         """Append frames (any avatars, in order); returns how many were written."""
@@ -184,25 +203,57 @@ class McapWriter:
             return 0
         if not arr.flags.c_contiguous:
             arr = np.ascontiguousarray(arr)
-        raw = memoryview(arr.view(np.uint8).reshape(-1))
         logs = self._log_times(arr)
-        seqs = (arr["frame"] & 0xFFFFFFFF).tolist()
         avatars = arr["avatar"]
-        add = self._w.add_message
-        if n == 1 or not np.any(avatars != avatars[0]):
-            a = int(avatars[0])
-            ch = self._channel(a)
-            for i in range(n):
-                t = logs[i]
-                add(ch, t, raw[i * _ITEMSIZE : (i + 1) * _ITEMSIZE], t, seqs[i])
-            self.per_avatar[a] = self.per_avatar.get(a, 0) + n
+        a0 = int(avatars[0])
+        if n == 1 or not np.any(avatars != a0):
+            channels: np.ndarray | int = self._channel(a0)
+            self.per_avatar[a0] = self.per_avatar.get(a0, 0) + n
         else:
-            for i, a in enumerate(avatars.tolist()):
-                t = logs[i]
-                add(self._channel(a), t, raw[i * _ITEMSIZE : (i + 1) * _ITEMSIZE], t, seqs[i])
-                self.per_avatar[a] = self.per_avatar.get(a, 0) + 1
+            uniq, inverse, counts = np.unique(avatars, return_inverse=True, return_counts=True)
+            ids = np.array([self._channel(int(a)) for a in uniq], dtype=np.uint16)
+            channels = ids[inverse]
+            for a, c in zip(uniq.tolist(), counts.tolist(), strict=True):
+                self.per_avatar[a] = self.per_avatar.get(a, 0) + c
+        if self._stats is not None:
+            self._write_records(arr, logs, channels)
+        else:  # pragma: no cover - an mcap version whose Writer we cannot account for
+            raw = memoryview(arr.view(np.uint8).reshape(-1))
+            seqs = (arr["frame"] & 0xFFFFFFFF).tolist()
+            chans = [channels] * n if isinstance(channels, int) else channels.tolist()
+            times = logs.tolist()
+            for i in range(n):
+                self._w.add_message(
+                    chans[i], times[i], raw[i * _ITEMSIZE : (i + 1) * _ITEMSIZE], times[i], seqs[i]
+                )
         self.frames_written += n
         return n
+
+    def _write_records(self, arr: np.ndarray, logs: np.ndarray, channels: np.ndarray | int) -> None:
+        """All of a batch's Message records built at once with numpy and written in one call
+        (the same bytes ``mcap.Writer.add_message`` writes, at a fraction of its per-message
+        cost); the Writer's statistics are kept in step so its summary stays right."""
+        n = len(arr)
+        rec = np.empty(n, dtype=_MESSAGE_DTYPE)
+        rec["opcode"] = Opcode.MESSAGE
+        rec["length"] = 22 + _ITEMSIZE
+        rec["channel"] = channels
+        rec["sequence"] = arr["frame"] & 0xFFFFFFFF
+        rec["log_time"] = logs
+        rec["publish_time"] = logs
+        rec["data"] = arr.view(_RAW)
+        self._file.write(rec.view(np.uint8).data)
+        st = self._stats
+        lo, hi = int(logs.min()), int(logs.max())
+        st.message_start_time = lo if st.message_count == 0 else min(lo, st.message_start_time)
+        st.message_end_time = max(hi, st.message_end_time)
+        st.message_count += n
+        if isinstance(channels, int):
+            st.channel_message_counts[channels] += n
+        else:
+            ids, counts = np.unique(channels, return_counts=True)
+            for ch, c in zip(ids.tolist(), counts.tolist(), strict=True):
+                st.channel_message_counts[ch] += c
 
     def flush(self, fsync: bool = False) -> None:
         """Hand everything written so far to the OS (whole records only)."""
