@@ -114,6 +114,36 @@ def bare_send(seconds: float, target) -> float:
     return n / (time.perf_counter() - t0)
 
 
+async def first_packet_s(path: Path) -> float:
+    """Seconds from opening the server to the first datagram arriving."""
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    loop = asyncio.get_running_loop()
+    t0 = time.perf_counter()
+    async with ReplayServer(path, udp=rx.getsockname(), fps=240):
+        await loop.sock_recv(rx, 65536)
+        elapsed = time.perf_counter() - t0
+    rx.close()
+    return elapsed
+
+
+def big_csv(rows: int) -> Path:
+    import tempfile
+
+    from mocapstream.capture.csv import write_csv
+
+    path = Path(tempfile.mkdtemp(prefix="bench_replay_")) / "big.csv"
+    block = generate(2000, 240.0)
+    parts = []
+    for k in range(rows // 2000):
+        part = block.copy()
+        part["frame"] += k * 2000
+        parts.append(part)
+    write_csv(path, parts)
+    return path
+
+
 def row(name: str, d: dict) -> str:
     return (f"{name:<44} p50 {d['p50_us']:>9} us  p99 {d['p99_us']:>9} us  "
             f"max {d['max_us']:>9} us  drift {d['drift_us']:>9} us")
@@ -123,6 +153,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=6.0, help="length of each paced run")
     ap.add_argument("--max-seconds", type=float, default=3.0, help="length of max-speed runs")
+    ap.add_argument("--big-rows", type=int, default=10_000,
+                    help="rows of the large CSV for the time-to-first-packet figure")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     rx = sink()
@@ -141,6 +173,14 @@ def main() -> int:
     res["bare_send_per_s"] = round(bare_send(args.max_seconds, target))
     res["server_max"] = asyncio.run(server(one, 240, args.max_seconds, max_speed=True,
                                            target=target))
+    big = big_csv(args.big_rows)
+    res["first_packet_s"] = {
+        "fixture": round(asyncio.run(first_packet_s(csv)), 3) if csv.is_file() else None,
+        "big_csv": round(asyncio.run(first_packet_s(big)), 3),
+        "big_csv_mb": round(big.stat().st_size / 1e6, 1),
+    }
+    big.unlink()
+    big.parent.rmdir()
     rx.close()
     if args.json:
         print(json.dumps(res))
@@ -160,6 +200,9 @@ def main() -> int:
     print(f"at 240 Hz: p99 server/baseline {s['p99_us'] / max(n['p99_us'], 1):.4f}; drift over "
           f"{args.seconds:g} s: server {s['drift_us']} us, baseline {n['drift_us']} us "
           f"(the baseline's frame-to-frame interval error p99 {n['interval_error_p99_us']} us)")
+    fp = res["first_packet_s"]
+    print(f"time to the first packet: {fp['fixture']} s for the bundled 1.9 MB fixture, "
+          f"{fp['big_csv']} s for a {fp['big_csv_mb']} MB CSV (open, first batch, queue prefill)")
     print(f"goal p99 < 1000 us at 240 Hz: {'met' if s['p99_us'] < 1000 else 'NOT met'} in this run "
           f"({s['p99_us']} us); no long-run drift: server drift {s['drift_us']} us")
     return 0
