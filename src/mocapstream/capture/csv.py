@@ -39,9 +39,9 @@ import numpy as np
 
 from ..errors import CsvFormatError
 from ..record import FRAME_DTYPE, LOST_UNKNOWN, as_frames
-from ..skeleton import AXIS_STUDIO, Skeleton
+from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
 from ..skeleton import get as get_skeleton
-from .csv_columns import FIELD_SLICES, ColumnMap, header_line, map_header
+from .csv_columns import COLUMNS_PER_SEGMENT, FIELD_SLICES, ColumnMap, header_line, map_header
 from .csv_text import check_writable, format_rows, looks_fixed, parse_fixed
 
 PathLike = str | os.PathLike
@@ -364,20 +364,22 @@ class CsvReader:
             if not ((f >= 0) & (f <= 2.0**53) & (np.floor(f) == f)).all():
                 return None
             out["frame"] = f
-        lost = vals[:, cm.lost]
+        if cm.segment_base is not None:  # the seed's column order: views, no gathers
+            seg = vals[:, cm.segment_base :].reshape(n, N_SEGMENTS, COLUMNS_PER_SEGMENT)
+            lost, fl = seg[:, :, 0], seg[:, :, 1:]
+        else:
+            lost, fl = vals[:, cm.lost], vals[:, cm.floats]
         unknown = lost == _EMPTY_VALUE
         if not ((lost == 0) | (lost == 1) | unknown).all():
             return None
-        lost_u8 = np.where(unknown, LOST_UNKNOWN, lost).astype(np.uint8)
-        out["lost"] = lost_u8
-        fl = vals[:, cm.floats]
+        out["lost"] = np.where(unknown, LOST_UNKNOWN, lost)
         with np.errstate(over="ignore"):
-            f32 = fl.astype(np.float32)
-        big = np.isinf(f32)
-        if big.any() and np.isfinite(fl[big]).any():
-            return None
-        for name, first, count in FIELD_SLICES:
-            out[name] = f32[:, :, first : first + count]
+            for name, first, count in FIELD_SLICES:
+                src = fl[:, :, first : first + count]
+                out[name] = src
+                inf = np.isinf(out[name])
+                if inf.any() and np.isfinite(src[inf]).any():
+                    return None  # a finite value beyond float32
         out["avatar"] = self.avatar
         return out
 

@@ -72,6 +72,7 @@ class ColumnMap:
     lost: np.ndarray  # (59,) column of each segment's Lost
     floats: np.ndarray  # (59, 20) column of each float component, in record order
     canonical: bool  # exactly the writer's order (enables the fixed-layout fast path)
+    segment_base: int | None  # first column of 59 consecutive 21-column segment blocks, if so
 
     @property
     def n_columns(self) -> int:
@@ -135,6 +136,8 @@ def map_header(
     src = np.array([seen.get(n, -1) for n in expected], dtype=np.intp)
     per_seg = src[1:].reshape(N_SEGMENTS, COLUMNS_PER_SEGMENT)
     frame = int(src[0]) if src[0] >= 0 else None
+    base = int(per_seg[0, 0])
+    blocks = base + np.arange(N_SEGMENTS * COLUMNS_PER_SEGMENT).reshape(per_seg.shape)
     return ColumnMap(
         names=tuple(names),
         skeleton=skel,
@@ -142,6 +145,7 @@ def map_header(
         lost=np.ascontiguousarray(per_seg[:, 0]),
         floats=np.ascontiguousarray(per_seg[:, 1:]),
         canonical=list(names) == expected,
+        segment_base=base if np.array_equal(per_seg, blocks) else None,
     )
 
 
