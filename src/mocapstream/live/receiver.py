@@ -124,7 +124,10 @@ class Receiver:
     hosts; ``multicast_interface`` for joining a group; ``allow_nonfinite`` keeps frames with
     NaN / inf (default: dropped and counted as malformed ``non-finite``); ``idle_timeout``,
     ``backoff_initial``, ``backoff_max``, ``on_state`` for TCP; ``reorder_window`` and
-    ``restart_jump`` for frame-number accounting (see ``stats.FrameNumbers``).
+    ``restart_jump`` for frame-number accounting (see ``stats.FrameNumbers``); ``preallocate``
+    avatar indices whose rings are allocated (and their pages touched) at start, because a new
+    stream costs tens of milliseconds on the hot path (default: avatar 0); other avatars get
+    theirs on their first frame.
     """
 
     def __init__(
@@ -149,6 +152,7 @@ class Receiver:
         reorder_window: int = 32,
         restart_jump: int = 1_000_000,
         max_batch: int = 256,
+        preallocate: Iterable[int] = (0,),
     ) -> None:
         if udp is _UNSET:
             udp = _DEFAULT_UDP if tcp is None else None
@@ -162,6 +166,7 @@ class Receiver:
         self.spill = int(capacity if spill is None else spill)
         self._stream_opts = {"reorder_window": reorder_window, "restart_jump": restart_jump}
         self._streams: dict[int, Stream] = {}
+        self._preallocate = tuple(int(a) for a in preallocate)
         self._any_subs: set[Subscription] = set()  # avatar=None subscriptions
         self._subs: list[Subscription] = []
         self._callbacks: list[tuple[FrameCallback, int | None]] = []
@@ -196,8 +201,9 @@ class Receiver:
         self._batch: CalcBatch | None = None
         if self._fmt.fast:
             self._decode_into = self._fmt.module.decode_into
+            # 64 staged frames (330 KiB) stay in cache; 256 measured 2-3x slower per frame
             self._batch = CalcBatch(
-                min(max_batch, max(1, self.capacity // 2)), allow_nonfinite=allow_nonfinite
+                min(64, max_batch, max(1, self.capacity // 2)), allow_nonfinite=allow_nonfinite
             )
             self._sink = self._on_calc
         else:
@@ -208,6 +214,9 @@ class Receiver:
         if self._running:
             return self
         loop = asyncio.get_running_loop()
+        for avatar in self._preallocate:
+            if avatar not in self._streams:
+                self._new_stream(avatar).announced = False
         self._started_mono, self._started_wall = time.monotonic_ns(), time.time_ns()
         if self._udp_args is not None:
             host, port = self._udp_args
@@ -276,10 +285,12 @@ class Receiver:
 
     @property
     def avatars(self) -> list[int]:
-        return sorted(self._streams)
+        return sorted(a for a, s in self._streams.items() if s.announced or s.frames)
 
     def stream(self, avatar: int) -> Stream:
-        return self._streams.get(avatar) or self._new_stream(avatar)
+        stream = self._streams.get(avatar) or self._new_stream(avatar)
+        stream.announced = True
+        return stream
 
     # -- hot path -----------------------------------------------------------------------------
     def _new_stream(self, avatar: int) -> Stream:
@@ -683,7 +694,11 @@ class Receiver:
             receiver["tcp"] = self._tcp.stats()
         return {
             "receiver": receiver,
-            "streams": {a: s.stats(now_mono) for a, s in sorted(self._streams.items())},
+            "streams": {
+                a: s.stats(now_mono)
+                for a, s in sorted(self._streams.items())
+                if s.announced or s.frames
+            },
         }
 
 

@@ -25,6 +25,9 @@ class FrameRing:
         self.scratch = max(1, int(scratch))
         self.size = self.capacity + self.scratch
         self.buf = np.zeros(self.size, dtype=dtype)
+        # np.zeros maps pages lazily: touch every page now, or the first pass through the ring
+        # pays a page fault per frame on the hot path (measured: ~10x slower decoding)
+        self.buf.view(np.uint8)[::4096] = 0
         # one 1-element view per slot, made once: decoders write into these without allocating
         self.slots = [self.buf[i : i + 1] for i in range(self.size)]
         self.start = 0  # oldest sequence number held

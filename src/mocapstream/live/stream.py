@@ -30,6 +30,7 @@ class Stream:
     ) -> None:
         self.avatar = int(avatar)
         self.name = ""
+        self.announced = True  # False: preallocated, not seen or asked for yet (hidden in stats)
         self.ring = FrameRing(capacity, dtype, scratch=scratch)
         self.numbers = FrameNumbers(window=reorder_window, restart_jump=restart_jump)
         # field views over the whole ring: per-frame timestamp writes are one item assignment
