@@ -9,6 +9,8 @@
 2. Recording: the ``mcap`` package's own unchunked writer storing the same bytes per frame
    (baseline, no logic of ours) against ``McapWriter`` and against the whole recorder (queue,
    writer thread, flushes) writing MCAP and CSV. CSV goal: 10 performers x 240 Hz = 2400 /s.
+3. Live: ``mocapstream replay`` of 10 performers at 240 Hz -> Receiver -> recorder, to CSV,
+   CSV.gz and MCAP: every frame written, none skipped, in real time.
 
 Usage: ``python tools/bench_fanout.py [--rates 20000,50000,80000] [--seconds 3] [--quick]``
 """
@@ -117,10 +119,14 @@ def sender_main(port: int, rate: float, n: int) -> None:
         pkt = templates[i % 240]
         pack_into("<I", pkt, offset, i)
         send(pkt, addr)
-        if i & 31 == 31:
+        if i & 15 == 15:
             ahead = (i + 1) / rate - (time.perf_counter() - t0)
             if ahead > 0.0005:
                 time.sleep(ahead)
+            elif ahead < -0.002:
+                # descheduled: forgive the debt instead of bursting at full speed to catch up
+                # (a burst of thousands of datagrams is not what a mocap source sends)
+                t0 += -ahead - 0.002
     dt = time.perf_counter() - t0
     print(json.dumps({"frames_sent": n, "seconds": dt, "send_rate": n / dt}), flush=True)
 
@@ -143,6 +149,15 @@ def wait_line(proc: subprocess.Popen, want: str, timeout: float = 60) -> str:
         if want in line:
             return line
     raise RuntimeError(f"timed out waiting for {want!r}")
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a running process (Linux /proc), 0 when unavailable."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
 
 
 def capture_file(tmp: Path, n: int = 2400) -> Path:
@@ -190,6 +205,7 @@ def zmq_end_to_end(tmp: Path, capture: Path, rate: int, seconds: float) -> dict:
                 break
         else:
             raise RuntimeError("subscriber never joined")
+        cpu_pub0, cpu_sub0 = cpu_seconds(pub.pid), cpu_seconds(sub.pid)
         t0 = time.perf_counter()
         rep = subprocess.run(
             [sys.executable, __file__, "--_sender", str(udp), str(rate), str(n)],
@@ -203,6 +219,8 @@ def zmq_end_to_end(tmp: Path, capture: Path, rate: int, seconds: float) -> dict:
             if not line or line.startswith("{"):
                 break
         result = json.loads(line) if line else {"frames": 0, "seconds": 0}
+        result["cpu_publish_s"] = cpu_seconds(pub.pid) - cpu_pub0
+        result["cpu_subscriber_s"] = cpu_seconds(sub.pid) - cpu_sub0
     finally:
         for p in (sub, pub):
             p.terminate()
@@ -335,14 +353,59 @@ def recorder_rate(frames: np.ndarray, path: Path) -> float:
     return len(frames) / dt
 
 
+def live_recording(capture: Path, out: Path, performers: int, rate: float, seconds: float) -> dict:
+    """``mocapstream replay`` (another process) of ``performers`` avatars at ``rate`` Hz over UDP
+    -> Receiver -> recorder (block policy, writer thread) -> ``out``; counts what arrived."""
+
+    async def go() -> dict:
+        from mocapstream import Receiver
+        from mocapstream.capture.recorder import open_sink, record, source_summary
+
+        async with Receiver(udp=("127.0.0.1", 0)) as rx:
+            port = rx.bound_address[1]
+            sub = rx.subscribe(policy="block")
+            sink = open_sink(out, overwrite=True)
+            n = int(performers * rate * seconds)
+            task = asyncio.create_task(
+                record(sub, sink, frames=n, summary_extra=lambda: source_summary(rx.stats()))
+            )
+            proc = await asyncio.create_subprocess_exec(
+                *MOCAP,
+                "replay",
+                *[str(capture)] * performers,
+                "--udp",
+                f"127.0.0.1:{port}",
+                "--fps",
+                str(rate),
+                "--frames",
+                str(int(rate * seconds)),
+                "--loop",
+                "--quiet",
+                stdout=asyncio.subprocess.DEVNULL,
+            )
+            await proc.wait()
+            try:
+                summary = await asyncio.wait_for(task, 10)
+            except asyncio.TimeoutError:
+                summary = {"frames_written": -1}
+            summary["expected"] = n
+            summary["received"] = rx.stats()["receiver"]["frames"]
+            return summary
+
+    for p in out.parent.glob(out.name.split(".")[0] + "*"):
+        p.unlink()
+    return asyncio.run(go())
+
+
 # ---- main --------------------------------------------------------------------------------------
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rates", default="20000,50000,70000", help="paced rates to try (frames/s)")
+    ap.add_argument("--rates", default="30000,50000,60000,70000", help="paced rates to try (frames/s)")
     ap.add_argument("--seconds", type=float, default=3.0, help="seconds per paced rate")
     ap.add_argument("--record-frames", type=int, default=40_000)
+    ap.add_argument("--live-seconds", type=float, default=5.0, help="live recording seconds")
     ap.add_argument("--quick", action="store_true", help="one rate, fewer frames")
     ap.add_argument("--_subscriber", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--_raw_subscriber", nargs=2, help=argparse.SUPPRESS)
@@ -359,7 +422,7 @@ def main() -> int:
         return 0
     rates = [int(r) for r in args.rates.split(",")]
     if args.quick:
-        rates, args.seconds, args.record_frames = [50_000], 2.0, 15_000
+        rates, args.seconds, args.record_frames, args.live_seconds = [50_000], 2.0, 15_000, 3.0
     import logging
 
     from mocapstream.synth import generate
@@ -389,6 +452,12 @@ def main() -> int:
                 f"at {r['rate']:,.0f} frames/s; gaps {r['gaps']}, zmq dropped {r['dropped']}, "
                 f"missing {r['missing']} {'OK' if ok else 'LOSS'} (ratio to raw baseline "
                 f"{r['rate'] / base['rate']:.2f})"
+            )
+            print(
+                f"    CPU: receiver+publisher {r['cpu_publish_s']:.2f} s, "
+                f"subscriber {r['cpu_subscriber_s']:.2f} s for {r['frames']:,} frames "
+                f"({1e6 * r['cpu_publish_s'] / max(r['frames'], 1):.1f} + "
+                f"{1e6 * r['cpu_subscriber_s'] / max(r['frames'], 1):.1f} us/frame)"
             )
         print(f"highest zero-gap rate through ZeroMQ: {best:,.0f} frames/s (goal >= 50,000)")
 
@@ -426,6 +495,19 @@ def main() -> int:
             f"recorder -> CSV.gz:                         {csvgz:,.0f} frames/s "
             f"({csvgz / 2400:.1f}x real time)"
         )
+        print(
+            f"== live: replay 10 performers at 240 Hz -> receiver -> recorder, "
+            f"{args.live_seconds} s =="
+        )
+        for name in ("live.csv", "live.csv.gz", "live.mcap"):
+            r = live_recording(capture, tmp / name, 10, 240.0, args.live_seconds)
+            ok = r["frames_written"] == r["expected"] and not r.get("skipped_by_receiver")
+            print(
+                f"{name:<12} written {r['frames_written']:,} of {r['expected']:,} "
+                f"(received {r['received']:,}), gaps {r.get('gaps')}, skipped by the receiver "
+                f"{r.get('skipped_by_receiver')}, max queued {r.get('max_queued_frames')} "
+                f"{'OK: real time' if ok else 'NOT real time'}"
+            )
     print(f"(total {time.perf_counter() - started:.0f} s)")
     return 0
 
