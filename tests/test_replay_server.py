@@ -286,3 +286,15 @@ async def test_ipv6_udp_target_and_tcp_listen():
         data = await asyncio.wait_for(reader.readexactly(3 * 5256), 10)
         writer.close()
     assert calc.decode(data)["frame"].tolist() == [0, 1, 2]
+
+
+async def test_counts_are_of_what_went_out_not_what_was_queued(udp_sink):
+    frames = generate(10, 60.0)
+    cfg = FaultConfig(restart_every=10)
+    async with ReplayServer(frames, udp=udp_sink.address, fps=200, duration=0.1, loop=True,
+                            faults=cfg) as srv:
+        s = await srv.wait_done(10)
+    # 20 frames went out (two passes of 10, the producer was far ahead of that)
+    assert s["frames"] == 20 and s["loops"] == 1 and s["faults"]["restarts"] == 1
+    got = _decode_all(await udp_sink.wait(20))
+    assert list(got["frame"]) == list(range(10)) * 2

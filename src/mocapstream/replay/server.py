@@ -1,11 +1,12 @@
 """The replay server: streams captures as Axis Studio would broadcast them, so that everything
 runs without a suit.
 
-Three parts, so that reading a file never delays a send and no client can stall another:
+Three parts, so that reading a file rarely delays a send and no client can stall another:
 
-- a producer thread reads the captures in batches, numbers the frames (loops, restarts) and
-  encodes them into packets, a bounded queue ahead of the schedule (bounded memory, whatever the
-  file size);
+- a producer thread reads the captures in small batches, numbers the frames (loops, restarts)
+  and encodes them into packets, a bounded queue ahead of the schedule (bounded memory, whatever
+  the file size). It starts each unit of work right after a send, so that its hold on the GIL
+  falls between deadlines rather than on one;
 - a sender thread waits for each frame's deadline on an absolute schedule (``pacing``), applies
   the seeded faults and writes each packet to the UDP target and to every TCP client;
 - the event loop only accepts TCP clients. Each client has its own bounded buffer of bytes the
@@ -37,6 +38,7 @@ import numpy as np
 
 from ..errors import MocapstreamError
 from ..skeleton import AXIS_STUDIO, Skeleton
+from ..skeleton import get as get_skeleton
 from .faults import FAULT_KINDS, FaultConfig, FaultInjector, FrameNumbering
 from .pacing import JitterStats, Schedule, wait_until
 from .packets import BVH_FORMATS, Packetizer, check_format, renumber_poses
@@ -53,6 +55,9 @@ GATE_AFTER_NS = 150_000
 PREFILL_S = 0.3
 #: Bytes a TCP client may have pending in user space before its packets are dropped.
 TCP_CLIENT_BUFFER = 4 << 20
+
+#: Per-packet flags from the producer to the sender.
+F_FAULTABLE, F_RESTART, F_LOOP = 1, 2, 4
 
 _UNSET: Any = object()
 
@@ -166,7 +171,7 @@ def _captures(captures: Any) -> list:
     return out
 
 
-def _pairs(packets: list[bytes], flags: list[bool]) -> list[list]:
+def _pairs(packets: list[bytes], flags: list[int]) -> list[list]:
     return [[p, f] for p, f in zip(packets, flags, strict=True)]
 
 
@@ -180,8 +185,9 @@ class ReplayServer:
     ``CaptureError``, ``ReplayError``) before anything is sent.
 
     ``udp`` defaults to 127.0.0.1:7012 (Axis Studio's broadcast port) unless ``tcp_listen`` is
-    given. ``fps`` overrides the capture's rate (inferred from recorded receive times, or a BVH
-    file's Frame Time, else 60 Hz: ``summary()["rate_origin"]`` says which). ``start`` is the
+    given. ``fps`` overrides the capture's rate (from recorded receive times, a BVH file's Frame
+    Time, or a rate in a CSV's file name such as ``walk-60hz.csv.gz``; else 60 Hz, with a note:
+    ``summary()["rate_origin"]`` says which). ``start`` is the
     first frame number to send (BVH files: frame position), ``frames`` how many frames per
     performer, ``duration`` seconds of schedule. ``wait_for_clients`` holds the start until that
     many TCP clients are connected (tests, and scripts that must not miss the start).
@@ -203,7 +209,7 @@ class ReplayServer:
         frames: int | None = None,
         duration: float | None = None,
         faults: FaultConfig | None = None,
-        skeleton: Skeleton = AXIS_STUDIO,
+        skeleton: Skeleton | str = AXIS_STUDIO,
         avatar_names: Sequence[str] | None = None,
         wait_for_clients: int = 0,
         tcp_client_buffer: int = TCP_CLIENT_BUFFER,
@@ -236,7 +242,7 @@ class ReplayServer:
         self.frames = frames
         self.duration = duration
         self.faults = faults or FaultConfig()
-        self.skeleton = skeleton
+        self.skeleton = get_skeleton(skeleton)
         self.avatar_names = list(avatar_names or [])
         self.wait_for_clients = int(wait_for_clients)
         self.tcp_client_buffer = int(tcp_client_buffer)
@@ -265,6 +271,7 @@ class ReplayServer:
         self._numbering = FrameNumbering(self.faults.restart_every)
         self._injector: FaultInjector | None = None
         self._loops = 0
+        self._restarts = 0
         self._ticks = 0
         self._frames_played = 0
         self._packets = 0
@@ -434,26 +441,30 @@ class ReplayServer:
 
     # --- producer thread: captures -> numbered, encoded packets -----------------------------
 
-    def _number(self, k: int, frames: list[int], offset: int, first_protected: bool
-                ) -> tuple[list[int], list[bool]]:
-        """Wire frame numbers, and for each whether it may carry a fault (faults.PROTECTED)."""
+    def _number(self, k: int, frames: list[int], offset: int, first_protected: bool,
+                new_pass: bool) -> tuple[list[int], list[int]]:
+        """Wire frame numbers, and each frame's flags: F_FAULTABLE unless faults.PROTECTED,
+        F_RESTART where the counter restarts, F_LOOP on a loop's first frame (the sender counts
+        these as it sends, so that the summary never counts frames still queued)."""
         num = self._numbering
         nums, flags = [], []
         for f in frames:
             nums.append(num.number(k, f + offset))
-            flags.append(not (first_protected or num.restarted or num.before_restart(k)))
-            first_protected = False
+            protected = first_protected or num.restarted or num.before_restart(k)
+            flags.append((0 if protected else F_FAULTABLE) | (F_RESTART if num.restarted else 0)
+                         | (F_LOOP if new_pass else 0))
+            first_protected = new_pass = False
         return nums, flags
 
     def _source_packets(self, k: int, src: Source) -> Iterator[list[list]]:
-        """Chunks of [packet, faultable]; the last frame of each pass is held back one chunk so
-        that it can be marked unfaultable (the end of the stream, or a loop restart)."""
+        """Chunks of [packet, flags]; the last frame of each pass is held back one chunk so that
+        it can be marked unfaultable (the end of the stream, or a loop restart)."""
         held: list[list] | None = None
         try:
             for chunk, pass_end in self._pass_packets(k, src):
                 if pass_end:
                     if held:
-                        held[-1][1] = False
+                        held[-1][1] &= ~F_FAULTABLE
                     continue
                 if held is not None:
                     yield held
@@ -474,7 +485,7 @@ class ReplayServer:
         offset = 0
         if limit == 0:
             return
-        fresh = False
+        fresh = new_pass = False
         while True:
             first = last = None
             pose_pos = 0
@@ -494,8 +505,8 @@ class ReplayServer:
                     batch = batch.copy()
                     batch["avatar"] = k
                     nums, flags = self._number(k, batch["frame"].tolist(), offset,
-                                               emitted == 0 or fresh)
-                    fresh = False
+                                               emitted == 0 or fresh, new_pass)
+                    fresh = new_pass = False
                     batch["frame"] = nums
                     for i in range(0, len(batch), chunk):
                         packets = pk.records(batch[i : i + chunk])
@@ -512,8 +523,8 @@ class ReplayServer:
                     if limit is not None:
                         keep = keep[: limit - emitted]
                     nums, flags = self._number(k, [pos for _, pos in keep], offset,
-                                               emitted == 0 or fresh)
-                    fresh = False
+                                               emitted == 0 or fresh, new_pass)
+                    fresh = new_pass = False
                     batch = renumber_poses([p for p, _ in keep], k, nums)
                     for i in range(0, len(batch), chunk):
                         packets = pk.poses(batch[i : i + chunk])
@@ -526,14 +537,13 @@ class ReplayServer:
             if first is None or not self.loop:
                 return
             fresh = self.loop_frames == "restart"  # the new pass's first frame restarts
-            if k == 0:
-                self._loops += 1
+            new_pass = True
             if self.loop_frames == "continue":
                 offset += last - first + 1
 
     def _produce(self) -> None:
         gens = [self._source_packets(k, s) for k, s in enumerate(self.sources)]
-        pending: list[deque[tuple[bytes, bool]]] = [deque() for _ in gens]
+        pending: list[deque[list]] = [deque() for _ in gens]
         live = list(range(len(gens)))
         error: BaseException | None = None
         try:
@@ -663,8 +673,12 @@ class ReplayServer:
                             stopped = True
                             break
                         self._jitter.add(now - due)
-                    for avatar, packet, faultable in tick:
-                        for out in injector.apply(avatar, packet, faultable):
+                    for avatar, packet, flags in tick:
+                        if flags & F_RESTART:
+                            self._restarts += 1
+                        if flags & F_LOOP and avatar == 0:
+                            self._loops += 1
+                        for out in injector.apply(avatar, packet, bool(flags & F_FAULTABLE)):
                             self._emit(out)
                         self._frames_played += 1
                     self._t_last = time.perf_counter_ns()
@@ -716,7 +730,7 @@ class ReplayServer:
         counts = dict.fromkeys(FAULT_KINDS, 0)
         if self._injector is not None:
             counts.update(self._injector.counts)
-        counts["restarts"] = self._numbering.restarts
+        counts["restarts"] = self._restarts
         damaged = counts["dropped"] + counts["truncated"] + counts["corrupted"]
         elapsed = None
         if self._t_first is not None and self._t_last is not None:
