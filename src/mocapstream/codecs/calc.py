@@ -141,6 +141,7 @@ _LOST_OK = b"\x00\x01"
 _LOST_OFF = 28
 _ZERO_TAIL = bytes(4 * (N_SEGMENTS + 1))
 _LOST_F32 = np.array([0, LOST_F32_ONE], dtype=np.uint32)
+_NAN_BITS = int(np.array(np.nan, np.float32).view(np.uint32))
 _FRAME_AVATAR = struct.Struct("<q16xI")  # frame, (recv times), avatar
 assert [_FIELD_OFFSETS[n] for n in ("frame", "recv_mono_ns", "recv_wall_ns", "avatar", "lost")
         ] == [0, 8, 16, 24, 28]
@@ -261,6 +262,56 @@ def _make_plan(device: int, mask: int, n: int, time_ok: bool) -> _Plan:
         time_kind = (TIME_SMPTE if mask & 0x100 else 0) | (TIME_WALL if mask & 0x200 else 0)
     return _Plan(device, mask, n, 4 * bw, bw, layout, src, full,
                  tuple((a, b) for a, b in merged), lost_col, time_kind, enc)
+
+
+_X_BYTE0 = PNL_EXTRAS_DTYPE.fields["sensor_id"][1]
+_X_WORDS = (PNL_EXTRAS_DTYPE.itemsize - _X_BYTE0) // 4
+_X_BASE = {name: (PNL_EXTRAS_DTYPE.fields[name][1] - _X_BYTE0) // 4
+           for name in ("sensor_id", "compass", "temperature", "time", "unread0", "unread2",
+                        "tail")}
+_X_FLOAT = ("compass", "temperature")
+_X_HEAD = struct.Struct("<qIBBB")  # frame, avatar, device, time_kind, n_segments
+assert _X_BYTE0 % 4 == 0 and _X_HEAD.size <= _X_BYTE0
+
+
+class _ExtrasPlan(NamedTuple):
+    src: np.ndarray  # extras word -> [wire words, NaN word, zero word]
+    check: tuple  # (start, stop) runs of carried compass / temperature words
+    enc: np.ndarray  # wire word -> [record words, 59 Lost words, zero word, extras words]
+
+
+_XPLANS: dict[tuple[int, int, int], _ExtrasPlan] = {}
+
+
+def _extras_plan(plan: _Plan) -> _ExtrasPlan:
+    key = (plan.device, plan.mask, plan.n)
+    xp = _XPLANS.get(key)
+    if xp is not None:
+        return xp
+    n, bw = plan.n, plan.block_words
+    nan_w, zero_w = n * bw, n * bw + 1
+    src = np.full(_X_WORDS, zero_w, dtype=np.intp)
+    for name in _X_FLOAT:
+        k = PNL_EXTRAS_DTYPE.fields[name][0].shape
+        width = k[1] if len(k) > 1 else 1
+        src[_X_BASE[name]:_X_BASE[name] + N_SEGMENTS * width] = nan_w
+    enc = plan.enc.copy()
+    runs = []
+    seg = np.arange(n)[:, None]
+    for name, word, words, _kind in plan.layout:
+        if name not in _X_BASE:
+            continue
+        comp = np.arange(words)[None, :]
+        wire_i = (seg * bw + word + comp).ravel()
+        x_i = (_X_BASE[name] + seg * words + comp).ravel()
+        src[x_i] = wire_i
+        enc[wire_i] = _REC_WORDS + N_SEGMENTS + 1 + x_i
+        if name in _X_FLOAT:
+            runs.append((_X_BASE[name], _X_BASE[name] + n * words))
+    if len(_XPLANS) >= 4096:
+        _XPLANS.clear()
+    xp = _XPLANS[key] = _ExtrasPlan(src, tuple(runs), enc)
+    return xp
 
 
 def _hex2(b: bytes) -> str:
@@ -530,25 +581,23 @@ def decode_pnl(
     frames = _scan(data, skeleton)
     out = np.zeros(len(frames), FRAME_DTYPE)
     extras = np.zeros(len(frames), PNL_EXTRAS_DTYPE)
+    xsize = PNL_EXTRAS_DTYPE.itemsize
     for j, (off, h, plan) in enumerate(frames):
         _write(data, off, h, plan, out, j, 0, 0, skeleton, allow_nonfinite)
-        e = extras[j]
-        e["frame"], e["avatar"], e["device"] = h[8], h[6], plan.device
-        e["time_kind"], e["n_segments"] = plan.time_kind, plan.n
-        e["compass"] = np.nan
-        e["temperature"] = np.nan
-        blocks = np.frombuffer(data, block_dtype(plan.device, plan.mask), plan.n,
-                               off + HEADER_SIZE)
-        carried = set(blocks.dtype.names)
-        if not allow_nonfinite and carried & {"compass", "temperature"}:
-            wire = np.frombuffer(data, np.uint32, plan.n * plan.block_words, off + HEADER_SIZE)
-            for name in ("compass", "temperature"):
-                if name in carried and not np.isfinite(blocks[name]).all():
-                    _raise_nonfinite(plan, wire, skeleton, extras=True)
-        for name in ("sensor_id", "compass", "temperature", "time", "unread0", "unread2",
-                     "tail"):
-            if name in carried:
-                e[name][: plan.n] = blocks[name]
+        xp = _extras_plan(plan)
+        nw = plan.n * plan.block_words
+        ext = np.empty(nw + 2, np.uint32)
+        ext[:nw] = np.frombuffer(data, np.uint32, nw, off + HEADER_SIZE)
+        ext[nw] = _NAN_BITS
+        ext[nw + 1] = 0
+        xw = np.frombuffer(extras, np.uint32, _X_WORDS, j * xsize + _X_BYTE0)
+        ext.take(xp.src, out=xw, mode="wrap")
+        if not allow_nonfinite:
+            xf = xw.view(np.float32)
+            for a, z in xp.check:
+                if not np.isfinite(xf[a:z]).all():
+                    _raise_nonfinite(plan, ext[:nw].view(np.float32), skeleton, extras=True)
+        _X_HEAD.pack_into(extras, j * xsize, h[8], h[6], plan.device, plan.time_kind, plan.n)
     return out, extras
 
 
@@ -671,7 +720,17 @@ def encode(
     buf = bytearray(HEADER_SIZE + plan.block_size * n)
     wire = np.frombuffer(buf, np.uint32, n * plan.block_words, HEADER_SIZE)
     # [record words, 59 Lost words, zero word]: the Lost words are written after the gather
-    np.frombuffer(raw + _ZERO_TAIL, np.uint32).take(plan.enc, out=wire, mode="wrap")
+    if extras is None:
+        np.frombuffer(raw + _ZERO_TAIL, np.uint32).take(plan.enc, out=wire, mode="wrap")
+    else:
+        xp = _extras_plan(plan)
+        xraw = extras.tobytes()[_X_BYTE0:_X_BYTE0 + 4 * _X_WORDS]
+        if not allow_nonfinite:
+            for a, z in xp.check:
+                if not np.isfinite(np.frombuffer(xraw, np.float32, z - a, 4 * a)).all():
+                    name = "compass" if a == _X_BASE["compass"] else "temperature"
+                    raise ValueError(f"calc encode: extras {name} is not finite")
+        np.frombuffer(raw + _ZERO_TAIL + xraw, np.uint32).take(xp.enc, out=wire, mode="wrap")
     if plan.lost_col is not None:
         lost = raw[_LOST_OFF:_LOST_OFF + n]
         if lost.translate(None, _LOST_OK):
@@ -687,17 +746,6 @@ def encode(
             lost = np.where(unknown, np.uint8(1 if unknown_lost else 0), arr).tobytes()
         lw = np.frombuffer(lost, np.uint8)
         wire[plan.lost_col::plan.block_words] = _LOST_F32[lw] if lost_as == "f32" else lw
-    if extras is not None:
-        blocks = np.frombuffer(buf, block_dtype(dev, field_mask), n, HEADER_SIZE)
-        for name in ("sensor_id", "compass", "temperature", "time", "unread0", "unread2",
-                     "tail"):
-            if name in blocks.dtype.names:
-                v = extras[name][:n]
-                if name in ("compass", "temperature") and not allow_nonfinite and not (
-                    np.isfinite(v).all()
-                ):
-                    raise ValueError(f"calc encode: extras {name} is not finite")
-                blocks[name] = v
     name_b = b""
     if avatar_name:
         if "\0" in avatar_name:
