@@ -128,6 +128,8 @@ async def _main(args: argparse.Namespace) -> int:
         server = ReplayServer(capture, udp=rx.bound_address, format=args.format, loop=True,
                               duration=args.seconds)
         async with server:
+            for note in server.notes:
+                print(f"mocapstream demo: {note}", file=sys.stderr)
             done = asyncio.ensure_future(server.wait_done())
             while not done.done() and not stop.is_set():
                 stopper = asyncio.ensure_future(stop.wait())
