@@ -620,3 +620,20 @@ def test_bytes_like_inputs():
         assert calc.parse_header(buf).frame_index == 3
     two = bytearray(data + data)
     assert len(calc.decode_pnl(memoryview(two))[1]) == 2
+
+
+def test_decode_pnl_on_pns_and_extras_refusal():
+    rec, ex = calc.decode_pnl(full_pns_golden(tail=0xDEADBEEF, frame=8, avatar=2))
+    assert rec["lost"][0].tolist() == [k % 2 for k in range(59)]
+    assert (ex["device"][0], ex["frame"][0], ex["avatar"][0], ex["n_segments"][0]) == (1, 8, 2, 59)
+    assert (ex["tail"][0] == 0xDEADBEEF).all() and (ex["sensor_id"][0] == 0).all()
+    assert np.isnan(ex["compass"]).all() and np.isnan(ex["temperature"]).all()
+    assert ex["time_kind"][0] == calc.TIME_NONE
+    extras = np.zeros(1, calc.PNL_EXTRAS_DTYPE)[0]
+    extras["compass"] = 1.0
+    extras["temperature"][4] = np.inf
+    f = full_record()
+    with pytest.raises(ValueError, match="extras temperature is not finite"):
+        calc.encode(f, device="pnl", extras=extras)
+    data = calc.encode(f, device="pnl", extras=extras, field_mask=0x7F)  # no temperature
+    assert calc.decode_pnl(data)[1]["compass"][0, 58].tolist() == [1.0, 1.0, 1.0]
