@@ -169,7 +169,11 @@ class MocapstreamTarget:
 
     async def _main(self, sender: Sender, plan: list) -> list[dict]:
         results = []
-        async with Receiver(udp=("127.0.0.1", 0), rcvbuf=RCVBUF) as rx:
+        # the four performers' rings exist before the run, as they would after the first
+        # second of a real session (a new avatar's ring costs a few ms once)
+        async with Receiver(
+            udp=("127.0.0.1", 0), rcvbuf=RCVBUF, preallocate=range(AVATARS_960)
+        ) as rx:
             port = rx.bound_address[1]
             for step in plan:
                 sub = rx.subscribe("ring")
@@ -405,6 +409,7 @@ def at_960(target, sender: Sender, seconds: float) -> dict:
         "cpu_pct": round(100 * r["cpu_share"], 1),
     }
     if r.get("recv_to_delivery"):
+        out["recv_to_delivery_p50_us"] = r["recv_to_delivery"]["p50_us"]
         out["recv_to_delivery_p99_us"] = r["recv_to_delivery"]["p99_us"]
     return out
 
@@ -418,6 +423,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-asyncio", action="store_true",
                    help="skip mocapstream on the stock asyncio loop")
     p.add_argument("--json", action="store_true", help="also print all figures as JSON")
+    p.add_argument("--only", metavar="NAME", help="run only receivers whose name contains this")
+    p.add_argument("--skip-ramp", action="store_true", help="only the flood and 960 fps runs")
     args = p.parse_args(argv)
     rates = [20_000, 50_000, 75_000, 100_000, 125_000, 150_000, 200_000, 250_000, 300_000]
     if args.quick:
@@ -434,6 +441,8 @@ def main(argv: list[str] | None = None) -> int:
     if uvloop_available():
         targets.append(UvloopProtocolTarget())
 
+    if args.only:
+        targets = [t for t in targets if args.only in t.name] or targets[:1]
     slots = int(RATE_960 * args.latency_s + 10) * AVATARS_960
     sender = Sender(slots)
     results: dict[str, dict] = {}
@@ -441,7 +450,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for target in targets:
             res = {
-                "ramp": ramp(target, sender, rates, args.step),
+                "ramp": ramp(target, sender, [] if args.skip_ramp else rates, args.step),
                 "flood": flood(target, sender, args.flood),
                 "960fps": at_960(target, sender, args.latency_s),
             }
@@ -457,7 +466,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{'p50 us':>8} {'p99 us':>8} {'CPU %':>6}   (last three at 960 frames/s)")
     for name, r in results.items():
         ramp_r, fl, lat = r["ramp"], r["flood"], r["960fps"]
-        limited = " (sender-limited)" if ramp_r["steps"][-1].get("sender_limited") else ""
+        limited = ""
+        if ramp_r["steps"] and ramp_r["steps"][-1].get("sender_limited"):
+            limited = " (sender-limited)"
         print(f"{name:<26} {ramp_r['lossless_fps']:>12} {fl['delivered_fps']:>10} "
               f"{100 * fl['delivered_share']:>9.1f}% {lat['p50_us']!s:>8} {lat['p99_us']!s:>8} "
               f"{lat['cpu_pct']:>6}{limited}")
