@@ -101,7 +101,7 @@ async def test_absent_fields_are_left_out_not_sent_as_nan(udp_sink):
 
 async def test_several_captures_go_out_as_one_avatar_each(udp_sink):
     a, b = generate(50, 60.0, seed=1), generate(30, 60.0, seed=2)
-    async with ReplayServer([a, b], udp=udp_sink.address, max_speed=True) as srv:
+    async with ReplayServer([a, b], udp=udp_sink.address, fps=2000) as srv:
         s = await srv.wait_done(10)
     got = _decode_all(await udp_sink.wait(80))
     assert s["performers"] == 2 and s["frames"] == 80 and s["ticks"] == 50
@@ -146,7 +146,7 @@ async def test_injected_faults_match_what_a_receiver_sees(udp_sink):
     frames = generate(400, 60.0)
     cfg = FaultConfig(drop=0.05, duplicate=0.05, reorder=0.05, truncate=0.05, corrupt=0.05,
                       restart_every=150, seed=11)
-    async with ReplayServer(frames, udp=udp_sink.address, max_speed=True, faults=cfg) as srv:
+    async with ReplayServer(frames, udp=udp_sink.address, fps=2000, faults=cfg) as srv:
         s = await srv.wait_done(10)
     f = s["faults"]
     packets = await udp_sink.wait(s["packets_sent"])
@@ -168,16 +168,17 @@ async def test_injected_faults_match_what_a_receiver_sees(udp_sink):
 
 
 async def test_tcp_clients_each_get_the_stream_and_a_stalled_one_harms_nobody():
-    frames = generate(600, 60.0)
-    async with ReplayServer(frames, tcp_listen=("127.0.0.1", 0), max_speed=True,
-                            wait_for_clients=2, tcp_client_buffer=64 << 10) as srv:
+    n = 1500  # 7.9 MB: more than the stalled client's kernel buffers and its 256 KiB here
+    frames = generate(n, 60.0)
+    async with ReplayServer(frames, tcp_listen=("127.0.0.1", 0), fps=3000,
+                            wait_for_clients=2, tcp_client_buffer=256 << 10) as srv:
         host, port = srv.tcp_address
         assert port != 0
         stalled = socket.socket()
         stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
         stalled.connect((host, port))  # never reads
         reader, writer = await asyncio.open_connection(host, port)
-        data = await asyncio.wait_for(reader.readexactly(600 * 5256), 20)
+        data = await asyncio.wait_for(reader.readexactly(n * 5256), 20)
         s = await srv.wait_done(10)
         writer.close()
         stalled.close()
@@ -187,7 +188,7 @@ async def test_tcp_clients_each_get_the_stream_and_a_stalled_one_harms_nobody():
     assert s["tcp"]["clients_total"] == 2
     assert sorted(c["dropped"] > 0 for c in clients) == [False, True]
     slow = next(c for c in clients if c["dropped"])
-    assert slow["packets"] + slow["dropped"] == 600
+    assert slow["packets"] + slow["dropped"] == n
 
 
 async def test_tcp_client_that_joins_late_starts_at_a_packet_boundary():
