@@ -199,3 +199,30 @@ async def test_callback_and_subscriber_survive_malformed_bursts(policy: str) -> 
         assert got["frame"].tolist() == [9]
     else:
         assert_frames_equal(got, sent)
+
+
+async def test_bad_frames_among_several_performers_in_one_batch() -> None:
+    a0, a1 = make_frames(6), make_frames(6, avatar=1, seed=4)
+    a1["sensor_gyro"][2, 7, 1] = np.inf
+    datagrams = []
+    for i in range(6):
+        datagrams.append(calc.encode(a0[i]))
+        datagrams.append(calc.encode(a1[i], allow_nonfinite=True))
+    async with Receiver(udp=LOCAL, preallocate=()) as rx:
+        with Sender(rx.bound_address) as tx:
+            tx.send(*datagrams)
+        await rx.wait_for_frames(11, timeout=5)
+        assert_frames_equal(rx.latest(6, avatar=0), a0)
+        assert_frames_equal(rx.latest(6, avatar=1), a1[[0, 1, 3, 4, 5]])
+        stats = rx.stats()
+    assert stats["receiver"]["malformed"] == {"non-finite": 1}
+    assert stats["streams"][1]["gaps"] == 1
+
+
+async def test_a_preallocated_stream_shows_only_once_it_has_frames() -> None:
+    async with Receiver(udp=LOCAL) as rx:  # avatar 0 preallocated by default
+        with Sender(rx.bound_address) as tx:
+            tx.send(*packets(make_frames(2, avatar=5)))
+        await rx.wait_for_frames(2, timeout=5)
+        assert rx.avatars == [5]
+        assert set(rx.stats()["streams"]) == {5}
