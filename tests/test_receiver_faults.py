@@ -100,12 +100,13 @@ async def test_two_frames_in_one_datagram_take_the_generic_path() -> None:
 
 async def _serve_once(payload: bytes, *, then_close: bool = True):
     async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        writer.write(payload)
-        await writer.drain()
-        if then_close:
+        try:
+            writer.write(payload)
+            await writer.drain()
+            if not then_close:
+                await reader.read()
+        finally:
             writer.close()
-        else:
-            await reader.read()
 
     server = await asyncio.start_server(handle, "127.0.0.1", 0)
     return server, server.sockets[0].getsockname()[1]
@@ -159,7 +160,10 @@ async def test_server_that_accepts_and_sends_nothing_times_out_and_reconnects() 
     async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         nonlocal accepted
         accepted += 1
-        await reader.read()  # say nothing until the client gives up
+        try:
+            await reader.read()  # say nothing until the client gives up
+        finally:
+            writer.close()
 
     server = await asyncio.start_server(handle, "127.0.0.1", 0)
     port = server.sockets[0].getsockname()[1]

@@ -40,14 +40,15 @@ async def serve(data: bytes, *, chunk: int | None = None, port: int = 0, close: 
 
     async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         step = chunk or len(data)
-        for i in range(0, len(data), step):
-            writer.write(data[i : i + step])
-            await writer.drain()
-        done.set()
-        if close:
+        try:
+            for i in range(0, len(data), step):
+                writer.write(data[i : i + step])
+                await writer.drain()
+            done.set()
+            if not close:
+                await reader.read()  # keep it open until the client goes
+        finally:
             writer.close()
-        else:
-            await reader.read()  # keep it open until the client goes
 
     server = await asyncio.start_server(handle, "127.0.0.1", port)
     return server, server.sockets[0].getsockname()[1], done
