@@ -562,3 +562,36 @@ def test_valid_files_never_take_the_slow_path(tmp_path: Path, monkeypatch, n: in
     q = tmp_path / "g.csv"  # the loadtxt path too
     q.write_text("\n".join(",".join(x.lstrip("+") for x in r) for r in rows) + "\n")
     assert_same(read_all(q, batch_size=256), frames)
+
+
+def test_torn_last_row(tmp_path: Path) -> None:
+    """A writer killed mid-write leaves a cut last row: an error, or dropped when allowed."""
+    frames = random_frames(300, 2)
+    p = tmp_path / "c.csv"
+    write_csv(p, frames)
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) - 5000])
+    e = error_of(p)
+    assert e.line == 301 and "short row" in str(e)
+    for batch in (256, 300, 7):
+        reader = read_csv(p, batch_size=batch, allow_torn_tail=True)
+        assert_same(concat(reader), frames[:299])
+        assert reader.torn_tail and reader.rows_read == 299
+    # only the very last line, and only without its newline
+    lines = data.decode().splitlines()
+    lines[100] = lines[100][:-5000]
+    p.write_text("\n".join(lines))
+    assert error_of(p, allow_torn_tail=True).line == 101
+    # a cut inside the last number can leave text that parses: the row length still tells
+    for rows, batch in ((2, 1), (2, 5), (300, 256), (300, 299)):
+        two = tmp_path / "two.csv"
+        write_csv(two, frames[:rows], overwrite=True)
+        two.write_bytes(two.read_bytes()[:-10])  # "+1.2345" is a number, but not the value
+        reader = read_csv(two, batch_size=batch, allow_torn_tail=True)
+        assert_same(concat(reader), frames[: rows - 1])
+        assert reader.torn_tail
+    # other writers' files may end without a newline: their last row stays
+    q = tmp_path / "g.csv"
+    q.write_text("\n".join(line.replace("+", "") for line in lines[:5]))
+    reader = read_csv(q, allow_torn_tail=True)
+    assert len(concat(reader)) == 4 and not reader.torn_tail

@@ -121,3 +121,13 @@ def test_info_on_bundled_fixture(capsys) -> None:
     info = json.loads(capsys.readouterr().out)
     assert info["frames"] > 0 and info["rate_hz"] == 60.0 and info["gaps"] == 0
     assert info["duration_s"] == pytest.approx(info["frames"] / 60.0)
+
+
+def test_info_reports_a_torn_last_row(tmp_path: Path, capsys) -> None:
+    p = tmp_path / "killed-240hz.csv"
+    write_csv(p, capture(20))
+    p.write_bytes(p.read_bytes()[:-3000])
+    assert main(["info", str(p)]) == 0
+    out = capsys.readouterr().out
+    assert "frames     19 (Frame-No 0 .. 18)" in out and "cut short" in out
+    assert csv_info(p)["torn_last_row"] is True

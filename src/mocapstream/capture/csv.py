@@ -90,6 +90,11 @@ class _Lines:
         self._eof = False
         self._line_bytes = 0  # longest average line length seen, to size reads
         self.next_line = 1  # number of the next line to hand out
+        self.unterminated = False  # the file's last line has no newline
+
+    @property
+    def at_end(self) -> bool:
+        return self._eof and self._start >= self._end
 
     @property
     def buffered(self) -> int:
@@ -120,6 +125,7 @@ class _Lines:
             if rest and buf[rest - 1] != 10:
                 buf[rest : rest + 1] = b"\n"  # last line without newline
                 self._end = rest + 1
+                self.unterminated = True
                 return True
             return False
         self._end = rest + got
@@ -190,8 +196,8 @@ class CsvReader:
 
     The header is read and checked when the reader is made. Attributes: ``path``,
     ``columns`` (the file's :class:`ColumnMap`), ``skeleton``, ``declared_frames`` (the
-    frame-count first line, or None), ``rows_read``. Closes its file at the end, on error, or
-    via ``close()`` / ``with``.
+    frame-count first line, or None), ``rows_read``, ``torn_tail`` (a cut last row was
+    dropped). Closes its file at the end, on error, or via ``close()`` / ``with``.
     """
 
     def __init__(
@@ -202,6 +208,7 @@ class CsvReader:
         skeleton: Skeleton | str | None = None,
         avatar: int = 0,
         check_count: bool = True,
+        allow_torn_tail: bool = False,
     ) -> None:
         if batch_size < 1:
             raise ValueError("batch_size must be >= 1")
@@ -209,6 +216,9 @@ class CsvReader:
         self.batch_size = int(batch_size)
         self.avatar = int(avatar)
         self.check_count = check_count
+        self.allow_torn_tail = allow_torn_tail
+        self.torn_tail = False
+        self._fixed_rows_seen = 0
         self.rows_read = 0
         self.declared_frames: int | None = None
         self._raw, stream = _open_bytes(path)
@@ -265,12 +275,53 @@ class CsvReader:
             if n == 0:
                 self._finish()
                 raise StopIteration
-            out = self._parse(chunk, n, first)
+            if self._cut_last_line(chunk, n):
+                # a row cut short by a killed writer: drop it, say so in .torn_tail
+                self.torn_tail = True
+                chunk = chunk[: bytes(chunk[:-1]).rfind(b"\n") + 1]
+                n -= 1
+                if n == 0:
+                    self._finish()
+                    raise StopIteration
+            try:
+                out = self._parse(chunk, n, first)
+            except CsvFormatError as exc:
+                if not self._torn(exc, first + n - 1):
+                    raise
+                self.torn_tail = True
+                chunk = chunk[: bytes(chunk[:-1]).rfind(b"\n") + 1]
+                n -= 1
+                if n == 0:
+                    self._finish()
+                    raise StopIteration from None
+                out = self._parse(chunk, n, first)
         except BaseException:
             self.close()
             raise
         self.rows_read += n
         return out
+
+    def _cut_last_line(self, chunk: memoryview, n: int) -> bool:
+        """An unterminated last line in a file of the writer's fixed rows that is not one.
+
+        (A cut inside the last number can leave text that parses: its length tells.)
+        """
+        if not (self.allow_torn_tail and self._lines.unterminated and self._lines.at_end):
+            return False
+        if self._fixed_rows_seen == 0 and n < 2:
+            return False
+        start = bytes(chunk[:-1]).rfind(b"\n") + 1
+        if self._fixed_rows_seen == 0 and not looks_fixed(chunk):
+            return False
+        return not looks_fixed(chunk[start:])
+
+    def _torn(self, exc: CsvFormatError, last_line: int) -> bool:
+        return (
+            self.allow_torn_tail
+            and exc.line == last_line
+            and self._lines.unterminated
+            and self._lines.at_end
+        )
 
     def _finish(self) -> None:
         self.close()
@@ -304,6 +355,7 @@ class CsvReader:
             out = parse_fixed(chunk, n)
             if out is not None:
                 out["avatar"] = self.avatar
+                self._fixed_rows_seen += n
                 return out
             if looks_fixed(chunk) and n > 1:
                 # Frame-No gaining a digit changes the row length: parse each run of equal length
@@ -319,6 +371,7 @@ class CsvReader:
                             rows = self._parse_general(bytes(part), b - a, first + a)
                         else:
                             rows["avatar"] = self.avatar
+                            self._fixed_rows_seen += b - a
                         parts.append(rows)
                     return np.concatenate(parts)
         return self._parse_general(bytes(chunk), n, first)
@@ -498,16 +551,26 @@ def read_csv(
     skeleton: Skeleton | str | None = None,
     avatar: int = 0,
     check_count: bool = True,
+    allow_torn_tail: bool = False,
 ) -> CsvReader:
     """Stream a capture CSV (``.csv`` or gzip) as FRAME_DTYPE batches of at most ``batch_size``.
 
     ``skeleton``: the segment names to expect (default: LEGACY if the header names Spine3 and
     no Neck1, else AXIS_STUDIO). ``avatar`` goes into every record's avatar field.
     ``check_count``: compare Axis Studio's frame-count first line with the rows read (raises
-    at the end of the file on a mismatch). The header is checked before this returns.
+    at the end of the file on a mismatch). ``allow_torn_tail``: a last line without newline
+    that does not parse, or that breaks the writer's fixed layout the rows before it follow, is
+    dropped (``reader.torn_tail`` becomes True) instead of raising: what a writer killed
+    mid-write (SIGKILL, power loss) leaves; no writer can prevent that for rows longer than a
+    page. The header is checked before this returns.
     """
     return CsvReader(
-        path, batch_size=batch_size, skeleton=skeleton, avatar=avatar, check_count=check_count
+        path,
+        batch_size=batch_size,
+        skeleton=skeleton,
+        avatar=avatar,
+        check_count=check_count,
+        allow_torn_tail=allow_torn_tail,
     )
 
 

@@ -45,11 +45,14 @@ def csv_info(
     has_frame_column, first_frame, last_frame, rate_hz, rate_source ("argument", "file name"
     or None), duration_s (None without a rate), gaps (count of jumps), missing_frames, gap_list
     ([after, next] pairs, the first few), out_of_order, lost_percent ({segment: percent of the
-    frames whose Lost is known, or None}), lost_percent_all, lost_unknown_frames.
+    frames whose Lost is known, or None}), lost_percent_all, lost_unknown_frames, torn_last_row
+    (a last row cut short by a killed writer, not counted).
     """
     from .csv import read_csv
 
-    reader = read_csv(path, batch_size=batch_size, skeleton=skeleton, check_count=False)
+    reader = read_csv(
+        path, batch_size=batch_size, skeleton=skeleton, check_count=False, allow_torn_tail=True
+    )
     names = reader.skeleton.names
     frames = 0
     first = last = None
@@ -116,6 +119,7 @@ def csv_info(
             round(100.0 * int(lost_count.sum()) / total_known, 4) if total_known else None
         ),
         "lost_unknown_frames": unknown_frames,
+        "torn_last_row": reader.torn_tail,
     }
 
 

@@ -66,6 +66,8 @@ def format_info(info: dict[str, Any]) -> str:
     if info["declared_frames"] is not None and info["declared_frames"] != info["frames"]:
         frames += f"; the first line declares {info['declared_frames']}"
     row("frames", frames)
+    if info.get("torn_last_row"):
+        row("note", "the last row was cut short (writer killed?) and is not counted")
     if info["rate_hz"] is None:
         row("rate", "unknown (the CSV stores none; give --rate HZ)")
         row("duration", "unknown")
