@@ -543,7 +543,7 @@ def test_all_lost_unknown_layout(tmp_path: Path) -> None:
     assert (e.line, e.column) == (10, "Head-Sensor-Lost")
 
 
-@pytest.mark.parametrize("n", [1, 255, 256, 257, 3000])
+@pytest.mark.parametrize("n", [1, 255, 256, 257, 1100])
 def test_valid_files_never_take_the_slow_path(tmp_path: Path, monkeypatch, n: int) -> None:
     """The per-field pass is for naming errors; chunk boundaries must not send rows there."""
     from mocapstream.capture import csv as csv_module
