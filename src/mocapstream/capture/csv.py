@@ -580,10 +580,14 @@ def read_csv(
 class CsvWriter:
     """Append FRAME_DTYPE batches to a capture CSV; ``.gz`` paths are gzip-compressed.
 
-    The file only ever receives whole rows: records are formatted in blocks of up to 256 (small
-    writes are gathered first) and handed to the OS in whole-row buffers of about 1 MiB, so a
-    reader or a crash sees complete rows. ``flush(fsync=False)`` formats and hands over
-    everything written so far (and, with ``fsync``, gets it to the disk).
+    Rows are only handed to the OS whole: records are formatted in blocks of up to 256 (small
+    writes are gathered first) and written in whole-row buffers of about 1 MiB.
+    ``flush(fsync=False)`` formats and hands over everything written so far (and, with
+    ``fsync``, gets it to the disk), so a reader then sees only complete rows. A process killed
+    *during* a write can still leave a cut last row (rows are longer than the page the kernel
+    writes atomically): ``read_csv(..., allow_torn_tail=True)`` drops it.
+    ``compresslevel`` defaults to 1 for ``.gz``: level 6 formats+compresses only ~600 rows/s
+    here, too slow to record 10 performers at 240 Hz.
     An existing file raises FileExistsError unless ``overwrite``. Not thread-safe: use one
     writer from one thread (a recorder's writer thread, off the event loop).
     """
@@ -705,7 +709,8 @@ def write_csv(
 ) -> int:
     """Write records (one array, or an iterable of batches) as a capture CSV; returns the count.
 
-    An existing file raises FileExistsError unless ``overwrite``.
+    An existing file raises FileExistsError unless ``overwrite``. ``.gz`` paths are compressed
+    at ``compresslevel`` 6 here (an offline write: smaller files over speed).
     """
     batches: Iterable[np.ndarray]
     if isinstance(frames, np.ndarray | np.void):
