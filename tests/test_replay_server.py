@@ -261,7 +261,11 @@ async def test_a_tcp_client_that_leaves_does_not_disturb_the_other():
     got = np.concatenate([calc.decode(data[i : i + 5256]) for i in range(0, len(data), 5256)])
     np.testing.assert_array_equal(got["frame"], frames["frame"])
     closed = [c for c in s["tcp"]["clients"] if c["closed"]]
-    assert len(closed) == 1 and "send failed" in closed[0]["closed"]
+    assert len(closed) == 1  # seen by the send or by the input drain, whichever came first
+    assert closed[0]["closed"] in ("the client closed the connection",
+                                   "send failed: Connection reset by peer",
+                                   "send failed: Broken pipe",
+                                   "receive failed: Connection reset by peer")
 
 
 async def test_ipv6_udp_target_and_tcp_listen():
@@ -299,3 +303,26 @@ async def test_counts_are_of_what_went_out_not_what_was_queued(udp_sink):
     assert s["frames"] == 20 and s["loops"] == 1 and s["faults"]["restarts"] == 1
     got = _decode_all(await udp_sink.wait(20))
     assert list(got["frame"]) == list(range(10)) * 2
+
+
+async def test_tcp_server_reads_and_drops_client_input_and_notices_a_close():
+    frames = generate(10, 60.0)
+    async with ReplayServer(frames, tcp_listen=("127.0.0.1", 0), fps=100, loop=True) as srv:
+        reader, writer = await asyncio.open_connection(*srv.tcp_address)
+        await asyncio.wait_for(reader.readexactly(5256), 10)
+        command = (b"\xdf\xd4\x4a\x00" + (20).to_bytes(4, "little")
+                   + b'{"Command":"Zero"} ' + b"\xdf\xe4")
+        for _ in range(500):  # far more than a socket buffer if nobody read it
+            writer.write(command * 20)
+        await asyncio.wait_for(writer.drain(), 10)
+        writer.close()
+        await writer.wait_closed()
+
+        async def closed() -> None:
+            while srv.clients:
+                await asyncio.sleep(0.01)
+
+        await asyncio.wait_for(closed(), 10)
+        c = srv.summary()["tcp"]["clients"][0]
+    assert c["bytes_received"] == 500 * 20 * len(command)
+    assert c["closed"] == "the client closed the connection"

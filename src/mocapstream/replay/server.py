@@ -86,6 +86,10 @@ class _TcpClient:
         self.dropped = 0
         self.full_since: float | None = None
         self.closed = False
+        self.released = False
+        self.reading = False
+        self.bytes_received = 0
+        self.loop: asyncio.AbstractEventLoop | None = None
         self.reason: str | None = None
 
     def flush(self) -> None:
@@ -134,11 +138,45 @@ class _TcpClient:
             self.pending_bytes += len(packet) - n
 
     def close(self, reason: str) -> None:
+        """Mark closed and shut the connection down (any thread). The descriptor itself is
+        closed by ``release`` on the event loop, once the sender thread has let go of it, so
+        that no thread ever writes to a descriptor number the OS has reused."""
         if not self.closed:
             self.closed = True
             self.reason = reason
             with contextlib.suppress(OSError):
-                self.sock.close()
+                self.sock.shutdown(socket.SHUT_RDWR)
+
+    def release(self, loop: asyncio.AbstractEventLoop | None) -> None:
+        if self.released:
+            return
+        self.released = True
+        if loop is not None and self.reading:
+            with contextlib.suppress(Exception):
+                loop.remove_reader(self.sock.fileno())
+        self.reading = False
+        self.sock.close()
+
+    def drain_input(self) -> None:
+        """Read and drop what the client sends (MocapApi sends commands over the same
+        connection), so it never blocks on a full buffer; notice a client that left.
+        Runs on the event loop (``add_reader``)."""
+        while not self.closed:
+            try:
+                data = self.sock.recv(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                self.close(f"receive failed: {exc.strerror or exc}")
+                return
+            if not data:
+                self.close("the client closed the connection")
+                return
+            self.bytes_received += len(data)
+        if self.reading and self.loop is not None:  # closed: stop watching it (EOF stays readable)
+            with contextlib.suppress(Exception):
+                self.loop.remove_reader(self.sock.fileno())
+            self.reading = False
 
     def as_dict(self) -> dict:
         addr = self.address
@@ -147,6 +185,7 @@ class _TcpClient:
             "packets": self.packets,
             "dropped": self.dropped,
             "pending_bytes": self.pending_bytes,
+            "bytes_received": self.bytes_received,
             "closed": self.reason,
         }
 
@@ -318,13 +357,14 @@ class ReplayServer:
     def _close_all(self) -> None:
         for src in self.sources:
             src.close()
-        for c in self._all_clients:
-            c.close("server closed")
         while True:
             try:
-                self._new_clients.get_nowait().close("server closed")
+                self._all_clients.append(self._new_clients.get_nowait())
             except queue.Empty:
                 break
+        for c in self._all_clients:
+            c.close("server closed")
+            c.release(self._loop)
         for s in (self._udp_sock, self._listen_sock):
             if s is not None:
                 s.close()
@@ -437,7 +477,11 @@ class ReplayServer:
             conn.setblocking(False)
             with contextlib.suppress(OSError):
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            self._new_clients.put(_TcpClient(conn, addr, self.tcp_client_buffer))
+            client = _TcpClient(conn, addr, self.tcp_client_buffer)
+            client.loop = self._loop
+            self._loop.add_reader(conn.fileno(), client.drain_input)
+            client.reading = True
+            self._new_clients.put(client)
 
     # --- producer thread: captures -> numbered, encoded packets -----------------------------
 
@@ -610,7 +654,15 @@ class ReplayServer:
             self._clients.append(c)
             self._all_clients.append(c)
         if any(c.closed for c in self._clients):
+            for c in self._clients:
+                if c.closed:
+                    self._release_later(c)
             self._clients = [c for c in self._clients if not c.closed]
+
+    def _release_later(self, c: _TcpClient) -> None:
+        if self._loop is not None:
+            with contextlib.suppress(RuntimeError):  # the loop is closed: _close_all does it
+                self._loop.call_soon_threadsafe(c.release, self._loop)
 
     def _wait_for_clients(self) -> bool:
         while len(self._clients) < self.wait_for_clients:
