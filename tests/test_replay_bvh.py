@@ -102,3 +102,58 @@ async def test_bvh_file_with_a_bad_first_frame_fails_before_sending(tmp_path):
     with pytest.raises(BvhFormatError, match="line"):
         async with ReplayServer(path, udp=("127.0.0.1", 9), format="bvh"):
             pass
+
+
+def _write_studio_bvh(path: Path, n: int, seed: int = 0) -> tuple[np.ndarray, list[int]]:
+    """An Axis Studio skeleton file (Neck1), every joint with translation, channels Z X Y:
+    the other skeleton, another rotation order, and the with-displacement layout."""
+    from mocapstream.skeleton import AXIS_STUDIO as S
+
+    parents = S.bvh_parents
+    children = {i: [c for c in range(len(parents)) if parents[c] == i] for i in range(59)}
+    chans = "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
+    out = ["HIERARCHY"]
+
+    def emit(i: int, depth: int) -> None:
+        pad = "  " * depth
+        out.append(f"{pad}{'ROOT' if i == 0 else 'JOINT'} {S.names[i]}")
+        out.append(pad + "{")
+        out.append(f"{pad}  OFFSET {i * 0.5:.2f} 1.00 0.00")
+        out.append(f"{pad}  {chans}")
+        for c in children[i]:
+            emit(c, depth + 1)
+        if not children[i]:
+            out.extend([pad + "  End Site", pad + "  {", pad + "    OFFSET 0 1 0", pad + "  }"])
+        out.append(pad + "}")
+
+    emit(0, 0)
+    rng = np.random.default_rng(seed)
+    values = rng.uniform(-90, 90, size=(n, 59 * 6)).round(4).astype(np.float32)
+    out += ["MOTION", f"Frames: {n}", "Frame Time: 0.004167"]  # 240 Hz
+    out += [" ".join(f"{v:.4f}" for v in row) for row in values]
+    path.write_text("\n".join(out) + "\n")
+    order = []  # file column order is the hierarchy's depth-first order
+    for line in out:
+        parts = line.split()
+        if parts and parts[0] in ("ROOT", "JOINT"):
+            order.append(S.names.index(parts[1]))
+    return values.reshape(n, 59, 6), order
+
+
+async def test_axis_studio_bvh_with_translation_and_another_channel_order(tmp_path):
+    path = tmp_path / "studio.bvh"
+    values, order = _write_studio_bvh(path, 40)
+    trans = np.empty((40, 59, 3), np.float32)
+    euler = np.empty((40, 59, 3), np.float32)
+    for col, joint in enumerate(order):
+        trans[:, joint] = values[:, col, :3]
+        euler[:, joint] = values[:, col, 3:]  # Z X Y: the angles in the file's order
+    async with Receiver(udp=("127.0.0.1", 0), format="bvh", rotation_order="ZXY") as rx:
+        async with ReplayServer(path, udp=rx.bound_address, format="bvh", speed=4) as srv:
+            s = await srv.wait_done(10)
+        await rx.wait_for_frames(40, timeout=10)
+        got = rx.latest(40, avatar=0)
+    assert s["rate_hz"] == pytest.approx(240.0, rel=1e-3)
+    np.testing.assert_array_equal(got["translation"], trans)
+    np.testing.assert_array_equal(got["euler"], euler)
+    np.testing.assert_array_equal(got["frame"], np.arange(40))
