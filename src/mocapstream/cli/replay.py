@@ -136,6 +136,24 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def progress_line(s: dict) -> str:
+    """One status line, refreshed in place on a terminal."""
+    j = s["jitter"]
+    parts = [f"sent {s['frames']} frames", f"{s['ticks']} ticks"]
+    if s["send_rate_hz"]:
+        parts.append(f"{s['send_rate_hz']:.1f} ticks/s")
+    if j["p99_us"] is not None and not s["max_speed"]:
+        parts.append(f"jitter p99 {j['p99_us']:g} us")
+    if s["loops"]:
+        parts.append(f"loops {s['loops']}")
+    if "tcp" in s:
+        parts.append(f"tcp clients {s['tcp']['clients_now']}")
+    injected = sum(s["faults"].values())
+    if injected:
+        parts.append(f"faults {injected}")
+    return "  ".join(parts)
+
+
 async def _main(args: argparse.Namespace) -> int:
     import asyncio
     import signal
@@ -191,7 +209,15 @@ async def _main(args: argparse.Namespace) -> int:
                      + ("; Ctrl-C stops" if args.loop or sys.stderr.isatty() else ""))
             done = asyncio.ensure_future(server.wait_done())
             stopper = asyncio.ensure_future(stop.wait())
-            await asyncio.wait({done, stopper}, return_when=asyncio.FIRST_COMPLETED)
+            live = sys.stderr.isatty() and not args.quiet
+            while not done.done() and not stopper.done():
+                await asyncio.wait({done, stopper}, timeout=1.0 if live else None,
+                                   return_when=asyncio.FIRST_COMPLETED)
+                if live:
+                    sys.stderr.write("\r" + progress_line(server.summary()) + "\x1b[K")
+                    sys.stderr.flush()
+            if live:
+                sys.stderr.write("\n")
             stopper.cancel()
             if done.done():
                 try:
