@@ -81,10 +81,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="with --tcp-listen: start once N clients are connected")
     faults = parser.add_argument_group("fault injection (per packet, seeded)")
     for name, what in (("drop", "drop"), ("duplicate", "send twice"),
-                       ("reorder", "swap with the next"), ("truncate", "cut short"),
-                       ("corrupt", "damage the start token")):
+                       ("reorder", "send after the next one"), ("truncate", "cut short"),
+                       ("corrupt", "damage (start token overwritten)")):
         faults.add_argument(f"--{name}", type=probability, default=0.0, metavar="P",
-                            help=f"{what} a fraction P of packets")
+                            help=f"fraction of packets to {what}")
     faults.add_argument("--restart-every", type=positive(int), metavar="N",
                         help="restart the frame counter at 0 every N frames")
     faults.add_argument("--seed", type=int, default=0, metavar="S", help="fault seed (default 0)")
