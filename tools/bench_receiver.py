@@ -214,6 +214,7 @@ class MocapstreamTarget:
                         "overrun_frames": s["overrun_frames"],
                         "malformed": rx_stats["receiver"]["malformed_total"],
                         "cpu_share": cpu / wall,
+                        "cpu_s": cpu,
                         "lat_us": np.asarray(state["lat"]) / 1e3,
                         "recv_to_delivery": rx_stats["streams"].get(0, {}).get("latency"),
                     }
@@ -311,7 +312,8 @@ class BlockingTarget:
                 results.append({
                     "sent": sent, "send_s": elapsed, "delivered": n_recv, "datagrams": n_recv,
                     "overrun_frames": 0, "malformed": 0,
-                    "cpu_share": (cpu_s() - c0) / wall, "lat_us": np.asarray(lats) / 1e3,
+                    "cpu_share": (cpu_s() - c0) / wall, "cpu_s": cpu_s() - c0,
+                    "lat_us": np.asarray(lats) / 1e3,
                 })
         finally:
             sock.close()
@@ -357,7 +359,7 @@ class UvloopProtocolTarget:
                 results.append({
                     "sent": sent, "send_s": elapsed, "delivered": state["n"],
                     "datagrams": state["n"], "overrun_frames": 0, "malformed": 0,
-                    "cpu_share": (cpu_s() - c0) / wall,
+                    "cpu_share": (cpu_s() - c0) / wall, "cpu_s": cpu_s() - c0,
                     "lat_us": np.asarray(state["lat"]) / 1e3,
                 })
         finally:
@@ -376,14 +378,16 @@ def ramp(target, sender: Sender, rates: list[int], step_s: float) -> dict:
         achieved = r["sent"] / r["send_s"] if r["send_s"] else 0.0
         lost = r["sent"] - r["delivered"]
         steps.append({"rate": rate, "achieved": round(achieved), "sent": r["sent"],
-                      "lost": lost, "overrun_frames": r["overrun_frames"]})
+                      "lost": lost, "overrun_frames": r["overrun_frames"],
+                      "cpu_us_per_frame": round(1e6 * r["cpu_s"] / max(1, r["delivered"]), 2)})
         if lost > 0 or r["malformed"]:
             break
         best = max(best, round(min(rate, achieved)))
         if achieved < 0.9 * rate:  # the sender cannot go faster: stop here
             steps[-1]["sender_limited"] = True
             break
-    return {"lossless_fps": best, "steps": steps}
+    return {"lossless_fps": best, "steps": steps,
+            "cpu_us_per_frame": steps[0]["cpu_us_per_frame"] if steps else None}
 
 
 def flood(target, sender: Sender, count: int) -> dict:
@@ -462,16 +466,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"bench_receiver: Calc PNS packets of {len(_template())} bytes over loopback UDP; "
           f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs; "
           f"run took {time.perf_counter() - t0:.0f} s")
-    print(f"{'receiver':<26} {'lossless fps':>12} {'flood fps':>10} {'flood kept':>10} "
-          f"{'p50 us':>8} {'p99 us':>8} {'CPU %':>6}   (last three at 960 frames/s)")
+    print(f"{'receiver':<32} {'lossless fps':>12} {'CPU us/frame':>12} {'flood fps':>10} "
+          f"{'flood kept':>10} {'p50 us':>8} {'p99 us':>8} {'CPU %':>6}")
     for name, r in results.items():
         ramp_r, fl, lat = r["ramp"], r["flood"], r["960fps"]
         limited = ""
         if ramp_r["steps"] and ramp_r["steps"][-1].get("sender_limited"):
             limited = " (sender-limited)"
-        print(f"{name:<26} {ramp_r['lossless_fps']:>12} {fl['delivered_fps']:>10} "
+        print(f"{name:<32} {ramp_r['lossless_fps']:>12} {ramp_r['cpu_us_per_frame']!s:>12} "
+              f"{fl['delivered_fps']:>10} "
               f"{100 * fl['delivered_share']:>9.1f}% {lat['p50_us']!s:>8} {lat['p99_us']!s:>8} "
               f"{lat['cpu_pct']:>6}{limited}")
+    print(f"(CPU us/frame: receiving process CPU time per frame delivered at "
+          f"{rates[0]:,} fps; p50 / p99 / CPU %: at 960 frames/s, 4 performers at 240 Hz)")
     ours = results[targets[0].name]
     base = results.get("blocking recv_into")
     if base:

@@ -220,7 +220,14 @@ class Receiver:
         self._started_mono, self._started_wall = time.monotonic_ns(), time.time_ns()
         if self._udp_args is not None:
             host, port = self._udp_args
-            self._udp = UdpTransport(host, port, self._sink, self._end_batch, **self._udp_opts)
+            self._udp = UdpTransport(
+                host,
+                port,
+                self._sink,
+                self._end_batch,
+                next_buffer=None if self._batch is None else self._batch.next_buffer,
+                **self._udp_opts,
+            )
             self._udp.open(loop)
             self.malformed.where = f"udp {host}:{self._udp.bound_address[1]}"
         if self._tcp_args is not None:
@@ -368,7 +375,8 @@ class Receiver:
 
     def _generic(self, data: bytes, recv_mono_ns: int, recv_wall_ns: int) -> None:
         frames, names = self._fmt.decode(data)
-        for rec in frames:
+        records = frames.view(np.dtype((np.void, frames.dtype.itemsize)))
+        for j, rec in enumerate(frames):
             avatar = int(rec["avatar"])
             stream = self._streams.get(avatar)
             if stream is None:
@@ -376,7 +384,7 @@ class Receiver:
                 stream.name = names.get(avatar, "") if names else ""
             ring = stream.ring
             i = ring.end % ring.size
-            ring.buf[i] = rec
+            ring.vbuf[i] = records[j]
             stream.mono[i] = recv_mono_ns
             stream.wall[i] = recv_wall_ns
             stream.commit()

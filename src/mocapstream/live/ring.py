@@ -16,7 +16,7 @@ import numpy as np
 class FrameRing:
     """Frames ``[start, end)`` of a stream, at most ``capacity`` of them, in one numpy array."""
 
-    __slots__ = ("buf", "capacity", "end", "scratch", "size", "slots", "start")
+    __slots__ = ("buf", "capacity", "end", "scratch", "size", "slots", "start", "vbuf", "void")
 
     def __init__(self, capacity: int, dtype: np.dtype, *, scratch: int = 1) -> None:
         if capacity < 1:
@@ -30,6 +30,10 @@ class FrameRing:
         self.buf.view(np.uint8)[::4096] = 0
         # one 1-element view per slot, made once: decoders write into these without allocating
         self.slots = [self.buf[i : i + 1] for i in range(self.size)]
+        # the same memory as opaque records: copying void records is one memcpy, while numpy
+        # copies structured records field by field (measured 1.9 us vs 8.9 us for two records)
+        self.void = np.dtype((np.void, self.buf.dtype.itemsize))
+        self.vbuf = self.buf.view(self.void)
         self.start = 0  # oldest sequence number held
         self.end = 0  # next sequence number to be committed
 
@@ -62,8 +66,11 @@ class FrameRing:
         return old_start, self.start
 
     def push(self, record: np.ndarray | np.void) -> int:
-        """Copy one record in (the slow path: spills, foreign decoders)."""
-        self.buf[self.end % self.size] = record
+        """Copy one record in (spills, foreign decoders); a void record is copied as bytes."""
+        if getattr(record, "dtype", None) == self.void:
+            self.vbuf[self.end % self.size] = record
+        else:
+            self.buf[self.end % self.size] = record
         return self.commit()
 
     def reset_to(self, seq: int) -> None:
@@ -95,12 +102,10 @@ class FrameRing:
 
     def get(self, start: int, stop: int) -> np.ndarray:
         """A copy of frames ``[start, stop)``: safe to keep while the ring moves on."""
-        parts = self.views(start, stop)
-        if len(parts) == 1:
-            return parts[0].copy()
-        if not parts:
-            return self.buf[:0].copy()
-        return np.concatenate(parts)
+        self.views(start, stop)  # bounds check
+        out = np.empty(stop - start, dtype=self.buf.dtype)
+        self.copy_into(start, stop, out)
+        return out
 
     def copy_into(self, start: int, stop: int, out: np.ndarray) -> None:
         """Copy frames ``[start, stop)`` into ``out`` (len stop - start). Not bounds-checked:
@@ -108,12 +113,15 @@ class FrameRing:
         size = self.size
         i = start % size
         n = stop - start
+        if n <= 0:
+            return
+        vout = out.view(self.void)
         if i + n <= size:
-            out[:] = self.buf[i : i + n]
+            vout[:] = self.vbuf[i : i + n]
         else:
             first = size - i
-            out[:first] = self.buf[i:]
-            out[first:] = self.buf[: n - first]
+            vout[:first] = self.vbuf[i:]
+            vout[first:] = self.vbuf[: n - first]
 
     def last(self, n: int) -> np.ndarray:
         n = max(0, min(int(n), len(self)))

@@ -66,7 +66,7 @@ class Stream:
         """The scratch slot holds a decoded frame: publish it, spill what block readers need."""
         evicted = self.ring.commit()
         if evicted >= 0 and self.block:
-            record = self.ring.buf[evicted % self.ring.size]
+            record = self.ring.vbuf[evicted % self.ring.size]
             for cursor in self.block:
                 cursor.spill_one(evicted, record)
 
@@ -77,9 +77,9 @@ class Stream:
         ring = self.ring
         first, stop = ring.advance(m)
         if self.block and stop > first:
-            buf = ring.buf
+            vbuf = ring.vbuf
             for seq in range(first, stop):
-                record = buf[seq % ring.size]
+                record = vbuf[seq % ring.size]
                 for cursor in self.block:
                     cursor.spill_one(seq, record)
 

@@ -148,8 +148,11 @@ class UdpTransport:
         multicast_interface: str | int | None = None,
         reuse_port: bool = False,
         max_batch: int = 256,
+        next_buffer: Callable[[], memoryview] | None = None,
     ) -> None:
         self.host, self.port = host, int(port)
+        # the sink may say where each datagram should land (its staging rows: no copy)
+        self._next_buffer = next_buffer
         self._sink = sink
         self._end_batch = end_batch
         self._rcvbuf = rcvbuf
@@ -193,7 +196,12 @@ class UdpTransport:
             reuse_port=self._reuse_port,
         )
         self._loop = loop
-        drain = self._drain_filtered if self._sources is not None else self._drain
+        if self._sources is not None:
+            drain = self._drain_filtered
+        elif self._next_buffer is not None:
+            drain = self._drain_into
+        else:
+            drain = self._drain
         loop.add_reader(self._sock.fileno(), drain)
 
     def close(self) -> None:
@@ -228,6 +236,32 @@ class UdpTransport:
                 self._socket_error(exc)
                 break
             sink(mv, n, mono(), wall())
+            count += 1
+            nbytes += n
+        self.datagrams += count
+        self.bytes += nbytes
+        self.batches += 1
+        self._end_batch()
+
+    def _drain_into(self) -> None:
+        """As ``_drain``, receiving each datagram where the sink asks (>= 64 KiB buffers)."""
+        sock = self._sock
+        if sock is None:
+            return
+        recv_into = sock.recv_into
+        sink, next_buffer = self._sink, self._next_buffer
+        mono, wall = time.monotonic_ns, time.time_ns
+        count = nbytes = 0
+        for _ in range(self._max_batch):
+            buf = next_buffer()
+            try:
+                n = recv_into(buf)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                self._socket_error(exc)
+                break
+            sink(buf, n, mono(), wall())
             count += 1
             nbytes += n
         self.datagrams += count
