@@ -134,7 +134,7 @@ def test_round_trip_specials_exact(tmp_path: Path) -> None:
     assert text[4].split(",")[1] == ""  # Lost unknown -> empty field
 
 
-@settings(max_examples=25, deadline=None)
+@settings(deadline=None)
 @given(
     n=st.integers(1, 70),
     batch=st.integers(1, 40),

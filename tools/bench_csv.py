@@ -79,6 +79,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=2, help="best of N for each measurement")
     parser.add_argument("--gzip", action="store_true", help="also time .csv.gz (level 1) writes")
     parser.add_argument(
+        "--variants",
+        action="store_true",
+        help="also time captures with Lost unknown and with NaN sensor fields (BVH sources)",
+    )
+    parser.add_argument(
         "--dir", type=Path, default=None, help="where to write (default: a tmp dir)"
     )
     args = parser.parse_args(argv)
@@ -132,6 +137,27 @@ def main(argv: list[str] | None = None) -> int:
 
             t_gz = timed(write_gz, args.repeat)
             size_gz = gz.stat().st_size
+        variants = []
+        if args.variants:
+            unknown = frames.copy()
+            unknown["lost"] = 255
+            bvh_like = unknown.copy()
+            for name in ("sensor_quat", "sensor_gyro", "sensor_acce", "joint_velo"):
+                bvh_like[name] = np.nan
+            for label, data in (
+                ("Lost unknown", unknown),
+                ("Lost unknown + NaN sensors", bvh_like),
+            ):
+                path = Path(tmp) / "variant.csv"
+
+                def write_variant(data=data, path=path) -> None:
+                    with CsvWriter(path, overwrite=True) as w:
+                        for i in range(0, n, 240):
+                            w.write(data[i : i + 240])
+
+                tw = timed(write_variant, args.repeat)
+                tr = timed(lambda path=path: read_ours(path), args.repeat)
+                variants.append((label, tw, tr))
 
     def rate(t: float) -> float:
         return n / t
@@ -158,6 +184,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  read_csv (our file)                {rate(t_r):>10,.0f}    {t_l / t_r:>6.2f}x")
     print(f"  np.loadtxt (savetxt's file)        {rate(t_l2):>10,.0f}      1.00x")
     print(f"  read_csv (savetxt's file)          {rate(t_r2):>10,.0f}    {t_l2 / t_r2:>6.2f}x")
+    for label, tw, tr in variants:
+        print(
+            f"  {label}: write {rate(tw):,.0f} rows/s, read {rate(tr):,.0f} rows/s "
+            "(no numpy baseline: loadtxt cannot read empty fields)"
+        )
     print()
     need = REALTIME_ROWS_PER_S
     for label, t in (("CsvWriter .csv", t_wb), ("CsvWriter .csv.gz", t_gz)):
