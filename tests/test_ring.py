@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mocapstream.live.ring import FrameRing
 from mocapstream.live.stats import FrameNumbers, LatencyWindow, MalformedCounter
@@ -231,3 +233,48 @@ def test_block_spill_only_for_the_lagging_reader() -> None:
         take(slow, 100)
     assert info.value.lost == 4
     assert take(slow, 100)["frame"].tolist() == list(range(4, 16))
+
+
+# -- properties ------------------------------------------------------------------------------
+
+ops = st.lists(
+    st.tuples(st.sampled_from(["write", "read"]), st.integers(min_value=1, max_value=40)),
+    min_size=1,
+    max_size=40,
+)
+
+
+@settings(deadline=None, max_examples=60)
+@given(ops=ops, capacity=st.integers(2, 16), spill=st.integers(1, 16))
+def test_every_frame_is_delivered_or_counted(ops, capacity: int, spill: int) -> None:
+    """Whatever the interleaving: each policy delivers frames in order, never twice, and every
+    frame not delivered is pending or counted (skipped / overrun / lost)."""
+    s = make_stream(capacity)
+    cursors = {p: cursor(s, p, spill) for p in ("ring", "latest", "block")}
+    got: dict[str, list[int]] = {p: [] for p in cursors}
+    written = 0
+    for op, n in ops:
+        if op == "write":
+            write(s, range(written, written + n))
+            written += n
+            continue
+        for policy, c in cursors.items():
+            try:
+                part = take(c, n)
+            except SubscriberOverrun as exc:
+                assert exc.lost > 0
+                part = take(c, n)
+            if part is not None:
+                got[policy] += part["frame"].tolist()
+    for policy, c in cursors.items():
+        frames = got[policy]
+        assert frames == sorted(set(frames)), policy  # in order, no repeats
+        assert all(0 <= f < written for f in frames)
+        pending = written - c.pos
+        if policy == "ring":
+            assert len(frames) + c.overrun_frames + pending == written
+        elif policy == "latest":
+            assert len(frames) + c.skipped + pending == written
+        else:
+            assert len(frames) + c.lost + pending == written
+            assert c.lost_pending == 0 or c.lost > 0
