@@ -8,6 +8,8 @@ import socket
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mocapstream.live import Receiver, SubscriberOverrun
 from mocapstream.record import lost_rate
@@ -331,3 +333,76 @@ async def test_bvh_format_rings_hold_poses() -> None:
     assert got.dtype == bvh.POSE_DTYPE
     assert got["frame"].tolist() == [100, 101, 102, 103]
     assert np.allclose(got["euler"], np.stack([p.euler for p in poses]), atol=1e-4)
+
+
+async def test_batched_fast_path_equals_the_codec_for_every_frame_shape() -> None:
+    """Full PNS frames take the batched path, others the codec's; both give calc.decode's
+    records and a stream keeps arrival order across the two."""
+    from mocapstream.codecs import calc
+
+    frames = make_frames(8)
+    datagrams = [
+        calc.encode(frames[0]),
+        calc.encode(frames[1], lost_as="f32"),  # Lost as float32 words, batched path
+        calc.encode(frames[2], field_mask=0x7F),  # no tail word: codec path
+        calc.encode(frames[3]),
+        calc.encode(frames[4], n_segments=21),  # body only: codec path
+        calc.encode(frames[5], version=(3, 1, 0, 0)),
+        calc.encode(frames[6], lost_as="f32"),
+        calc.encode(frames[7]),
+    ]
+    expected = np.concatenate([calc.decode(d) for d in datagrams])
+    async with Receiver(udp=LOCAL) as rx:
+        with Sender(rx.bound_address) as tx:
+            tx.send(*datagrams)
+        await rx.wait_for_frames(8, timeout=5)
+        got = rx.latest(8)
+    assert got["frame"].tolist() == list(range(8))
+    assert_frames_equal(got, expected)
+
+
+@settings(deadline=None, max_examples=25)
+@given(
+    seed=st.integers(0, 2**16),
+    k=st.integers(1, 8),
+    lost_as=st.sampled_from(["u32", "f32"]),
+    bad=st.sampled_from([None, "nan", "inf", "lost"]),
+)
+def test_batched_decode_equals_calc_decode(seed: int, k: int, lost_as: str, bad) -> None:
+    """The receiver's batched decode against the codec, frame for frame, bad rows included."""
+    from mocapstream.codecs import calc
+    from mocapstream.live import calc_batch
+    from mocapstream.record import FRAME_DTYPE
+
+    rng = np.random.default_rng(seed)
+    frames = make_frames(k, seed=seed)
+    frames["lost"] = rng.integers(0, 2, frames["lost"].shape)
+    datagrams = [bytearray(calc.encode(f, lost_as=lost_as)) for f in frames]
+    bad_row = int(rng.integers(0, k))
+    if bad == "nan":
+        datagrams[bad_row][64 + 88 * 3 + 4 : 64 + 88 * 3 + 8] = np.float32(np.nan).tobytes()
+    elif bad == "inf":
+        datagrams[bad_row][64 + 88 * 7 + 60 : 64 + 88 * 7 + 64] = np.float32(np.inf).tobytes()
+    elif bad == "lost":
+        datagrams[bad_row][64 + 88 * 5 : 64 + 88 * 5 + 4] = (7).to_bytes(4, "little")
+    batch = calc_batch.CalcBatch(8)
+    for d in datagrams:
+        h = calc_batch.PEEK.unpack_from(d)
+        assert calc_batch.is_full_pns(h, len(d))
+        batch.add(memoryview(d), h[3], h[4], 0, 0)
+    out = np.zeros(k, FRAME_DTYPE)
+    words = out.view(np.uint32).reshape(k, -1)
+    f0 = calc_batch.FLOAT0
+    bad_rows = calc_batch.decode_rows(
+        batch.payload(), words[:, f0 : f0 + calc_batch.N_FLOAT], out["lost"]
+    )
+    for j, d in enumerate(datagrams):
+        try:
+            expected = calc.decode(bytes(d))
+        except Exception:
+            assert bad_rows is not None and bad_rows[j]
+            continue
+        assert bad_rows is None or not bad_rows[j]
+        got = out[j : j + 1].copy()
+        got["frame"], got["avatar"] = expected["frame"], expected["avatar"]
+        assert_frames_equal(got, expected)
