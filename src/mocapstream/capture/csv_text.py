@@ -76,6 +76,10 @@ def _words_of(text: str) -> np.ndarray:
 
 # Non-finite values and zeros get whole fields from here (a zero's digits are all zeros).
 _ZERO = (_words_of("+0.00000000e+00"), _words_of("-0.00000000e+00"))
+#: Bytes of a 16-byte field to keep, by text length (0: a full-width number).
+_KEEP = np.ones((5, FLOAT_WIDTH), dtype=bool)
+for _n in (3, 4):
+    _KEEP[_n, _n : FLOAT_WIDTH - 1] = False
 _SPECIAL_TEXT = {"nan": _words_of("nan"), "inf": _words_of("inf"), "-inf": _words_of("-inf")}
 
 
@@ -232,13 +236,13 @@ def _format_rows(frames: np.ndarray, digits: np.ndarray) -> np.ndarray:
         keep[:, :wf] = np.arange(wf)[None, :] >= (wf - digits)[:, None]
     kseg = keep[:, wf + 1 :].reshape(n, N_SEGMENTS, SEGMENT_WIDTH)
     kseg[:, :, 0][unknown] = False
-    for length, parts in short.items():
-        idx = np.concatenate(parts)
-        row, within = np.divmod(idx, per_row)
-        s, c = np.divmod(within, FLOATS)
-        start = wf + 1 + s * SEGMENT_WIDTH + 2 + c * FLOAT_WIDTH
-        cols = start[:, None] + np.arange(length, FLOAT_WIDTH - 1)[None, :]
-        keep[row[:, None], cols] = False
+    if short:
+        # drop each short field's padding: one flag per field, spread over its 16 bytes
+        kinds = np.zeros(n * per_row, dtype=np.intp)
+        for length, parts in short.items():
+            kinds[np.concatenate(parts)] = length
+        kfloat = kseg[:, :, 2:].reshape(n, N_SEGMENTS, FLOATS, FLOAT_WIDTH)
+        kfloat[...] = _KEEP[kinds].reshape(kfloat.shape)
     return out[keep]
 
 
