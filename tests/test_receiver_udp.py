@@ -364,7 +364,7 @@ async def test_batched_fast_path_equals_the_codec_for_every_frame_shape() -> Non
 @settings(deadline=None, max_examples=25)
 @given(
     seed=st.integers(0, 2**16),
-    k=st.integers(1, 8),
+    k=st.integers(1, 12),
     lost_as=st.sampled_from(["u32", "f32"]),
     bad=st.sampled_from([None, "nan", "inf", "lost"]),
 )
@@ -385,7 +385,7 @@ def test_batched_decode_equals_calc_decode(seed: int, k: int, lost_as: str, bad)
         datagrams[bad_row][64 + 88 * 7 + 60 : 64 + 88 * 7 + 64] = np.float32(np.inf).tobytes()
     elif bad == "lost":
         datagrams[bad_row][64 + 88 * 5 : 64 + 88 * 5 + 4] = (7).to_bytes(4, "little")
-    batch = calc_batch.CalcBatch(8)
+    batch = calc_batch.CalcBatch(12)  # up to 7 rows: isfinite test; 8 and more: matmul
     for d in datagrams:
         h = calc_batch.PEEK.unpack_from(d)
         assert calc_batch.is_full_pns(h, len(d))
