@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from mocapstream.codecs import calc
 from mocapstream.replay import ReplayServer
-from mocapstream.replay.pacing import JitterStats
+from mocapstream.replay.pacing import JitterStats, Schedule, wait_until
 from mocapstream.synth import generate
 
 
@@ -85,6 +85,22 @@ def naive(fps: float, seconds: float, packets_per_tick: int, target) -> dict:
     interval_err = np.abs(np.diff(sent_at) - period) / 1000.0
     out["interval_error_p99_us"] = round(float(np.percentile(interval_err, 99)), 1)
     return out
+
+
+def floor(fps: float, seconds: float, target) -> dict:
+    """The machine's floor: the same absolute schedule and wait, one pre-encoded send, no
+    server (no producer thread, no encoding): what any sender could do here right now."""
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    pkt = calc.encode(generate(1)[0])
+    sched = Schedule(fps)
+    n = int(fps * seconds)
+    late = np.empty(n, np.int64)
+    for i in range(n):
+        due = sched.deadline_ns(i)
+        late[i] = wait_until(due) - due
+        tx.sendto(pkt, target)
+    tx.close()
+    return stats(late)
 
 
 async def server(captures, fps: float, seconds: float, *, max_speed: bool = False,
@@ -165,6 +181,7 @@ def main() -> int:
     csv = Path(__file__).resolve().parents[1] / "fixtures" / "walk-240hz-lost.csv.gz"
 
     res["naive_240"] = naive(240, args.seconds, 1, target)
+    res["floor_240"] = floor(240, args.seconds, target)
     res["server_240"] = asyncio.run(server(one, 240, args.seconds, target=target))
     res["naive_960"] = naive(240, args.seconds, 4, target)
     res["server_960_4x240"] = asyncio.run(server(four, 240, args.seconds, target=target))
@@ -188,6 +205,7 @@ def main() -> int:
     print("send-time lateness against the absolute schedule t0 + i/fps (same run, same machine;"
           " drift = median lateness of the last tenth of the run minus the first tenth):")
     print(row("baseline: send; sleep(1/240)      240 Hz", res["naive_240"]))
+    print(row("floor: absolute wait + send only   240 Hz", res["floor_240"]))
     print(row("ReplayServer, 1 performer         240 Hz", res["server_240"]))
     print(row("baseline: 4 sends; sleep(1/240)   960/s", res["naive_960"]))
     print(row("ReplayServer, 4 performers x 240  960/s", res["server_960_4x240"]))
@@ -203,6 +221,9 @@ def main() -> int:
     fp = res["first_packet_s"]
     print(f"time to the first packet: {fp['fixture']} s for the bundled 1.9 MB fixture, "
           f"{fp['big_csv']} s for a {fp['big_csv_mb']} MB CSV (open, first batch, queue prefill)")
+    f = res["floor_240"]
+    print(f"at 240 Hz: p99 server/floor {s['p99_us'] / max(f['p99_us'], 1):.2f} (the floor is "
+          "this machine's scheduling noise at this moment)")
     print(f"goal p99 < 1000 us at 240 Hz: {'met' if s['p99_us'] < 1000 else 'NOT met'} in this run "
           f"({s['p99_us']} us); no long-run drift: server drift {s['drift_us']} us")
     return 0
