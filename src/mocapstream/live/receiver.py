@@ -431,7 +431,6 @@ class Receiver:
             i = ring.end % ring.size
             stream.float_words[i] = floats[j]
             stream.lost_field[i] = lost[j]
-            stream.add_lost(lost[j : j + 1])
             f = batch.frames[j]
             pack(stream.bytes, i * item, f, batch.mono[j], batch.wall[j], avatar)
             stream.commit_many(1)
@@ -508,10 +507,6 @@ class Receiver:
             if good:
                 self._write_rows(avatar, good)
             return
-        if i1 <= ring.size:
-            stream.add_lost(stream.lost_field[i0:i1])
-        else:
-            stream.add_lost(stream.lost_field[np.arange(i0, i1) % ring.size])
         # frame, recv_mono_ns, recv_wall_ns, avatar: one C call per frame, no numpy
         pack, raw, item, size = _FIXED.pack_into, stream.bytes, self._itemsize, ring.size
         i = i0

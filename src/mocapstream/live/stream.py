@@ -49,7 +49,6 @@ class Stream:
         self.float_words: np.ndarray | None = None  # set by a receiver that decodes in place
         self.lost_counts = np.zeros(N_SEGMENTS, dtype=np.int64)
         self.lost_known = np.zeros(N_SEGMENTS, dtype=np.int64)
-        self.lost_known_all = 0  # frames whose 59 Lost flags were all known (batched path)
         self.latency = LatencyWindow()
         self.cursors: list[Cursor] = []
         self.block: list[Cursor] = []  # cursors that need evicted frames spilled
@@ -83,14 +82,6 @@ class Stream:
                 for cursor in self.block:
                     cursor.spill_one(seq, record)
 
-    def add_lost(self, lost: np.ndarray) -> None:
-        """Tally Lost of frames about to be committed (all 59 known), in one reduction."""
-        if self.lost_mark < self.ring.end:
-            self.count_lost()
-        self.lost_counts += lost.sum(axis=0, dtype=np.int64)
-        self.lost_known_all += len(lost)
-        self.lost_mark = self.ring.end + len(lost)
-
     def count_lost(self) -> None:
         """Tally Lost of committed frames not yet counted (the codec path)."""
         ring = self.ring
@@ -109,12 +100,13 @@ class Stream:
         end = self.ring.end
         if end == self.batch_start:
             return False
-        self.count_lost()
+        if end - self.lost_mark >= self.flush_every:  # tally Lost in large, cheap chunks
+            self.count_lost()
         self.batch_start = end
         return True
 
     def lost_rates(self) -> list[float | None] | None:
-        known = self.lost_known + self.lost_known_all
+        known = self.lost_known
         if not self.has_lost or not known.any():
             return None
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -142,6 +134,7 @@ class Stream:
         return round((len(recent) - 1) * 1e9 / span, 2)
 
     def stats(self, now_ns: int) -> dict:
+        self.count_lost()
         rates = self.lost_rates()
         known = [r for r in rates if r is not None] if rates else []
         subs = [c.stats() for c in self.cursors]
