@@ -595,3 +595,48 @@ def test_torn_last_row(tmp_path: Path) -> None:
     q.write_text("\n".join(line.replace("+", "") for line in lines[:5]))
     reader = read_csv(q, allow_torn_tail=True)
     assert len(concat(reader)) == 4 and not reader.torn_tail
+
+
+def bvh_like(n: int, seed: int = 0, first: int = 0) -> np.ndarray:
+    """What a stream without Lost and sensor data records: empty Lost, NaN sensor fields."""
+    frames = random_frames(n, seed, first=first)
+    frames["lost"] = LOST_UNKNOWN
+    for name in ("sensor_quat", "sensor_gyro", "sensor_acce", "joint_velo"):
+        frames[name] = np.nan
+    frames["lost"][:, 3] = 1  # one segment that does say
+    frames["joint_posi"][:, 7, 1] = np.inf
+    frames["joint_posi"][:, 8, 2] = -np.inf
+    return frames
+
+
+def test_repeated_row_layout_is_decoded_without_numpy_parsers(tmp_path, monkeypatch) -> None:
+    from mocapstream.capture import csv as csv_module
+
+    def refuse(self, chunk, n_lines, first):
+        raise AssertionError(f"general path for the writer's own rows at line {first}")
+
+    monkeypatch.setattr(csv_module.CsvReader, "_parse_general", refuse)
+    frames = bvh_like(700, 3, first=9500)  # Frame-No gains a digit inside a batch
+    p = tmp_path / "bvh.csv"
+    write_csv(p, frames)
+    assert_same(read_all(p, batch_size=256), frames)
+    assert_same(read_all(p, batch_size=3), frames)
+
+
+def test_repeated_row_layout_errors_and_torn_tail(tmp_path) -> None:
+    frames = bvh_like(40, 5)
+    p = tmp_path / "bvh.csv"
+    write_csv(p, frames)
+    lines = p.read_text().splitlines()
+    bad = write_variant(tmp_path, set_field(lines, 12, "Head-Sensor-Gyro-y", "nax"))
+    e = error_of(bad)
+    assert (e.line, e.column) == (13, "Head-Sensor-Gyro-y") and "non-numeric" in str(e)
+    bad = write_variant(tmp_path, set_field(lines, 12, "Hips-Sensor-Lost", "7"), "b2.csv")
+    assert (error_of(bad).line, error_of(bad).column) == (13, "Hips-Sensor-Lost")
+    data = p.read_bytes()
+    for cut in (1, 3, 10, 5000):  # 1: only the newline is missing, the row is whole
+        t = tmp_path / f"torn{cut}.csv"
+        t.write_bytes(data[:-cut])
+        reader = read_csv(t, batch_size=16, allow_torn_tail=True)
+        assert_same(concat(reader), frames[: 40 if cut == 1 else 39])
+        assert reader.torn_tail == (cut != 1)

@@ -42,13 +42,15 @@ from ..record import FRAME_DTYPE, LOST_UNKNOWN, as_frames
 from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
 from ..skeleton import get as get_skeleton
 from .csv_columns import COLUMNS_PER_SEGMENT, FIELD_SLICES, ColumnMap, header_line, map_header
-from .csv_text import check_writable, format_rows, looks_fixed, parse_fixed
+from .csv_text import RowLayout, check_writable, format_rows, looks_fixed, parse_fixed
 
 PathLike = str | os.PathLike
 
 _GZIP_MAGIC = b"\x1f\x8b"
 _BOM = b"\xef\xbb\xbf"
 _READ_SIZE = 1 << 20
+#: Bytes searched for the first newline when learning a row layout (a row is ~20 KB).
+_LAYOUT_PROBE = 1 << 16
 #: A line longer than this is not a capture row (1240 columns are ~20 KB).
 MAX_LINE_BYTES = 16 << 20
 #: What an empty Lost field parses to before the checks turn it into LOST_UNKNOWN.
@@ -218,7 +220,8 @@ class CsvReader:
         self.check_count = check_count
         self.allow_torn_tail = allow_torn_tail
         self.torn_tail = False
-        self._fixed_rows_seen = 0
+        self._fast_rows = 0  # rows decoded by the fixed-layout paths so far
+        self._layout: RowLayout | None = None  # the last layout learned from a row
         self.rows_read = 0
         self.declared_frames: int | None = None
         self._raw, stream = _open_bytes(path)
@@ -302,18 +305,23 @@ class CsvReader:
         return out
 
     def _cut_last_line(self, chunk: memoryview, n: int) -> bool:
-        """An unterminated last line in a file of the writer's fixed rows that is not one.
+        """An unterminated last line, in a file of the writer's own rows, that is not one.
 
         (A cut inside the last number can leave text that parses: its length tells.)
         """
         if not (self.allow_torn_tail and self._lines.unterminated and self._lines.at_end):
             return False
-        if self._fixed_rows_seen == 0 and n < 2:
-            return False
         start = bytes(chunk[:-1]).rfind(b"\n") + 1
-        if self._fixed_rows_seen == 0 and not looks_fixed(chunk):
+        if self._fast_rows == 0:  # evidence from this chunk: its other rows are the writer's
+            if start == 0 or self._fast(chunk[:start], n - 1) is None:
+                return False
+        last = bytes(chunk[start:])
+        if parse_fixed(last, 1) is not None:
             return False
-        return not looks_fixed(chunk[start:])
+        try:
+            return RowLayout(last).parse(last, 1) is None
+        except ValueError:
+            return True
 
     def _torn(self, exc: CsvFormatError, last_line: int) -> bool:
         return (
@@ -350,14 +358,11 @@ class CsvReader:
 
     # -- parsing --------------------------------------------------------------------------------
     def _parse(self, chunk: memoryview, n: int, first: int) -> np.ndarray:
-        fixed = self.columns.canonical and not self._trailing_comma
-        if fixed:
-            out = parse_fixed(chunk, n)
+        if self.columns.canonical and not self._trailing_comma:
+            out = self._fast(chunk, n)
             if out is not None:
-                out["avatar"] = self.avatar
-                self._fixed_rows_seen += n
                 return out
-            if looks_fixed(chunk) and n > 1:
+            if n > 1 and (self._layout is not None or looks_fixed(chunk)):
                 # Frame-No gaining a digit changes the row length: parse each run of equal length
                 ends = np.flatnonzero(np.frombuffer(chunk, dtype=np.uint8) == 10)
                 lengths = np.diff(ends, prepend=-1)
@@ -366,15 +371,33 @@ class CsvReader:
                     parts = []
                     for a, b in itertools.pairwise([0, *cuts.tolist(), n]):
                         part = chunk[int(ends[a - 1]) + 1 if a else 0 : int(ends[b - 1]) + 1]
-                        rows = parse_fixed(part, b - a)
+                        rows = self._fast(part, b - a)
                         if rows is None:
                             rows = self._parse_general(bytes(part), b - a, first + a)
-                        else:
-                            rows["avatar"] = self.avatar
-                            self._fixed_rows_seen += b - a
                         parts.append(rows)
                     return np.concatenate(parts)
         return self._parse_general(bytes(chunk), n, first)
+
+    def _fast(self, chunk: memoryview, n: int) -> np.ndarray | None:
+        """Rows in the writer's own layouts, decoded by byte arithmetic; None if they are not."""
+        out = parse_fixed(chunk, n)
+        if out is None and self._layout is not None:
+            out = self._layout.parse(chunk, n)
+        if out is None:
+            newline = bytes(chunk[:_LAYOUT_PROBE]).find(b"\n")
+            if newline < 0:
+                return None
+            try:
+                layout = RowLayout(bytes(chunk[: newline + 1]))
+            except ValueError:
+                return None
+            out = layout.parse(chunk, n)
+            if out is None:
+                return None
+            self._layout = layout
+        out["avatar"] = self.avatar
+        self._fast_rows += n
+        return out
 
     def _parse_general(self, chunk: bytes, n: int, first: int) -> np.ndarray:
         vals = self._parse_numpy(chunk, n)

@@ -290,7 +290,7 @@ _SWAR_M3 = _U(0x00000000FFFFFFFF)
 
 
 def _decode_fields(f: np.ndarray, out: np.ndarray) -> bool:
-    """(k, 59, 20, 16) fields in ``byte - 48`` space, template-checked -> float32 ``out``.
+    """(..., 16) fields in ``byte - 48`` space, template-checked -> float32 ``out`` (...).
 
     Works on each field as two little-endian uint64 words:
     w0 = sign d0 . d1 d2 d3 d4 d5,  w1 = d6 d7 d8 e esign e1 e0 ','.
@@ -386,4 +386,113 @@ def parse_fixed(chunk: bytes | memoryview, n_lines: int) -> np.ndarray | None:
     return out
 
 
-__all__ = ["check_writable", "format_floats", "format_rows", "looks_fixed", "parse_fixed"]
+_SPECIAL_VALUES = {b"nan": np.nan, b"inf": np.inf, b"-inf": -np.inf}
+
+
+class RowLayout:
+    """The byte layout of one row of the writer's output that has NaN, infinities or empty
+    Lost fields: learned from one line, then checked against every row of a chunk like
+    :func:`parse_fixed`'s template. Captures from streams without Lost or without sensor data
+    (BVH) repeat one such layout in every row.
+    """
+
+    def __init__(self, line: bytes) -> None:
+        """``line`` with its newline; ValueError when it is not in the writer's style."""
+        fields = line[:-1].split(b",")
+        if len(fields) != 1 + N_SEGMENTS * (1 + FLOATS) or not line.endswith(b"\n"):
+            raise ValueError("not a row of the writer's layout")
+        length = len(line)
+        lo = np.empty(length, dtype=np.uint8)
+        hi = np.empty_like(lo)
+        frame = fields[0]
+        if not (frame.isdigit() and len(frame) <= MAX_FRAME_DIGITS):
+            raise ValueError("Frame-No")
+        self.frame_width = len(frame)
+        lo[: len(frame)], hi[: len(frame)] = ord("0"), ord("9")
+        regular: list[tuple[int, int, int]] = []
+        special: list[tuple[int, int, float]] = []
+        lost_pos = np.full(N_SEGMENTS, -1, dtype=np.intp)
+        pos = len(frame)
+        for j in range(1, len(fields)):
+            lo[pos] = hi[pos] = ord(",")
+            start = pos + 1
+            f = fields[j]
+            seg, k = divmod(j - 1, 1 + FLOATS)
+            if k == 0:  # Lost
+                if f in (b"0", b"1"):
+                    lo[start], hi[start] = ord("0"), ord("1")
+                    lost_pos[seg] = start
+                elif f:
+                    raise ValueError("Lost")
+            elif len(f) == FLOAT_WIDTH - 1:
+                lo[start : start + len(f)] = _FIELD_LO[:-1]
+                hi[start : start + len(f)] = _FIELD_HI[:-1]
+                regular.append((seg, k - 1, start))
+            elif f in _SPECIAL_VALUES:
+                lo[start : start + len(f)] = hi[start : start + len(f)] = np.frombuffer(f, np.uint8)
+                special.append((seg, k - 1, _SPECIAL_VALUES[f]))
+            else:
+                raise ValueError("float field")
+            pos = start + len(f)
+        lo[pos] = hi[pos] = ord("\n")
+        if pos != length - 1:
+            raise ValueError("length")  # pragma: no cover
+        self.length = length
+        self.lo48 = (lo.astype(np.int16) - 48).astype(np.uint8)
+        self.span = (hi.astype(np.int16) - lo.astype(np.int16)).astype(np.uint8)
+        reg = np.array(regular, dtype=np.intp).reshape(-1, 3)
+        self.reg_seg, self.reg_comp = reg[:, 0], reg[:, 1]
+        self.reg_bytes = (reg[:, 2:3] + np.arange(FLOAT_WIDTH)).reshape(-1)
+        spec = np.array(special, dtype=np.float64).reshape(-1, 3)
+        self.spec_seg = spec[:, 0].astype(np.intp)
+        self.spec_comp = spec[:, 1].astype(np.intp)
+        self.spec_value = spec[:, 2].astype(np.float32)
+        self.lost_known = np.flatnonzero(lost_pos >= 0)
+        self.lost_pos = lost_pos[self.lost_known]
+
+    def parse(self, chunk: bytes | memoryview, n_lines: int) -> np.ndarray | None:
+        """Records from rows that all have exactly this layout, or None."""
+        line_len = self.length
+        if n_lines <= 0 or len(chunk) != n_lines * line_len:
+            return None
+        a = np.frombuffer(chunk, dtype=np.uint8).reshape(n_lines, line_len)
+        wf = self.frame_width
+        n_reg = len(self.reg_seg)
+        out = np.zeros(n_lines, dtype=FRAME_DTYPE)
+        vals = np.empty((BLOCK_ROWS, N_SEGMENTS, FLOATS), dtype=np.float32)
+        dec = np.empty((BLOCK_ROWS, n_reg), dtype=np.float32)
+        d = np.empty((BLOCK_ROWS, line_len), dtype=np.uint8)
+        chk = np.empty_like(d)
+        powers = 10 ** np.arange(wf - 1, -1, -1, dtype=np.int64)
+        lost = np.full((BLOCK_ROWS, N_SEGMENTS), LOST_UNKNOWN, dtype=np.uint8)
+        for i0 in range(0, n_lines, BLOCK_ROWS):
+            k = min(BLOCK_ROWS, n_lines - i0)
+            dk, ck, vk = d[:k], chk[:k], vals[:k]
+            np.subtract(a[i0 : i0 + k], np.uint8(48), out=dk)
+            np.subtract(dk, self.lo48, out=ck)
+            if not (ck <= self.span).all():
+                return None
+            if n_reg:
+                f = np.take(dk, self.reg_bytes, axis=1).reshape(k, n_reg, FLOAT_WIDTH)
+                if not _decode_fields(f, dec[:k]):
+                    return None
+                vk[:, self.reg_seg, self.reg_comp] = dec[:k]
+            vk[:, self.spec_seg, self.spec_comp] = self.spec_value
+            blk = out[i0 : i0 + k]
+            blk["frame"] = dk[:, :wf].astype(np.int64) @ powers
+            lk = lost[:k]
+            lk[:, self.lost_known] = dk[:, self.lost_pos]
+            blk["lost"] = lk
+            for name, first, count in FIELD_SLICES:
+                blk[name] = vk[:, :, first : first + count]
+        return out
+
+
+__all__ = [
+    "RowLayout",
+    "check_writable",
+    "format_floats",
+    "format_rows",
+    "looks_fixed",
+    "parse_fixed",
+]
