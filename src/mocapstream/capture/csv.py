@@ -13,9 +13,12 @@ streams that do not carry Lost). Anything else raises :class:`CsvFormatError` na
 the 1-based physical line and the column; nothing is filled in. A header without rows gives
 zero batches; an empty file is an error.
 
-Speed: rows in the writer's own fixed layout are checked and decoded by byte arithmetic
-(:func:`.csv_text.parse_fixed`); other rows go through ``numpy.loadtxt`` on a whole chunk; only
-a chunk that fails there is re-read line by line, field by field, to name the bad place.
+Speed: rows in the writer's own layout are checked byte by byte against a template and decoded
+by integer arithmetic (:func:`.csv_text.parse_fixed`; :class:`.csv_text.RowLayout` for rows
+with NaN, infinities or empty Lost, learned from one row and repeated, as in captures of
+streams without Lost or sensor data); other rows go through ``numpy.loadtxt`` on a whole chunk;
+only a chunk that fails there is re-read line by line, field by field, to name the bad place.
+A row the fast paths refuse is never an error by itself: the slower paths decide.
 
 Writing (:func:`write_csv`, :class:`CsvWriter`) formats whole batches with numpy
 (:func:`.csv_text.format_rows`): 9 significant digits, so the reader gives back bit-identical

@@ -14,7 +14,9 @@ infinities are written ``nan``, ``inf``, ``-inf``. Lost is ``0``/``1``, or empty
 
 Because the float fields have a fixed width, a row of the writer's own output is a fixed byte
 layout once its Frame-No width is known: :func:`parse_fixed` checks that layout against a byte
-template and decodes digits with integer arithmetic. Anything else goes to the general parser.
+template and decodes digits with integer arithmetic. :class:`RowLayout` does the same for a row
+shape with NaN / infinities / empty Lost fields learned from one line. Anything else goes to
+the general parser.
 """
 
 from __future__ import annotations
