@@ -406,3 +406,28 @@ def test_batched_decode_equals_calc_decode(seed: int, k: int, lost_as: str, bad)
         got = out[j : j + 1].copy()
         got["frame"], got["avatar"] = expected["frame"], expected["avatar"]
         assert_frames_equal(got, expected)
+
+
+async def test_broadcast_on_a_wildcard_bind() -> None:
+    sent = make_frames(2)
+    async with Receiver(udp=("0.0.0.0", 0)) as rx:
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        tx.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+        try:
+            for p in packets(sent):
+                tx.sendto(p, ("127.255.255.255", rx.bound_address[1]))
+        except OSError as exc:  # pragma: no cover - no loopback broadcast here
+            pytest.skip(f"cannot broadcast on loopback here: {exc}")
+        finally:
+            tx.close()
+        await rx.wait_for_frames(2, timeout=5)
+        assert_frames_equal(rx.latest(2), sent)
+
+
+async def test_ipv6_wildcard_also_receives_ipv4() -> None:
+    sent = make_frames(2)
+    async with Receiver(udp=("::", 0)) as rx:
+        with Sender(("127.0.0.1", rx.bound_address[1])) as tx:
+            tx.send(*packets(sent))
+        await rx.wait_for_frames(2, timeout=5)
+        assert_frames_equal(rx.latest(2), sent)
