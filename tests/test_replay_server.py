@@ -239,7 +239,7 @@ async def test_csv_streams_with_bounded_read_ahead(tmp_path, udp_sink):
     write_csv(path, generate(n, 60.0))
     async with ReplayServer(path, udp=udp_sink.address, fps=50) as srv:
         await udp_sink.wait(1)  # the first frame is out while most of the file is unread
-        reader = srv.sources[0].current
+        reader = srv.sources[0].reader
         # what was read is bounded by the queue ahead of the schedule, not the file's size
         bound = QUEUE_CHUNKS * CHUNK_TICKS + 4 * BATCH_FRAMES + len(udp_sink.packets)
         assert reader.rows_read <= bound < n
@@ -326,3 +326,23 @@ async def test_tcp_server_reads_and_drops_client_input_and_notices_a_close():
         c = srv.summary()["tcp"]["clients"][0]
     assert c["bytes_received"] == 500 * 20 * len(command)
     assert c["closed"] == "the client closed the connection"
+
+
+@pytest.mark.parametrize("child", [True, False])
+async def test_csv_read_in_a_child_process_or_a_thread_gives_the_same_packets(
+        tmp_path, udp_sink, monkeypatch, child):
+    from mocapstream.capture.csv import write_csv
+    from mocapstream.replay import sources
+
+    frames = generate(70, 60.0, seed=9)
+    path = tmp_path / "take.csv.gz"
+    write_csv(path, frames)
+    monkeypatch.setattr(sources, "CHILD_READER", child)
+    async with ReplayServer(path, udp=udp_sink.address, fps=1000, loop=True, frames=140) as srv:
+        s = await srv.wait_done(20)
+        assert (srv.sources[0].closer is not None) == child
+    got = _decode_all(await udp_sink.wait(140))
+    assert s["frames"] == 140 and s["loops"] == 1
+    np.testing.assert_array_equal(got["bone_quat"][:70], frames["bone_quat"])
+    np.testing.assert_array_equal(got["bone_quat"][70:], frames["bone_quat"])
+    np.testing.assert_array_equal(got["frame"], np.arange(140))

@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from mocapstream.codecs import calc
-from mocapstream.replay import ReplayServer
+from mocapstream.replay import ReplayServer, sources
 from mocapstream.replay.pacing import JitterStats, Schedule, wait_until
 from mocapstream.synth import generate
 
@@ -187,6 +187,10 @@ def main() -> int:
     res["server_960_4x240"] = asyncio.run(server(four, 240, args.seconds, target=target))
     if csv.is_file():
         res["server_240_csv"] = asyncio.run(server(csv, 240, args.seconds, target=target))
+        sources.CHILD_READER = False
+        res["server_240_csv_thread"] = asyncio.run(server(csv, 240, args.seconds,
+                                                          target=target))
+        sources.CHILD_READER = True
     res["bare_send_per_s"] = round(bare_send(args.max_seconds, target))
     res["server_max"] = asyncio.run(server(one, 240, args.max_seconds, max_speed=True,
                                            target=target))
@@ -210,7 +214,8 @@ def main() -> int:
     print(row("baseline: 4 sends; sleep(1/240)   960/s", res["naive_960"]))
     print(row("ReplayServer, 4 performers x 240  960/s", res["server_960_4x240"]))
     if "server_240_csv" in res:
-        print(row("ReplayServer, CSV file (streamed) 240 Hz", res["server_240_csv"]))
+        print(row("ReplayServer, CSV, reader process 240 Hz", res["server_240_csv"]))
+        print(row("ReplayServer, CSV, reader thread  240 Hz", res["server_240_csv_thread"]))
     b, m = res["bare_send_per_s"], res["server_max"]["frames_per_s"]
     print(f"highest sustained send rate: ReplayServer --max {m:,.0f} frames/s (calc, encode + "
           f"send); bare sendto loop of one pre-encoded packet {b:,.0f}/s; ratio {m / b:.2f}")

@@ -24,12 +24,18 @@ DEFAULT_RATE_HZ = 60.0
 #: Rows per batch read from a file: the first is ready at once, and parsing one holds the GIL
 #: (which the sender thread needs at its deadlines) for a couple of milliseconds at most.
 BATCH_FRAMES = 32
+#: Read CSV files in a child process (``reader_child``) rather than a thread of this one.
+CHILD_READER = True
 #: Rates this close (relative) to a whole number of Hz are taken as that number.
 _SNAP = 0.005
 
 
 class CaptureError(MocapstreamError, ValueError):
     """A capture that cannot be replayed (unknown kind, empty, wrong format for its content)."""
+
+
+class _NoChild(Exception):
+    pass
 
 
 Batch = Any  # np.ndarray of FRAME_DTYPE, or list[Pose]
@@ -47,7 +53,9 @@ class Source:
     first: Batch | None = None
     rest: Iterator[Batch] | None = None
     info: dict = field(default_factory=dict)
-    current: Any = None  # the reader in use (for introspection: rows read so far)
+    current: Any = None  # the iterator of the pass in progress
+    reader: Any = None  # what reads the file (``rows_read``): a CsvReader or a ChildReader
+    closer: Callable[[], None] | None = None
 
     def batches(self) -> Iterator[Batch]:
         """The capture from its start; the first call reuses the batch read while opening."""
@@ -55,11 +63,15 @@ class Source:
             first, rest = self.first, self.rest
             self.first = self.rest = None
             self.current = rest
+            if self.reader is None:
+                self.reader = rest
             if first is not None:
                 yield first
             yield from rest
         else:
             self.current = self.opener()
+            if self.closer is None:  # a child reader stays the reader across passes
+                self.reader = self.current
             yield from self.current
 
     def close(self) -> None:
@@ -68,6 +80,9 @@ class Source:
             close = getattr(it, "close", None)
             if close is not None:
                 close()
+        if self.closer is not None:
+            closer, self.closer = self.closer, None
+            closer()
 
 
 def infer_rate(frames: np.ndarray) -> float | None:
@@ -129,11 +144,11 @@ def _pose_batches(motion: Any, size: int) -> Iterator[list]:
         yield batch
 
 
-def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES
-                 ) -> list[Source]:
+def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES,
+                 child: bool | None = None) -> list[Source]:
     """The performers in one capture: one, except for a recording (MCAP, array) that holds
     several avatars, which becomes one source per avatar (ascending), each reading its own."""
-    src = open_source(capture, batch_frames=batch_frames)
+    src = open_source(capture, batch_frames=batch_frames, child=child)
     if src.kind != "records" or isinstance(capture, np.ndarray) or src.first is None:
         if isinstance(capture, np.ndarray):
             avatars = np.unique(as_frames(capture)["avatar"])
@@ -167,8 +182,38 @@ def _array_source(frames: np.ndarray, batch_frames: int, name: str = "array") ->
     return src
 
 
-def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES
-                ) -> Source:
+def _child_csv_source(path: Path, batch_frames: int) -> Source:
+    """A CSV read by a child process (``reader_child``): same batches, same errors, and the
+    parsing runs on another core instead of holding this process's GIL."""
+    from ..capture.csv_info import rate_from_name
+    from .reader_child import ChildReader
+
+    try:
+        child = ChildReader("csv", path, batch_frames)
+    except OSError as exc:
+        raise _NoChild(str(exc)) from None
+    try:
+        it = child.pass_batches()
+        first = next(it, None)
+        if first is None:
+            raise CaptureError(f"{path}: the capture holds no frames")
+    except BaseException:
+        child.close()
+        raise
+
+    def opener() -> Iterator[np.ndarray]:
+        child.again()
+        return child.pass_batches()
+
+    rate, origin = infer_rate(first), "recv times"
+    if rate is None:
+        rate, origin = rate_from_name(path), "file name"
+    return Source(str(path), "records", rate, origin if rate else None, opener, first=first,
+                  rest=it, reader=child, closer=child.close)
+
+
+def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES,
+                child: bool | None = None) -> Source:
     """Open and check one capture (reads its first batch). Raises the reader's error."""
     if isinstance(capture, np.ndarray):
         frames = as_frames(capture)
@@ -196,6 +241,12 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
         src.info.update(frames=motion.n_frames, frame_time=frame_time,
                         skeleton=first[0].skeleton)
         return src
+
+    if kind == "csv" and (CHILD_READER if child is None else child):
+        try:
+            return _child_csv_source(path, batch_frames)
+        except _NoChild:
+            pass  # no interpreter to start (a frozen app): read in this process
 
     if kind == "csv":
         from ..capture.csv import read_csv
