@@ -20,6 +20,8 @@ _LAZY = {
     "read_csv": "mocapstream.capture.csv",
     "write_csv": "mocapstream.capture.csv",
     "CsvWriter": "mocapstream.capture.csv",
+    "CsvReader": "mocapstream.capture.csv",
+    "csv_info": "mocapstream.capture.csv",
     "Receiver": "mocapstream.live",
     "Subscription": "mocapstream.live",
     "ReplayServer": "mocapstream.replay",
