@@ -42,6 +42,11 @@ def _batches(kind: str, path: str, batch: int) -> Iterator[np.ndarray]:
 
 
 def _child(kind: str, path: str, batch: int) -> int:
+    import signal
+
+    # Ctrl-C reaches the whole process group: the parent decides when this child ends (by
+    # closing its pipes), so that a user's stop never looks like a reader failure.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     out = sys.stdout.buffer
     try:
         while True:
