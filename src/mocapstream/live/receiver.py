@@ -225,7 +225,7 @@ class Receiver:
                 port,
                 self._sink,
                 self._end_batch,
-                next_buffer=None if self._batch is None else self._batch.next_buffer,
+                drain_hook=None if self._batch is None else self._drain_calc,
                 **self._udp_opts,
             )
             self._udp.open(loop)
@@ -364,6 +364,57 @@ class Receiver:
             self.malformed.add(exc.kind, str(exc))
         except Exception as exc:  # a bug must not stop the receiver; count and log it once
             self._internal_error(exc)
+
+    def _drain_calc(self, sock: Any, max_batch: int) -> tuple[int, int]:
+        """The UDP hot loop for Calc, fused: receive each datagram straight into the next
+        staging row, stamp it, and stage it when its header says full-body PNS; anything else
+        goes through ``_on_calc``. Returns (datagrams, bytes)."""
+        batch = self._batch
+        rows, full = batch.rows, batch.max_frames
+        add_avatar, add_frame = batch.avatars.append, batch.frames.append
+        add_mono, add_wall = batch.mono.append, batch.wall.append
+        recv_into = sock.recv_into
+        mono, wall, peek = time.monotonic_ns, time.time_ns, _PEEK
+        k = batch.k
+        count = nbytes = 0
+        for _ in range(max_batch):
+            buf = rows[k]
+            try:
+                n = recv_into(buf)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                self._udp._socket_error(exc)
+                break
+            tm = mono()
+            tw = wall()
+            count += 1
+            nbytes += n
+            if n == _FULL_BYTES:
+                h = peek(buf, 0)
+                if (
+                    h[0] == _START
+                    and h[7] == _END
+                    and h[2] == _FULL_PAYLOAD
+                    and h[1] >= 2
+                    and h[5] == 1
+                    and h[6] == _FULL_MASK
+                ):
+                    add_avatar(h[3])
+                    add_frame(h[4])
+                    add_mono(tm)
+                    add_wall(tw)
+                    k += 1
+                    if k == full:
+                        batch.k = k
+                        self._decode_batch()
+                        k = 0
+                    continue
+            batch.k = k
+            self._on_calc(buf, n, tm, tw)
+            k = batch.k
+        batch.k = k
+        return count, nbytes
 
     def _on_generic(self, buf: Any, n: int, recv_mono_ns: int, recv_wall_ns: int) -> None:
         try:

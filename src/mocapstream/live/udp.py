@@ -148,11 +148,12 @@ class UdpTransport:
         multicast_interface: str | int | None = None,
         reuse_port: bool = False,
         max_batch: int = 256,
-        next_buffer: Callable[[], memoryview] | None = None,
+        drain_hook: Callable[[socket.socket, int], tuple[int, int]] | None = None,
     ) -> None:
         self.host, self.port = host, int(port)
-        # the sink may say where each datagram should land (its staging rows: no copy)
-        self._next_buffer = next_buffer
+        # a receiver may run its own fused hot loop: drain_hook(sock, max_batch) reads up to
+        # max_batch datagrams (stamping each as it is read) and returns (datagrams, bytes)
+        self._drain_hook = drain_hook
         self._sink = sink
         self._end_batch = end_batch
         self._rcvbuf = rcvbuf
@@ -198,8 +199,8 @@ class UdpTransport:
         self._loop = loop
         if self._sources is not None:
             drain = self._drain_filtered
-        elif self._next_buffer is not None:
-            drain = self._drain_into
+        elif self._drain_hook is not None:
+            drain = self._drain_hooked
         else:
             drain = self._drain
         loop.add_reader(self._sock.fileno(), drain)
@@ -243,27 +244,11 @@ class UdpTransport:
         self.batches += 1
         self._end_batch()
 
-    def _drain_into(self) -> None:
-        """As ``_drain``, receiving each datagram where the sink asks (>= 64 KiB buffers)."""
+    def _drain_hooked(self) -> None:
         sock = self._sock
         if sock is None:
             return
-        recv_into = sock.recv_into
-        sink, next_buffer = self._sink, self._next_buffer
-        mono, wall = time.monotonic_ns, time.time_ns
-        count = nbytes = 0
-        for _ in range(self._max_batch):
-            buf = next_buffer()
-            try:
-                n = recv_into(buf)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError as exc:
-                self._socket_error(exc)
-                break
-            sink(buf, n, mono(), wall())
-            count += 1
-            nbytes += n
+        count, nbytes = self._drain_hook(sock, self._max_batch)
         self.datagrams += count
         self.bytes += nbytes
         self.batches += 1
