@@ -190,6 +190,9 @@ class Subscription:
         if policy not in POLICIES:
             raise ValueError(f"unknown policy {policy!r}; choose one of {', '.join(POLICIES)}")
         self._rx = receiver
+        self._dtype = receiver.dtype
+        self._empty = np.empty(0, dtype=receiver.dtype)
+        self._empty.flags.writeable = False
         self.policy = policy
         self.avatar = avatar
         self._spill = int(spill)
@@ -239,19 +242,30 @@ class Subscription:
                 cursor.raise_overrun()
         segments: list = []
         count = len(cursors)
-        remaining = int(n)
-        total = 0
-        for k in range(count):
-            if remaining <= 0:
-                break
-            got = cursors[(self._next + k) % count].take(remaining, segments)
-            remaining -= got
-            total += got
-        if count > 1:
-            self._next = (self._next + 1) % count
+        if count == 1:  # one avatar: the common case, kept short
+            total = cursors[0].take(int(n), segments)
+            if not total:
+                return self._empty
+            if len(segments) == 1:
+                ring, start, stop, stream = segments[0]
+                out = np.empty(total, dtype=self._dtype)
+                ring.copy_into(start, stop, out)
+                stream.latency.add(time.monotonic_ns() - out["recv_mono_ns"])
+                return out
+        else:
+            remaining = int(n)
+            total = 0
+            for k in range(count):
+                if remaining <= 0:
+                    break
+                got = cursors[(self._next + k) % count].take(remaining, segments)
+                remaining -= got
+                total += got
+            if count > 1:
+                self._next = (self._next + 1) % count
         if not total:
-            return np.empty(0, dtype=self._rx.dtype)
-        out = np.empty(total, dtype=self._rx.dtype)
+            return self._empty
+        out = np.empty(total, dtype=self._dtype)
         pos = 0
         for ring, start, stop, _ in segments:
             ring.copy_into(start, stop, out[pos : pos + stop - start])
