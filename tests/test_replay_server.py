@@ -346,3 +346,22 @@ async def test_csv_read_in_a_child_process_or_a_thread_gives_the_same_packets(
     np.testing.assert_array_equal(got["bone_quat"][:70], frames["bone_quat"])
     np.testing.assert_array_equal(got["bone_quat"][70:], frames["bone_quat"])
     np.testing.assert_array_equal(got["frame"], np.arange(140))
+
+
+async def test_a_client_stalled_for_too_long_is_disconnected():
+    frames = generate(50, 60.0)
+    async with ReplayServer(frames, tcp_listen=("127.0.0.1", 0), fps=1000, loop=True,
+                            wait_for_clients=1, tcp_client_buffer=16 << 10,
+                            tcp_stall_s=0.2) as srv:
+        stalled = socket.socket()
+        stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        stalled.connect(srv.tcp_address)  # never reads
+
+        async def gone() -> None:
+            while srv.clients:
+                await asyncio.sleep(0.01)
+
+        await asyncio.wait_for(gone(), 20)
+        c = srv.summary()["tcp"]["clients"][0]
+        stalled.close()
+    assert c["closed"] == "stalled: its buffer stayed full for 0.2 s" and c["dropped"] > 0

@@ -118,7 +118,7 @@ class _TcpClient:
             if self.full_since is None:
                 self.full_since = now
             elif stall_s is not None and now - self.full_since > stall_s:
-                self.close(f"stalled: nothing taken for {stall_s:g} s")
+                self.close(f"stalled: its buffer stayed full for {stall_s:g} s")
             return
         self.full_since = None
         self.packets += 1
