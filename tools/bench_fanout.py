@@ -366,8 +366,9 @@ def live_recording(capture: Path, out: Path, performers: int, rate: float, secon
             sub = rx.subscribe(policy="block")
             sink = open_sink(out, overwrite=True)
             n = int(performers * rate * seconds)
+            stop = asyncio.Event()
             task = asyncio.create_task(
-                record(sub, sink, frames=n, summary_extra=lambda: source_summary(rx.stats()))
+                record(sub, sink, stop=stop, summary_extra=lambda: source_summary(rx.stats()))
             )
             proc = await asyncio.create_subprocess_exec(
                 *MOCAP,
@@ -384,12 +385,16 @@ def live_recording(capture: Path, out: Path, performers: int, rate: float, secon
                 stdout=asyncio.subprocess.DEVNULL,
             )
             await proc.wait()
-            try:
-                summary = await asyncio.wait_for(task, 10)
-            except asyncio.TimeoutError:
-                summary = {"frames_written": -1}
+            # the sender is done: wait until nothing more arrives and the recorder has taken
+            # everything the receiver holds, then stop it
+            last = -1
+            while rx.frames != last or sub.available():
+                last = rx.frames
+                await asyncio.sleep(0.3)
+            stop.set()
+            summary = await task
             summary["expected"] = n
-            summary["received"] = rx.stats()["receiver"]["frames"]
+            summary["received"] = rx.frames
             return summary
 
     for p in out.parent.glob(out.name.split(".")[0] + "*"):
@@ -402,7 +407,9 @@ def live_recording(capture: Path, out: Path, performers: int, rate: float, secon
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rates", default="30000,50000,60000,70000", help="paced rates to try (frames/s)")
+    ap.add_argument(
+        "--rates", default="30000,50000,60000,70000", help="paced rates to try (frames/s)"
+    )
     ap.add_argument("--seconds", type=float, default=3.0, help="seconds per paced rate")
     ap.add_argument("--record-frames", type=int, default=40_000)
     ap.add_argument("--live-seconds", type=float, default=5.0, help="live recording seconds")
@@ -501,12 +508,12 @@ def main() -> int:
         )
         for name in ("live.csv", "live.csv.gz", "live.mcap"):
             r = live_recording(capture, tmp / name, 10, 240.0, args.live_seconds)
-            ok = r["frames_written"] == r["expected"] and not r.get("skipped_by_receiver")
+            ok = r["frames_written"] == r["received"] and not r["skipped_by_receiver"]
             print(
-                f"{name:<12} written {r['frames_written']:,} of {r['expected']:,} "
-                f"(received {r['received']:,}), gaps {r.get('gaps')}, skipped by the receiver "
-                f"{r.get('skipped_by_receiver')}, max queued {r.get('max_queued_frames')} "
-                f"{'OK: real time' if ok else 'NOT real time'}"
+                f"{name:<12} written {r['frames_written']:,} of {r['received']:,} received "
+                f"({r['expected']:,} sent; UDP gaps {r.get('gaps')}), skipped by the receiver "
+                f"{r['skipped_by_receiver']}, max queued {r['max_queued_frames']}: "
+                f"{'kept up in real time' if ok else 'DID NOT KEEP UP'}"
             )
     print(f"(total {time.perf_counter() - started:.0f} s)")
     return 0
