@@ -3,7 +3,9 @@
 A source yields batches: FRAME_DTYPE arrays (CSV, MCAP, arrays) or lists of BVH ``Pose`` (BVH
 motion files, which hold joint rotations only). Opening a source reads and checks its header and
 first batch, so a capture that does not parse fails before anything is sent, with the reader's
-own message; a bad line further on surfaces when the stream reaches it.
+own message; a bad line further on surfaces when the stream reaches it. CSV files are parsed in
+a child process (``reader_child``; text parsing is the one slow, GIL-holding step), the others
+in the server's producer thread.
 """
 
 from __future__ import annotations
