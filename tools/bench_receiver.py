@@ -370,15 +370,22 @@ class UvloopProtocolTarget:
 # --- the run -----------------------------------------------------------------------------------
 
 
-def ramp(target, sender: Sender, rates: list[int], step_s: float) -> dict:
+def ramp(target, sender: Sender, rates: list[int], step_s: float, tries: int = 1) -> dict:
+    """Step the paced rate up until a step loses frames in each of ``tries`` attempts (a shared
+    machine stalls a process now and then: a retry tells a stall from a limit)."""
     best, steps = 0, []
     for rate in rates:
         count = int(rate * step_s)
-        (r,) = target.run(sender, [{"mode": "paced", "count": count, "rate": rate}])
+        tried = 0
+        while tried < max(1, tries):
+            tried += 1
+            (r,) = target.run(sender, [{"mode": "paced", "count": count, "rate": rate}])
+            lost = r["sent"] - r["delivered"]
+            if lost <= 0 and not r["malformed"]:
+                break
         achieved = r["sent"] / r["send_s"] if r["send_s"] else 0.0
-        lost = r["sent"] - r["delivered"]
         steps.append({"rate": rate, "achieved": round(achieved), "sent": r["sent"],
-                      "lost": lost, "overrun_frames": r["overrun_frames"],
+                      "lost": lost, "overrun_frames": r["overrun_frames"], "tries": tried,
                       "cpu_us_per_frame": round(1e6 * r["cpu_s"] / max(1, r["delivered"]), 2)})
         if lost > 0 or r["malformed"]:
             break
@@ -422,6 +429,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="a short smoke run (~20 s)")
     p.add_argument("--step", type=float, default=0.4, help="seconds of packets per ramp step")
+    p.add_argument("--tries", type=int, default=2,
+                   help="attempts per ramp step before it counts as lossy (default 2)")
     p.add_argument("--latency-s", type=float, default=4.0, help="seconds at 960 frames/s")
     p.add_argument("--flood", type=int, default=100_000, help="packets in the flood test")
     p.add_argument("--no-asyncio", action="store_true",
@@ -454,7 +463,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for target in targets:
             res = {
-                "ramp": ramp(target, sender, [] if args.skip_ramp else rates, args.step),
+                "ramp": ramp(target, sender, [] if args.skip_ramp else rates, args.step,
+                             args.tries),
                 "flood": flood(target, sender, args.flood),
                 "960fps": at_960(target, sender, args.latency_s),
             }
@@ -477,8 +487,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{fl['delivered_fps']:>10} "
               f"{100 * fl['delivered_share']:>9.1f}% {lat['p50_us']!s:>8} {lat['p99_us']!s:>8} "
               f"{lat['cpu_pct']:>6}{limited}")
-    print(f"(CPU us/frame: receiving process CPU time per frame delivered at "
-          f"{rates[0]:,} fps; p50 / p99 / CPU %: at 960 frames/s, 4 performers at 240 Hz)")
+    print(f"(lossless fps: highest paced rate with zero loss, {args.step:g} s per step, a step "
+          f"passes if one of {args.tries} tries loses nothing; CPU us/frame: receiving process "
+          f"CPU time per frame delivered at {rates[0]:,} fps; p50 / p99 / CPU %: at 960 frames/s, "
+          f"4 performers at 240 Hz, sender stamp to delivery)")
     ours = results[targets[0].name]
     base = results.get("blocking recv_into")
     if base:
