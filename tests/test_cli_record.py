@@ -298,3 +298,60 @@ def test_record_reports_an_address_in_use(tmp_path) -> None:
         )
     assert r.returncode == 2 and "cannot receive" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "x.mcap").exists()  # no empty capture left in the way
+
+
+async def test_record_tcp_from_the_replay_server(tmp_path) -> None:
+    import asyncio
+
+    from mocapstream import ReplayServer
+    from mocapstream.capture.csv import read_csv
+    from mocapstream.synth import generate
+
+    source = generate(300, 240.0, seed=11)
+    out = tmp_path / "tcp.csv"
+    async with ReplayServer(
+        source, tcp_listen=("127.0.0.1", 0), fps=600.0, wait_for_clients=1
+    ) as server:
+        host, port = server.tcp_address
+        proc = recorder("--tcp", f"{host}:{port}", "--out", str(out), "--frames", "300", "--json")
+        try:
+            await server.wait_done(timeout=60)
+            stdout, stderr = await asyncio.to_thread(proc.communicate, timeout=60)
+        finally:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    summary = json.loads(stdout)
+    assert summary["frames_written"] == 300 and summary["gaps"] == 0
+    assert summary["source"] == f"tcp://{host}:{port}"
+    got = concat(read_csv(out))
+    np.testing.assert_array_equal(got["frame"], source["frame"])
+    np.testing.assert_array_equal(got["joint_posi"], source["joint_posi"])
+
+
+def test_record_stops_on_a_newer_envelope_and_closes_the_file(tmp_path) -> None:
+    import msgpack
+    import zmq
+
+    from mocapstream.zmq import pack, topic
+
+    sock = zmq.Context.instance().socket(zmq.XPUB)
+    sock.bind("tcp://127.0.0.1:*")
+    url = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+    out = tmp_path / "v.mcap"
+    proc = recorder("--zmq", url, "--out", str(out))
+    try:
+        assert sock.poll(30_000)
+        sock.recv()
+        sock.send_multipart([topic(0), pack(frames(10))])
+        newer = msgpack.unpackb(pack(frames(1, start=10)))
+        newer["v"] = 2
+        sock.send_multipart([topic(0), msgpack.packb(newer, use_bin_type=True)])
+        _, stderr = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+        sock.close(0)
+    assert proc.returncode == 1
+    assert "version 2" in stderr and "version 1" in stderr and "Traceback" not in stderr
+    cap = open_mcap(out)
+    got = concat(cap.batches())
+    assert len(got) == 10 and cap.closed is True

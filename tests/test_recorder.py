@@ -210,3 +210,18 @@ async def test_disk_too_slow_is_loud_and_counts_what_the_receiver_skipped(caplog
     assert len(written) == summary["frames_written"]
     assert np.all(np.diff(written["frame"]) > 0)  # in order, none twice
     assert any("LOST" in r.getMessage() for r in caplog.records if r.levelname == "ERROR")
+
+
+async def test_a_source_error_still_closes_the_file(tmp_path) -> None:
+    class Failing(ListSource):
+        async def read(self, n: int = 1024, timeout: float | None = None) -> np.ndarray:
+            if not self.batches:
+                raise RuntimeError("source broke")
+            return await super().read(n, timeout)
+
+    out = tmp_path / "x.mcap"
+    with pytest.raises(RuntimeError, match="source broke"):
+        await record(Failing([frames(50)]), open_sink(out))
+    cap = open_mcap(out)
+    assert len(concat(cap.batches())) == 50 and cap.closed is True
+    assert "source broke" in cap.metadata["mocapstream.summary"]["stop_reason"]

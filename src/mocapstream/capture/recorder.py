@@ -21,6 +21,7 @@ Sinks (one per output format):
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import os
 import threading
@@ -351,9 +352,16 @@ async def record(
                     per_avatar[int(a)] = per_avatar.get(int(a), 0) + int(c)
             if on_progress is not None:
                 on_progress({"frames": taken, "queued": writer.queued})
-    finally:
+    except BaseException as exc:
+        # the source failed (e.g. a newer envelope version) or we were cancelled: keep what was
+        # written, and close the file properly so that it reads back as closed
         writer.stop()
         await asyncio.to_thread(writer.join)
+        with contextlib.suppress(Exception):
+            sink.close({"frames_written": writer.written, "stop_reason": f"error: {exc!r}"[:500]})
+        raise
+    writer.stop()
+    await asyncio.to_thread(writer.join)
     if writer.error is not None:
         raise RecorderError(f"writing failed: {writer.error}") from writer.error
     summary = {

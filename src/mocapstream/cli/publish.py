@@ -71,26 +71,31 @@ async def _main(args: argparse.Namespace) -> int:
     names: dict[int, str] = {}
     errors: list[BaseException] = []
     try:
-        async with Receiver(**kwargs) as rx:
-            done = asyncio.Event()
+        rx = Receiver(**kwargs)
+        done = asyncio.Event()
 
-            def on_frames(frames: Any) -> None:
-                """Runs in the receiver, once per receive batch: every frame, no queue between
-                (a subscription adds wake-ups and a copy per frame; the publisher copies anyway)."""
-                if done.is_set():
-                    return
-                if args.frames is not None:
-                    frames = frames[: args.frames - pub.frames_sent]
-                    if pub.frames_sent + len(frames) >= args.frames:
-                        done.set()
-                try:
-                    pub.publish(frames, name=names)
-                except Exception as exc:  # a callback error must reach the user, not vanish
-                    errors.append(exc)
+        def on_frames(frames: Any) -> None:
+            """Runs in the receiver, once per receive batch: every frame, no queue between
+            (a subscription adds wake-ups and a copy per frame; the publisher copies anyway)."""
+            if done.is_set():
+                return
+            if args.frames is not None:
+                frames = frames[: args.frames - pub.frames_sent]
+                if pub.frames_sent + len(frames) >= args.frames:
                     done.set()
-                    raise
+            if len(frames) and int(frames["avatar"][0]) not in names:  # one avatar per call
+                avatar = int(frames["avatar"][0])
+                names[avatar] = getattr(rx.stream(avatar), "name", "") or ""
+            try:
+                pub.publish(frames, name=names)
+            except Exception as exc:  # a callback error must reach the user, not vanish
+                errors.append(exc)
+                done.set()
+                raise
 
-            remove = rx.on_frame(on_frames)
+        # registered before the socket opens: the first frame is published too
+        remove = rx.on_frame(on_frames)
+        async with rx:
             view = (
                 None
                 if args.quiet

@@ -152,8 +152,10 @@ async def _main(args: argparse.Namespace) -> int:
                 kwargs["tcp"] = args.tcp
             else:
                 kwargs["udp"] = args.udp or ("0.0.0.0", 7012)
-            async with Receiver(**kwargs) as rx:
-                sub = rx.subscribe(policy="block")
+            rx = Receiver(**kwargs)
+            # subscribed before the socket opens: the recording starts with the first frame
+            sub = rx.subscribe(policy="block")
+            async with rx:
                 summary = await go(sub, rx.stats)
     except BaseException:
         if stats_of[0] is dict:  # never started: remove the empty capture again

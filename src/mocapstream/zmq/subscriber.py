@@ -78,8 +78,9 @@ class _Core:
                 log.warning("malformed ZeroMQ message from %s (%s): %s", self.url, exc.kind, exc)
             return
         except EnvelopeVersionError as exc:
+            # stop here; frames that arrived before it are still delivered, then this is raised
             self.error = exc
-            raise
+            return
         if self.avatars is not None and env.avatar not in self.avatars:
             return
         self.counter.feed(env.avatar, env.frames, name=env.name, pub=env.pub, seq=env.seq)
@@ -90,7 +91,7 @@ class _Core:
         """Take up to ``limit`` waiting messages without blocking; returns how many."""
         recv = self.sock.recv_multipart
         n = 0
-        while n < limit:
+        while n < limit and self.error is None:
             try:
                 parts = recv(zmq.NOBLOCK)
             except zmq.Again:
@@ -167,12 +168,12 @@ class Subscription:
 
     async def _fill(self, timeout: float | None) -> bool:
         core = self._core
-        if core.error is not None:
-            raise core.error
         if core._buffered:
             return True
         deadline = None if timeout is None else time.monotonic() + timeout
         while not core._buffered:
+            if core.error is not None:
+                raise core.error
             if self._closed:
                 raise StopAsyncIteration
             if core.drain():
@@ -253,10 +254,10 @@ class BlockingSubscription:
 
     def _fill(self, timeout: float | None) -> bool:
         core = self._core
-        if core.error is not None:
-            raise core.error
         deadline = None if timeout is None else time.monotonic() + timeout
         while not core._buffered:
+            if core.error is not None:
+                raise core.error
             if core.drain():
                 continue
             if deadline is None:
