@@ -431,3 +431,15 @@ async def test_ipv6_wildcard_also_receives_ipv4() -> None:
             tx.send(*packets(sent))
         await rx.wait_for_frames(2, timeout=5)
         assert_frames_equal(rx.latest(2), sent)
+
+
+async def test_closing_ends_a_pending_wait_with_a_clear_error() -> None:
+    from mocapstream.errors import MocapstreamError
+
+    rx = Receiver(udp=LOCAL)
+    await rx.start()
+    waiter = asyncio.ensure_future(rx.wait_for_frames(10))
+    await asyncio.sleep(0)  # let it register (ordering, not timing)
+    await rx.close()
+    with pytest.raises(MocapstreamError, match="receiver closed before 10 frames"):
+        await waiter

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from ..codecs.errors import DecodeError
+from ..errors import MocapstreamError
 from ..record import FRAME_DTYPE
 from ..skeleton import AXIS_STUDIO, Skeleton
 from ..skeleton import get as get_skeleton
@@ -261,9 +262,11 @@ class Receiver:
         for sub in list(self._subs):
             sub._closed = True
             sub._wake()
-        for _, _, fut in self._frame_waiters:
+        for n, _, fut in self._frame_waiters:
             if not fut.done():
-                fut.cancel()
+                fut.set_exception(
+                    MocapstreamError(f"receiver closed before {n} frames arrived ({self.frames})")
+                )
         self._frame_waiters.clear()
 
     async def __aenter__(self) -> Receiver:
