@@ -18,7 +18,7 @@ import numpy as np
 
 from ..codecs import FORMATS
 from ..record import FLOAT_FIELDS, LOST_UNKNOWN
-from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
+from ..skeleton import AXIS_STUDIO, Skeleton
 from .sources import CaptureError
 
 BVH_FORMATS = ("bvh", "bvh-legacy", "bvh-string")
@@ -103,47 +103,11 @@ def calc_masks(frames: np.ndarray) -> np.ndarray:
 
 def encode_calc_batch(frames: np.ndarray, masks: np.ndarray, avatar_name: str = ""
                       ) -> list[bytes]:
-    """``calc.encode(frames[i], field_mask=masks[i], avatar_name=...)`` for a whole batch with
-    one gather per mask instead of one per frame (about 10x less time per frame: the server's
-    highest send rate). Uses the calc codec's own word plan, and is tested byte for byte
-    against ``calc.encode``; anything unusual (Lost other than 0/1) goes through ``encode``.
-    """
+    """PNS Calc packets for a batch, one field mask per record (see ``calc_masks``), through the
+    codec's batch encoder (one gather per mask: the server's highest send rate depends on it)."""
     from ..codecs import calc
 
-    n = len(frames)
-    out: list[bytes | None] = [None] * n
-    if n == 0:
-        return []
-    name_b = avatar_name.encode("utf-8")[:32].decode("utf-8", "ignore").encode("utf-8")
-    if "\0" in avatar_name:
-        raise ValueError("calc encode: an avatar name cannot hold NUL (the field is NUL-padded)")
-    rec_words = calc._REC_WORDS
-    v = calc.DEFAULT_VERSION
-    for mask in np.unique(masks):
-        idx = np.flatnonzero(masks == mask)
-        rec = np.ascontiguousarray(frames[idx])
-        plan = calc._plan(calc.DEVICE_PNS, int(mask), N_SEGMENTS, v)
-        if plan.lost_col is not None and (rec["lost"] > 1).any():
-            for i in idx:
-                out[i] = calc.encode(frames[i], field_mask=int(mask), avatar_name=avatar_name)
-            continue
-        ext = np.zeros((len(rec), rec_words + N_SEGMENTS + 1), np.uint32)
-        ext[:, :rec_words] = rec.view(np.uint32).reshape(len(rec), rec_words)
-        ext[:, rec_words : rec_words + N_SEGMENTS] = rec["lost"]
-        size = calc.HEADER_SIZE + plan.block_size * plan.n
-        buf = np.empty((len(rec), size // 4), np.uint32)
-        np.take(ext, plan.enc, axis=1, out=buf[:, calc.HEADER_SIZE // 4 :], mode="wrap")
-        raw = buf.view(np.uint8).reshape(len(rec), size)
-        avatars = rec["avatar"].tolist()
-        numbers = rec["frame"].tolist()
-        for row, i in enumerate(idx.tolist()):
-            calc._HEADER.pack_into(
-                raw[row], 0, calc.START_VALUE, v[3], v[2], v[1], v[0], plan.block_size * plan.n,
-                avatars[row], name_b, numbers[row] & 0xFFFFFFFF, calc.DEVICE_PNS, int(mask), 0,
-                0, calc.END_VALUE,
-            )
-            out[i] = raw[row].tobytes()
-    return out  # type: ignore[return-value]
+    return calc.encode_batch(frames, field_masks=masks, avatar_name=avatar_name)
 
 
 def renumber_poses(poses: Sequence, avatar: int, frames: Sequence[int]) -> list:
