@@ -23,7 +23,6 @@ can never make a reader wait for, or allocate, gigabytes.
 
 from __future__ import annotations
 
-import math
 import struct
 from collections import namedtuple
 from collections.abc import Iterable, Sequence
@@ -427,12 +426,11 @@ def _payload(data, offset: int, header: BvhHeader) -> np.ndarray:
     values = np.frombuffer(data, _F4, header.data_count, offset + HEADER_SIZE)
     if not isinstance(data, bytes):
         values = values.copy()  # the caller's buffer may be reused; bytes cannot change
-    # One dot product is finite exactly when every value is (or a value is above ~1e19, which
-    # the exact check below then clears): cheaper than np.isfinite on the hot path.
-    if not math.isfinite(values.dot(values)):
-        bad = np.flatnonzero(~np.isfinite(values))
-        if len(bad):
-            raise NonFiniteValue(f"BVH payload float {int(bad[0])} is {values[bad[0]]}")
+    # np.isfinite, not a dot-product shortcut: the shortcut overflows on large finite values
+    # and raises numpy FP warnings, which under ``-W error`` would escape as non-DecodeErrors.
+    if not np.isfinite(values).all():
+        bad = int(np.flatnonzero(~np.isfinite(values))[0])
+        raise NonFiniteValue(f"BVH payload float {bad} is {values[bad]}")
     return values
 
 
