@@ -24,6 +24,7 @@ _LAZY = {
     "csv_info": "mocapstream.capture.csv",
     "Receiver": "mocapstream.live",
     "Subscription": "mocapstream.live",
+    "SubscriberOverrun": "mocapstream.live",
     "ReplayServer": "mocapstream.replay",
     "codecs": "mocapstream.codecs",
     "synth": "mocapstream.synth",
