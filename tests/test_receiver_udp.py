@@ -370,8 +370,7 @@ async def test_batched_fast_path_equals_the_codec_for_every_frame_shape() -> Non
 )
 def test_batched_decode_equals_calc_decode(seed: int, k: int, lost_as: str, bad) -> None:
     """The receiver's batched decode against the codec, frame for frame, bad rows included."""
-    from mocapstream.codecs import calc
-    from mocapstream.live import calc_batch
+    from mocapstream.codecs import calc, calc_batch
     from mocapstream.record import FRAME_DTYPE
 
     rng = np.random.default_rng(seed)

@@ -164,7 +164,7 @@ class _Plan(NamedTuple):
     lost_col: int | None  # word of the Lost word within a block
     time_kind: int
     # encode: for each wire word, its word in [record words, 59 Lost words, a zero word]
-    # (replay.packets.encode_calc_batch relies on this layout)
+    # (calc.encode_batch relies on this layout)
     enc: np.ndarray
 
 

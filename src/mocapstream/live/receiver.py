@@ -19,13 +19,13 @@ from typing import Any
 
 import numpy as np
 
+from ..codecs import calc_batch
+from ..codecs.calc_batch import CalcBatch, decode_rows
 from ..codecs.errors import DecodeError
 from ..errors import MocapstreamError
 from ..record import FRAME_DTYPE
 from ..skeleton import AXIS_STUDIO, Skeleton
 from ..skeleton import get as get_skeleton
-from . import calc_batch
-from .calc_batch import CalcBatch, decode_rows
 from .stats import MalformedCounter
 from .stream import Stream
 from .subscription import Subscription

@@ -19,9 +19,9 @@ import struct
 
 import numpy as np
 
-from ..codecs import calc
 from ..record import FLOAT_FIELDS, FRAME_DTYPE
 from ..skeleton import N_SEGMENTS
+from . import calc
 
 HEADER = calc.HEADER_SIZE
 BLOCK_WORDS = 22
