@@ -355,3 +355,48 @@ def test_record_stops_on_a_newer_envelope_and_closes_the_file(tmp_path) -> None:
     cap = open_mcap(out)
     got = concat(cap.batches())
     assert len(got) == 10 and cap.closed is True
+
+
+async def test_record_a_bvh_broadcast_as_records(tmp_path) -> None:
+    import asyncio
+    import socket
+
+    from mocapstream import ReplayServer
+    from mocapstream.quat import canonical
+    from mocapstream.synth import generate
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "bvh.mcap"
+    proc = recorder(
+        "--udp",
+        f"127.0.0.1:{port}",
+        "--format",
+        "bvh",
+        "--out",
+        str(out),
+        "--frames",
+        "120",
+        "--json",
+    )
+    source = generate(120, 240.0, seed=2)
+    try:
+        line = await asyncio.wait_for(asyncio.to_thread(proc.stderr.readline), 30)
+        assert "->" in line, line
+        async with ReplayServer(source, udp=("127.0.0.1", port), format="bvh", fps=600.0) as srv:
+            await srv.wait_done(timeout=30)
+        stdout, stderr = await asyncio.to_thread(proc.communicate, timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, stderr
+    assert json.loads(stdout)["frames_written"] == 120
+    cap = open_mcap(out)
+    got = concat(cap.batches())
+    assert "forward kinematics" in cap.session["records_from"]
+    np.testing.assert_array_equal(got["frame"], source["frame"])
+    np.testing.assert_allclose(
+        canonical(got["bone_quat"]), canonical(source["bone_quat"]), atol=2e-4
+    )
+    np.testing.assert_allclose(got["joint_posi"], source["joint_posi"], atol=1e-4)
+    assert np.all(np.isnan(got["sensor_quat"])) and np.all(got["lost"] == 255)

@@ -8,7 +8,7 @@ import sys
 import time
 from typing import Any
 
-from .record import add_source_arguments, install_stop_signals, source_label
+from .record import add_source_arguments, install_stop_signals, receiver_kwargs, source_label
 
 HELP = "Receive a stream (UDP or TCP) and publish every frame over ZeroMQ (msgpack envelopes)."
 
@@ -59,11 +59,9 @@ async def _main(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:
         print(f"mocapstream publish: {exc}", file=sys.stderr)
         return 2
-    kwargs: dict[str, Any] = {"format": args.format, "skeleton": args.skeleton}
-    if args.tcp:
-        kwargs["tcp"] = args.tcp
-    else:
-        kwargs["udp"] = args.udp or ("0.0.0.0", 7012)
+    from mocapstream.capture.pose_records import FrameRecords
+
+    records = FrameRecords(None, skeleton=args.skeleton, rotation_order=args.rotation_order)
     stop = asyncio.Event()
     install_stop_signals(stop)
     started = time.monotonic()
@@ -71,7 +69,7 @@ async def _main(args: argparse.Namespace) -> int:
     names: dict[int, str] = {}
     errors: list[BaseException] = []
     try:
-        rx = Receiver(**kwargs)
+        rx = Receiver(**receiver_kwargs(args))
         done = asyncio.Event()
 
         def on_frames(frames: Any) -> None:
@@ -83,6 +81,7 @@ async def _main(args: argparse.Namespace) -> int:
                 frames = frames[: args.frames - pub.frames_sent]
                 if pub.frames_sent + len(frames) >= args.frames:
                     done.set()
+            frames = records.convert(frames)  # BVH poses -> records
             if len(frames) and int(frames["avatar"][0]) not in names:  # one avatar per call
                 avatar = int(frames["avatar"][0])
                 names[avatar] = getattr(rx.stream(avatar), "name", "") or ""

@@ -39,6 +39,12 @@ def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
         choices=["axis-studio", "legacy"],
         help="segment order the sender uses (default axis-studio)",
     )
+    parser.add_argument(
+        "--rotation-order",
+        default="YXZ",
+        help="Euler order of a BVH broadcast (default YXZ); BVH poses become records by "
+        "forward kinematics",
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -57,6 +63,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="flush to the OS at least every S seconds (default 0.5, at most 1)",
     )
+
+
+def receiver_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """``Receiver`` options from the source arguments."""
+    kwargs: dict[str, Any] = {
+        "format": args.format,
+        "skeleton": args.skeleton,
+        "rotation_order": args.rotation_order,
+    }
+    if args.tcp:
+        kwargs["tcp"] = args.tcp
+    else:
+        kwargs["udp"] = args.udp or ("0.0.0.0", 7012)
+    return kwargs
 
 
 def source_label(args: argparse.Namespace) -> str:
@@ -107,6 +127,11 @@ async def _main(args: argparse.Namespace) -> int:
         "wire_format": "mocapstream-zmq" if getattr(args, "zmq", None) else args.format,
         "skeleton": args.skeleton,
         "software": f"mocapstream {__version__}",
+        **(
+            {"records_from": f"BVH poses by forward kinematics ({args.rotation_order})"}
+            if args.format.startswith("bvh") and not getattr(args, "zmq", None)
+            else {}
+        ),
         "command": " ".join(sys.argv[1:]) or "record",
     }
     stop = asyncio.Event()
@@ -146,15 +171,15 @@ async def _main(args: argparse.Namespace) -> int:
                 summary = await go(sub, sub.stats)
         else:
             from mocapstream import Receiver
+            from mocapstream.capture.pose_records import FrameRecords
 
-            kwargs: dict[str, Any] = {"format": args.format, "skeleton": args.skeleton}
-            if args.tcp:
-                kwargs["tcp"] = args.tcp
-            else:
-                kwargs["udp"] = args.udp or ("0.0.0.0", 7012)
-            rx = Receiver(**kwargs)
+            rx = Receiver(**receiver_kwargs(args))
             # subscribed before the socket opens: the recording starts with the first frame
-            sub = rx.subscribe(policy="block")
+            sub = FrameRecords(
+                rx.subscribe(policy="block"),
+                skeleton=args.skeleton,
+                rotation_order=args.rotation_order,
+            )
             async with rx:
                 summary = await go(sub, rx.stats)
     except BaseException:
