@@ -15,7 +15,12 @@ HELP = "Subscribe to a mocapstream ZeroMQ publisher and show rate, gaps and drop
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("url", nargs="?", default="tcp://127.0.0.1:7020", help="publisher endpoint")
+    parser.add_argument(
+        "url",
+        nargs="?",
+        default="tcp://127.0.0.1:7020",
+        help="publisher endpoint (default tcp://127.0.0.1:7020)",
+    )
     parser.add_argument(
         "--avatar", type=int, action="append", metavar="N", help="only this avatar (repeatable)"
     )
