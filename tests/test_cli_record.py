@@ -102,7 +102,8 @@ def test_sigkill_leaves_every_flushed_frame_whole(tmp_path, pub: Publisher) -> N
     assert cap.session["source"] == pub.endpoint  # metadata was written first
 
 
-def test_sigterm_flushes_and_closes_with_json_summary(tmp_path, pub: Publisher) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_sigterm_flushes_and_closes_with_json_summary(tmp_path, pub: Publisher, sig) -> None:
     out = tmp_path / "take.mcap"
     proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--json")
     try:
@@ -110,7 +111,7 @@ def test_sigterm_flushes_and_closes_with_json_summary(tmp_path, pub: Publisher) 
         pub.publish(frames(500))
         pub.publish(frames(300, avatar=1), name="Bo")
         wait_until(lambda: readable_frames(out) == 800, 30, "800 frames on disk")
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)  # SIGINT: what Ctrl-C sends
         stdout, stderr = proc.communicate(timeout=30)
     finally:
         proc.kill()
