@@ -22,6 +22,8 @@ _LAZY = {
     "CsvWriter": "mocapstream.capture.csv",
     "CsvReader": "mocapstream.capture.csv",
     "csv_info": "mocapstream.capture.csv",
+    "read_mcap": "mocapstream.capture.mcap",
+    "McapWriter": "mocapstream.capture.mcap",
     "Receiver": "mocapstream.live",
     "Subscription": "mocapstream.live",
     "SubscriberOverrun": "mocapstream.live",
