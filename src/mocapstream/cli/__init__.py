@@ -46,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"mocapstream {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for command, module in _available().items():
-        p = sub.add_parser(command, help=module.HELP, description=module.HELP)
+        # argparse %-formats help strings: a literal "%" in a HELP line must be doubled.
+        p = sub.add_parser(command, help=module.HELP.replace("%", "%%"), description=module.HELP)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser

@@ -1,4 +1,5 @@
-"""``mocapstream info PATH``: frames, rate, duration, gaps and Lost per segment of a capture CSV."""
+"""``mocapstream info PATH``: what a capture holds. CSV: frames, rate, duration, gaps and Lost per
+segment; MCAP (as ``mocapstream record`` writes it): frames per avatar, session, closed or not."""
 
 from __future__ import annotations
 
@@ -7,11 +8,11 @@ import json
 import sys
 from typing import Any
 
-HELP = "summarise a capture CSV (.csv / .csv.gz): frames, rate, duration, gaps, Lost per segment"
+HELP = "Summarise a capture (.csv, .csv.gz, .mcap): frames, rate, duration, gaps, Lost per segment"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("path", metavar="PATH", help="capture CSV (.csv or .csv.gz)")
+    parser.add_argument("path", metavar="PATH", help="capture (.csv, .csv.gz or .mcap)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument(
         "--rate",
@@ -36,6 +37,8 @@ def run(args: argparse.Namespace) -> int:
     if args.rate is not None and not args.rate > 0:
         print("mocapstream info: --rate must be > 0", file=sys.stderr)
         return 2
+    if _is_mcap(args.path):
+        return _run_mcap(args)
     try:
         info = csv_info(args.path, rate_hz=args.rate, skeleton=args.skeleton)
     except CsvFormatError as exc:
@@ -48,6 +51,40 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(info))
     else:
         print(format_info(info))
+    return 0
+
+
+def _is_mcap(path: str) -> bool:
+    """By magic bytes, so a renamed file is still recognised."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(5) == b"\x89MCAP"
+    except OSError:
+        return False
+
+
+def _run_mcap(args: argparse.Namespace) -> int:
+    from ..capture.mcap import McapFormatError, mcap_info
+
+    try:
+        info = mcap_info(args.path)
+    except (McapFormatError, OSError) as exc:
+        print(f"mocapstream info: {args.path}: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(info, default=str))
+        return 0
+    lines = [info["path"], f"  {'frames':<10} {info['frames']}"]
+    for avatar, n in info["per_avatar"].items():
+        lines.append(f"  {'avatar ' + avatar:<10} {n} frames")
+    if info["duration_s"] is not None:
+        lines.append(f"  {'duration':<10} {info['duration_s']:.3f} s (receive times)")
+    for key, value in sorted((info["session"] or {}).items()):
+        lines.append(f"  {key:<10} {value}")
+    if not info["closed"]:
+        lines.append(f"  {'note':<10} the file was not closed (recorder killed?): "
+                     "every whole message is counted")
+    print("\n".join(lines))
     return 0
 
 

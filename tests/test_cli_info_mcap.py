@@ -1,0 +1,53 @@
+"""``mocapstream info`` on MCAP recordings: frames per avatar, and a cut file said to be open."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from mocapstream.capture.mcap import McapWriter
+from mocapstream.cli import main
+from mocapstream.record import empty_frames
+
+
+def _frames(n: int, avatars: int) -> np.ndarray:
+    f = empty_frames(n)
+    f["frame"] = np.arange(n) // avatars
+    f["avatar"] = np.arange(n) % avatars
+    f["recv_wall_ns"] = 1_760_000_000_000_000_000 + np.arange(n) * 4_166_667
+    f["lost"] = 0
+    return f
+
+
+def test_info_json_counts_frames_per_avatar(tmp_path, capsys) -> None:
+    path = tmp_path / "take.mcap"
+    with McapWriter(path, metadata={"source": "udp 127.0.0.1:7012"}) as w:
+        w.write(_frames(300, avatars=3))
+    assert main(["info", str(path), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["frames"] == 300
+    assert info["per_avatar"] == {"0": 100, "1": 100, "2": 100}
+    assert info["closed"] is True
+    assert abs(info["duration_s"] - 299 * 4_166_667 / 1e9) < 1e-9
+
+
+def test_info_says_a_cut_file_was_not_closed(tmp_path, capsys) -> None:
+    path = tmp_path / "take.mcap"
+    with McapWriter(path) as w:
+        w.write(_frames(50, avatars=1))
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    assert main(["info", str(cut)]) == 0
+    out = capsys.readouterr().out
+    assert "not closed" in out
+    rows = [line.split() for line in out.splitlines()]
+    shown = int(next(r[1] for r in rows if r and r[0] == "frames"))
+    assert 0 < shown < 50
+
+
+def test_info_on_a_missing_file_is_one_line_and_status_1(tmp_path, capsys) -> None:
+    assert main(["info", str(tmp_path / "nope.mcap")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope.mcap" in err[0]
