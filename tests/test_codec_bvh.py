@@ -417,6 +417,9 @@ def test_encode_matches_golden_bytes():
     [
         ({"header": "calc"}, {}, "header must be one of bvh, bvh-legacy, not 'calc'"),
         ({}, {"avatar_name": "x" * 32}, "avatar name is 32 bytes in UTF-8; at most 31 fit"),
+        ({}, {"avatar_name": "a\udc80"},
+         "bvh encode: avatar name 'a\\udc80' cannot be encoded as UTF-8 "
+         "(surrogates not allowed: '\\udc80' at index 1)"),
         ({}, {"timecode": 1, "timecode_kind": "wall"}, "a wall-time time code needs a 2.x version"),
         ({"header": "bvh-legacy", "version": (1, 1, 0, 0)}, {},
          "version 1.1.0.0 selects the 1.1 layout, not header 'bvh-legacy'"),
@@ -428,6 +431,7 @@ def test_encode_rejects(kwargs, pose_kw, message):
     with pytest.raises(ValueError) as info:
         bvh.encode(make_pose(**pose_kw), **kwargs)
     assert str(info.value) == message
+    assert type(info.value) is ValueError
 
 
 def test_encode_rejects_unknown_version_and_non_finite():

@@ -125,6 +125,17 @@ def test_encode_rejects_names_that_break_framing():
         bvh_string.encode(pose)
 
 
+def test_names_without_utf8_form():
+    pose = bvh.Pose(0, "\ud800", None, np.zeros((59, 3), np.float32),
+                    np.zeros((59, 3), np.float32))
+    with pytest.raises(ValueError, match=r"bvh-string encode: avatar name .* cannot be encoded "
+                       r"as UTF-8") as info:
+        bvh_string.encode(pose)
+    assert type(info.value) is ValueError
+    with pytest.raises(BadText, match=r"BVH string has no UTF-8 form \(index 2\)"):
+        bvh_string.decode("0 \ud800 " + " ".join(["1"] * 180) + " ||")
+
+
 @settings(deadline=None, max_examples=40)
 @given(
     seed=st.integers(0, 2**32 - 1),

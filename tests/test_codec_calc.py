@@ -25,7 +25,7 @@ from mocapstream.codecs.errors import (
     UnknownDeviceType,
     UnknownVersion,
 )
-from mocapstream.record import FLOAT_FIELDS, FRAME_DTYPE, LOST_UNKNOWN, empty_frames
+from mocapstream.record import FLOAT_FIELDS, FRAME_DTYPE, LOST_UNKNOWN, concat, empty_frames
 from mocapstream.skeleton import LEGACY
 
 F32_ONE = 0x3F800000
@@ -282,6 +282,15 @@ def test_avatar_name_utf8_with_replacement():
     assert calc.parse_header(enc).avatar_name == "é" * 16  # 32 bytes, cut on a character
 
 
+def test_encode_rejects_a_name_without_utf8_form():
+    with pytest.raises(ValueError, match=r"calc encode: avatar name 'A\\ud800' cannot be "
+                       r"encoded as UTF-8") as info:
+        calc.encode(full_record(), avatar_name="A\ud800")
+    assert type(info.value) is ValueError
+    with pytest.raises(ValueError, match="cannot be encoded as UTF-8"):
+        calc.encode_batch(concat([full_record(), full_record()]), avatar_name="\udcff")
+
+
 # --- decode_into ------------------------------------------------------------------------
 
 
@@ -510,7 +519,9 @@ def records(draw):
     mask=st.integers(1, 0xFF),
     n=st.integers(1, 59),
     lost_as=st.sampled_from(["u32", "f32"]),
-    name=st.text(st.characters(blacklist_characters="\0"), max_size=12),
+    # Encodable names only (no lone surrogates), short enough not to be cut at 32 bytes.
+    name=st.text(st.characters(exclude_categories=("Cs",), exclude_characters="\0"),
+                 max_size=12).filter(lambda s: len(s.encode()) <= 32),
 )
 def test_roundtrip_pns(f, mask, n, lost_as, name):
     data = calc.encode(f, field_mask=mask, n_segments=n, lost_as=lost_as, avatar_name=name)

@@ -173,7 +173,9 @@ def test_encode_refuses_nonfinite():
 @settings(max_examples=50, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 59), frame=st.integers(0, 2**32 - 1),
        avatar=st.integers(0, 2**32 - 1),
-       name=st.text(st.characters(blacklist_characters="\0"), max_size=10))
+       # Encodable names only (no lone surrogates), short enough not to be cut at 32 bytes.
+       name=st.text(st.characters(exclude_categories=("Cs",), exclude_characters="\0"),
+                    max_size=10).filter(lambda s: len(s.encode()) <= 32))
 def test_roundtrip(seed, n, frame, avatar, name):
     rng = np.random.default_rng(seed)
     f = empty_frames(1)
@@ -188,3 +190,17 @@ def test_roundtrip(seed, n, frame, avatar, name):
         np.testing.assert_array_equal(got[field][:n], f[field][0, :n])
         assert np.isnan(got[field][n:]).all()
     assert np.isnan(got["sensor_quat"]).all() and (got["lost"] == LOST_UNKNOWN).all()
+
+
+def zero_frame():
+    f = empty_frames(1)
+    for field in FLOAT_FIELDS:
+        f[field] = 0.0
+    return f
+
+
+def test_encode_rejects_a_name_without_utf8_form():
+    with pytest.raises(ValueError, match=r"calc-legacy encode: avatar name .* cannot be encoded "
+                       r"as UTF-8") as info:
+        calc_legacy.encode(zero_frame(), n_segments=1, avatar_name="\ud800")
+    assert type(info.value) is ValueError

@@ -43,6 +43,7 @@ from .errors import (
     TrailerTooShort,
     UnknownVersion,
 )
+from .names import utf8_name
 
 HEADER_SIZE = 64
 START_TOKEN = 0xDDFF
@@ -659,7 +660,7 @@ def _choose_version(pose: Pose, header: str, version) -> tuple[int, int, int, in
 
 
 def _encode_name(name: str) -> bytes:
-    raw = name.encode("utf-8")
+    raw = utf8_name(name, "bvh")
     if len(raw) > 31:
         raise ValueError(f"avatar name is {len(raw)} bytes in UTF-8; at most 31 fit")
     return raw

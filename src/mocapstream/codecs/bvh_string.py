@@ -27,6 +27,7 @@ from .bvh import (
     payload_values,
 )
 from .errors import BadText, NonFiniteValue, Oversized
+from .names import utf8_name
 
 DELIMITER = b"||"
 #: Longest avatar name, in UTF-8 bytes: the binary header's AvatarName field.
@@ -46,6 +47,11 @@ _COUNTS = {
 def _frames_of(text: str | bytes | bytearray | memoryview) -> list[str]:
     if isinstance(text, str):
         raw = text
+        if not raw.isascii():
+            try:  # a str may hold lone surrogates, which no wire frame can carry
+                raw.encode("utf-8")
+            except UnicodeEncodeError as exc:
+                raise BadText(f"BVH string has no UTF-8 form (index {exc.start})") from None
     else:
         try:
             raw = bytes(text).decode("utf-8")
@@ -149,8 +155,9 @@ def encode(
     name = pose.avatar_name
     if "||" in name or "\n" in name or "\r" in name:
         raise ValueError("a BVH string avatar name cannot hold '||' or line breaks")
-    if len(name.encode()) > MAX_NAME - 1:
-        raise ValueError(f"avatar name is {len(name.encode())} bytes in UTF-8; at most 31 fit")
+    size = len(utf8_name(name, "bvh-string"))
+    if size > MAX_NAME - 1:
+        raise ValueError(f"avatar name is {size} bytes in UTF-8; at most 31 fit")
     values = payload_values(pose, with_disp=with_disp, with_reference=with_reference)
     head = f"{int(pose.avatar_index)} {name} " if name.strip() else f"{int(pose.avatar_index)} "
     return (head + _format(values, decimals) + " ||").encode("utf-8")

@@ -33,6 +33,7 @@ from .errors import (
     UnknownDeviceType,
     UnknownVersion,
 )
+from .names import utf8_name
 
 #: What the decoders take: any bytes-like object (non-bytes are copied once, cheaply).
 Buffer = bytes | bytearray | memoryview
@@ -753,7 +754,7 @@ def encode(
                 "calc encode: an avatar name cannot hold NUL (the field is NUL-padded)"
             )
         # At most 32 bytes, cut at a character boundary.
-        name_b = avatar_name.encode("utf-8")[:32].decode("utf-8", "ignore").encode("utf-8")
+        name_b = utf8_name(avatar_name, "calc")[:32].decode("utf-8", "ignore").encode("utf-8")
     number, avatar = _FRAME_AVATAR.unpack_from(raw, 0)
     _HEADER.pack_into(
         buf, 0, START_VALUE, version[3], version[2], version[1], version[0],

@@ -35,6 +35,7 @@ from .errors import (
     TooManySegments,
     TooShort,
 )
+from .names import utf8_name
 
 HEADER_SIZE = 64
 START_TOKEN = b"\xff\x88"  # u16 0x88FF at offset 0
@@ -267,7 +268,7 @@ def encode(
     wire[src] = g
     if "\0" in avatar_name:
         raise ValueError("calc-legacy encode: an avatar name cannot hold NUL")
-    name_b = avatar_name.encode("utf-8")[:32].decode("utf-8", "ignore").encode("utf-8")
+    name_b = utf8_name(avatar_name, "calc-legacy")[:32].decode("utf-8", "ignore").encode("utf-8")
     _HEADER.pack_into(
         buf, 0, START_VALUE, version[3], version[2], version[1], version[0],
         FLOATS_PER_SEGMENT * n, int(rec["avatar"][0]), name_b,
