@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from mocapstream import quat, synth
 from mocapstream.codecs import bvh, bvh_string
-from mocapstream.codecs.bvh_convert import frames_to_poses, poses_to_frames
+from mocapstream.codecs.bvh_convert import frames_to_poses, pose_array_to_frames, poses_to_frames
 from mocapstream.record import empty_frames
 from mocapstream.skeleton import AXIS_STUDIO, LEGACY
 
@@ -118,3 +118,16 @@ def test_empty_and_mixed_inputs():
     b = frames_to_poses(synth.generate(1), rotation_order="ZYX")
     with pytest.raises(ValueError, match="one skeleton and one rotation order"):
         poses_to_frames(a + b)
+
+
+@pytest.mark.parametrize(("skel", "order"), [(AXIS_STUDIO, "YXZ"), (LEGACY, "ZXY")])
+def test_pose_array_matches_poses(skel, order):
+    frames = synth.generate(5, seed=4, skeleton=skel)
+    poses = frames_to_poses(frames, skeleton=skel, rotation_order=order)
+    poses[2].frame_index = None
+    arr = bvh.poses_to_array(poses)
+    got = pose_array_to_frames(arr, skeleton=skel, rotation_order=order)
+    assert got.tobytes() == poses_to_frames(poses).tobytes()  # same FK, bit for bit
+    assert got["frame"].tolist() == [0, 1, -1, 3, 4]
+    np.testing.assert_allclose(got["joint_posi"], frames["joint_posi"], atol=1e-5)
+    assert len(pose_array_to_frames(arr[:0])) == 0

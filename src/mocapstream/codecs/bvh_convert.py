@@ -15,7 +15,8 @@ skeleton's (near constant) bone offsets; ours are the same quantity measured fro
 so they vary a little when the record's bone lengths do. With WithDisp = 0 only Hips's
 translation travels.
 
-``poses_to_frames`` is the inverse (forward kinematics), for round trips: it fills ``bone_quat``,
+``poses_to_frames`` (Pose objects) and ``pose_array_to_frames`` (a ``POSE_DTYPE`` batch, as the
+BVH receiver yields) are the inverse (forward kinematics), for round trips: they fill ``bone_quat``,
 ``joint_posi`` (NaN where a joint's translation is absent), ``frame`` and ``avatar``; every other
 field is NaN and Lost is unknown, since BVH does not carry them.
 """
@@ -77,32 +78,68 @@ def frames_to_poses(
     ]
 
 
-def poses_to_frames(
-    poses: Iterable[Pose], *, skeleton: Skeleton | str | None = None
-) -> np.ndarray:
-    """Global bone orientations and joint positions (m) by forward kinematics through Noitom's
-    tree; ``skeleton`` None takes each pose's own. All poses must share one rotation order."""
-    poses = list(poses)
-    out = empty_frames(len(poses))
-    if not poses:
-        return out
-    names = {p.skeleton for p in poses} if skeleton is None else {get_skeleton(skeleton).name}
-    orders = {p.rotation_order for p in poses}
-    if len(names) != 1 or len(orders) != 1:
-        raise ValueError("poses_to_frames needs one skeleton and one rotation order")
-    skel = get_skeleton(names.pop())
-    parents = skel.parent_array(bvh=True)
-    local = euler_to_quat(np.stack([p.euler for p in poses]), orders.pop())  # (N, 59, 4)
-    t = np.stack([p.translation for p in poses]).astype(np.float64) / 100.0  # (N, 59, 3) m
-    g = np.empty_like(local)
+def forward_kinematics(
+    local: np.ndarray, translation_cm: np.ndarray, parents: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Global orientations (N, 59, 4) and joint positions (N, 59, 3) in m from local rotations
+    (N, 59, 4) and translations in the parent's frame (N, 59, 3) in cm; ``parents[0]`` is the
+    root and every parent comes before its children. One loop over the joints, vectorised over N.
+    """
+    t = np.asarray(translation_cm, dtype=np.float64) / 100.0
+    g = np.empty(local.shape, dtype=np.float64)
     pos = np.empty_like(t)
     g[:, 0], pos[:, 0] = local[:, 0], t[:, 0]
     for k in range(1, len(parents)):
         par = parents[k]
         g[:, k] = quat.multiply(g[:, par], local[:, k])
         pos[:, k] = pos[:, par] + quat.rotate(g[:, par], t[:, k])
-    out["bone_quat"] = g
-    out["joint_posi"] = pos
+    return g, pos
+
+
+def _frames_from_fk(
+    euler: np.ndarray, translation_cm: np.ndarray, skeleton: Skeleton, rotation_order: str
+) -> np.ndarray:
+    out = empty_frames(len(euler))
+    if len(euler):
+        local = euler_to_quat(euler, rotation_order)  # (N, 59, 4), float64
+        g, pos = forward_kinematics(local, translation_cm, skeleton.parent_array(bvh=True))
+        out["bone_quat"] = g
+        out["joint_posi"] = pos
+    return out
+
+
+def pose_array_to_frames(
+    poses: np.ndarray, *, skeleton: Skeleton | str = AXIS_STUDIO, rotation_order: str = "YXZ"
+) -> np.ndarray:
+    """``poses_to_frames`` for a ``POSE_DTYPE`` batch (what a BVH receiver yields): the local
+    rotations come from ``euler`` in ``rotation_order``; ``frame`` (-1: none), ``avatar`` and the
+    receive times are copied."""
+    out = _frames_from_fk(
+        poses["euler"], poses["translation"], get_skeleton(skeleton), rotation_order
+    )
+    for name in ("frame", "avatar", "recv_mono_ns", "recv_wall_ns"):
+        out[name] = poses[name]
+    return out
+
+
+def poses_to_frames(
+    poses: Iterable[Pose], *, skeleton: Skeleton | str | None = None
+) -> np.ndarray:
+    """Global bone orientations and joint positions (m) by forward kinematics through Noitom's
+    tree; ``skeleton`` None takes each pose's own. All poses must share one rotation order."""
+    poses = list(poses)
+    if not poses:
+        return empty_frames(0)
+    names = {p.skeleton for p in poses} if skeleton is None else {get_skeleton(skeleton).name}
+    orders = {p.rotation_order for p in poses}
+    if len(names) != 1 or len(orders) != 1:
+        raise ValueError("poses_to_frames needs one skeleton and one rotation order")
+    out = _frames_from_fk(
+        np.stack([p.euler for p in poses]),
+        np.stack([p.translation for p in poses]),
+        get_skeleton(names.pop()),
+        orders.pop(),
+    )
     out["avatar"] = [p.avatar_index for p in poses]
     out["frame"] = [-1 if p.frame_index is None else p.frame_index for p in poses]
     out["recv_mono_ns"] = [p.recv_mono_ns for p in poses]
@@ -110,4 +147,4 @@ def poses_to_frames(
     return out
 
 
-__all__ = ["frames_to_poses", "poses_to_frames"]
+__all__ = ["forward_kinematics", "frames_to_poses", "pose_array_to_frames", "poses_to_frames"]
