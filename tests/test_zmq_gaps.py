@@ -6,8 +6,9 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from mocapstream.framenumbers import FrameNumbers
 from mocapstream.record import empty_frames
-from mocapstream.zmq.gaps import REORDER_WINDOW, GapCounter
+from mocapstream.zmq.gaps import REORDER_WINDOW, RESTART_JUMP, GapCounter
 
 
 def batch(numbers: list[int]) -> np.ndarray:
@@ -20,12 +21,24 @@ def test_counts() -> None:
     g = GapCounter()
     g.feed(0, batch([1010, 1011, 1012]))
     g.feed(0, batch([1015]))  # 1013, 1014 missing
-    g.feed(0, batch([1015, 1014]))  # a duplicate, a late one
+    g.feed(0, batch([1015, 1014]))  # a duplicate, a late one (no longer missing)
     g.feed(0, batch([1016, 1017, 3]))  # 3: more than REORDER_WINDOW back = a restart
     g.feed(0, batch([4, 5]))
     c = g.avatars[0]
-    assert (c.gaps, c.duplicates, c.reordered, c.restarts) == (2, 1, 1, 1)
+    assert (c.gaps, c.duplicates, c.reordered, c.restarts) == (1, 1, 1, 1)
     assert c.received == 11 and c.messages == 5 and c.last_frame == 5
+    g.feed(0, batch([5 + RESTART_JUMP + 1, 7 + RESTART_JUMP]))  # too far ahead: a restart
+    g.feed(0, batch([(1 << 32) - 1, 0, 1]))  # far back (restart), then wraps in order
+    assert (c.gaps, c.restarts, c.last_frame) == (1, 3, 1)
+
+
+def test_frame_numbers_without_numbers_count_nothing() -> None:
+    g = GapCounter()
+    g.feed(0, batch([-1, -1]))  # legacy BVH records carry no frame number
+    g.feed(0, batch([-1]))
+    c = g.avatars[0]
+    assert (c.gaps, c.duplicates, c.reordered, c.restarts) == (0, 0, 0, 0)
+    assert c.numbers.numbered is False
 
 
 def test_publisher_sequence_counts_zeromq_drops_and_restarts() -> None:
@@ -45,6 +58,7 @@ def test_publisher_sequence_counts_zeromq_drops_and_restarts() -> None:
             st.integers(2, 5),
             st.integers(-REORDER_WINDOW, 0),
             st.integers(-10_000, -REORDER_WINDOW - 1),
+            st.integers(RESTART_JUMP - 2, RESTART_JUMP + 2),
         ),
         min_size=1,
         max_size=120,
@@ -69,3 +83,11 @@ def test_batching_does_not_change_the_counts(steps: list[int], cuts: list[int]) 
     a, b = one.avatars[0].as_dict(), many.avatars[0].as_dict()
     a.pop("messages"), b.pop("messages")
     assert a == b
+    # ... and they are the receiver's counts (one rule: mocapstream.framenumbers)
+    ref = FrameNumbers()
+    for n in numbers:
+        ref.note(n)
+    want = ref.as_dict()
+    assert [b[k] for k in ("gaps", "duplicates", "reordered", "restarts", "last_frame")] == [
+        want[k] for k in ("gaps", "duplicates", "reordered", "restarts", "last_frame")
+    ]

@@ -110,10 +110,10 @@ async def test_gap_accounting_is_exact(pub: Publisher) -> None:
     numbers = [n for n in range(100) if n not in (5, 6, 7, 50)]
     pub.publish(frames(numbers[:30]))
     pub.publish(frames(numbers[30:]))
-    pub.publish(frames(range(0, 10)))  # sender restarted: not a gap of -99
+    pub.publish(frames([0, 1, 2, 3, 4, 6, 7, 8, 9]))  # sender restarted: not a gap of -99
     pub.publish(frames([9]))  # a duplicate
-    pub.publish(frames([5]))  # a late (reordered) frame
-    await read_all(sub, len(numbers) + 12)
+    pub.publish(frames([5]))  # a late (reordered) frame: no longer missing
+    await read_all(sub, len(numbers) + 11)
     s = sub.stats()
     assert s["gaps"] == 4
     assert s["restarts"] == 1

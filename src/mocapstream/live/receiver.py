@@ -23,6 +23,7 @@ from ..codecs import calc_batch
 from ..codecs.calc_batch import CalcBatch, decode_rows
 from ..codecs.errors import DecodeError
 from ..errors import MocapstreamError
+from ..framenumbers import REORDER_WINDOW, RESTART_JUMP
 from ..record import FRAME_DTYPE
 from ..skeleton import AXIS_STUDIO, Skeleton
 from ..skeleton import get as get_skeleton
@@ -150,8 +151,8 @@ class Receiver:
         backoff_initial: float = 0.1,
         backoff_max: float = 5.0,
         on_state: Callable[[str, str], Any] | None = None,
-        reorder_window: int = 32,
-        restart_jump: int = 1_000_000,
+        reorder_window: int = REORDER_WINDOW,
+        restart_jump: int = RESTART_JUMP,
         max_batch: int = 256,
         preallocate: Iterable[int] = (0,),
     ) -> None:

@@ -6,6 +6,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..framenumbers import REORDER_WINDOW, RESTART_JUMP
 from ..record import LOST_UNKNOWN
 from ..skeleton import N_SEGMENTS
 from .ring import FrameRing
@@ -24,8 +25,8 @@ class Stream:
         dtype: np.dtype,
         capacity: int,
         *,
-        reorder_window: int = 32,
-        restart_jump: int = 1_000_000,
+        reorder_window: int = REORDER_WINDOW,
+        restart_jump: int = RESTART_JUMP,
         scratch: int = 1,
     ) -> None:
         self.avatar = int(avatar)

@@ -3,13 +3,15 @@ only way a user learns about loss is by counting.
 
 Two independent counts per avatar:
 
-- ``gaps``: frames missing by the sender's frame numbers (whatever lost them: the network before
-  the receiver, or ZeroMQ);
+- ``gaps`` (with ``duplicates``, ``reordered``, ``restarts``): frames missing by the sender's frame
+  numbers, whatever lost them (the network before the receiver, or ZeroMQ). Counted by
+  ``mocapstream.framenumbers.FrameNumbers``, the receiver's own rule, so the subscriber's counts
+  match the receiver's for the same frames: a number more than ``REORDER_WINDOW`` (32) behind the
+  newest, or more than ``RESTART_JUMP`` (1,000,000) ahead, is a restart; a late frame that was
+  missing is ``reordered`` and no longer a gap; numbers wrap at 2**32.
 - ``dropped``: frames the publisher sent on this topic that never arrived (from the publisher's
-  per-topic sequence, so it is ZeroMQ's loss only).
-
-A frame number that jumps far backwards (or a new publisher id) is a restart, not a gap of four
-billion.
+  per-topic sequence, so it is ZeroMQ's loss only). A new publisher id or a sequence that goes
+  back is a publisher restart: no drop is counted.
 """
 
 from __future__ import annotations
@@ -18,8 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-#: A backwards step of at most this many frames is reordering/duplication; more is a restart.
-REORDER_WINDOW = 64
+from ..framenumbers import REORDER_WINDOW, RESTART_JUMP, FrameNumbers
 
 
 @dataclass
@@ -27,14 +28,30 @@ class AvatarCounts:
     name: str = ""
     received: int = 0
     messages: int = 0
-    gaps: int = 0
     dropped: int = 0
-    duplicates: int = 0
-    reordered: int = 0
-    restarts: int = 0
-    last_frame: int | None = None
+    numbers: FrameNumbers = field(default_factory=FrameNumbers, repr=False)
     _pub: int | None = field(default=None, repr=False)
     _next_seq: int | None = field(default=None, repr=False)
+
+    @property
+    def gaps(self) -> int:
+        return self.numbers.gaps
+
+    @property
+    def duplicates(self) -> int:
+        return self.numbers.duplicates
+
+    @property
+    def reordered(self) -> int:
+        return self.numbers.reordered
+
+    @property
+    def restarts(self) -> int:
+        return self.numbers.restarts
+
+    @property
+    def last_frame(self) -> int | None:
+        return self.numbers.last_frame
 
     def as_dict(self) -> dict:
         return {
@@ -77,33 +94,8 @@ class GapCounter:
             else:
                 c.dropped += seq - c._next_seq
             c._next_seq = seq + n
-        if n == 0:
-            return
-        numbers = frames["frame"].tolist()
-        first = numbers[0]
-        last = c.last_frame
-        if last is None or first == last + 1:
-            if n == 1 or numbers == list(range(first, first + n)):  # the usual case
-                c.last_frame = numbers[-1]
-                return
-        for f in numbers:
-            self._step(c, f)
-
-    @staticmethod
-    def _step(c: AvatarCounts, f: int) -> None:
-        last = c.last_frame
-        if last is None or f == last + 1:
-            c.last_frame = f
-        elif f > last + 1:
-            c.gaps += f - last - 1
-            c.last_frame = f
-        elif f == last:
-            c.duplicates += 1
-        elif last - f <= REORDER_WINDOW:
-            c.reordered += 1
-        else:
-            c.restarts += 1
-            c.last_frame = f
+        if n:
+            c.numbers.note_many(frames["frame"].tolist())
 
     def totals(self) -> dict:
         keys = ("received", "messages", "gaps", "dropped", "duplicates", "reordered", "restarts")
@@ -119,4 +111,4 @@ class GapCounter:
         }
 
 
-__all__ = ["REORDER_WINDOW", "AvatarCounts", "GapCounter"]
+__all__ = ["REORDER_WINDOW", "RESTART_JUMP", "AvatarCounts", "GapCounter"]
