@@ -54,6 +54,34 @@ def test_ring_scratch_slot_is_never_a_held_frame() -> None:
     assert ring.next_index not in held
 
 
+@pytest.mark.parametrize("populate", [True, False], ids=["madvise", "touch"])
+def test_ring_pages_fault_in_ahead_of_writes_and_keep_frames(monkeypatch, populate) -> None:
+    from mocapstream.live import ring as ring_mod
+
+    if populate and not ring_mod._populate_write_works:
+        pytest.skip("MADV_POPULATE_WRITE is not available here")
+    monkeypatch.setattr(ring_mod, "_populate_write_works", populate)
+    ring = FrameRing(600, FRAME_DTYPE, scratch=8)
+    chunks = len(ring._faulted)
+    assert ring._chunks_left == chunks > 1  # nothing faulted in when the ring is made
+    assert ring.buf["frame"].max() == 0 and ring.slots[599].base is not None
+    # frames already held where a prefault lands (a reset moves the write position) survive it
+    for i in range(300, 320):
+        ring.buf[i]["frame"] = 1000 + i
+    ring.reset_to(ring.size + 290)  # write position: slot 290
+    for i in range(10):
+        ring.buf[ring.next_index]["frame"] = 2000 + i
+        ring.commit()
+    assert 0 < ring._chunks_left < chunks
+    assert ring.buf["frame"][290:300].tolist() == list(range(2000, 2010))
+    assert ring.buf["frame"][300:320].tolist() == list(range(1300, 1320))
+    for i in range(2 * ring.size):
+        ring.push(_rec(i))
+    assert ring._chunks_left == 0  # a whole pass faults every page in
+    assert ring.last(3)["frame"].tolist() == [2 * ring.size - 3, 2 * ring.size - 2,
+                                              2 * ring.size - 1]
+
+
 def _rec(i: int) -> np.ndarray:
     r = np.zeros(1, FRAME_DTYPE)
     r["frame"] = i

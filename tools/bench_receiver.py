@@ -29,7 +29,8 @@ shared-memory table at index ``frame * 4 + avatar``; the receiver looks the stam
 decoded frame number and avatar when the frame reaches the subscriber (or the baseline's
 handler). The packets stay genuine Calc frames: nothing is hidden in the name or the padding.
 
-Run: ``python tools/bench_receiver.py`` (about a minute); ``--quick`` for a short smoke run.
+Run: ``python tools/bench_receiver.py`` (about a minute); ``--quick`` for a short smoke run;
+``--appear 10`` instead measures ten performers appearing at once (stream creation on the loop).
 """
 
 from __future__ import annotations
@@ -425,6 +426,55 @@ def at_960(target, sender: Sender, seconds: float) -> dict:
     return out
 
 
+def appear(avatars: int, rounds: int) -> dict:
+    """Performers appearing at once, without sockets: the receive path's time for the first frame
+    of ``avatars`` new streams (each creates its ring) against the next frame of the same
+    streams; and the first pass through the new rings (pages faulted in as they fill) against the
+    second pass, per frame, ``avatars`` interleaved, a receive batch every 6 ticks. The receivers
+    are kept until the end so every ring gets fresh pages, as in a long-running process."""
+    template = bytearray(_template())
+    pack = struct.Struct("<I").pack_into
+
+    def tick(frame: int) -> list[bytes]:
+        out = []
+        for a in range(avatars):
+            pack(template, 10, a)
+            pack(template, 46, frame & 0xFFFFFFFF)
+            out.append(bytes(template))
+        return out
+
+    keep, new_ms, known_ms, first_us, later_us = [], [], [], [], []
+    clock = time.perf_counter_ns
+    for _ in range(rounds):
+        r = Receiver(udp=("127.0.0.1", 0), preallocate=())  # never started: sink called directly
+        keep.append(r)
+        sink, end_batch = r._sink, r._end_batch
+
+        def feed(packets: list[bytes], sink=sink, end_batch=end_batch) -> int:
+            t0 = clock()
+            for pkt in packets:
+                sink(pkt, len(pkt), 1, 1)
+            end_batch()
+            return clock() - t0
+
+        new_ms.append(feed(tick(0)) / 1e6)
+        known_ms.append(feed(tick(1)) / 1e6)
+        frame = 2
+        for out in (first_us, later_us):
+            ns = 0
+            stop = frame + r.capacity - 2
+            while frame < stop:
+                batch = [p for f in range(frame, min(frame + 6, stop)) for p in tick(f)]
+                frame = min(frame + 6, stop)
+                ns += feed(batch)
+            out.append(ns / 1e3 / ((r.capacity - 2) * avatars))
+    med = lambda xs: round(sorted(xs)[len(xs) // 2], 2)  # noqa: E731
+    return {"avatars": avatars, "rounds": rounds, "capacity": keep[0].capacity,
+            "new_streams_ms": med(new_ms), "known_streams_ms": med(known_ms),
+            "max_new_streams_ms": round(max(new_ms), 2),
+            "first_pass_us_per_frame": med(first_us), "later_pass_us_per_frame": med(later_us)}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="a short smoke run (~20 s)")
@@ -438,7 +488,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="also print all figures as JSON")
     p.add_argument("--only", metavar="NAME", help="run only receivers whose name contains this")
     p.add_argument("--skip-ramp", action="store_true", help="only the flood and 960 fps runs")
+    p.add_argument("--appear", type=int, metavar="N", default=0,
+                   help="instead: the cost of N performers appearing at once (new streams), "
+                   "and of the new rings' first pass, without sockets (a few seconds)")
     args = p.parse_args(argv)
+    if args.appear:
+        res = appear(args.appear, 3 if args.quick else 5)
+        print(f"bench_receiver --appear: {res['avatars']} new performers at once, ring capacity "
+              f"{res['capacity']}, median of {res['rounds']} rounds")
+        print(f"first frame of each (creates the streams): {res['new_streams_ms']} ms "
+              f"(max {res['max_new_streams_ms']}); next frame of each: "
+              f"{res['known_streams_ms']} ms; ratio "
+              f"{res['new_streams_ms'] / max(1e-6, res['known_streams_ms']):.1f}x")
+        print(f"first pass through the new rings: {res['first_pass_us_per_frame']} us/frame; "
+              f"second pass: {res['later_pass_us_per_frame']} us/frame; ratio "
+              f"{res['first_pass_us_per_frame'] / max(1e-6, res['later_pass_us_per_frame']):.2f}x")
+        if args.json:
+            print(json.dumps(res))
+        return 0
     rates = [20_000, 50_000, 75_000, 100_000, 125_000, 150_000, 200_000, 250_000, 300_000]
     if args.quick:
         args.step, args.latency_s, args.flood = 0.25, 1.5, 30_000

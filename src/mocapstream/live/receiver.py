@@ -127,9 +127,9 @@ class Receiver:
     NaN / inf (default: dropped and counted as malformed ``non-finite``); ``idle_timeout``,
     ``backoff_initial``, ``backoff_max``, ``on_state`` for TCP; ``reorder_window`` and
     ``restart_jump`` for frame-number accounting (see ``stats.FrameNumbers``); ``preallocate``
-    avatar indices whose rings are allocated (and their pages touched) at start, because a new
-    stream costs tens of milliseconds on the hot path (default: avatar 0); other avatars get
-    theirs on their first frame.
+    avatar indices whose streams exist from the start (default: avatar 0); other avatars get
+    theirs on their first frame. A new stream costs about 0.4 ms on the loop: its ring's pages
+    are faulted in a little ahead of the writes as it fills (see ``ring``), not all at once.
     """
 
     def __init__(

@@ -6,17 +6,84 @@ The ring holds the last ``capacity`` committed frames plus ``scratch`` free slot
 the decoder writes the next frames there before they are committed, so a packet that fails to
 decode half way never corrupts a frame a reader may still fetch, and a batch of up to ``scratch``
 frames can be decoded straight into place.
+
+Memory: a 4096-frame ring of records is about 20 MB. Creating a stream happens on the event
+loop (a performer appears), so the ring costs nothing up front: the buffer is an anonymous
+mapping without transparent huge pages, its pages are faulted in ``PREFAULT_AHEAD`` slots
+ahead of the write position as frames are committed (a few hundred microseconds per 128
+frames), and the 1-element slot views decoders write into are made on first use. Measured on
+the 2-core VM: touching the whole ring at creation took 8-10 ms with 4 KiB pages and 23-50 ms
+when numpy's huge-page advice made the kernel compact memory on each fault, so ten avatars
+appearing at once stalled the loop for 250-600 ms and overflowed the UDP socket buffer.
 """
 
 from __future__ import annotations
 
+import mmap
+
 import numpy as np
+
+#: Slots kept faulted in beyond the scratch slots, ahead of the next write.
+PREFAULT_AHEAD = 64
+#: Granularity of the prefault bookkeeping (bytes; a multiple of the page size).
+_CHUNK = max(mmap.PAGESIZE, 1 << 18)
+#: Linux >= 5.14: fault pages in writable without touching them (one syscall per chunk).
+_MADV_POPULATE_WRITE = 23
+_populate_write_works = hasattr(mmap.mmap, "madvise")
+
+
+def _anonymous_zeros(count: int, dtype: np.dtype) -> tuple[np.ndarray, mmap.mmap | None]:
+    """``np.zeros(count, dtype)`` in its own anonymous mapping, without transparent huge pages
+    (numpy advises them for large arrays; with the kernel's default ``defrag=madvise`` a fault
+    may then compact memory for milliseconds on the event loop)."""
+    nbytes = count * dtype.itemsize
+    size = max(mmap.PAGESIZE, -(-nbytes // mmap.PAGESIZE) * mmap.PAGESIZE)
+    try:
+        mm = mmap.mmap(-1, size)
+    except (OSError, ValueError):  # no anonymous mappings here: numpy's own zeros
+        return np.zeros(count, dtype=dtype), None
+    nohuge = getattr(mmap, "MADV_NOHUGEPAGE", None)
+    if nohuge is not None:
+        try:
+            mm.madvise(nohuge)
+        except OSError:
+            pass
+    return np.frombuffer(mm, dtype=dtype, count=count), mm
+
+
+class _SlotViews(dict):
+    """``slots[i]``: the 1-element view of slot ``i``, made on first use (building all 4,000+
+    views when a stream appears took ~0.7 ms on the loop)."""
+
+    __slots__ = ("buf",)
+
+    def __init__(self, buf: np.ndarray) -> None:
+        super().__init__()
+        self.buf = buf
+
+    def __missing__(self, i: int) -> np.ndarray:
+        view = self[i] = self.buf[i : i + 1]
+        return view
 
 
 class FrameRing:
     """Frames ``[start, end)`` of a stream, at most ``capacity`` of them, in one numpy array."""
 
-    __slots__ = ("buf", "capacity", "end", "scratch", "size", "slots", "start", "vbuf", "void")
+    __slots__ = (
+        "_chunks_left",
+        "_faulted",
+        "_map",
+        "_touch_at",
+        "buf",
+        "capacity",
+        "end",
+        "scratch",
+        "size",
+        "slots",
+        "start",
+        "vbuf",
+        "void",
+    )
 
     def __init__(self, capacity: int, dtype: np.dtype, *, scratch: int = 1) -> None:
         if capacity < 1:
@@ -24,12 +91,16 @@ class FrameRing:
         self.capacity = int(capacity)
         self.scratch = max(1, int(scratch))
         self.size = self.capacity + self.scratch
-        self.buf = np.zeros(self.size, dtype=dtype)
-        # np.zeros maps pages lazily: touch every page now, or the first pass through the ring
-        # pays a page fault per frame on the hot path (measured: ~10x slower decoding)
-        self.buf.view(np.uint8)[::4096] = 0
-        # one 1-element view per slot, made once: decoders write into these without allocating
-        self.slots = [self.buf[i : i + 1] for i in range(self.size)]
+        self.buf, self._map = _anonymous_zeros(self.size, np.dtype(dtype))
+        # Pages are mapped lazily. Untouched, the first pass through the ring would pay a page
+        # fault per frame inside the decoder (measured: ~10x slower decoding); all at once here,
+        # a new stream would stall the loop. So commits fault them in a little ahead.
+        n_chunks = -(-self.buf.nbytes // _CHUNK)
+        self._faulted = bytearray(n_chunks)
+        self._chunks_left = n_chunks
+        self._touch_at = 0  # the next commit at or past this sequence number prefaults
+        # 1-element views decoders write into without allocating, made once per slot
+        self.slots = _SlotViews(self.buf)
         # the same memory as opaque records: copying void records is one memcpy, while numpy
         # copies structured records field by field (measured 1.9 us vs 8.9 us for two records)
         self.void = np.dtype((np.void, self.buf.dtype.itemsize))
@@ -45,9 +116,42 @@ class FrameRing:
         """Array index of the scratch slot the next frame goes into."""
         return self.end % self.size
 
+    def prefault(self) -> None:
+        """Fault in the pages of the scratch slots and ``PREFAULT_AHEAD`` slots after them."""
+        item = self.buf.itemsize
+        nbytes = self.buf.nbytes
+        lo = (self.end % self.size) * item
+        hi = lo + (self.scratch + PREFAULT_AHEAD) * item
+        self._fault_range(lo, min(hi, nbytes))
+        if hi > nbytes:  # the window wraps to the start of the ring
+            self._fault_range(0, min(hi - nbytes, nbytes))
+        self._touch_at = (1 << 62) if self._chunks_left == 0 else self.end + PREFAULT_AHEAD // 2
+
+    def _fault_range(self, lo: int, hi: int) -> None:
+        global _populate_write_works
+        flags = self._faulted
+        for c in range(lo // _CHUNK, -(-hi // _CHUNK)):
+            if flags[c]:
+                continue
+            a, b = c * _CHUNK, min((c + 1) * _CHUNK, self.buf.nbytes)
+            if self._map is not None and _populate_write_works:
+                try:  # non-destructive: the chunk may hold frames (after a wrap or reset)
+                    self._map.madvise(_MADV_POPULATE_WRITE, a, -(-(b - a) // mmap.PAGESIZE)
+                                      * mmap.PAGESIZE)
+                except OSError:  # an older kernel: touch the pages instead
+                    _populate_write_works = False
+            if self._map is None or not _populate_write_works:
+                # read-modify-write of one byte a page: faults it in and keeps its contents
+                touch = self.buf.view(np.uint8)[a:b:mmap.PAGESIZE]
+                np.bitwise_or(touch, 0, out=touch)
+            flags[c] = 1
+            self._chunks_left -= 1
+
     def commit(self) -> int:
         """Make the scratch slot the newest frame; returns the sequence number evicted, or -1."""
         self.end += 1
+        if self.end >= self._touch_at:
+            self.prefault()
         if self.end - self.start > self.capacity:
             self.start += 1
             return self.start - 1
@@ -62,6 +166,8 @@ class FrameRing:
         """
         old_start = self.start
         self.end += m
+        if self.end >= self._touch_at:
+            self.prefault()
         self.start = max(self.start, self.end - self.capacity)
         return old_start, self.start
 
@@ -76,6 +182,8 @@ class FrameRing:
     def reset_to(self, seq: int) -> None:
         """Empty the ring and continue numbering at ``seq`` (spills start where they are needed)."""
         self.start = self.end = seq
+        if self._chunks_left:
+            self._touch_at = seq  # the write position moved: prefault around it next commit
 
     def drop_until(self, seq: int) -> None:
         """Forget frames before ``seq`` (a reader consumed them)."""
