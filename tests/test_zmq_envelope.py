@@ -80,6 +80,9 @@ def test_unknown_version_names_both_versions() -> None:
         (_raw(avatar=5), "bad-field"),  # records say avatar 3
         (_raw(data="text"), "bad-field"),
         (_raw(dtype='[["x", "<f8"]]'), "bad-dtype"),
+        (_raw(dtype="[" * 2000 + "]" * 2000), "bad-dtype"),  # json.loads would recurse
+        # same names and size, other layout: the raw bytes would be misread
+        (_raw(dtype=env.DTYPE_DESCR.replace("<i8", ">i8")), "bad-dtype"),
         (_raw(name="x" * 1000), "bad-field"),
     ],
 )

@@ -139,6 +139,11 @@ def pack(
 
 
 def _dtype_matches(descr: object) -> bool:
+    """The sender's record dtype, as a JSON dtype description, is exactly ``FRAME_DTYPE``.
+
+    Anything else (another layout, a hostile string) is refused: the raw bytes would be misread.
+    RecursionError is caught because a deeply nested JSON array within the string limit makes
+    ``json.loads`` recurse."""
     if descr == DTYPE_DESCR:
         return True
     if not isinstance(descr, str):
@@ -148,11 +153,9 @@ def _dtype_matches(descr: object) -> bool:
         dtype = np.lib.format.descr_to_dtype(
             [tuple(x) if isinstance(x, list) else x for x in parsed]
         )
-    except (ValueError, TypeError, KeyError, IndexError):
+    except (ValueError, TypeError, KeyError, IndexError, RecursionError):
         return False
-    return dtype == FRAME_DTYPE or (
-        dtype.itemsize == FRAME_DTYPE.itemsize and dtype.names == FRAME_DTYPE.names
-    )
+    return dtype == FRAME_DTYPE
 
 
 def unpack(payload: bytes | memoryview, *, copy: bool = True) -> Envelope:
