@@ -186,3 +186,29 @@ def test_reads_chunked_files_and_skips_foreign_channels(tmp_path) -> None:
     cap = open_mcap(path)
     same_records(concat(cap.batches()), f)
     assert cap.skipped_messages == 30 and cap.closed is True
+
+
+def test_corrupt_files_raise_our_error_only(tmp_path) -> None:
+    """Mutated recordings: every outcome is records, McapFormatError or the not-closed warning;
+    never the mcap library's own exceptions or a UnicodeDecodeError."""
+    path = tmp_path / "take.mcap"
+    with McapWriter(path, metadata={"source": "udp 127.0.0.1:7012"}, names={0: "Ann"}) as w:
+        w.write(frames(40, avatars=2))
+    data = path.read_bytes()
+    rng = np.random.default_rng(5)
+    outcomes = {"ok": 0, "error": 0}
+    for i in range(300):
+        b = bytearray(data)
+        for pos in rng.integers(8, len(b), size=int(rng.integers(1, 6))):
+            b[pos] = int(rng.integers(0, 256))
+        bad = tmp_path / f"bad{i}.mcap"
+        bad.write_bytes(bytes(b))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", McapNotClosedWarning)
+            try:
+                for batch in read_mcap(bad):
+                    assert batch.dtype == FRAME_DTYPE
+                outcomes["ok"] += 1
+            except McapFormatError:
+                outcomes["error"] += 1
+    assert outcomes["error"] > 0 and outcomes["ok"] > 0

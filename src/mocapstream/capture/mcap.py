@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
@@ -404,55 +405,66 @@ def _read(cap: McapCapture, batch_size: int, strict: bool) -> Iterator[np.ndarra
             if end > size:
                 cap.torn_bytes = size - pos
                 break
-            if opcode == Opcode.MESSAGE:
-                ch = _MSG_HEAD.unpack_from(mm, start)[0]
-                if channel_ours.get(ch):
-                    if length - 22 != _ITEMSIZE:
-                        raise McapFormatError(
-                            f"{path}: message at byte {pos} holds {length - 22} bytes, "
-                            f"expected {_ITEMSIZE}"
-                        )
-                    buf[k * _ITEMSIZE : (k + 1) * _ITEMSIZE] = mm[start + 22 : end]
-                    cap.channels[ch].messages += 1
-                    cap.messages += 1
-                    k += 1
-                    if k == batch_size:
-                        yield np.frombuffer(bytes(buf), dtype=FRAME_DTYPE)
-                        k = 0
-                else:
-                    cap.skipped_messages += 1
-            elif opcode == Opcode.CHUNK:
-                chunk = Chunk.read(_stream(mm[start:end]))
-                for rec in breakup_chunk(chunk):
-                    if isinstance(rec, Message):
-                        if channel_ours.get(rec.channel_id):
-                            if len(rec.data) != _ITEMSIZE:
-                                raise McapFormatError(f"{path}: message of {len(rec.data)} bytes")
-                            buf[k * _ITEMSIZE : (k + 1) * _ITEMSIZE] = rec.data
-                            cap.channels[rec.channel_id].messages += 1
-                            cap.messages += 1
-                            k += 1
-                            if k == batch_size:
-                                yield np.frombuffer(bytes(buf), dtype=FRAME_DTYPE)
-                                k = 0
-                        else:
-                            cap.skipped_messages += 1
-                    elif isinstance(rec, Schema):
-                        on_record(Opcode.SCHEMA, None, rec)
-                    elif isinstance(rec, Channel):
-                        on_record(Opcode.CHANNEL, None, rec)
-            elif opcode == Opcode.FOOTER:
-                Footer.read(_stream(mm[start:end]))
-                closed = mm[end : end + len(MAGIC)] == MAGIC
-                if not closed:
-                    cap.torn_bytes = size - end
-                break
-            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA, Opcode.HEADER):
-                repeated = (
-                    opcode == Opcode.CHANNEL and _U16.unpack_from(mm, start)[0] in cap.channels
-                )
-                if not repeated:  # channels are repeated in the summary section
-                    on_record(opcode, mm[start:end])
+            try:
+                if opcode == Opcode.MESSAGE:
+                    ch = _MSG_HEAD.unpack_from(mm, start)[0]
+                    if channel_ours.get(ch):
+                        if length - 22 != _ITEMSIZE:
+                            raise McapFormatError(
+                                f"{path}: message at byte {pos} holds {length - 22} bytes, "
+                                f"expected {_ITEMSIZE}"
+                            )
+                        buf[k * _ITEMSIZE : (k + 1) * _ITEMSIZE] = mm[start + 22 : end]
+                        cap.channels[ch].messages += 1
+                        cap.messages += 1
+                        k += 1
+                        if k == batch_size:
+                            yield np.frombuffer(bytes(buf), dtype=FRAME_DTYPE)
+                            k = 0
+                    else:
+                        cap.skipped_messages += 1
+                elif opcode == Opcode.CHUNK:
+                    chunk = Chunk.read(_stream(mm[start:end]))
+                    for rec in breakup_chunk(chunk):
+                        if isinstance(rec, Message):
+                            if channel_ours.get(rec.channel_id):
+                                if len(rec.data) != _ITEMSIZE:
+                                    raise McapFormatError(
+                                    f"{path}: message of {len(rec.data)} bytes"
+                                )
+                                buf[k * _ITEMSIZE : (k + 1) * _ITEMSIZE] = rec.data
+                                cap.channels[rec.channel_id].messages += 1
+                                cap.messages += 1
+                                k += 1
+                                if k == batch_size:
+                                    yield np.frombuffer(bytes(buf), dtype=FRAME_DTYPE)
+                                    k = 0
+                            else:
+                                cap.skipped_messages += 1
+                        elif isinstance(rec, Schema):
+                            on_record(Opcode.SCHEMA, None, rec)
+                        elif isinstance(rec, Channel):
+                            on_record(Opcode.CHANNEL, None, rec)
+                elif opcode == Opcode.FOOTER:
+                    Footer.read(_stream(mm[start:end]))
+                    closed = mm[end : end + len(MAGIC)] == MAGIC
+                    if not closed:
+                        cap.torn_bytes = size - end
+                    break
+                elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA, Opcode.HEADER):
+                    repeated = (
+                        opcode == Opcode.CHANNEL and _U16.unpack_from(mm, start)[0] in cap.channels
+                    )
+                    if not repeated:  # channels are repeated in the summary section
+                        on_record(opcode, mm[start:end])
+            except McapFormatError:
+                raise
+            except (McapError, UnicodeDecodeError, ValueError, struct.error, KeyError,
+                    IndexError, OverflowError) as exc:
+                # a corrupt record body: say where, as our own error, not the library's
+                raise McapFormatError(
+                    f"{path}: corrupt record (opcode {opcode:#x}) at byte {pos}: {exc}"
+                ) from exc
             pos = end
         if k:
             yield np.frombuffer(bytes(buf[: k * _ITEMSIZE]), dtype=FRAME_DTYPE)
