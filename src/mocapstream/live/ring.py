@@ -10,7 +10,7 @@ frames can be decoded straight into place.
 Memory: a 4096-frame ring of records is about 20 MB. Creating a stream happens on the event
 loop (a performer appears), so the ring costs nothing up front: the buffer is an anonymous
 mapping without transparent huge pages, its pages are faulted in ``PREFAULT_AHEAD`` slots
-ahead of the write position as frames are committed (a few hundred microseconds per 128
+ahead of the write position as frames are committed (one 256 KiB chunk, about 0.1 ms, per 54
 frames), and the 1-element slot views decoders write into are made on first use. Measured on
 the 2-core VM: touching the whole ring at creation took 8-10 ms with 4 KiB pages and 23-50 ms
 when numpy's huge-page advice made the kernel compact memory on each fault, so ten avatars
