@@ -62,7 +62,7 @@ def test_parse_host_port() -> None:
     assert parse_host_port("7012") == ("0.0.0.0", 7012)
     assert parse_host_port("[::1]:9") == ("::1", 9)
     assert parse_host_port("localhost:0", default_host="x") == ("localhost", 0)
-    for bad in ("nohost", "1.2.3.4:99999", "::1:7", "[::1]7", "h:p"):
+    for bad in ("nohost", "1.2.3.4:99999", "::1:7", "[::1]7", "h:p", "a" * 70 + ".example:7001"):
         with pytest.raises(AddressError):
             parse_host_port(bad)
 

@@ -121,3 +121,15 @@ async def test_backoff_resets_once_a_connection_delivered_data() -> None:
             await log.wait_for(lambda c: c.count(("connected", f"127.0.0.1:{port}")) >= 2)
             # every connection delivered data, so every reconnect waited the initial delay
             assert rx.tcp.backoff <= 0.02
+
+
+async def test_a_host_name_idna_rejects_is_a_lost_state_not_a_crash() -> None:
+    log = StateLog()
+    host = "a" * 70 + ".example"  # a 70-character label: the IDNA codec raises UnicodeError
+    async with Receiver(tcp=(host, 7001), on_state=log, backoff_initial=0.01,
+                        backoff_max=0.02) as rx:
+        await log.wait_for(lambda c: sum(s == "lost" for s, _ in c) >= 2)
+        tcp = rx.stats()["receiver"]["tcp"]
+    lost = [r for s, r in log.changes if s == "lost"]
+    assert all(r.startswith("connect failed") and "label" in r for r in lost), lost
+    assert tcp["connect_failures"] >= 2 and tcp["connects"] == 0

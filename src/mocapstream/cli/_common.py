@@ -35,6 +35,10 @@ def parse_host_port(text: str, *, default_host: str = "0.0.0.0", what: str = "ad
         host = host or default_host
     if not port.isdigit() or not 0 <= int(port) <= 65535:
         raise AddressError(f"bad {what} {text!r}: port must be a number 0-65535")
+    try:
+        host.encode("idna")
+    except UnicodeError as exc:  # an empty or over-long label: no resolver would take it
+        raise AddressError(f"bad {what} {text!r}: host name is not valid ({exc})") from None
     return host, int(port)
 
 

@@ -214,9 +214,10 @@ class TcpClient:
                 transport, proto = await loop.create_connection(
                     lambda: _Protocol(self), self.host, self.port
                 )
-            except OSError as exc:
+            except (OSError, UnicodeError) as exc:  # UnicodeError: a host name IDNA rejects
                 self.connect_failures += 1
-                self._set_state("lost", f"connect failed: {exc.strerror or exc}")
+                reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+                self._set_state("lost", f"connect failed: {reason}")
                 await self._sleep_backoff()
                 continue
             self._transport = transport  # type: ignore[assignment]
