@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -178,3 +180,12 @@ def test_random_bytes_give_poses_or_typed_errors(data):
     except DecodeError:
         return
     assert all(isinstance(p, bvh.Pose) for p in poses)
+
+
+@pytest.mark.parametrize("token", ["1e40", "1_0", "\u0661", "0x10"])
+def test_numbers_beyond_float32_or_outside_ascii_bvh_are_bad_text(token: str) -> None:
+    text = "0 N " + " ".join(["1"] * 10 + [token] + ["1"] * 169)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no numpy overflow warning on the way to the error
+        with pytest.raises(BadText):
+            bvh_string.decode(text.encode())

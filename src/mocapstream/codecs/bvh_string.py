@@ -14,6 +14,8 @@ breaks, which would break the framing, and names longer than the binary codec al
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
@@ -34,6 +36,11 @@ DELIMITER = b"||"
 MAX_NAME = 32
 #: Longest text frame we accept: 360 values of 32 characters, a name and slack.
 MAX_TEXT = 16384
+
+#: One BVH number, ASCII only: Python's float() would also take "1_0" and non-ASCII digits.
+_NUMBER = r"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|nan|inf|infinity)"
+_NUMBERS = re.compile(rf"{_NUMBER}(?: {_NUMBER})*", re.ASCII | re.IGNORECASE)
+_F32_MAX = float(np.finfo(np.float32).max)
 
 _COUNTS = {
     # value count -> (with_disp, with_reference)
@@ -85,10 +92,15 @@ def _decode_one(frame: str, order: str, skeleton_name: str, with_disp: bool | No
         k = len(rest) - count
         if k < 0 or len(" ".join(rest[:k]).encode()) > MAX_NAME:
             continue
-        try:
-            values = np.array([float(t) for t in rest[k:]], dtype=np.float32)
-        except ValueError:
+        text = " ".join(rest[k:])
+        if not _NUMBERS.fullmatch(text):
             continue
+        wide = np.array(text.split(" "), dtype=np.float64)
+        big = np.abs(wide) > _F32_MAX  # NaN compares False; inf is caught below
+        if big.any() and np.isfinite(wide[big]).any():
+            bad = int(np.flatnonzero(big & np.isfinite(wide))[0])
+            raise BadText(f"BVH string value {bad} ({rest[k + bad][:20]}) is beyond float32")
+        values = wide.astype(np.float32)
         name_tokens = rest[:k]
         break
     if values is None:
