@@ -75,6 +75,33 @@ async def test_every_udp_fault_is_counted_by_kind_logged_once_and_survived(caplo
     assert stats["streams"][0]["frames"] == 3
 
 
+async def test_bad_packets_with_new_avatar_words_create_no_streams() -> None:
+    """Whatever avatar word a malformed packet carries, no ring is made for it: only frames
+    that decode create a stream (a garbage flood must not allocate rings for phantoms)."""
+    bad = []
+    for k, (_name, packet) in enumerate(sorted(faulty_packets().items())):
+        if len(packet) >= 14:
+            for avatar in range(1000 + 10 * k, 1005 + 10 * k):
+                b = bytearray(packet)
+                struct.pack_into("<I", b, 10, avatar)
+                bad.append(bytes(b))
+    lost_word = bytearray(calc.encode(make_frames(1)[0]))
+    struct.pack_into("<I", lost_word, 10, 4242)
+    struct.pack_into("<I", lost_word, 64, 7)  # segment 0's Lost word: neither 0/1 nor 0.0/1.0
+    bad.append(bytes(lost_word))
+    good = make_frames(2, start=5)
+    async with Receiver(udp=LOCAL) as rx:
+        with Sender(rx.bound_address) as tx:
+            tx.send(*bad)
+            tx.send(*packets(good))
+        await rx.wait_for_frames(2, timeout=5)
+        stats = rx.stats()
+        assert rx.avatars == [0]
+    assert set(stats["streams"]) == {0}
+    assert sum(stats["receiver"]["malformed"].values()) == len(bad)
+    assert stats["receiver"]["internal_errors"] == 0
+
+
 async def test_nan_frames_are_kept_when_allowed() -> None:
     frame = make_frames(1)
     frame["joint_posi"][0, 3] = np.nan

@@ -340,11 +340,10 @@ class Receiver:
                 self._decode_batch()
             if n >= 64:
                 count, avatar, number = _CALC_PEEK.unpack_from(buf, 6)
-                if count + 64 == n:
-                    stream = self._streams.get(avatar)
-                    if stream is None:
-                        stream = self._new_stream(avatar)
-                        stream.name = _name(buf[14:46])
+                stream = self._streams.get(avatar)
+                # An unknown avatar takes the generic path, which decodes before it creates a
+                # stream: a garbage datagram must not allocate a ring for a phantom avatar.
+                if count + 64 == n and stream is not None:
                     ring = stream.ring
                     self._decode_into(
                         buf[:n],
@@ -510,9 +509,9 @@ class Receiver:
         """Decode staged rows of one avatar into the scratch slots of its ring and commit."""
         batch = self._batch
         stream = self._streams.get(avatar)
-        if stream is None:
-            stream = self._new_stream(avatar)
-            stream.name = _name(batch.stage[0 if rows is None else rows[0], 14:46])
+        if stream is None:  # a new avatar: validate before its ring exists (see _write_mixed)
+            self._write_mixed()
+            return
         payload = batch.payload()
         if rows is None:
             numbers, mono, wall = batch.frames, batch.mono, batch.wall
