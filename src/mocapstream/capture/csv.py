@@ -33,6 +33,7 @@ import io
 import itertools
 import os
 import re
+import warnings
 import zlib
 from collections.abc import Iterable
 from pathlib import Path
@@ -196,6 +197,10 @@ def _frame_count_line(line: bytes) -> int | None:
     return int(text) if text.isdigit() else None
 
 
+class TornRowWarning(UserWarning):
+    """``allow_torn_tail=True`` dropped a last row cut short (a writer killed mid-row)."""
+
+
 class CsvReader:
     """Iterator over FRAME_DTYPE batches of one capture CSV (what :func:`read_csv` returns).
 
@@ -283,7 +288,7 @@ class CsvReader:
                 raise StopIteration
             if self._cut_last_line(chunk, n):
                 # a row cut short by a killed writer: drop it, say so in .torn_tail
-                self.torn_tail = True
+                self._mark_torn()
                 chunk = chunk[: bytes(chunk[:-1]).rfind(b"\n") + 1]
                 n -= 1
                 if n == 0:
@@ -294,7 +299,7 @@ class CsvReader:
             except CsvFormatError as exc:
                 if not self._torn(exc, first + n - 1):
                     raise
-                self.torn_tail = True
+                self._mark_torn()
                 chunk = chunk[: bytes(chunk[:-1]).rfind(b"\n") + 1]
                 n -= 1
                 if n == 0:
@@ -333,6 +338,17 @@ class CsvReader:
             and self._lines.unterminated
             and self._lines.at_end
         )
+
+    def _mark_torn(self) -> None:
+        if not self.torn_tail:
+            self.torn_tail = True
+            warnings.warn(
+                TornRowWarning(
+                    f"{self.path}: the last row is cut short (a writer killed mid-row?) and "
+                    "was dropped"
+                ),
+                stacklevel=4,
+            )
 
     def _finish(self) -> None:
         self.close()
@@ -758,4 +774,4 @@ def csv_info(
     return _csv_info(path, rate_hz=rate_hz, skeleton=skeleton)
 
 
-__all__ = ["CsvReader", "CsvWriter", "csv_info", "read_csv", "write_csv"]
+__all__ = ["CsvReader", "CsvWriter", "TornRowWarning", "csv_info", "read_csv", "write_csv"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import re
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +49,7 @@ def csv_info(
     frames whose Lost is known, or None}), lost_percent_all, lost_unknown_frames, torn_last_row
     (a last row cut short by a killed writer, not counted).
     """
-    from .csv import read_csv
+    from .csv import TornRowWarning, read_csv
 
     reader = read_csv(
         path, batch_size=batch_size, skeleton=skeleton, check_count=False, allow_torn_tail=True
@@ -61,7 +62,8 @@ def csv_info(
     lost_count = np.zeros(len(names), dtype=np.int64)
     known_count = np.zeros(len(names), dtype=np.int64)
     unknown_frames = 0
-    with reader:
+    with reader, warnings.catch_warnings():
+        warnings.simplefilter("ignore", TornRowWarning)  # reported as torn_last_row instead
         for batch in reader:
             fr = batch["frame"]
             if first is None:

@@ -98,7 +98,8 @@ def _batches(path: str, avatar: int | None) -> tuple[Iterator[np.ndarray], int |
         return cap.batches(4096), estimate, cap
     from mocapstream.capture.csv import read_csv
 
-    return iter(read_csv(path, batch_size=1024, avatar=avatar or 0)), None, None
+    reader = read_csv(path, batch_size=1024, avatar=avatar or 0, allow_torn_tail=True)
+    return iter(reader), None, None
 
 
 def convert(
@@ -174,6 +175,7 @@ def _chain(first: np.ndarray | None, rest: Iterator[np.ndarray]) -> Iterator[np.
 def run(args: argparse.Namespace) -> int:
     import warnings
 
+    from mocapstream.capture.csv import TornRowWarning
     from mocapstream.capture.mcap import McapNotClosedWarning
     from mocapstream.errors import MocapstreamError
 
@@ -182,6 +184,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         with warnings.catch_warnings(record=True) as seen:
             warnings.simplefilter("always", McapNotClosedWarning)
+            warnings.simplefilter("always", TornRowWarning)
             summary = convert(
                 args.input,
                 args.output,

@@ -35,7 +35,8 @@ def _batches(kind: str, path: str, batch: int) -> Iterator[np.ndarray]:
     if kind == "csv":
         from ..capture.csv import read_csv
 
-        return read_csv(path, batch_size=batch)
+        # a recording cut by a killed recorder replays up to its last whole row, with a warning
+        return read_csv(path, batch_size=batch, allow_torn_tail=True)
     from ..capture.mcap import read_mcap
 
     return read_mcap(path, batch_size=batch)

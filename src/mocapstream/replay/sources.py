@@ -254,7 +254,7 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
         from ..capture.csv import read_csv
 
         def opener() -> Iterator[np.ndarray]:
-            return read_csv(path, batch_size=batch_frames)
+            return read_csv(path, batch_size=batch_frames, allow_torn_tail=True)
     else:
 
         def opener() -> Iterator[np.ndarray]:
