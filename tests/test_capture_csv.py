@@ -564,6 +564,7 @@ def test_valid_files_never_take_the_slow_path(tmp_path: Path, monkeypatch, n: in
     assert_same(read_all(q, batch_size=256), frames)
 
 
+@pytest.mark.filterwarnings("ignore::mocapstream.capture.csv.TornRowWarning")
 def test_torn_last_row(tmp_path: Path) -> None:
     """A writer killed mid-write leaves a cut last row: an error, or dropped when allowed."""
     frames = random_frames(300, 2)
@@ -623,6 +624,7 @@ def test_repeated_row_layout_is_decoded_without_numpy_parsers(tmp_path, monkeypa
     assert_same(read_all(p, batch_size=3), frames)
 
 
+@pytest.mark.filterwarnings("ignore::mocapstream.capture.csv.TornRowWarning")
 def test_repeated_row_layout_errors_and_torn_tail(tmp_path) -> None:
     frames = bvh_like(40, 5)
     p = tmp_path / "bvh.csv"

@@ -45,6 +45,16 @@ def recorder(*args: str) -> subprocess.Popen:
     )
 
 
+def wait_for_recorder(pub: Publisher, proc: subprocess.Popen, timeout: float = 30) -> None:
+    """Until the recorder subscribed; a recorder that died says why instead of timing out."""
+    deadline = time.monotonic() + timeout
+    while not pub.wait_for_subscriber(0.2):
+        if proc.poll() is not None:
+            raise AssertionError(f"recorder exited {proc.returncode}: {proc.stderr.read()}")
+        if time.monotonic() > deadline:
+            raise AssertionError("the recorder did not subscribe in time")
+
+
 def readable_frames(path: Path) -> int:
     if not path.exists():
         return 0
@@ -72,7 +82,7 @@ def test_sigkill_leaves_every_flushed_frame_whole(tmp_path, pub: Publisher) -> N
     out = tmp_path / "take.mcap"
     proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--flush-interval", "0.2")
     try:
-        assert pub.wait_for_subscriber(30), proc.stderr.read() if proc.poll() else "no subscriber"
+        wait_for_recorder(pub, proc)
         sent = 0
         deadline = time.monotonic() + 60
         # keep the recorder busy, and wait until at least 2000 frames are known flushed
@@ -107,7 +117,7 @@ def test_sigterm_flushes_and_closes_with_json_summary(tmp_path, pub: Publisher, 
     out = tmp_path / "take.mcap"
     proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--json")
     try:
-        assert pub.wait_for_subscriber(30)
+        wait_for_recorder(pub, proc)
         pub.publish(frames(500))
         pub.publish(frames(300, avatar=1), name="Bo")
         wait_until(lambda: readable_frames(out) == 800, 30, "800 frames on disk")
@@ -136,7 +146,7 @@ def test_frame_limit_and_no_overwrite(tmp_path, pub: Publisher) -> None:
     out = tmp_path / "take.mcap"
     proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--frames", "250", "--json")
     try:
-        assert pub.wait_for_subscriber(30)
+        wait_for_recorder(pub, proc)
         pub.publish(frames(400))
         stdout, stderr = proc.communicate(timeout=30)
     finally:
@@ -162,13 +172,14 @@ def csv_rows(path: Path) -> int:
     return max(0, path.read_bytes().count(b"\n") - 1)
 
 
+@pytest.mark.filterwarnings("ignore::mocapstream.capture.csv.TornRowWarning")
 def test_sigkill_leaves_whole_csv_rows(tmp_path, pub: Publisher) -> None:
     from mocapstream.capture.csv import read_csv
 
     out = tmp_path / "take.csv"
     proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--flush-interval", "0.2")
     try:
-        assert pub.wait_for_subscriber(30)
+        wait_for_recorder(pub, proc)
         sent = 0
         deadline = time.monotonic() + 60
         while csv_rows(out) < 1000:
@@ -202,7 +213,7 @@ def test_csv_one_file_per_avatar(tmp_path, pub: Publisher) -> None:
     out = tmp_path / "take.csv.gz"
     proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--frames", "300", "--json")
     try:
-        assert pub.wait_for_subscriber(30)
+        wait_for_recorder(pub, proc)
         pub.publish(frames(100, avatar=4))
         pub.publish(frames(200, avatar=1))
         stdout, stderr = proc.communicate(timeout=30)
