@@ -113,10 +113,7 @@ def test_info_bad_file_one_line_exit_1(tmp_path: Path) -> None:
 def test_info_on_bundled_fixture(capsys) -> None:
     from mocapstream.fixtures import path
 
-    try:
-        fixture = path("walk-60hz.csv.gz")
-    except FileNotFoundError:
-        pytest.skip("bundled fixtures not generated yet")
+    fixture = path("walk-60hz.csv.gz")  # must be installed with the package: no skip
     assert main(["info", str(fixture), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["frames"] > 0 and info["rate_hz"] == 60.0 and info["gaps"] == 0

@@ -168,7 +168,6 @@ def advanced_frame(payload: bytes) -> bytes:
 @pytest.mark.parametrize("fmt", ["calc", "bvh"])
 def test_advanced_bvh_is_reported_unsupported(fmt):
     if fmt == "bvh":
-        pytest.importorskip("mocapstream.codecs.bvh")
         from mocapstream.codecs import bvh
 
         pose = bvh.decode(_bvh_frame())[0]
@@ -198,7 +197,6 @@ def _bvh_frame() -> bytes:
 
 
 def test_bvh_framing_uses_the_bvh_codec():
-    pytest.importorskip("mocapstream.codecs.bvh")
     frame = _bvh_frame()
     fr = Framer("bvh")
     stream = b"junk" + frame + frame

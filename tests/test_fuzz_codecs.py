@@ -13,8 +13,7 @@ TOOL = Path(__file__).resolve().parents[1] / "tools" / "fuzz_codecs.py"
 
 
 def _load_fuzzer():
-    if not TOOL.exists():
-        pytest.skip(f"{TOOL} is not in this checkout")
+    assert TOOL.exists(), f"{TOOL} is missing"  # the suite and the tool share one fuzzer
     spec = importlib.util.spec_from_file_location("fuzz_codecs", TOOL)
     module = importlib.util.module_from_spec(spec)
     sys.modules.setdefault("fuzz_codecs", module)

@@ -289,7 +289,6 @@ def load_make_fixtures():
 
 @pytest.fixture(scope="module")
 def make_fixtures():
-    pytest.importorskip("mocapstream.capture.csv", reason="the CSV reader/writer is not built yet")
     return load_make_fixtures()
 
 
