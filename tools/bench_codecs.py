@@ -20,7 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from mocapstream.codecs import calc, calc_legacy
+from mocapstream.codecs import calc, calc_batch, calc_legacy
 from mocapstream.record import FLOAT_FIELDS, FRAME_DTYPE, empty_frames
 
 BATCH = 256  # frames per encode_batch call (rates are per frame)
@@ -81,11 +81,26 @@ def cases() -> list[dict]:
 
     pns = calc.encode(f)
     batch = np.repeat(f, BATCH)
+    # The receiver's path for full PNS frames: a receive batch staged, decoded at once.
+    staged = calc_batch.CalcBatch(BATCH)
+    for _ in range(BATCH):
+        staged.add(pns, 1, 1000, 0, 0)
+    outs = np.zeros(BATCH, FRAME_DTYPE)
+    words = outs.view(np.uint32).reshape(BATCH, -1)
+    float_words = words[:, calc_batch.FLOAT0 : calc_batch.FLOAT0 + calc_batch.N_FLOAT]
+    lost_view = outs["lost"]
+
+    def decode_batch():
+        calc_batch.decode_rows(staged.payload(), float_words, lost_view)
+        outs["frame"] = staged.frames
+        outs["avatar"] = staged.avatars
+
     dec_b, enc_b = struct_codec(pns, "<" + "I20fI" * 59, "<H4BII32sIIHHIH")
     rows.append(dict(
         name="calc PNS full (5256 B)",
         decode=lambda: calc.decode(pns),
         decode_into=lambda: calc.decode_into(pns, out),
+        decode_batch=decode_batch,
         encode=lambda: calc.encode(f),
         encode_batch=lambda: calc.encode_batch(batch),
         base_dec=dec_b, base_enc=enc_b,
@@ -168,14 +183,18 @@ def main(argv: list[str] | None = None) -> int:
     for row in cases():
         base = {"decode": rate(row["base_dec"], args.time, args.repeat),
                 "encode": rate(row["base_enc"], args.time, args.repeat)}
-        for op in ("decode", "decode_into", "decode_extras", "encode", "encode_batch"):
+        for op in ("decode", "decode_into", "decode_batch", "decode_extras", "encode",
+                   "encode_batch"):
             if op not in row:
                 continue
-            r = rate(row[op], args.time, args.repeat) * (BATCH if op == "encode_batch" else 1)
+            per_call = BATCH if op.endswith("_batch") else 1
+            r = rate(row[op], args.time, args.repeat) * per_call
             b = base["encode" if op.startswith("encode") else "decode"]
             print(f"{row['name']:32s} {op:14s} {r:>12,.0f} ({1e6 / r:6.2f} us) "
                   f"{b:>12,.0f} ({1e6 / b:6.2f} us) {r / b:>6.2f}x")
-    print("\ngoal: calc PNS full decode >= 200,000 frames/s (5 us a frame)")
+    print(f"\ndecode_batch / encode_batch: {BATCH} frames a call (the receiver's and the replay "
+          "server's paths); rates per frame")
+    print("goal: calc PNS full decode >= 200,000 frames/s (5 us a frame)")
     return 0
 
 
