@@ -301,15 +301,17 @@ async def test_ipv6_multicast_join() -> None:
         pytest.skip("no interface named lo")
     async with Receiver(udp=("ff02::1:7012", 0), multicast_interface=lo) as rx:
         assert rx.stats()["receiver"]["udp"]["multicast_group"] == "ff02::1:7012"
+        sent = make_frames(1)
         tx = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
         tx.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_IF, lo)
         try:
-            tx.sendto(packets(make_frames(1))[0], ("ff02::1:7012", rx.bound_address[1], 0, lo))
-        except OSError as exc:
+            tx.sendto(packets(sent)[0], ("ff02::1:7012", rx.bound_address[1], 0, lo))
+        except OSError as exc:  # Linux's lo has no MULTICAST flag unless an admin sets it
             pytest.skip(f"joined, but this machine cannot send IPv6 multicast: {exc}")
         finally:
             tx.close()
         await rx.wait_for_frames(1, timeout=5)
+        assert_frames_equal(rx.latest(1), sent)
 
 
 async def test_default_is_udp_7012_on_every_interface() -> None:
