@@ -73,11 +73,11 @@ def test_frames_then_json_stats_and_exit_zero() -> None:
     try:
         wait_bound(port, proc)
         tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        tx.sendto(b"\x00" * 10, ("127.0.0.1", port))  # first: read before the 30th frame
         frames = make_frames(31)
         frames["frame"][10:] += 2  # frames 10 and 11 never sent: a gap of 2
         for p in packets(frames):
             tx.sendto(p, ("127.0.0.1", port))
-        tx.sendto(b"\x00" * 10, ("127.0.0.1", port))
         tx.close()
         out, err = proc.communicate(timeout=30)
     finally:
@@ -86,6 +86,7 @@ def test_frames_then_json_stats_and_exit_zero() -> None:
     last = json.loads(out.strip().splitlines()[-1])
     stream = last["streams"]["0"]
     assert stream["frames"] >= 30 and stream["gaps"] == 2
+    assert last["receiver"]["malformed"] == {"too-short": 1}
     assert last["receiver"]["udp"]["address"] == ["127.0.0.1", port]
 
 
