@@ -131,9 +131,12 @@ def convert(
         from mocapstream.capture.mcap import McapWriter
 
         # frames without receive times (a dataset CSV) get log times spaced at ``rate_hz``
-        sink: Any = McapWriter(
-            dst, metadata=metadata, overwrite=overwrite, fallback_rate_hz=rate_hz
-        )
+        try:
+            sink: Any = McapWriter(
+                dst, metadata=metadata, overwrite=overwrite, fallback_rate_hz=rate_hz
+            )
+        except FileExistsError:  # the same words as a CSV output (and ``record``) has
+            raise FileExistsError(f"{dst} exists (pass --overwrite to replace it)") from None
         if cap is not None:
             for ch in cap.channels.values():
                 if ch.avatar is not None and ch.name:
