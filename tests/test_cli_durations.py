@@ -81,18 +81,27 @@ async def test_record_duration_stops_by_itself_with_a_summary(tmp_path: Path) ->
     port = free_port(socket.SOCK_DGRAM)
     out = tmp_path / "x.mcap"
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "mocapstream", "record", "--udp", f"127.0.0.1:{port}",
-        "--out", str(out), "--duration", "1", "--json",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, env=ENV,
+        sys.executable,
+        "-m",
+        "mocapstream",
+        "record",
+        "--udp",
+        f"127.0.0.1:{port}",
+        "--out",
+        str(out),
+        "--duration",
+        "1",
+        "--json",
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+        env=ENV,
     )
     try:
         ready = await asyncio.wait_for(proc.stderr.readline(), 30)
         assert f"udp://127.0.0.1:{port} -> {out}" in ready.decode(), ready
         source = concat(list(read_csv(fixtures.path("walk-60hz.csv.gz"))))
         # the replay loops until the recorder has stopped by itself
-        async with ReplayServer(
-            source, udp=("127.0.0.1", port), fps=240.0, loop=True
-        ) as replay:
+        async with ReplayServer(source, udp=("127.0.0.1", port), fps=240.0, loop=True) as replay:
             stdout, stderr = await asyncio.wait_for(proc.communicate(), EXIT_TIMEOUT)
         sent = replay.summary()["frames_sent"]
     finally:
@@ -122,8 +131,9 @@ async def test_record_duration_stops_by_itself_with_a_summary(tmp_path: Path) ->
 
 def test_listen_duration_exits_zero_with_the_final_stats() -> None:
     port = free_port(socket.SOCK_DGRAM)
-    proc = start("listen", "--udp", f"127.0.0.1:{port}", "--duration", "2", "--json",
-                 "--interval", "0.2")
+    proc = start(
+        "listen", "--udp", f"127.0.0.1:{port}", "--duration", "2", "--json", "--interval", "0.2"
+    )
     try:
         wait_udp_bound(port, proc)
         send_udp(port, make_frames(40, start=100))
@@ -142,8 +152,7 @@ def test_listen_duration_exits_zero_with_the_final_stats() -> None:
 async def test_publish_duration_exits_zero_and_says_what_it_published() -> None:
     udp, zport = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
     url = f"tcp://127.0.0.1:{zport}"
-    proc = start("publish", "--udp", f"127.0.0.1:{udp}", "--bind", url, "--duration", "3",
-                 "--json")
+    proc = start("publish", "--udp", f"127.0.0.1:{udp}", "--bind", url, "--duration", "3", "--json")
     try:
         line = await asyncio.wait_for(asyncio.to_thread(proc.stderr.readline), 30)
         assert f"udp://127.0.0.1:{udp} -> {url}" in line, line
