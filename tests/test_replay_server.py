@@ -357,8 +357,8 @@ async def test_a_client_stalled_for_too_long_is_disconnected():
         stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
         stalled.connect(srv.tcp_address)  # never reads
 
-        async def gone() -> None:
-            while srv.clients:
+        async def gone() -> None:  # accepted (asynchronously), then disconnected
+            while not [c for c in srv.summary()["tcp"]["clients"] if c["closed"]]:
                 await asyncio.sleep(0.01)
 
         await asyncio.wait_for(gone(), 20)
