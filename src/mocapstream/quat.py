@@ -83,12 +83,15 @@ def to_euler(q: np.ndarray, order: str) -> np.ndarray:
     i, j, k = ("XYZ".index(a) for a in order)
     # R = R_i(a) R_j(b) R_k(c). sign = +1 for cyclic (XYZ, YZX, ZXY) orders.
     sign = 1.0 if (j - i) % 3 == 1 else -1.0
-    sb = np.clip(sign * m[..., i, k], -1.0, 1.0)
-    b = np.arcsin(sb)
+    # m[i,k] = sign sin b; hypot(m[i,i], m[i,j]) = cos b (b in [-90, 90]): atan2 of the two
+    # keeps b exact near +-90 degrees, where arcsin loses half the digits.
+    cb = np.hypot(m[..., i, i], m[..., i, j])
+    b = np.arctan2(sign * m[..., i, k], cb)
     a = np.arctan2(-sign * m[..., j, k], m[..., k, k])
     c = np.arctan2(-sign * m[..., i, j], m[..., i, i])
-    # Gimbal lock: put everything into the first angle.
-    lock = np.abs(sb) > 1.0 - 1e-9
+    # Gimbal lock only where cos b vanishes to rounding: a and c are then one rotation, put
+    # into the first angle (the error of doing so is below 1e-7 degrees at this threshold).
+    lock = cb < 1e-9
     if np.any(lock):
         a_lock = np.arctan2(sign * m[..., k, j], m[..., j, j])
         a = np.where(lock, a_lock, a)
