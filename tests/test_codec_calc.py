@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mocapstream.codecs import calc
+from mocapstream.codecs import bvh, calc
 from mocapstream.codecs.errors import (
     BadDataCount,
     BadEndToken,
@@ -648,3 +648,22 @@ def test_decode_pnl_on_pns_and_extras_refusal():
         calc.encode(f, device="pnl", extras=extras)
     data = calc.encode(f, device="pnl", extras=extras, field_mask=0x7F)  # no temperature
     assert calc.decode_pnl(data)[1]["compass"][0, 58].tolist() == [1.0, 1.0, 1.0]
+
+
+def test_time_word_encoders_check_their_ranges_and_versions():
+    # one implementation with the BVH codec: the same bit layout and the same range checks
+    assert calc.encode_timecode(23, 59, 59, 1023, 31) == bvh.encode_smpte(23, 59, 59, 1023, 31)
+    with pytest.raises(ValueError, match="hour 32 does not fit in 5 bits"):
+        calc.encode_timecode(32, 0, 0, 0)
+    with pytest.raises(ValueError, match="millisecond 8192 does not fit in 13 bits"):
+        calc.encode_walltime(0, 0, 0, 8192)
+    # a PNL time word that the stated version cannot carry is refused, not silently unread
+    rec = empty_frames(1, fill_nan=False)[0]
+    rec["sensor_quat"][:] = (0.0, 0.0, 0.0, 1.0)
+    ex = np.zeros(1, calc.PNL_EXTRAS_DTYPE)[0]
+    ex["time_kind"], ex["time"] = calc.TIME_WALL, calc.encode_walltime(1, 2, 3, 4)
+    with pytest.raises(ValueError, match=r"PNL time words need 2\.0\.1\.0"):
+        calc.encode(rec, device="pnl", extras=ex, version=(2, 0, 0, 1))
+    _, back = calc.decode_pnl(calc.encode(rec, device="pnl", extras=ex))
+    assert back["time_kind"][0] == calc.TIME_WALL
+    assert calc.decode_walltime(int(back["time"][0, 0])) == (1, 2, 3, 4)

@@ -34,6 +34,7 @@ from .errors import (
     UnknownVersion,
 )
 from .names import utf8_name
+from .timecode import decode_smpte, decode_wall_time, encode_smpte, encode_wall_time
 
 #: What the decoders take: any bytes-like object (non-bytes are copied once, cheaply).
 Buffer = bytes | bytearray | memoryview
@@ -605,34 +606,12 @@ def decode_pnl(
 # --- time words (PNL bits 8/9; same layouts as BVH's time code) ---------------------------
 
 
-def decode_timecode(word: int) -> tuple[int, int, int, int, int]:
-    """SMPTE-style time code -> (hour, minute, second, frame, rate code)."""
-    return (
-        (word >> 22) & 0x1F,
-        (word >> 16) & 0x3F,
-        (word >> 10) & 0x3F,
-        word & 0x3FF,
-        (word >> 27) & 0x1F,
-    )
-
-
-def encode_timecode(hour: int, minute: int, second: int, frame: int, rate: int = 0) -> int:
-    return (
-        (frame & 0x3FF) | (second & 0x3F) << 10 | (minute & 0x3F) << 16 | (hour & 0x1F) << 22
-        | (rate & 0x1F) << 27
-    )
-
-
-def decode_walltime(word: int) -> tuple[int, int, int, int]:
-    """Wall time word -> (hour, minute, second, millisecond)."""
-    return (word & 0x1F, (word >> 5) & 0x7F, (word >> 12) & 0x7F, (word >> 19) & 0x1FFF)
-
-
-def encode_walltime(hour: int, minute: int, second: int, millisecond: int) -> int:
-    return (
-        (hour & 0x1F) | (minute & 0x7F) << 5 | (second & 0x7F) << 12
-        | (millisecond & 0x1FFF) << 19
-    )
+# The PNL time words use the BVH bit layouts (WIRE_FORMATS.md): one implementation, with its
+# range checks, under the names this module has always had.
+decode_timecode = decode_smpte
+encode_timecode = encode_smpte
+decode_walltime = decode_wall_time
+encode_walltime = encode_wall_time
 
 
 # --- encoder ------------------------------------------------------------------------------
@@ -688,6 +667,11 @@ def encode(
             raise ValueError(f"version {_version_str(version)}: Calc needs major 2 or more")
     if extras is not None:
         extras = np.asarray(extras).reshape(-1)[0]
+        if int(extras["time_kind"]) and version < (2, 0, 1, 0):
+            raise ValueError(
+                f"version {_version_str(version)}: PNL time words need 2.0.1.0 or later "
+                "(a receiver would not read them)"
+            )
     if field_mask is None:
         if dev == DEVICE_PNS:
             field_mask = PNS_FULL_MASK
