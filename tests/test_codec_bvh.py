@@ -177,6 +177,11 @@ def test_golden_2x_trailer_rigid_bodies_grounding_wall_time():
     assert g.records[0]["values"].tolist() == floats(30, 0.0, 1.0)
     assert g.grounded == (3, 6)
     assert np.array_equal(pose.euler, f32(values).reshape(59, 6)[:, 3:])
+    # the ring's record keeps what the word means, so a ring reader can tell wall time
+    ring = np.zeros(1, bvh.POSE_DTYPE)
+    assert bvh.decode_into(data, ring) == 1
+    assert ring["timecode"][0] == wall and ring["timecode_kind"][0] == bvh.TIMECODE_WALL
+    assert bvh.poses_to_array([pose])["timecode_kind"][0] == bvh.TIMECODE_WALL
 
 
 def test_golden_2x_without_flags_has_smpte_and_no_grounding():
@@ -186,6 +191,9 @@ def test_golden_2x_without_flags_has_smpte_and_no_grounding():
     (pose,) = bvh.decode(data)
     assert pose.version == (2, 0, 0, 0)
     assert pose.timecode_kind == "smpte" and pose.smpte.frame == 77
+    ring = np.zeros(2, bvh.POSE_DTYPE)
+    assert bvh.decode_into(data + data, ring) == 2
+    assert ring["timecode_kind"].tolist() == [bvh.TIMECODE_SMPTE] * 2
     assert pose.rigid_bodies == [] and pose.grounding is None
     assert bvh.frame_length(data) == 64 + 720 + 4
 

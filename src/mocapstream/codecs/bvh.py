@@ -107,12 +107,17 @@ GROUNDING_DTYPE = np.dtype(
 assert RIGID_BODY_DTYPE.itemsize == RIGID_BODY_SIZE
 assert GROUNDING_DTYPE.itemsize == GROUNDING_RECORD_SIZE
 
+#: ``POSE_DTYPE["timecode_kind"]``: what the raw ``timecode`` word means.
+TIMECODE_NONE, TIMECODE_SMPTE, TIMECODE_WALL = 0, 1, 2
+_TIMECODE_KINDS = {None: TIMECODE_NONE, "smpte": TIMECODE_SMPTE, "wall": TIMECODE_WALL}
+
 #: One pose per element, for the receiver's ring; frame -1 = the wire carries no frame index.
 POSE_DTYPE = np.dtype(
     [
         ("avatar", np.uint32),
         ("frame", np.int64),
         ("timecode", np.uint32),
+        ("timecode_kind", np.uint8),  # TIMECODE_NONE / _SMPTE / _WALL (2.x flag bit 31)
         ("recv_mono_ns", np.int64),
         ("recv_wall_ns", np.int64),
         ("translation", np.float32, (N_SEGMENTS, 3)),
@@ -464,9 +469,7 @@ def decode(
         if end > total:
             raise TooShort(f"BVH frame needs {end - offset} bytes, got {total - offset}")
         translation, euler, reference = _split(_payload(data, offset, header), header)
-        bodies, grounding, kind = [], None, None
-        if header.timecode:
-            kind = "wall" if header.flags & FLAG_WALL_TIME else "smpte"
+        bodies, grounding, kind = [], None, _timecode_kind(header)
         if header.layout == "2.x":
             trailer_end = _trailer_end(data, end, header.flags, need_more=TrailerTooShort)
             bodies, grounding = _trailer(data, end, header.flags)
@@ -508,6 +511,7 @@ def decode_into(
         (translation, euler, _), h = parts[0]
         rec = out[0]
         rec["avatar"], rec["timecode"] = h.avatar_index, h.timecode
+        rec["timecode_kind"] = _TIMECODE_KINDS[_timecode_kind(h)]
         rec["frame"] = -1 if h.frame_index is None else h.frame_index
         rec["translation"], rec["euler"] = translation, euler
         rec["quat"] = euler_to_quat(euler, order) if with_quat else np.nan
@@ -519,8 +523,15 @@ def decode_into(
     dest["avatar"] = [h.avatar_index for _, h in parts]
     dest["frame"] = [-1 if h.frame_index is None else h.frame_index for _, h in parts]
     dest["timecode"] = [h.timecode for _, h in parts]
+    dest["timecode_kind"] = [_TIMECODE_KINDS[_timecode_kind(h)] for _, h in parts]
     dest["quat"] = euler_to_quat(euler, order) if with_quat else np.nan
     return n
+
+
+def _timecode_kind(header: BvhHeader) -> str | None:
+    if not header.timecode:
+        return None
+    return "wall" if header.flags & FLAG_WALL_TIME else "smpte"
 
 
 def poses_to_array(poses: Iterable[Pose]) -> np.ndarray:
@@ -533,6 +544,7 @@ def poses_to_array(poses: Iterable[Pose]) -> np.ndarray:
     out["avatar"] = [p.avatar_index for p in poses]
     out["frame"] = [-1 if p.frame_index is None else p.frame_index for p in poses]
     out["timecode"] = [p.timecode for p in poses]
+    out["timecode_kind"] = [_TIMECODE_KINDS[p.timecode_kind] for p in poses]
     out["recv_mono_ns"] = [p.recv_mono_ns for p in poses]
     out["recv_wall_ns"] = [p.recv_wall_ns for p in poses]
     out["translation"] = np.stack([p.translation for p in poses])
@@ -739,6 +751,9 @@ __all__ = [
     "FLAG_WALL_TIME",
     "HEADER_SIZE",
     "POSE_DTYPE",
+    "TIMECODE_NONE",
+    "TIMECODE_SMPTE",
+    "TIMECODE_WALL",
     "BvhHeader",
     "Grounding",
     "Pose",
