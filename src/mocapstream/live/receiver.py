@@ -46,6 +46,11 @@ _FULL_BYTES = calc_batch.FRAME_BYTES
 _FULL_PAYLOAD = calc_batch.PAYLOAD_BYTES
 _START, _END = calc_batch.START, calc_batch.END
 _FULL_MASK = 0xFF
+_SRC = calc_batch.SRC
+# ufuncs called directly: ndarray.max() / .all() go through a Python wrapper (~0.3 us each)
+_MAX = np.maximum.reduce
+_ALL = np.logical_and.reduce
+_ISFINITE = np.isfinite
 #: FRAME_DTYPE's first fields: frame i8 @0, recv_mono_ns i8 @8, recv_wall_ns i8 @16, avatar u4 @24
 _FIXED = struct.Struct("<qqqI")
 assert [FRAME_DTYPE.fields[n][1] for n in ("frame", "recv_mono_ns", "recv_wall_ns", "avatar")] == [
@@ -208,6 +213,11 @@ class Receiver:
                 min(64, max_batch, max(1, self.capacity // 2)), allow_nonfinite=allow_nonfinite
             )
             self._sink = self._on_calc
+            # the first staging row's payload words, for 1-frame batches (made once)
+            self._payload_one = self._batch.words[:1, calc_batch.HEADER // 4 : _FULL_BYTES // 4]
+            self._payload_row = self._payload_one[0]
+            self._lost_words_one = self._payload_row[calc_batch.LOST_COL :: calc_batch.BLOCK_WORDS]
+            self._finite_one = np.empty(calc_batch.N_FLOAT, dtype=bool)
         else:
             self._sink = self._on_generic
 
@@ -310,6 +320,7 @@ class Receiver:
         if self._batch is not None:
             f0 = calc_batch.FLOAT0
             stream.float_words = stream.words[:, f0 : f0 + calc_batch.N_FLOAT]
+            stream.float_values = stream.float_words.view(np.float32)
         self._streams[avatar] = stream
         for sub in self._any_subs:
             sub._attach(stream)
@@ -453,7 +464,13 @@ class Receiver:
         try:
             avatars = batch.avatars
             first = avatars[0]
-            if avatars.count(first) == k:
+            if k == 1:  # one datagram per wake-up: the usual case below ~20k frames/s
+                stream = self._streams.get(first)
+                if stream is None:
+                    self._write_mixed()
+                else:
+                    self._write_one(stream)
+            elif avatars.count(first) == k:
                 self._write_rows(first, None)
             else:
                 self._write_mixed()
@@ -504,6 +521,45 @@ class Receiver:
             self._generic(data, recv_mono_ns, recv_wall_ns)
         except DecodeError as exc:
             self.malformed.add(exc.kind, str(exc))
+
+    def _write_one(self, stream: Stream) -> None:
+        """``_write_rows`` for a batch of one staged frame, without the list and wrap handling
+        (a 1-frame scratch run never wraps: the scratch slot is always below ``ring.size``)."""
+        batch = self._batch
+        ring = stream.ring
+        i = ring.end % ring.size
+        tm, tw = batch.mono[0], batch.wall[0]
+        # The same gather and checks as ``decode_rows``, with fewer numpy calls; it only ever
+        # accepts a frame: anything it doubts (a Lost word above 1, a non-finite float) is
+        # decided by ``decode_rows`` itself, so verdicts and bytes stay exactly the codec's.
+        float_row = stream.float_words[i]
+        self._payload_row.take(_SRC, out=float_row, mode="clip")
+        lost_words = self._lost_words_one
+        ok = _MAX(lost_words) <= 1
+        if ok:
+            stream.lost_field[i][...] = lost_words
+            if not self._allow_nonfinite:
+                ok = bool(_ALL(_ISFINITE(stream.float_values[i], out=self._finite_one)))
+        if not ok:
+            bad = decode_rows(
+                self._payload_one,
+                stream.float_words[i : i + 1],
+                stream.lost_field[i : i + 1],
+                allow_nonfinite=self._allow_nonfinite,
+            )
+            if bad is not None:
+                self._reject(batch.frame_bytes(0), tm, tw)
+                return
+        f = batch.frames[0]
+        _FIXED.pack_into(stream.bytes, i * self._itemsize, f, tm, tw, stream.avatar)
+        stream.commit_many(1)
+        fn = stream.numbers
+        if f == fn.last + 1:
+            fn.last = f
+        else:
+            fn.irregular(f)
+        if ring.end - stream.batch_start >= stream.flush_every:
+            self._flush(stream)
 
     def _write_rows(self, avatar: int, rows: list[int] | None) -> None:
         """Decode staged rows of one avatar into the scratch slots of its ring and commit."""

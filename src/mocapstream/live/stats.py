@@ -29,6 +29,11 @@ class LatencyWindow:
         self.buf = np.zeros(self.size, dtype=np.int64)
         self.count = 0
 
+    def add_one(self, latency_ns: int) -> None:
+        """One latency: a 1-frame read (the common case at live rates) skips the array path."""
+        self.buf[self.count % self.size] = latency_ns
+        self.count += 1
+
     def add(self, latencies_ns: np.ndarray) -> None:
         k = len(latencies_ns)
         if k == 1:

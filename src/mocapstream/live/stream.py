@@ -48,6 +48,7 @@ class Stream:
         self.bytes = memoryview(buf.view(np.uint8).reshape(-1))  # for struct.pack_into
         self.lost_mark = 0  # Lost tallied for frames before this sequence number
         self.float_words: np.ndarray | None = None  # set by a receiver that decodes in place
+        self.float_values: np.ndarray | None = None  # float_words as float32 (same memory)
         self.lost_counts = np.zeros(N_SEGMENTS, dtype=np.int64)
         self.lost_known = np.zeros(N_SEGMENTS, dtype=np.int64)
         self.latency = LatencyWindow()

@@ -244,14 +244,6 @@ class Subscription:
         count = len(cursors)
         if count == 1:  # one avatar: the common case, kept short
             total = cursors[0].take(int(n), segments)
-            if not total:
-                return self._empty
-            if len(segments) == 1:
-                ring, start, stop, stream = segments[0]
-                out = np.empty(total, dtype=self._dtype)
-                ring.copy_into(start, stop, out)
-                stream.latency.add(time.monotonic_ns() - out["recv_mono_ns"])
-                return out
         else:
             remaining = int(n)
             total = 0
@@ -265,15 +257,21 @@ class Subscription:
                 self._next = (self._next + 1) % count
         if not total:
             return self._empty
+        if len(segments) == 1:  # one range of one stream (nearly every read at live rates)
+            ring, start, stop, stream = segments[0]
+            out = np.empty(total, dtype=self._dtype)
+            ring.copy_into(start, stop, out)
+            if total == 1:
+                stream.latency.add_one(time.monotonic_ns() - int(out["recv_mono_ns"][0]))
+            else:
+                stream.latency.add(time.monotonic_ns() - out["recv_mono_ns"])
+            return out
         out = np.empty(total, dtype=self._dtype)
         pos = 0
         for ring, start, stop, _ in segments:
             ring.copy_into(start, stop, out[pos : pos + stop - start])
             pos += stop - start
         now = time.monotonic_ns()
-        if len(segments) == 1:
-            segments[0][3].latency.add(now - out["recv_mono_ns"])
-            return out
         stamps = out["recv_mono_ns"]
         latency = now - stamps
         pos = 0
@@ -289,12 +287,12 @@ class Subscription:
 
         Raises ``TimeoutError`` when ``timeout`` seconds pass with nothing new.
         """
+        out = self.read_nowait(n)
+        if len(out) or self._closed:
+            return out
         loop = asyncio.get_running_loop()
         deadline = None if timeout is None else loop.time() + timeout
         while True:
-            out = self.read_nowait(n)
-            if len(out) or self._closed:
-                return out
             self._waiter = loop.create_future()
             try:
                 if deadline is None:
@@ -309,6 +307,9 @@ class Subscription:
                         raise TimeoutError(f"no frame within {timeout} s") from None
             finally:
                 self._waiter = None
+            out = self.read_nowait(n)
+            if len(out) or self._closed:
+                return out
 
     def __aiter__(self) -> Subscription:
         return self
