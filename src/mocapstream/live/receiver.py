@@ -214,9 +214,15 @@ class Receiver:
             )
             self._sink = self._on_calc
             # the first staging row's payload words, for 1-frame batches (made once)
-            self._payload_one = self._batch.words[:1, calc_batch.HEADER // 4 : _FULL_BYTES // 4]
-            self._payload_row = self._payload_one[0]
-            self._lost_words_one = self._payload_row[calc_batch.LOST_COL :: calc_batch.BLOCK_WORDS]
+            # per staging row, made once: its payload words as a (1, n) block and a row, and
+            # its Lost words (the 1-frame decode path)
+            words, w0, w1 = self._batch.words, calc_batch.HEADER // 4, _FULL_BYTES // 4
+            rows = range(self._batch.max_frames)
+            self._payload_blocks = [words[j : j + 1, w0:w1] for j in rows]
+            self._payload_rows = [block[0] for block in self._payload_blocks]
+            self._lost_words_rows = [
+                row[calc_batch.LOST_COL :: calc_batch.BLOCK_WORDS] for row in self._payload_rows
+            ]
             self._finite_one = np.empty(calc_batch.N_FLOAT, dtype=bool)
         else:
             self._sink = self._on_generic
@@ -484,6 +490,19 @@ class Receiver:
         batch's own scratch, then copy each row into its avatar's ring, in arrival order."""
         batch = self._batch
         k = batch.k
+        streams = self._streams
+        if all(a in streams for a in batch.avatars):
+            # every performer known (nearly always): each row straight into its ring, in
+            # arrival order, without the scratch copy
+            touched = set()
+            for j, avatar in enumerate(batch.avatars):
+                stream = streams[avatar]
+                if self._decode_one(stream, j):
+                    touched.add(stream)
+            for stream in touched:
+                if stream.ring.end - stream.batch_start >= stream.flush_every:
+                    self._flush(stream)
+            return
         floats, lost = batch.floats[:k], batch.lost[:k]
         bad = decode_rows(batch.payload(), floats, lost, allow_nonfinite=self._allow_nonfinite)
         bad_rows = () if bad is None else set(np.flatnonzero(bad).tolist())
@@ -523,18 +542,26 @@ class Receiver:
             self.malformed.add(exc.kind, str(exc))
 
     def _write_one(self, stream: Stream) -> None:
-        """``_write_rows`` for a batch of one staged frame, without the list and wrap handling
-        (a 1-frame scratch run never wraps: the scratch slot is always below ``ring.size``)."""
+        """A batch of one staged frame (one datagram per wake-up: the usual case below ~20k
+        frames/s): ``_write_rows`` without the lists and the wrap handling."""
+        if self._decode_one(stream, 0):
+            if stream.ring.end - stream.batch_start >= stream.flush_every:
+                self._flush(stream)
+
+    def _decode_one(self, stream: Stream, j: int) -> bool:
+        """Decode staged row ``j`` straight into the scratch slot of its (existing) stream and
+        commit it; False when it was rejected (counted as malformed). A 1-frame scratch run
+        never wraps: the scratch slot is always below ``ring.size``."""
         batch = self._batch
         ring = stream.ring
         i = ring.end % ring.size
-        tm, tw = batch.mono[0], batch.wall[0]
+        tm, tw = batch.mono[j], batch.wall[j]
         # The same gather and checks as ``decode_rows``, with fewer numpy calls; it only ever
         # accepts a frame: anything it doubts (a Lost word above 1, a non-finite float) is
         # decided by ``decode_rows`` itself, so verdicts and bytes stay exactly the codec's.
         float_row = stream.float_words[i]
-        self._payload_row.take(_SRC, out=float_row, mode="clip")
-        lost_words = self._lost_words_one
+        self._payload_rows[j].take(_SRC, out=float_row, mode="clip")
+        lost_words = self._lost_words_rows[j]
         ok = _MAX(lost_words) <= 1
         if ok:
             stream.lost_field[i][...] = lost_words
@@ -542,15 +569,15 @@ class Receiver:
                 ok = bool(_ALL(_ISFINITE(stream.float_values[i], out=self._finite_one)))
         if not ok:
             bad = decode_rows(
-                self._payload_one,
+                self._payload_blocks[j],
                 stream.float_words[i : i + 1],
                 stream.lost_field[i : i + 1],
                 allow_nonfinite=self._allow_nonfinite,
             )
             if bad is not None:
-                self._reject(batch.frame_bytes(0), tm, tw)
-                return
-        f = batch.frames[0]
+                self._reject(batch.frame_bytes(j), tm, tw)
+                return False
+        f = batch.frames[j]
         _FIXED.pack_into(stream.bytes, i * self._itemsize, f, tm, tw, stream.avatar)
         stream.commit_many(1)
         fn = stream.numbers
@@ -558,8 +585,7 @@ class Receiver:
             fn.last = f
         else:
             fn.irregular(f)
-        if ring.end - stream.batch_start >= stream.flush_every:
-            self._flush(stream)
+        return True
 
     def _write_rows(self, avatar: int, rows: list[int] | None) -> None:
         """Decode staged rows of one avatar into the scratch slots of its ring and commit."""

@@ -218,12 +218,17 @@ class FrameRing:
     def copy_into(self, start: int, stop: int, out: np.ndarray) -> None:
         """Copy frames ``[start, stop)`` into ``out`` (len stop - start). Not bounds-checked:
         the caller took the range from this ring in the same step."""
+        if stop > start:
+            self.copy_void(start, stop, out.view(self.void))
+
+    def copy_void(self, start: int, stop: int, vout: np.ndarray) -> None:
+        """``copy_into`` for a destination already viewed as ``self.void`` records (a reader
+        copying several ranges into one array makes that view once)."""
         size = self.size
         i = start % size
         n = stop - start
         if n <= 0:
             return
-        vout = out.view(self.void)
         if i + n <= size:
             vout[:] = self.vbuf[i : i + n]
         else:

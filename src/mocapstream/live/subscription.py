@@ -267,16 +267,20 @@ class Subscription:
                 stream.latency.add(time.monotonic_ns() - out["recv_mono_ns"])
             return out
         out = np.empty(total, dtype=self._dtype)
+        vout = out.view(segments[0][0].void)  # one view for all the ranges
         pos = 0
         for ring, start, stop, _ in segments:
-            ring.copy_into(start, stop, out[pos : pos + stop - start])
+            ring.copy_void(start, stop, vout[pos : pos + stop - start])
             pos += stop - start
         now = time.monotonic_ns()
         stamps = out["recv_mono_ns"]
         latency = now - stamps
         pos = 0
         for _, start, stop, stream in segments:
-            stream.latency.add(latency[pos : pos + stop - start])
+            if stop - start == 1:
+                stream.latency.add_one(int(latency[pos]))
+            else:
+                stream.latency.add(latency[pos : pos + stop - start])
             pos += stop - start
         if (stamps[1:] < stamps[:-1]).any():
             out = out[np.argsort(stamps, kind="stable")]
