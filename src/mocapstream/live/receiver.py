@@ -213,7 +213,6 @@ class Receiver:
                 min(64, max_batch, max(1, self.capacity // 2)), allow_nonfinite=allow_nonfinite
             )
             self._sink = self._on_calc
-            # the first staging row's payload words, for 1-frame batches (made once)
             # per staging row, made once: its payload words as a (1, n) block and a row, and
             # its Lost words (the 1-frame decode path)
             words, w0, w1 = self._batch.words, calc_batch.HEADER // 4, _FULL_BYTES // 4
@@ -486,8 +485,10 @@ class Receiver:
             batch.clear()
 
     def _write_mixed(self) -> None:
-        """Several avatars in one batch (several performers): decode all rows at once into the
-        batch's own scratch, then copy each row into its avatar's ring, in arrival order."""
+        """Several avatars in one batch (several performers), in arrival order: each row
+        straight into its avatar's ring when every avatar has a stream; else all rows at once
+        into the batch's own scratch, then copied (a new avatar's ring exists only once one of
+        its frames decoded)."""
         batch = self._batch
         k = batch.k
         streams = self._streams

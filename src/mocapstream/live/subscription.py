@@ -250,7 +250,12 @@ class Subscription:
             for k in range(count):
                 if remaining <= 0:
                     break
-                got = cursors[(self._next + k) % count].take(remaining, segments)
+                cursor = cursors[(self._next + k) % count]
+                if cursor.pos >= cursor.stream.ring.end:
+                    # nothing newer (a spill only holds frames below ring.start, so none there
+                    # either; block overruns were raised above): take() would return 0
+                    continue
+                got = cursor.take(remaining, segments)
                 remaining -= got
                 total += got
             if count > 1:
