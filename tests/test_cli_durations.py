@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import socket
 import subprocess
 import sys
@@ -21,43 +20,12 @@ from mocapstream.capture.mcap import read_mcap
 from mocapstream.record import concat
 from mocapstream.zmq import Publisher, subscribe
 
+from .cli_helpers import ENV, free_port, start, wait_udp_bound
 from .receiver_helpers import make_frames, packets
 
-ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 EXIT_TIMEOUT = 60.0
 
 
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def start(command: str, *args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "mocapstream", command, *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=ENV,
-    )
-
-
-def wait_udp_bound(port: int, proc: subprocess.Popen, timeout: float = 30.0) -> None:
-    """The child holds the port once binding it here fails (polling a condition, not a guess)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise AssertionError(f"process exited early: {proc.communicate()}")
-        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            probe.bind(("127.0.0.1", port))
-        except OSError:
-            return
-        finally:
-            probe.close()
-        time.sleep(0.02)
-    raise AssertionError("the process never bound its UDP port")
 
 
 def send_udp(port: int, frames: np.ndarray) -> None:

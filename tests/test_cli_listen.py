@@ -4,56 +4,22 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import signal
 import socket
 import subprocess
 import sys
-import time
 
 import pytest
 
 from mocapstream.cli._common import AddressError, parse_host_port
 from mocapstream.live.view import LiveView, format_plain, format_view
 
+from .cli_helpers import ENV, free_port, start, wait_udp_bound
 from .receiver_helpers import make_frames, packets
-
-ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def listen(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "mocapstream", "listen", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=ENV,
-    )
-
-
-def wait_bound(port: int, proc: subprocess.Popen, timeout: float = 20.0) -> None:
-    """The listener holds the port once binding it here fails (no sleeping on a guess)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise AssertionError(f"listen exited early: {proc.communicate()}")
-        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            probe.bind(("127.0.0.1", port))
-        except OSError:
-            return
-        finally:
-            probe.close()
-        time.sleep(0.02)  # polling for the child's bind; not a hoped-for outcome
-    raise AssertionError("listen never bound its port")
+    return start("listen", *args)
 
 
 def test_parse_host_port() -> None:
@@ -68,10 +34,10 @@ def test_parse_host_port() -> None:
 
 
 def test_frames_then_json_stats_and_exit_zero() -> None:
-    port = free_udp_port()
+    port = free_port()
     proc = listen("--udp", f"127.0.0.1:{port}", "--json", "--frames", "30", "--interval", "0.2")
     try:
-        wait_bound(port, proc)
+        wait_udp_bound(port, proc)
         tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         tx.sendto(b"\x00" * 10, ("127.0.0.1", port))  # first: read before the 30th frame
         frames = make_frames(31)
@@ -91,10 +57,10 @@ def test_frames_then_json_stats_and_exit_zero() -> None:
 
 
 def test_ctrl_c_ends_cleanly_with_a_summary() -> None:
-    port = free_udp_port()
+    port = free_port()
     proc = listen("--udp", f"127.0.0.1:{port}")
     try:
-        wait_bound(port, proc)
+        wait_udp_bound(port, proc)
         tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         for p in packets(make_frames(5)):
             tx.sendto(p, ("127.0.0.1", port))
