@@ -64,6 +64,14 @@ def as_frames(frames: np.ndarray | np.void) -> np.ndarray:
     return arr.reshape(-1) if arr.ndim != 1 else arr
 
 
+def check_out(out: np.ndarray, count: int) -> None:
+    """A decoder's ``out`` argument: a 1-d FRAME_DTYPE array with room for ``count`` frames."""
+    if out.dtype != FRAME_DTYPE or out.ndim != 1:
+        raise TypeError("out must be a 1-d FRAME_DTYPE array")
+    if len(out) < count:
+        raise ValueError(f"out holds {len(out)} frames, the data holds {count}")
+
+
 def concat(batches: Iterable[np.ndarray]) -> np.ndarray:
     parts = [as_frames(b) for b in batches]
     return np.concatenate(parts) if parts else np.empty(0, dtype=FRAME_DTYPE)
@@ -97,6 +105,7 @@ __all__ = [
     "LOST_UNKNOWN",
     "QUANTITIES",
     "as_frames",
+    "check_out",
     "concat",
     "empty_frames",
     "lost_rate",

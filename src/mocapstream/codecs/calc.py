@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..record import FLOAT_FIELDS, FRAME_DTYPE, LOST_UNKNOWN, as_frames
+from ..record import FLOAT_FIELDS, FRAME_DTYPE, LOST_UNKNOWN, as_frames, check_out
 from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
 from .errors import (
     BadDataCount,
@@ -535,10 +535,7 @@ def decode_into(
             return 1
     frames = _scan(data, skeleton)
     k = len(frames)
-    if out.dtype != FRAME_DTYPE or out.ndim != 1:
-        raise TypeError("out must be a 1-d FRAME_DTYPE array")
-    if len(out) < k:
-        raise ValueError(f"out holds {len(out)} frames, the data holds {k}")
+    check_out(out, k)
     if not out.flags.c_contiguous:
         tmp = np.empty(k, FRAME_DTYPE)
         decode_into(data, tmp, recv_mono_ns=recv_mono_ns, recv_wall_ns=recv_wall_ns,

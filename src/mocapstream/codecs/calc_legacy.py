@@ -15,7 +15,7 @@ from collections import namedtuple
 
 import numpy as np
 
-from ..record import FRAME_DTYPE, as_frames
+from ..record import FRAME_DTYPE, as_frames, check_out
 from ..skeleton import LEGACY, N_SEGMENTS, Skeleton
 from .calc import (
     _FIELD_BASE,
@@ -206,10 +206,7 @@ def decode_into(
         data = bytes(data)
     frames = _scan(data)
     k = len(frames)
-    if out.dtype != FRAME_DTYPE or out.ndim != 1:
-        raise TypeError("out must be a 1-d FRAME_DTYPE array")
-    if len(out) < k:
-        raise ValueError(f"out holds {len(out)} frames, the data holds {k}")
+    check_out(out, k)
     if not out.flags.c_contiguous:
         tmp = np.empty(k, FRAME_DTYPE)
         decode_into(data, tmp, recv_mono_ns=recv_mono_ns, recv_wall_ns=recv_wall_ns,

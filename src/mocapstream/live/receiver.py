@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from ..codecs import calc_batch
-from ..codecs.calc_batch import CalcBatch, decode_rows
+from ..codecs.calc_batch import CalcBatch, decode_rows, is_full_pns
 from ..codecs.errors import DecodeError
 from ..errors import MocapstreamError
 from ..framenumbers import REORDER_WINDOW, RESTART_JUMP
@@ -341,14 +341,7 @@ class Receiver:
         try:
             if n == _FULL_BYTES:
                 h = _PEEK(buf, 0)
-                if (
-                    h[0] == _START
-                    and h[7] == _END
-                    and h[2] == _FULL_PAYLOAD
-                    and h[1] >= 2
-                    and h[5] == 1
-                    and h[6] == _FULL_MASK
-                ):
+                if is_full_pns(h, n):
                     if self._batch.add(buf, h[3], h[4], recv_mono_ns, recv_wall_ns):
                         self._decode_batch()
                     return
@@ -411,6 +404,7 @@ class Receiver:
             nbytes += n
             if n == _FULL_BYTES:
                 h = peek(buf, 0)
+                # calc_batch.is_full_pns, inlined: this loop runs once per datagram
                 if (
                     h[0] == _START
                     and h[7] == _END
