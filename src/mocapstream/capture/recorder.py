@@ -34,6 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..errors import MocapstreamError
+from .output import StagedOutputs, split_name
 
 log = logging.getLogger("mocapstream.record")
 
@@ -54,17 +55,9 @@ class Sink(Protocol):
     def files(self) -> dict[int, str]: ...
 
 
-def _suffix(path: Path) -> tuple[str, str]:
-    name = path.name
-    for ext in (".csv.gz", ".csv", ".mcap"):
-        if name.lower().endswith(ext):
-            return name[: -len(ext)], name[-len(ext) :]
-    return path.stem, path.suffix
-
-
 def output_format(path: str | os.PathLike[str]) -> str:
     """``"csv"`` (``.csv``, ``.csv.gz``) or ``"mcap"`` from the file name."""
-    _, ext = _suffix(Path(path))
+    _, ext = split_name(Path(path))
     if ext.lower() in (".csv", ".csv.gz"):
         return "csv"
     if ext.lower() == ".mcap":
@@ -74,7 +67,7 @@ def output_format(path: str | os.PathLike[str]) -> str:
 
 def avatar_path(out: Path, avatar: int) -> Path:
     """Where CSV recording puts an avatar other than the first one seen."""
-    stem, ext = _suffix(out)
+    stem, ext = split_name(out)
     return out.with_name(f"{stem}.avatar{int(avatar)}{ext}")
 
 
@@ -115,12 +108,21 @@ class McapSink:
 
 
 class CsvSink:
+    """With ``staging``, each file is written under a working name and ``staging.commit()``
+    moves them into place (``convert``); without, files are written where they belong."""
+
     def __init__(
-        self, out: str | os.PathLike[str], *, overwrite: bool = False, skeleton: Any = None
+        self,
+        out: str | os.PathLike[str],
+        *,
+        overwrite: bool = False,
+        skeleton: Any = None,
+        staging: StagedOutputs | None = None,
     ) -> None:
         self.out = Path(out)
         self.overwrite = overwrite
         self.skeleton = skeleton or "axis-studio"
+        self.staging = staging
         if self.out.exists() and not overwrite:
             raise FileExistsError(f"{self.out} exists (pass --overwrite to replace it)")
         self._writers: dict[int, Any] = {}
@@ -130,10 +132,13 @@ class CsvSink:
         from .csv import CsvWriter
 
         path = self.out if not self._paths else avatar_path(self.out, avatar)
+        target, overwrite = path, self.overwrite
+        if self.staging is not None:
+            target, overwrite = self.staging.stage(path), True  # a new empty working file
         try:
             # gzip level 1: 4x faster than the default 6 (5.9k against 1.4k frames/s here) for
             # files about 25 % larger; a recorder must keep up in real time
-            w = CsvWriter(path, overwrite=self.overwrite, skeleton=self.skeleton, compresslevel=1)
+            w = CsvWriter(target, overwrite=overwrite, skeleton=self.skeleton, compresslevel=1)
         except FileExistsError:
             raise FileExistsError(f"{path} exists (pass --overwrite to replace it)") from None
         self._paths[avatar] = path
@@ -412,6 +417,7 @@ def source_summary(stats: Mapping[str, Any]) -> dict:
         rx = stats.get("receiver", {})
         return {
             "gaps": sum(p["gaps"] for p in per.values()),
+            "kernel_drops": (rx.get("udp") or {}).get("kernel_drops"),
             "malformed": rx.get("malformed_total", 0),
             "malformed_by_kind": rx.get("malformed", {}),
             "per_avatar": per,

@@ -8,6 +8,7 @@ layout; ``--avatar`` sets it for the MCAP channel.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -111,15 +112,21 @@ def convert(
     rate_hz: float = 60.0,
     progress: Progress | None = None,
 ) -> dict:
-    """Convert ``src`` to ``dst`` by their extensions; returns a summary dict."""
+    """Convert ``src`` to ``dst`` by their extensions; returns a summary dict.
+
+    The output appears only when complete (``capture.output.StagedOutputs``): a failure or an
+    interruption leaves no output, and an existing ``dst`` stays as it was.
+    """
+    from mocapstream.capture.output import StagedOutputs, check_output
     from mocapstream.capture.recorder import CsvSink
 
     if Path(src).resolve() == Path(dst).resolve():
         raise ValueError("input and output are the same file")
+    out_kind = _kind(dst)
     batches, estimate, cap = _batches(src, avatar)
+    check_output(dst, overwrite=overwrite)  # before converting anything: the error names dst
     if progress is not None:
         progress.total = estimate
-    out_kind = _kind(dst)
     per_avatar: dict[int, int] = {}
     metadata: dict[str, str] = {"converted_from": os.path.basename(src)}
     if cap is not None:
@@ -127,24 +134,23 @@ def convert(
         first = next(batches, None)
         metadata.update({f"source.{k}": v for k, v in cap.session.items()})
         batches = _chain(first, batches)
-    if out_kind == "mcap":
-        from mocapstream.capture.mcap import McapWriter
-
-        # frames without receive times (a dataset CSV) get log times spaced at ``rate_hz``
-        try:
-            sink: Any = McapWriter(
-                dst, metadata=metadata, overwrite=overwrite, fallback_rate_hz=rate_hz
-            )
-        except FileExistsError:  # the same words as a CSV output (and ``record``) has
-            raise FileExistsError(f"{dst} exists (pass --overwrite to replace it)") from None
-        if cap is not None:
-            for ch in cap.channels.values():
-                if ch.avatar is not None and ch.name:
-                    sink.set_name(ch.avatar, ch.name)
-    else:
-        sink = CsvSink(dst, overwrite=overwrite)
+    staging = StagedOutputs(overwrite=overwrite)
+    sink: Any = None
     n = 0
     try:
+        if out_kind == "mcap":
+            from mocapstream.capture.mcap import McapWriter
+
+            # frames without receive times (a dataset CSV) get log times spaced at ``rate_hz``
+            sink = McapWriter(
+                staging.stage(dst), metadata=metadata, overwrite=True, fallback_rate_hz=rate_hz
+            )
+            if cap is not None:
+                for ch in cap.channels.values():
+                    if ch.avatar is not None and ch.name:
+                        sink.set_name(ch.avatar, ch.name)
+        else:
+            sink = CsvSink(dst, overwrite=overwrite, staging=staging)
         for b in batches:
             sink.write(b)
             n += len(b)
@@ -152,7 +158,6 @@ def convert(
                 per_avatar[int(a)] = per_avatar.get(int(a), 0) + int(c)
             if progress is not None:
                 progress.update(len(b))
-    finally:
         summary = {
             "input": src,
             "output": dst,
@@ -160,6 +165,13 @@ def convert(
             "per_avatar": {str(a): c for a, c in sorted(per_avatar.items())},
         }
         sink.close(summary)
+        staging.commit()
+    except BaseException:  # failed or interrupted (Ctrl-C, SIGTERM): leave no output
+        if sink is not None:
+            with contextlib.suppress(Exception):
+                sink.close({"frames": n, "stop_reason": "failed"})
+        staging.abort()
+        raise
     if out_kind == "csv":
         summary["files"] = {str(a): p for a, p in sink.files().items()}
     else:
@@ -175,7 +187,12 @@ def _chain(first: np.ndarray | None, rest: Iterator[np.ndarray]) -> Iterator[np.
     yield from rest
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def run(args: argparse.Namespace) -> int:
+    import signal
     import warnings
 
     from mocapstream.capture.csv import TornRowWarning
@@ -184,6 +201,7 @@ def run(args: argparse.Namespace) -> int:
 
     enabled = args.progress or sys.stderr.isatty()
     bar = Progress(None, sys.stderr, enabled)
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM cleans up as Ctrl-C does
     try:
         with warnings.catch_warnings(record=True) as seen:
             warnings.simplefilter("always", McapNotClosedWarning)
@@ -196,11 +214,18 @@ def run(args: argparse.Namespace) -> int:
                 rate_hz=args.rate,
                 progress=bar,
             )
-    except (FileExistsError, FileNotFoundError, ValueError, MocapstreamError) as exc:
+    except KeyboardInterrupt:
+        if bar.done:
+            bar.close()
+        print(f"mocapstream convert: interrupted; {args.output} not written", file=sys.stderr)
+        return 130
+    except (OSError, ValueError, MocapstreamError) as exc:
         if bar.done:
             bar.close()
         print(f"mocapstream convert: {exc}", file=sys.stderr)
         return 2
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     bar.close()
     for w in seen:
         print(f"mocapstream convert: warning: {w.message}", file=sys.stderr)

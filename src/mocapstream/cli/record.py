@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import os
 import sys
 from typing import Any
 
@@ -105,6 +103,7 @@ async def _main(args: argparse.Namespace) -> int:
     import asyncio
 
     from mocapstream import __version__
+    from mocapstream.capture.output import OutputError, check_output
     from mocapstream.capture.recorder import (
         open_sink,
         output_format,
@@ -115,7 +114,9 @@ async def _main(args: argparse.Namespace) -> int:
 
     try:
         kind = output_format(args.out)
-    except ValueError as exc:
+        # before the source opens: an output we cannot write is said first, naming it
+        check_output(args.out, overwrite=args.overwrite)
+    except (ValueError, FileExistsError, OutputError) as exc:
         print(f"mocapstream record: {exc}", file=sys.stderr)
         return 2
     if args.flush_interval <= 0 or args.flush_interval > 1.0:
@@ -137,21 +138,19 @@ async def _main(args: argparse.Namespace) -> int:
     stop = asyncio.Event()
     install_stop_signals(stop)
 
-    stats_of: list[Any] = [dict]  # the source's stats(), once it exists
-    try:
-        sink = open_sink(
-            args.out,
-            overwrite=args.overwrite,
-            metadata=session,
-            names=lambda: source_names(stats_of[0]()),
-            skeleton=args.skeleton,
-        )
-    except FileExistsError as exc:
-        print(f"mocapstream record: {exc}", file=sys.stderr)
-        return 2
-
     async def go(source: Any, stats: Any) -> dict:
-        stats_of[0] = stats
+        # The source is open (a socket bound, a subscription connected): only now may an
+        # existing file be replaced. Frames that arrived meanwhile wait in the subscription.
+        try:
+            sink = open_sink(
+                args.out,
+                overwrite=args.overwrite,
+                metadata=session,
+                names=lambda: source_names(stats()),
+                skeleton=args.skeleton,
+            )
+        except OSError as exc:
+            raise OutputError(f"{args.out}: cannot write ({exc.strerror or exc})") from exc
         print(f"mocapstream record: {label} -> {args.out}", file=sys.stderr, flush=True)
         return await record(
             source,
@@ -163,38 +162,42 @@ async def _main(args: argparse.Namespace) -> int:
             summary_extra=lambda: source_summary(stats()),
         )
 
-    try:
-        if getattr(args, "zmq", None):
-            from mocapstream.zmq import subscribe
+    if getattr(args, "zmq", None):
+        from mocapstream.zmq import subscribe
 
-            async with subscribe(args.zmq) as sub:
-                summary = await go(sub, sub.stats)
-        else:
-            from mocapstream import Receiver
-            from mocapstream.capture.pose_records import FrameRecords
+        async with subscribe(args.zmq) as sub:
+            summary = await go(sub, sub.stats)
+    else:
+        from mocapstream import Receiver
+        from mocapstream.capture.pose_records import FrameRecords
 
-            rx = Receiver(**receiver_kwargs(args))
-            # subscribed before the socket opens: the recording starts with the first frame
-            sub = FrameRecords(
-                rx.subscribe(policy="block"),
-                skeleton=args.skeleton,
-                rotation_order=args.rotation_order,
-            )
-            async with rx:
-                summary = await go(sub, rx.stats)
-    except BaseException:
-        if stats_of[0] is dict:  # never started: remove the empty capture again
-            sink.close({"frames_written": 0, "stop_reason": "failed to start"})
-            for path in {*sink.files().values(), str(getattr(sink, "path", ""))} - {""}:
-                with contextlib.suppress(OSError):
-                    os.unlink(path)
-        raise
+        rx = Receiver(**receiver_kwargs(args))
+        # subscribed before the socket opens: the recording starts with the first frame
+        sub = FrameRecords(
+            rx.subscribe(policy="block"),
+            skeleton=args.skeleton,
+            rotation_order=args.rotation_order,
+        )
+        try:
+            try:
+                await rx.start()
+            except OSError as exc:  # address in use, cannot resolve, ...: nothing was written
+                raise SourceError(f"cannot receive from {label}: {exc}") from exc
+            summary = await go(sub, rx.stats)
+        finally:
+            await rx.close()
     summary = {"out": args.out, "format": kind, "source": label, **summary}
+    losses = ("gaps", "skipped_by_receiver", "dropped_by_zeromq")
+    summary["complete"] = not any(summary.get(k) for k in losses)
     if args.json:
         print(json.dumps(summary), flush=True)
     else:
         print(_human(summary), file=sys.stderr)
     return 1 if summary.get("skipped_by_receiver") else 0
+
+
+class SourceError(Exception):
+    """The source could not be opened; the output was not touched."""
 
 
 def _human(s: dict) -> str:
@@ -209,19 +212,55 @@ def _human(s: dict) -> str:
             f"  avatar {a}{name}: {p.get('frames', 0)} frames, gaps {p.get('gaps', 0)}"
             + (f" -> {p['file']}" if p.get("file") else "")
         )
+    lines.extend(loss_words(s))
     return "\n".join(lines)
 
 
+def loss_words(s: dict) -> list[str]:
+    """What was lost before (or by) the recorder, in words: numbers alone are easy to miss."""
+    out = []
+    gaps = int(s.get("gaps") or 0)
+    if gaps:
+        where = "lost on the way or never sent"
+        drops = s.get("kernel_drops")
+        if drops:
+            where = (
+                f"the kernel dropped {drops:,} datagrams because the socket's receive buffer "
+                "was full: the receiving machine did not keep up"
+            )
+        out.append(
+            f"INCOMPLETE: {gaps:,} frames never reached the recorder (gaps in the sender's frame "
+            f"numbers; {where}). The file holds every frame that arrived."
+        )
+    zmq_dropped = int(s.get("dropped_by_zeromq") or 0)
+    if zmq_dropped:
+        out.append(
+            f"INCOMPLETE: the ZeroMQ publisher dropped {zmq_dropped:,} frames for this "
+            "subscriber (it fell behind the high-water mark)."
+        )
+    skipped = int(s.get("skipped_by_receiver") or 0)
+    if skipped:
+        out.append(
+            f"INCOMPLETE: {skipped:,} frames arrived but the disk did not keep up and the receiver "
+            "had to skip them."
+        )
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
+    from mocapstream.capture.output import OutputError
     from mocapstream.errors import MocapstreamError
     from mocapstream.live import run as run_loop
 
     try:
         return run_loop(_main(args))
+    except (SourceError, OutputError) as exc:  # nothing was recorded
+        print(f"mocapstream record: {exc}", file=sys.stderr)
+        return 2
     except MocapstreamError as exc:  # the writer failed (disk full, ...)
         print(f"mocapstream record: {exc}", file=sys.stderr)
         return 1
-    except OSError as exc:  # the source: address in use, cannot resolve, ...
+    except OSError as exc:  # the ZeroMQ source, or anything else the OS refused
         print(
             f"mocapstream record: cannot receive from {source_label(args)}: {exc}", file=sys.stderr
         )

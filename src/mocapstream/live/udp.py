@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import ipaddress
 import logging
+import os
 import socket
 import struct
 import sys
@@ -130,6 +131,30 @@ def open_udp_socket(
         "rcvbuf_granted": granted,
     }
     return sock, info
+
+
+def kernel_drops(sock: socket.socket) -> int | None:
+    """Datagrams the kernel dropped for ``sock`` because its receive buffer was full.
+
+    Linux counts them per socket in ``/proc/net/udp`` (and ``udp6``), found by the socket's
+    inode; None where that is not available. This is the loss a receiver cannot see in frame
+    numbers alone: it says *where* the missing frames went.
+    """
+    try:
+        inode = str(os.fstat(sock.fileno()).st_ino)
+    except OSError:
+        return None
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(table, encoding="ascii") as f:
+                next(f, None)  # the column titles
+                for line in f:
+                    cols = line.split()
+                    if len(cols) >= 13 and cols[9] == inode:
+                        return int(cols[12])
+        except (OSError, ValueError):
+            continue
+    return None
 
 
 class UdpTransport:
@@ -290,7 +315,15 @@ class UdpTransport:
             "filtered": self.filtered,
             "batches": self.batches,
             "socket_errors": self.socket_errors,
+            "kernel_drops": None if self._sock is None else kernel_drops(self._sock),
         }
 
 
-__all__ = ["DEFAULT_PORT", "DEFAULT_RCVBUF", "UdpTransport", "is_multicast", "open_udp_socket"]
+__all__ = [
+    "DEFAULT_PORT",
+    "DEFAULT_RCVBUF",
+    "UdpTransport",
+    "is_multicast",
+    "kernel_drops",
+    "open_udp_socket",
+]
