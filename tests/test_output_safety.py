@@ -302,3 +302,15 @@ def test_record_json_carries_the_loss_counts(tmp_path) -> None:
     assert summary["frames_written"] == 95
     assert summary["gaps"] == 4 and summary["complete"] is False  # 99 is not known missing
     assert summary["kernel_drops"] in (0, None)
+
+
+def test_loss_words_say_where_frames_went() -> None:
+    from mocapstream.cli.record import loss_words
+
+    assert loss_words({"gaps": 0, "skipped_by_receiver": 0}) == []
+    words = loss_words({"gaps": 1500, "kernel_drops": 1480, "dropped_by_zeromq": 0})
+    assert len(words) == 1 and "1,500 frames never reached" in words[0]
+    assert "kernel dropped 1,480 datagrams" in words[0]
+    words = loss_words({"gaps": 7, "dropped_by_zeromq": 7, "skipped_by_receiver": 3})
+    assert [w.split(":")[0] for w in words] == ["INCOMPLETE"] * 3
+    assert "publisher dropped 7 frames" in words[1] and "3 frames arrived" in words[2]
