@@ -120,10 +120,10 @@ def test_view_formats_the_numbers() -> None:
 
 def test_live_view_refreshes_in_place_on_a_tty_only() -> None:
     tty = io.StringIO()
-    view = LiveView(tty, tty=True)
+    view = LiveView(tty, tty=True, background=False)
     view.update(STATS)
     view.update(STATS)
     assert tty.getvalue().count("\x1b[4F") == 1  # moved up over the 4 lines drawn before
     pipe = io.StringIO()
-    LiveView(pipe, tty=False).update(STATS)
+    LiveView(pipe, tty=False, background=False).update(STATS)
     assert "\x1b" not in pipe.getvalue() and pipe.getvalue().count("\n") == 1

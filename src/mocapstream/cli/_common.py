@@ -54,11 +54,24 @@ def host_port_type(default_host: str = "0.0.0.0") -> Any:
     return parse
 
 
-def live_view(out: Any = None, *, json_lines: bool = False, title: str | None = None) -> Any:
-    """A ``mocapstream.live.view.LiveView``: ``.update(stats)`` once a second, ``.final(stats)``."""
+def live_view(out: Any = None, *, json_lines: bool = False, title: str | None = None,
+              on_broken: Any = None) -> Any:
+    """A ``mocapstream.live.view.LiveView``: ``.update(stats)`` once a second, ``.final(stats)``;
+    written by a thread, so a consumer that stops reading drops view lines, never frames."""
     from ..live.view import LiveView
 
-    return LiveView(out, json_lines=json_lines, title=title)
+    return LiveView(out, json_lines=json_lines, title=title, on_broken=on_broken)
 
 
-__all__ = ["AddressError", "host_port_type", "live_view", "parse_host_port"]
+def report_output(command: str, view: Any, *, what: str = "stdout") -> None:
+    """Say on stderr what the view could not write (dropped lines, an undelivered summary)."""
+    import sys
+
+    from ..live.output import write_bounded
+    from ..live.view import output_report
+
+    for note in output_report(view, what=what):
+        write_bounded(sys.stderr, f"mocapstream {command}: {note}\n")
+
+
+__all__ = ["AddressError", "host_port_type", "live_view", "parse_host_port", "report_output"]

@@ -59,6 +59,7 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
 
     from ..live import Receiver
     from ..live.view import LiveView
+    from ._common import report_output
 
     rx = Receiver(
         udp=udp,
@@ -87,7 +88,9 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
     waiters = []
     if args.frames:
         waiters.append(asyncio.ensure_future(rx.wait_for_frames(args.frames)))
-    view = LiveView(json_lines=args.json, title="mocapstream listen")
+    # off the loop: a stdout nobody reads drops view lines, never frames; its reader gone: stop
+    view = LiveView(json_lines=args.json, title="mocapstream listen",
+                    on_broken=lambda: loop.call_soon_threadsafe(stop.set))
     start = loop.time()
     try:
         while not stop.is_set():
@@ -113,6 +116,7 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.remove_signal_handler(sig)
     view.final(stats)
+    report_output("listen", view)
     return 0
 
 

@@ -3,14 +3,18 @@ otherwise, or one JSON line per update. Shared by ``mocapstream listen`` and the
 that show a live stream (``demo``, ``subscribe``, ``publish``).
 
 Input is the dict ``Receiver.stats()`` returns (stream keys may be ints or, after a JSON round
-trip, strings); nothing here touches sockets.
+trip, strings); nothing here touches sockets. The writing is done off the caller's thread
+(``mocapstream.live.output.LineWriter``): a receiver never waits for its own output.
 """
 
 from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
 from typing import Any, TextIO
+
+from .output import FINAL_TIMEOUT_S, LineWriter
 
 _CLEAR_LINE = "\x1b[K"
 
@@ -120,7 +124,15 @@ def format_plain(stats: dict) -> str:
 
 
 class LiveView:
-    """Writes successive stats: in place on a TTY, a plain line otherwise, JSON when asked."""
+    """Writes successive stats: in place on a TTY, a plain line otherwise, JSON when asked.
+
+    The writing is done by a ``LineWriter`` thread (``background=True``, the default): an update
+    never blocks the caller, which is a receiver's event loop. An update the output cannot take
+    now is dropped and counted (``dropped``); every update that does get through carries the
+    count so far (``output_lines_dropped`` in JSON, words in the other forms). ``final`` waits,
+    at most ``timeout`` seconds, until the summary is written. ``background=False`` writes
+    synchronously (for tests and callers that own their thread).
+    """
 
     def __init__(
         self,
@@ -129,37 +141,101 @@ class LiveView:
         json_lines: bool = False,
         tty: bool | None = None,
         title: str | None = None,
+        background: bool = True,
+        on_broken: Callable[[], Any] | None = None,
     ) -> None:
         self.out = out or sys.stdout
         self.json_lines = json_lines
         self.tty = self.out.isatty() if tty is None else tty
         self.title = title
+        self.writer = LineWriter(self.out, on_broken=on_broken) if background else None
+        self.final_written: bool | None = None  # set by final()/close()
         self._drawn = 0
 
-    def update(self, stats: dict) -> None:
-        out = self.out
+    @property
+    def dropped(self) -> int:
+        """Updates not written because the output was not keeping up (or went away)."""
+        return self.writer.dropped if self.writer is not None else 0
+
+    @property
+    def broken(self) -> bool:
+        """The output went away (the reader of a pipe exited)."""
+        return self.writer is not None and self.writer.broken
+
+    def _text(self, stats: dict, *, table: bool = False) -> tuple[str, int]:
+        """What one update writes, and how many lines it draws on a TTY."""
+        dropped = self.dropped
         if self.json_lines:
-            out.write(json.dumps(stats, separators=(",", ":"), default=str) + "\n")
-        elif self.tty:
+            stats = {**stats, "output_lines_dropped": dropped}
+            return json.dumps(stats, separators=(",", ":"), default=str) + "\n", 0
+        if self.tty or table:
             lines = format_view(stats, title=self.title)
+            if dropped:
+                lines.append(f"output: {dropped} view updates dropped (output not keeping up)")
+            if not self.tty:
+                return "\n".join(lines) + "\n", 0
+            text = ""
             if self._drawn:
-                out.write(f"\x1b[{self._drawn}F")  # to the start of the first drawn line
-            out.write("".join(line + _CLEAR_LINE + "\n" for line in lines))
+                text += f"\x1b[{self._drawn}F"  # to the start of the first drawn line
+            text += "".join(line + _CLEAR_LINE + "\n" for line in lines)
             if self._drawn > len(lines):  # clear what the last, longer view left behind
-                out.write((_CLEAR_LINE + "\n") * (self._drawn - len(lines)))
-                out.write(f"\x1b[{self._drawn - len(lines)}F")
-            self._drawn = len(lines)
-        else:
-            out.write(format_plain(stats) + "\n")
-        out.flush()
+                text += (_CLEAR_LINE + "\n") * (self._drawn - len(lines))
+                text += f"\x1b[{self._drawn - len(lines)}F"
+            return text, len(lines)
+        line = format_plain(stats)
+        if dropped:
+            line += f" | output lines dropped {dropped}"
+        return line + "\n", 0
 
-    def final(self, stats: dict) -> None:
-        """The last update; on a pipe, the whole table once (a readable end-of-run summary)."""
-        if self.json_lines or self.tty:
-            self.update(stats)
-        else:
-            self.out.write("\n".join(format_view(stats, title=self.title)) + "\n")
+    def update(self, stats: dict) -> None:
+        text, drawn = self._text(stats)
+        if self.writer is None:
+            self.out.write(text)
             self.out.flush()
+        elif not self.writer.write(text):
+            return  # dropped: the screen still shows the last view that was queued
+        if self.tty:
+            self._drawn = drawn
+
+    def final(self, stats: dict, *, then: str = "", timeout: float = FINAL_TIMEOUT_S) -> bool:
+        """The last update; on a pipe, the whole table once (a readable end-of-run summary),
+        followed by ``then``. Waits at most ``timeout`` s for it to be written; True if it was."""
+        text, _ = self._text(stats, table=not self.json_lines)
+        return self.close(text + then, timeout=timeout)
+
+    def close(self, text: str = "", *, timeout: float = FINAL_TIMEOUT_S) -> bool:
+        """Write ``text`` (if any) and stop, waiting at most ``timeout`` s; True when written."""
+        if self.writer is None:
+            if text:
+                self.out.write(text)
+                self.out.flush()
+            self.final_written = True
+        else:
+            self.final_written = self.writer.close(text or None, timeout=timeout)
+        return self.final_written
 
 
-__all__ = ["HEADER", "LiveView", "format_plain", "format_view", "source_line", "stream_line"]
+def output_report(view: LiveView | None, *, what: str = "stdout",
+                  timeout: float = FINAL_TIMEOUT_S) -> list[str]:
+    """What the user should be told on stderr about the view's output, one message a line:
+    updates dropped because ``what`` was not read fast enough, a final summary not written."""
+    if view is None or view.broken:
+        return []  # the reader went away: nobody is waiting for those lines
+    notes = []
+    if view.final_written is False:
+        notes.append(f"final summary not written: {what} not drained within {timeout:g} s")
+    if view.dropped:
+        notes.append(f"{view.dropped} output lines dropped: {what} was not read fast enough "
+                     "(frames are never dropped for output)")
+    return notes
+
+
+__all__ = [
+    "HEADER",
+    "LiveView",
+    "format_plain",
+    "format_view",
+    "output_report",
+    "source_line",
+    "stream_line",
+]
