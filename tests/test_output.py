@@ -243,3 +243,24 @@ def test_listen_with_a_stdout_nobody_reads_receives_every_frame() -> None:
     assert counts == sorted(counts)
     assert f"{final['output_lines_dropped']} output lines dropped: stdout" in err
     assert "Traceback" not in err
+
+
+def test_listen_stops_quietly_when_its_reader_goes_away() -> None:
+    """``listen --json | head -1``: the view is listen's product, so a reader gone ends it
+    (status 0, nothing on stderr), as a pipeline expects."""
+    port = free_port()
+    r, wfd = os.pipe()
+    os.close(r)
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "mocapstream", "listen", "--udp", f"127.0.0.1:{port}",
+             "--json", "--interval", "0.05"],
+            stdout=wfd, stderr=subprocess.PIPE, text=True, env=ENV,
+        )
+    finally:
+        os.close(wfd)
+    try:
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0 and err == ""

@@ -102,6 +102,7 @@ async def _main(args: argparse.Namespace) -> int:
     from ..errors import MocapstreamError
     from ..fixtures import path as fixture_path
     from ..live import Receiver
+    from ..live.output import write_bounded
     from ..live.view import LiveView
     from ..replay import ReplayServer
     from ..skeleton import AXIS_STUDIO
@@ -154,11 +155,15 @@ async def _main(args: argparse.Namespace) -> int:
         await rx.close()
     result = summarize(replay, stats, AXIS_STUDIO.names)
     if args.json:
-        print(json.dumps({**result, "replay": replay, "receiver": stats}, default=str))
+        write_bounded(sys.stdout, json.dumps({**result, "replay": replay, "receiver": stats},
+                                             default=str) + "\n")
     else:
+        from ._common import report_output
+
         assert view is not None
-        view.final(stats)
-        print(format_result(result, where=f"UDP {host}:{port} (loopback)", capture=label))
+        view.final(stats, then=format_result(result, where=f"UDP {host}:{port} (loopback)",
+                                             capture=label) + "\n")
+        report_output("demo", view)
     return 0 if result["ok"] else 1
 
 

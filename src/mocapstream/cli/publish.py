@@ -46,9 +46,10 @@ async def _main(args: argparse.Namespace) -> int:
 
     from mocapstream import Receiver
     from mocapstream.capture.recorder import source_names
+    from mocapstream.live.output import write_bounded
     from mocapstream.zmq import DEFAULT_HWM, Publisher
 
-    from ._common import live_view
+    from ._common import live_view, report_output
 
     try:
         pub = Publisher(
@@ -68,6 +69,7 @@ async def _main(args: argparse.Namespace) -> int:
     deadline = None if args.duration is None else started + args.duration
     names: dict[int, str] = {}
     errors: list[BaseException] = []
+    view = None
     try:
         rx = Receiver(**receiver_kwargs(args))
         done = asyncio.Event()
@@ -124,14 +126,20 @@ async def _main(args: argparse.Namespace) -> int:
                     view.update({**stats, "published": pub.stats()})
                 last_sent = pub.frames_sent
             remove()
-            final = {"published": pub.stats(), **rx.stats()}
+            dropped = {"output_lines_dropped": view.dropped} if view is not None else {}
+            final = {"published": pub.stats(), **rx.stats(), **dropped}
     finally:
         pub.close()
+    # the stats go out through the view's thread; the final line waits, at most FINAL_TIMEOUT_S
+    text = json.dumps(final, default=str) + "\n" if args.json and not errors else ""
+    if view is not None:
+        view.close(text)
+        report_output("publish", view, what="stdout" if args.json else "stderr")
+    elif text:
+        write_bounded(sys.stdout, text)
     if errors:
         print(f"mocapstream publish: publishing failed: {errors[0]}", file=sys.stderr)
         return 1
-    if args.json:
-        print(json.dumps(final, default=str), flush=True)
     return 0
 
 

@@ -63,14 +63,17 @@ async def _main(args: argparse.Namespace) -> int:
 
     from mocapstream.zmq import EnvelopeVersionError, subscribe
 
-    from ._common import live_view
+    from ._common import live_view, report_output
     from .record import install_stop_signals
 
     stop = asyncio.Event()
     install_stop_signals(stop)
     started = time.monotonic()
     deadline = None if args.duration is None else started + args.duration
-    view = live_view(sys.stdout if args.json else sys.stderr, json_lines=args.json)
+    loop = asyncio.get_running_loop()
+    # written off the loop (a slow reader drops view lines, never frames); its reader gone: stop
+    view = live_view(sys.stdout if args.json else sys.stderr, json_lines=args.json,
+                     on_broken=lambda: loop.call_soon_threadsafe(stop.set))
     total = 0
     last: dict[str, int] = {}
     last_t = started
@@ -107,7 +110,9 @@ async def _main(args: argparse.Namespace) -> int:
         except EnvelopeVersionError as exc:
             print(f"mocapstream subscribe: {exc}", file=sys.stderr)
             return 3
-        view.final(snapshot())
+        last_stats = snapshot()
+    view.final(last_stats)
+    report_output("subscribe", view, what="stdout" if args.json else "stderr")
     return 0
 
 
