@@ -34,7 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..errors import MocapstreamError
-from .output import StagedOutputs, split_name
+from .output_files import StagedOutputs, split_name
 
 log = logging.getLogger("mocapstream.record")
 

@@ -67,7 +67,7 @@ def report_output(command: str, view: Any, *, what: str = "stdout") -> None:
     """Say on stderr what the view could not write (dropped lines, an undelivered summary)."""
     import sys
 
-    from ..live.output import write_bounded
+    from ..live.line_writer import write_bounded
     from ..live.view import output_report
 
     for note in output_report(view, what=what):

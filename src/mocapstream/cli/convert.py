@@ -114,10 +114,10 @@ def convert(
 ) -> dict:
     """Convert ``src`` to ``dst`` by their extensions; returns a summary dict.
 
-    The output appears only when complete (``capture.output.StagedOutputs``): a failure or an
+    The output appears only when complete (``capture.output_files.StagedOutputs``): a failure or an
     interruption leaves no output, and an existing ``dst`` stays as it was.
     """
-    from mocapstream.capture.output import StagedOutputs, check_output
+    from mocapstream.capture.output_files import StagedOutputs, check_output
     from mocapstream.capture.recorder import CsvSink
 
     if Path(src).resolve() == Path(dst).resolve():

@@ -102,7 +102,7 @@ async def _main(args: argparse.Namespace) -> int:
     from ..errors import MocapstreamError
     from ..fixtures import path as fixture_path
     from ..live import Receiver
-    from ..live.output import write_bounded
+    from ..live.line_writer import write_bounded
     from ..live.view import LiveView
     from ..replay import ReplayServer
     from ..skeleton import AXIS_STUDIO

@@ -46,7 +46,7 @@ async def _main(args: argparse.Namespace) -> int:
 
     from mocapstream import Receiver
     from mocapstream.capture.recorder import source_names
-    from mocapstream.live.output import write_bounded
+    from mocapstream.live.line_writer import write_bounded
     from mocapstream.zmq import DEFAULT_HWM, Publisher
 
     from ._common import live_view, report_output

@@ -103,7 +103,7 @@ async def _main(args: argparse.Namespace) -> int:
     import asyncio
 
     from mocapstream import __version__
-    from mocapstream.capture.output import OutputError, check_output
+    from mocapstream.capture.output_files import OutputError, check_output
     from mocapstream.capture.recorder import (
         open_sink,
         output_format,
@@ -248,7 +248,7 @@ def loss_words(s: dict) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mocapstream.capture.output import OutputError
+    from mocapstream.capture.output_files import OutputError
     from mocapstream.errors import MocapstreamError
     from mocapstream.live import run as run_loop
 

@@ -4,7 +4,7 @@ that show a live stream (``demo``, ``subscribe``, ``publish``).
 
 Input is the dict ``Receiver.stats()`` returns (stream keys may be ints or, after a JSON round
 trip, strings); nothing here touches sockets. The writing is done off the caller's thread
-(``mocapstream.live.output.LineWriter``): a receiver never waits for its own output.
+(``mocapstream.live.line_writer.LineWriter``): a receiver never waits for its own output.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import sys
 from collections.abc import Callable
 from typing import Any, TextIO
 
-from .output import FINAL_TIMEOUT_S, LineWriter
+from .line_writer import FINAL_TIMEOUT_S, LineWriter
 
 _CLEAR_LINE = "\x1b[K"
 

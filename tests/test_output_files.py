@@ -18,7 +18,7 @@ import pytest
 from mocapstream.capture.csv import read_csv, write_csv
 from mocapstream.capture.csv_columns import header_line
 from mocapstream.capture.csv_text import format_rows
-from mocapstream.capture.output import OutputError, StagedOutputs, check_output
+from mocapstream.capture.output_files import OutputError, StagedOutputs, check_output
 from mocapstream.live.udp import kernel_drops
 
 from .cli_helpers import ENV, free_port, start, wait_udp_bound

@@ -16,7 +16,7 @@ import time
 
 import pytest
 
-from mocapstream.live.output import LineWriter
+from mocapstream.live.line_writer import LineWriter
 from mocapstream.live.view import LiveView, output_report
 
 from .cli_helpers import ENV, free_port, wait_udp_bound
