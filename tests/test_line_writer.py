@@ -264,3 +264,42 @@ def test_listen_stops_quietly_when_its_reader_goes_away() -> None:
     finally:
         proc.kill()
     assert proc.returncode == 0 and err == ""
+
+
+def test_log_records_never_wait_for_a_stuck_stderr() -> None:
+    import logging
+
+    from mocapstream.live.line_writer import LineLogHandler
+
+    out = BlockingFile()
+    handler = LineLogHandler(LineWriter(out, max_pending=3))
+    log = logging.getLogger("mocapstream.test-line-log")
+    log.addHandler(handler)
+    log.propagate = False
+    try:
+        log.warning("first")
+        assert out.entered.wait(30)  # the writer thread is stuck in write("first")
+        for i in range(10):
+            log.warning("kind %d", i)  # returns at once: 3 queued, 7 dropped
+        assert handler.writer.dropped == 7
+        out.release.set()
+        assert handler.writer.close(timeout=30)
+        assert out.texts == ["first\n", "kind 0\n", "kind 1\n", "kind 2\n"]
+    finally:
+        log.removeHandler(handler)
+
+
+def test_the_command_line_logs_through_the_writer_thread() -> None:
+    import logging
+
+    from mocapstream.cli import _log_off_the_loop
+    from mocapstream.live.line_writer import LineLogHandler
+
+    handler = _log_off_the_loop()
+    try:
+        assert isinstance(handler, LineLogHandler)
+        assert handler in logging.getLogger("mocapstream").handlers
+        assert handler.level == logging.WARNING
+    finally:
+        logging.getLogger("mocapstream").removeHandler(handler)
+        handler.writer.close(timeout=5)

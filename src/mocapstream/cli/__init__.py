@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 # command name -> module name, in the order ``--help`` lists them
 COMMANDS: dict[str, str] = {
@@ -53,15 +55,36 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Log lines queued for stderr before more are dropped (a burst of warnings fits).
+LOG_QUEUE = 256
+
+
+def _log_off_the_loop() -> Any:
+    """The library's warnings go to stderr from a writer thread (Python's default would write
+    them on the receiving loop, which a stderr pipe nobody reads would stall)."""
+    from mocapstream.live.line_writer import LineLogHandler, LineWriter
+
+    writer = LineWriter(sys.stderr, max_pending=LOG_QUEUE)
+    handler = LineLogHandler(writer, logging.WARNING)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    logger = logging.getLogger("mocapstream")
+    logger.addHandler(handler)
+    return handler
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "_run", None) is None:
         parser.print_help(sys.stderr)
         return 2
+    handler = _log_off_the_loop()
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:
         return 0
+    finally:
+        logging.getLogger("mocapstream").removeHandler(handler)
+        handler.writer.close(timeout=2.0)  # what is still queued, if stderr takes it

@@ -11,6 +11,7 @@ time, until the last text (the final summary) is written.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import queue
 import threading
@@ -168,9 +169,27 @@ class LineWriter:
                 self.on_broken()
 
 
+class LineLogHandler(logging.Handler):
+    """A logging handler that writes through a ``LineWriter``: a warning logged on the receiving
+    loop (a new kind of bad packet, say) never waits for a stderr nobody reads. Records that
+    cannot be queued are counted in ``writer.dropped``."""
+
+    def __init__(self, writer: LineWriter, level: int = logging.NOTSET) -> None:
+        super().__init__(level)
+        self.writer = writer
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = self.format(record)
+        except Exception:
+            self.handleError(record)
+            return
+        self.writer.write(text + "\n")
+
+
 def write_bounded(out: TextIO, text: str, *, timeout: float = FINAL_TIMEOUT_S) -> bool:
     """Write ``text`` to ``out``, waiting at most ``timeout`` seconds; True when written."""
     return LineWriter(out).close(text, timeout=timeout)
 
 
-__all__ = ["FINAL_TIMEOUT_S", "MAX_PENDING", "LineWriter", "write_bounded"]
+__all__ = ["FINAL_TIMEOUT_S", "MAX_PENDING", "LineLogHandler", "LineWriter", "write_bounded"]
