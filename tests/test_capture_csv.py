@@ -399,7 +399,8 @@ def test_truncated_gzip(tmp_path, base_lines) -> None:
     data = gzip.compress(("\n".join(base_lines) + "\n").encode())
     p.write_bytes(data[: len(data) // 2])
     e = error_of(p)
-    assert e.path == str(p) and "cannot read" in str(e)
+    assert e.path == str(p) and "gzip stream is cut short" in str(e)
+    assert e.line == zlib.decompressobj(31).decompress(data[: len(data) // 2]).count(b"\n") + 1
 
 
 def test_duplicate_column(tmp_path, base_lines) -> None:

@@ -11,7 +11,8 @@ blank lines at the very end, and a trailing comma on every line *when the header
 An empty Lost field means unknown (``LOST_UNKNOWN``, an extension: the writer writes it for
 streams that do not carry Lost). Anything else raises :class:`CsvFormatError` naming the file,
 the 1-based physical line and the column; nothing is filled in. A header without rows gives
-zero batches; an empty file is an error.
+zero batches; an empty file is an error. Gzip is inflated with zlib (:class:`_Gunzip`, members
+one after another), so a stream cut short still gives every whole row before the cut.
 
 Speed: rows in the writer's own layout are checked byte by byte against a template and decoded
 by integer arithmetic (:func:`.csv_text.parse_fixed`; :class:`.csv_text.RowLayout` for rows
@@ -71,11 +72,82 @@ def _open_bytes(path: PathLike) -> tuple[Any, Any]:
         magic = raw.read(2)
         raw.seek(0)
         if magic == _GZIP_MAGIC:
-            return raw, gzip.GzipFile(fileobj=raw, mode="rb")
+            return raw, _Gunzip(raw)
         return raw, raw
     except BaseException:
         raw.close()
         raise
+
+
+#: Compressed bytes read at a time.
+_GZ_READ = 1 << 18
+
+
+class _Gunzip:
+    """``readinto`` over a gzip file (one member or several), inflated with zlib.
+
+    Why not ``gzip.GzipFile``: on a stream that ends without its end (a writer killed before
+    ``close``: no last block, CRC or length) it raises EOFError and loses what it had decoded
+    in that read, so a recording cut anywhere read back nothing past its first read. Here the
+    end of the file inside a member is a normal end of data with ``cut`` set, and everything
+    inflated up to the cut is returned first. Corrupt data (a bad deflate block, CRC or length)
+    raises zlib.error only after every byte decoded before it has been returned, so that the
+    reader can name the line it reached: the decoder is copied before each call, and a call
+    that fails is redone from the copy one compressed byte at a time (only on that error path).
+    NUL padding after a member is skipped, as gzip does.
+    """
+
+    def __init__(self, raw: Any) -> None:
+        self._raw = raw
+        self._in = b""  # compressed bytes; those before _pos are inflated
+        self._pos = 0
+        self._d: Any = None  # the current member's decoder; None between members
+        self._careful = False  # an error lies ahead in _in: one byte at a time
+        self._error: zlib.error | None = None  # raised by the next call
+        self.cut = False  # the file ended inside a member (set at the end of data)
+
+    def readinto(self, out: memoryview) -> int:
+        if self._error is not None:
+            raise self._error
+        size = len(out)
+        got = 0
+        while got < size:
+            if self._pos >= len(self._in):
+                self._in, self._pos = self._raw.read(_GZ_READ), 0
+                if not self._in:
+                    self.cut = self._d is not None
+                    break
+            d = self._d
+            if d is None:  # a member starts here, or NUL padding
+                self._in, self._pos = self._in[self._pos :].lstrip(b"\0"), 0
+                if not self._in:
+                    continue
+                d = self._d = zlib.decompressobj(31)
+            if self._careful:
+                self._pos += 1
+                try:
+                    data = d.decompress(self._in[self._pos - 1 : self._pos], size - got)
+                except zlib.error as exc:
+                    if not got:
+                        raise
+                    self._error = exc.with_traceback(None)  # holds no view of out
+                    return got
+                self._pos -= len(d.unconsumed_tail)  # that byte again next time
+            else:
+                step = self._in[self._pos :] if self._pos else self._in
+                saved = d.copy()
+                try:
+                    data = d.decompress(step, size - got)
+                except zlib.error:
+                    self._d, self._careful = saved, True
+                    continue
+                self._in, self._pos = d.unconsumed_tail, 0
+            out[got : got + len(data)] = data
+            got += len(data)
+            if d.eof:
+                self._in, self._pos = d.unused_data + self._in[self._pos :], 0
+                self._d = None
+        return got
 
 
 class _Lines:
@@ -84,12 +156,16 @@ class _Lines:
     Reads straight into one reused buffer (``readinto``, no copies) that grows to about one
     chunk plus one read, whatever the file's size. Chunks are memoryviews into it, valid until
     the next ``take``. Blank lines are only allowed at the end of the file (an exported file
-    may end with several newlines); one in the middle is an error.
+    may end with several newlines); one in the middle is an error. A gzip stream cut short
+    (:class:`_Gunzip`) ends the data where it was cut when ``allow_cut`` (``stream_cut`` set),
+    else raises; errors name the line reached: the one after the whole lines buffered.
     """
 
-    def __init__(self, stream: Any, path: str) -> None:
+    def __init__(self, stream: Any, path: str, allow_cut: bool = False) -> None:
         self._stream = stream
         self._path = path
+        self._allow_cut = allow_cut
+        self.stream_cut = False  # a gzip stream ended inside a member
         self._buf = bytearray()
         self._start = 0  # unconsumed bytes are _buf[_start:_end]
         self._end = 0
@@ -122,11 +198,25 @@ class _Lines:
         try:
             with memoryview(buf) as mv:
                 got = self._stream.readinto(mv[rest : rest + size])
-        except (EOFError, OSError, zlib.error) as exc:
+        except zlib.error as exc:
             raise CsvFormatError(
-                f"cannot read the file ({exc})", path=self._path, line=self.next_line
+                f"corrupt gzip data ({exc})", path=self._path, line=self._line_reached(rest)
+            ) from None
+        except (EOFError, OSError) as exc:
+            raise CsvFormatError(
+                f"cannot read the file ({exc})", path=self._path, line=self._line_reached(rest)
             ) from None
         if not got:
+            if getattr(self._stream, "cut", False):
+                if not self._allow_cut:
+                    raise CsvFormatError(
+                        "the gzip stream is cut short (it ends without its end: a writer killed "
+                        "before closing it?); read_csv(..., allow_torn_tail=True) reads every "
+                        "whole row before the cut",
+                        path=self._path,
+                        line=self._line_reached(rest),
+                    )
+                self.stream_cut = True
             self._eof = True
             if rest and buf[rest - 1] != 10:
                 buf[rest : rest + 1] = b"\n"  # last line without newline
@@ -136,6 +226,10 @@ class _Lines:
             return False
         self._end = rest + got
         return True
+
+    def _line_reached(self, rest: int) -> int:
+        """The line being read when the data stops: after the whole lines still buffered."""
+        return self.next_line + self._buf.count(b"\n", 0, rest)
 
     def _skip_blank(self) -> None:
         """Drop blank lines at the front; error unless only blank lines follow to the end."""
@@ -198,7 +292,9 @@ def _frame_count_line(line: bytes) -> int | None:
 
 
 class TornRowWarning(UserWarning):
-    """``allow_torn_tail=True`` dropped a last row cut short (a writer killed mid-row)."""
+    """``allow_torn_tail=True`` read a file cut short: a last row cut short (a writer killed
+    mid-row) was dropped, or a gzip stream ends without its end (a writer killed before closing
+    it)."""
 
 
 class CsvReader:
@@ -207,7 +303,8 @@ class CsvReader:
     The header is read and checked when the reader is made. Attributes: ``path``,
     ``columns`` (the file's :class:`ColumnMap`), ``skeleton``, ``declared_frames`` (the
     frame-count first line, or None), ``rows_read``, ``torn_tail`` (a cut last row was
-    dropped). Closes its file at the end, on error, or via ``close()`` / ``with``.
+    dropped), ``stream_cut`` (a gzip stream ended without its end, set at the end of the data).
+    Closes its file at the end, on error, or via ``close()`` / ``with``.
     """
 
     def __init__(
@@ -228,6 +325,7 @@ class CsvReader:
         self.check_count = check_count
         self.allow_torn_tail = allow_torn_tail
         self.torn_tail = False
+        self._warned = False
         self._fast_rows = 0  # rows decoded by the fixed-layout paths so far
         self._layout: RowLayout | None = None  # the last layout learned from a row
         self.rows_read = 0
@@ -235,7 +333,7 @@ class CsvReader:
         self._raw, stream = _open_bytes(path)
         self._closed = False
         try:
-            self._lines = _Lines(stream, self.path)
+            self._lines = _Lines(stream, self.path, allow_cut=allow_torn_tail)
             self.columns = self._read_header(None if skeleton is None else get_skeleton(skeleton))
         except BaseException:
             self.close()
@@ -245,9 +343,23 @@ class CsvReader:
         self._is_lost = self.columns.is_lost()
 
     # -- header ---------------------------------------------------------------------------------
-    def _read_header(self, skeleton: Skeleton | None) -> ColumnMap:
+    @property
+    def stream_cut(self) -> bool:
+        return self._lines.stream_cut
+
+    def _take_header_line(self) -> tuple[bytes, int, int]:
         view, n, line = self._lines.take(1)
-        chunk = bytes(view)
+        lines = self._lines
+        if lines.stream_cut and (n == 0 or (lines.unterminated and lines.at_end)):
+            raise CsvFormatError(
+                "the gzip stream is cut short before the end of the header",
+                path=self.path,
+                line=line,
+            )
+        return bytes(view), n, line
+
+    def _read_header(self, skeleton: Skeleton | None) -> ColumnMap:
+        chunk, n, line = self._take_header_line()
         if n == 0:
             raise CsvFormatError("empty file: no header", path=self.path, line=line)
         if chunk.startswith(_BOM):
@@ -255,8 +367,7 @@ class CsvReader:
         count = _frame_count_line(chunk)
         if count is not None:
             self.declared_frames = count
-            view, n, line = self._lines.take(1)
-            chunk = bytes(view)
+            chunk, n, line = self._take_header_line()
             if n == 0:
                 raise CsvFormatError(
                     "no header after the frame-count line", path=self.path, line=line
@@ -319,6 +430,8 @@ class CsvReader:
         """
         if not (self.allow_torn_tail and self._lines.unterminated and self._lines.at_end):
             return False
+        if self._lines.stream_cut:  # the cut is certain: an unterminated line is cut short
+            return True
         start = bytes(chunk[:-1]).rfind(b"\n") + 1
         if self._fast_rows == 0:  # evidence from this chunk: its other rows are the writer's
             if start == 0 or self._fast(chunk[:start], n - 1) is None:
@@ -340,18 +453,27 @@ class CsvReader:
         )
 
     def _mark_torn(self) -> None:
-        if not self.torn_tail:
-            self.torn_tail = True
-            warnings.warn(
-                TornRowWarning(
-                    f"{self.path}: the last row is cut short (a writer killed mid-row?) and "
-                    "was dropped"
-                ),
-                stacklevel=4,
+        self.torn_tail = True
+        self._warn_cut()
+
+    def _warn_cut(self, stacklevel: int = 5) -> None:
+        if self._warned:
+            return
+        self._warned = True
+        if self._lines.stream_cut:
+            what = (
+                "the gzip stream is cut short (a writer killed before closing it?): every whole "
+                "row before the cut was read, "
             )
+            what += "the cut last row was dropped" if self.torn_tail else "none was cut"
+        else:
+            what = "the last row is cut short (a writer killed mid-row?) and was dropped"
+        warnings.warn(TornRowWarning(f"{self.path}: {what}"), stacklevel=stacklevel)
 
     def _finish(self) -> None:
         self.close()
+        if self._lines.stream_cut:
+            self._warn_cut()
         if (
             self.check_count
             and self.declared_frames is not None
@@ -604,7 +726,11 @@ def read_csv(
     that does not parse, or that breaks the writer's fixed layout the rows before it follow, is
     dropped (``reader.torn_tail`` becomes True) instead of raising: what a writer killed
     mid-write (SIGKILL, power loss) leaves; no writer can prevent that for rows longer than a
-    page. The header is checked before this returns.
+    page. A gzip stream cut anywhere (no gzip end: a writer killed before closing, a full disk,
+    ``head -c``) gives every whole row it holds and drops an unterminated last line, with a
+    TornRowWarning (``reader.stream_cut``); without ``allow_torn_tail`` it is an error at the
+    line where the data stops. Corrupt gzip data (a bad deflate block, CRC or length) is always
+    an error naming the line reached. The header is checked before this returns.
     """
     return CsvReader(
         path,
@@ -627,7 +753,10 @@ class CsvWriter:
     ``flush(fsync=False)`` formats and hands over everything written so far (and, with
     ``fsync``, gets it to the disk), so a reader then sees only complete rows. A process killed
     *during* a write can still leave a cut last row (rows are longer than the page the kernel
-    writes atomically): ``read_csv(..., allow_torn_tail=True)`` drops it.
+    writes atomically): ``read_csv(..., allow_torn_tail=True)`` drops it. A ``.gz`` stream gets
+    a zlib sync flush (Z_SYNC_FLUSH) at each ``flush``: the file, although it has no gzip end
+    until ``close``, inflates up to the last flushed row (about 20 bytes a flush here; a full flush
+    or a gzip member per flush would only add to that, for nothing a reader needs here).
     ``compresslevel`` defaults to 1 for ``.gz``: level 6 formats+compresses only ~600 rows/s
     here, too slow to record 10 performers at 240 Hz.
     An existing file raises FileExistsError unless ``overwrite``. Not thread-safe: use one
@@ -714,7 +843,7 @@ class CsvWriter:
         self._format_held()
         self._drain()
         if self._gz is not None:
-            self._gz.flush()
+            self._gz.flush(zlib.Z_SYNC_FLUSH)  # decodable up to here, before any gzip end
         if fsync:
             os.fsync(self._raw.fileno())
 

@@ -47,7 +47,8 @@ def csv_info(
     or None), duration_s (None without a rate), gaps (count of jumps), missing_frames, gap_list
     ([after, next] pairs, the first few), out_of_order, lost_percent ({segment: percent of the
     frames whose Lost is known, or None}), lost_percent_all, lost_unknown_frames, torn_last_row
-    (a last row cut short by a killed writer, not counted).
+    (a last row cut short by a killed writer, not counted), stream_cut (a gzip stream that ends
+    without its end: a writer killed before closing it; every whole row before the cut counts).
     """
     from .csv import TornRowWarning, read_csv
 
@@ -122,6 +123,7 @@ def csv_info(
         ),
         "lost_unknown_frames": unknown_frames,
         "torn_last_row": reader.torn_tail,
+        "stream_cut": reader.stream_cut,
     }
 
 

@@ -105,6 +105,8 @@ def format_info(info: dict[str, Any]) -> str:
     row("frames", frames)
     if info.get("torn_last_row"):
         row("note", "the last row was cut short (writer killed?) and is not counted")
+    if info.get("stream_cut"):
+        row("note", "the gzip stream is cut short (writer killed?): every whole row is counted")
     if info["rate_hz"] is None:
         row("rate", "unknown (the CSV stores none; give --rate HZ)")
         row("duration", "unknown")
