@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 import warnings
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -201,6 +202,48 @@ def test_sigkill_leaves_whole_csv_rows(tmp_path, pub: Publisher) -> None:
     got = concat(list(reader))
     assert reader.torn_tail == (not out.read_bytes().endswith(b"\n"))  # only a cut last row
     assert flushed <= len(got) <= sent
+    assert got["frame"].tolist() == list(range(len(got)))
+    exp = frames(len(got))
+    for name in ("lost", "joint_posi", "bone_quat"):
+        np.testing.assert_array_equal(got[name], exp[name], err_msg=name)
+
+
+def gz_rows(path: Path) -> int:
+    """Complete data rows zlib inflates from a .csv.gz being written (no end yet)."""
+    if not path.exists():
+        return 0
+    return max(0, zlib.decompressobj(31).decompress(path.read_bytes()).count(b"\n") - 1)
+
+
+def test_sigkill_leaves_every_flushed_csv_gz_row(tmp_path, pub: Publisher) -> None:
+    """A killed .csv.gz recording has no gzip end (last block, CRC, length): every row up to
+    the last flush reads back, the reader says the stream is cut short."""
+    from mocapstream.capture.csv import TornRowWarning, read_csv
+
+    out = tmp_path / "take.csv.gz"
+    proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--flush-interval", "0.2")
+    try:
+        wait_for_recorder(pub, proc)
+        sent = 0
+        deadline = time.monotonic() + 60
+        while gz_rows(out) < 600:
+            assert time.monotonic() < deadline, "recorder did not flush"
+            pub.publish(frames(60, start=sent))
+            sent += 60
+            time.sleep(0.01)
+        flushed = gz_rows(out)
+        pub.publish(frames(240, start=sent))
+        sent += 240
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        proc.kill()
+        proc.wait()
+    with pytest.warns(TornRowWarning, match="gzip stream is cut short"):
+        reader = read_csv(out, allow_torn_tail=True)
+        got = concat(list(reader))
+    assert reader.stream_cut
+    assert len(got) == gz_rows(out) and flushed <= len(got) <= sent
     assert got["frame"].tolist() == list(range(len(got)))
     exp = frames(len(got))
     for name in ("lost", "joint_posi", "bone_quat"):
