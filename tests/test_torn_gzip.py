@@ -229,3 +229,36 @@ def test_replay_a_cut_gzip_sends_every_whole_row(cut_file) -> None:
         got = np.concatenate([calc.decode(rx.recv(65536)) for _ in range(whole)])
     assert got["frame"].tolist() == list(range(whole))
     np.testing.assert_array_equal(got["bone_quat"], frames["bone_quat"][:whole])
+
+
+class ShortWrites:
+    """A file whose writes take at most 1000 bytes each, as write(2) may on a disk filling up."""
+
+    def __init__(self, raw) -> None:
+        self._raw = raw
+
+    def write(self, data) -> int:
+        return self._raw.write(memoryview(data).cast("B")[:1000])
+
+    def __getattr__(self, name: str):
+        return getattr(self._raw, name)
+
+
+def test_short_raw_writes_leave_no_hole_in_the_stream(tmp_path, monkeypatch) -> None:
+    from mocapstream.capture import csv as csv_module
+
+    def short_open(path, mode="r", *args, **kw):
+        f = open(path, mode, *args, **kw)
+        return ShortWrites(f) if "w" in mode or "x" in mode else f
+
+    monkeypatch.setattr(csv_module, "open", short_open, raising=False)
+    frames = generate(N, 60.0, seed=5)
+    path = tmp_path / "short.csv.gz"
+    with CsvWriter(path, compresslevel=1) as w:
+        w.write(frames[:5])
+        w.flush()
+        got, reader, _ = read_cut(path)  # not closed yet: cut after the flush
+        assert reader.stream_cut and not reader.torn_tail
+        assert_rows(got, frames[:5])
+        w.write(frames[5:])
+    assert_rows(concat(read_csv(path)), frames)

@@ -745,6 +745,21 @@ def read_csv(
 # ---- writing ---------------------------------------------------------------------------------
 
 
+class _WriteAll:
+    """What GzipFile writes to: it ignores how much a raw write took, which on a short write (a
+    full disk) would leave a hole in the deflate stream, and nothing after it would inflate."""
+
+    def __init__(self, writer: CsvWriter) -> None:
+        self._writer = writer
+
+    def write(self, data: Any) -> int:
+        self._writer._write_all(data)
+        return memoryview(data).nbytes
+
+    def flush(self) -> None:
+        pass
+
+
 class CsvWriter:
     """Append FRAME_DTYPE batches to a capture CSV; ``.gz`` paths are gzip-compressed.
 
@@ -783,7 +798,8 @@ class CsvWriter:
         if self.path.name.lower().endswith(".gz"):
             # no name and mtime 0 in the gzip header: same frames, same bytes
             self._gz = gzip.GzipFile(
-                filename="", mode="wb", fileobj=self._raw, compresslevel=compresslevel, mtime=0
+                filename="", mode="wb", fileobj=_WriteAll(self), compresslevel=compresslevel,
+                mtime=0,
             )
         self._pending: list[Any] = []
         self._pending_bytes = 0
@@ -830,11 +846,15 @@ class CsvWriter:
         for rows in pending:
             if self._gz is not None:
                 self._gz.write(rows)
-                continue
-            view = memoryview(rows).cast("B")
-            while view:
-                done = self._raw.write(view)
-                view = view[done:]
+            else:
+                self._write_all(rows)
+
+    def _write_all(self, data: Any) -> None:
+        """Every byte to the file: a raw write may take only a part (a disk filling up)."""
+        view = memoryview(data).cast("B")
+        while view:
+            done = self._raw.write(view)
+            view = view[done:]
 
     def flush(self, fsync: bool = False) -> None:
         """Hand every whole row written so far to the OS (a gzip stream gets a sync flush)."""
