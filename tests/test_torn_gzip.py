@@ -262,3 +262,62 @@ def test_short_raw_writes_leave_no_hole_in_the_stream(tmp_path, monkeypatch) -> 
         assert_rows(got, frames[:5])
         w.write(frames[5:])
     assert_rows(concat(read_csv(path)), frames)
+
+
+class FillingDisk(ShortWrites):
+    """Takes writes until ``room`` bytes are used, then a short write and ENOSPC (as write(2)
+    does on a full disk); ``room = None`` frees the space again."""
+
+    room: int | None = None
+
+    def write(self, data) -> int:
+        import errno
+
+        data = memoryview(data).cast("B")
+        if self.room is None:
+            return self._raw.write(data)
+        if self.room == 0:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        done = self._raw.write(data[: self.room])
+        self.room -= done
+        return done
+
+
+@pytest.mark.parametrize("name", ["full.csv.gz", "full.csv"])
+def test_a_full_disk_ends_the_file_where_it_failed(tmp_path, monkeypatch, name) -> None:
+    """Space freed after the failure: close() must not append what would follow a lost part
+    (a hole in the deflate stream, a torn row mid-file)."""
+    from mocapstream.capture import csv as csv_module
+
+    files = []
+
+    def filling_open(path, mode="r", *args, **kw):
+        f = open(path, mode, *args, **kw)
+        if "w" in mode or "x" in mode:
+            files.append(FillingDisk(f))
+            return files[-1]
+        return f
+
+    monkeypatch.setattr(csv_module, "open", filling_open, raising=False)
+    frames = generate(N, 60.0, seed=6)
+    path = tmp_path / name
+    w = CsvWriter(path, compresslevel=1)
+    w.write(frames[:4])
+    w.flush()
+    files[0].room = 30_000  # about one more row and a half
+    w.write(frames[4:])
+    with pytest.raises(OSError, match="No space"):
+        w.flush()
+    w.write(frames[:2])
+    with pytest.raises(OSError):  # still full
+        w.flush()
+    files[0].room = None  # space again: still nothing more in this file
+    w.write(frames[2:4])
+    with pytest.raises(OSError, match="earlier write failed"):
+        w.flush()
+    size = path.stat().st_size
+    w.close()
+    assert path.stat().st_size == size
+    got, reader, warned = read_cut(path)
+    assert 4 <= len(got) < N and (reader.stream_cut or reader.torn_tail) and warned
+    assert_rows(got, frames[: len(got)])

@@ -29,6 +29,7 @@ layout and are not written (the reader sets them to 0 and to its ``avatar`` argu
 
 from __future__ import annotations
 
+import contextlib
 import gzip
 import io
 import itertools
@@ -772,6 +773,8 @@ class CsvWriter:
     a zlib sync flush (Z_SYNC_FLUSH) at each ``flush``: the file, although it has no gzip end
     until ``close``, inflates up to the last flushed row (about 20 bytes a flush here; a full flush
     or a gzip member per flush would only add to that, for nothing a reader needs here).
+    A write the OS refuses (a full disk) raises, and ends the file there: nothing more is written
+    to it, not at ``close`` either, so that it reads back as a cut file does.
     ``compresslevel`` defaults to 1 for ``.gz``: level 6 formats+compresses only ~600 rows/s
     here, too slow to record 10 performers at 240 Hz.
     An existing file raises FileExistsError unless ``overwrite``. Not thread-safe: use one
@@ -794,6 +797,7 @@ class CsvWriter:
         self.skeleton = get_skeleton(skeleton)
         self.frames_written = 0
         self._raw = open(self.path, "wb" if overwrite else "xb", buffering=0)
+        self._broken: OSError | None = None  # a write to the file failed: nothing more goes
         self._gz: gzip.GzipFile | None = None
         if self.path.name.lower().endswith(".gz"):
             # no name and mtime 0 in the gzip header: same frames, same bytes
@@ -850,11 +854,22 @@ class CsvWriter:
                 self._write_all(rows)
 
     def _write_all(self, data: Any) -> None:
-        """Every byte to the file: a raw write may take only a part (a disk filling up)."""
+        """Every byte to the file: a raw write may take only a part (a disk filling up).
+
+        After a write failed (ENOSPC, EIO) nothing more goes to the file, not even at close:
+        what followed a lost part would be a torn row in the middle of a .csv, or a hole no
+        reader inflates past in a .gz. The file ends where the failure cut it.
+        """
+        if self._broken is not None:
+            raise OSError(f"{self.path}: an earlier write failed ({self._broken}); not written")
         view = memoryview(data).cast("B")
-        while view:
-            done = self._raw.write(view)
-            view = view[done:]
+        try:
+            while view:
+                done = self._raw.write(view)
+                view = view[done:]
+        except OSError as exc:
+            self._broken = exc
+            raise
 
     def flush(self, fsync: bool = False) -> None:
         """Hand every whole row written so far to the OS (a gzip stream gets a sync flush)."""
@@ -871,12 +886,16 @@ class CsvWriter:
         if self._closed:
             return
         try:
-            self._format_held()
-            self._drain()
-            if self._gz is not None:
-                self._gz.close()
+            if self._broken is None:
+                self._format_held()
+                self._drain()
+                if self._gz is not None:
+                    self._gz.close()
         finally:
             self._closed = True
+            if self._gz is not None and self._broken is not None:
+                with contextlib.suppress(OSError):
+                    self._gz.close()  # writes nothing now: only so that it never tries again
             self._raw.close()
 
     @property
