@@ -457,7 +457,7 @@ class CsvReader:
         self.torn_tail = True
         self._warn_cut()
 
-    def _warn_cut(self, stacklevel: int = 5) -> None:
+    def _warn_cut(self) -> None:
         if self._warned:
             return
         self._warned = True
@@ -469,7 +469,7 @@ class CsvReader:
             what += "the cut last row was dropped" if self.torn_tail else "none was cut"
         else:
             what = "the last row is cut short (a writer killed mid-row?) and was dropped"
-        warnings.warn(TornRowWarning(f"{self.path}: {what}"), stacklevel=stacklevel)
+        warnings.warn(TornRowWarning(f"{self.path}: {what}"), stacklevel=5)
 
     def _finish(self) -> None:
         self.close()
@@ -771,8 +771,8 @@ class CsvWriter:
     *during* a write can still leave a cut last row (rows are longer than the page the kernel
     writes atomically): ``read_csv(..., allow_torn_tail=True)`` drops it. A ``.gz`` stream gets
     a zlib sync flush (Z_SYNC_FLUSH) at each ``flush``: the file, although it has no gzip end
-    until ``close``, inflates up to the last flushed row (about 20 bytes a flush here; a full flush
-    or a gzip member per flush would only add to that, for nothing a reader needs here).
+    until ``close``, inflates up to the last flushed row (about 20 bytes a flush; a full flush or
+    a gzip member per flush would only cost more, for nothing a reader needs).
     A write the OS refuses (a full disk) raises, and ends the file there: nothing more is written
     to it, not at ``close`` either, so that it reads back as a cut file does.
     ``compresslevel`` defaults to 1 for ``.gz``: level 6 formats+compresses only ~600 rows/s
