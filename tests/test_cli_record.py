@@ -10,6 +10,7 @@ import sys
 import time
 import warnings
 import zlib
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -173,22 +174,22 @@ def csv_rows(path: Path) -> int:
     return max(0, path.read_bytes().count(b"\n") - 1)
 
 
-@pytest.mark.filterwarnings("ignore::mocapstream.capture.csv.TornRowWarning")
-def test_sigkill_leaves_whole_csv_rows(tmp_path, pub: Publisher) -> None:
-    from mocapstream.capture.csv import read_csv
-
-    out = tmp_path / "take.csv"
+def kill_mid_recording(
+    out: Path, pub: Publisher, rows_on_disk: Callable[[Path], int], at_least: int
+) -> tuple[int, int]:
+    """Record from ``pub`` into ``out`` until ``at_least`` rows are readable, publish more, then
+    SIGKILL the recorder: (rows flushed before the kill, frames sent)."""
     proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--flush-interval", "0.2")
     try:
         wait_for_recorder(pub, proc)
         sent = 0
         deadline = time.monotonic() + 60
-        while csv_rows(out) < 1000:
+        while rows_on_disk(out) < at_least:
             assert time.monotonic() < deadline, "recorder did not flush"
             pub.publish(frames(60, start=sent))
             sent += 60
-            time.sleep(0.01)
-        flushed = csv_rows(out)
+            time.sleep(0.01)  # pacing the publisher, not waiting for an outcome
+        flushed = rows_on_disk(out)
         pub.publish(frames(240, start=sent))
         sent += 240
         os.kill(proc.pid, signal.SIGKILL)
@@ -196,6 +197,15 @@ def test_sigkill_leaves_whole_csv_rows(tmp_path, pub: Publisher) -> None:
     finally:
         proc.kill()
         proc.wait()
+    return flushed, sent
+
+
+@pytest.mark.filterwarnings("ignore::mocapstream.capture.csv.TornRowWarning")
+def test_sigkill_leaves_whole_csv_rows(tmp_path, pub: Publisher) -> None:
+    from mocapstream.capture.csv import read_csv
+
+    out = tmp_path / "take.csv"
+    flushed, sent = kill_mid_recording(out, pub, csv_rows, 1000)
     # The writer hands whole rows to each write(2), but SIGKILL can stop a write of many rows
     # between pages: a cut last row is legitimate, and the reader drops it when asked to.
     reader = read_csv(out, allow_torn_tail=True)
@@ -221,24 +231,7 @@ def test_sigkill_leaves_every_flushed_csv_gz_row(tmp_path, pub: Publisher) -> No
     from mocapstream.capture.csv import TornRowWarning, read_csv
 
     out = tmp_path / "take.csv.gz"
-    proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--flush-interval", "0.2")
-    try:
-        wait_for_recorder(pub, proc)
-        sent = 0
-        deadline = time.monotonic() + 60
-        while gz_rows(out) < 600:
-            assert time.monotonic() < deadline, "recorder did not flush"
-            pub.publish(frames(60, start=sent))
-            sent += 60
-            time.sleep(0.01)
-        flushed = gz_rows(out)
-        pub.publish(frames(240, start=sent))
-        sent += 240
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-    finally:
-        proc.kill()
-        proc.wait()
+    flushed, sent = kill_mid_recording(out, pub, gz_rows, 600)
     with pytest.warns(TornRowWarning, match="gzip stream is cut short"):
         reader = read_csv(out, allow_torn_tail=True)
         got = concat(list(reader))
