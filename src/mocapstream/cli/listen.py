@@ -45,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="UDP receive buffer to ask for, bytes (default 8 MiB)")
     parser.add_argument("--idle-timeout", type=float, default=5.0, metavar="S",
                         help="TCP: reconnect after S seconds without data (default 5)")
+    from .record import add_max_avatars_argument
+
+    add_max_avatars_argument(parser)
 
 
 def _fail(message: str) -> int:
@@ -71,6 +74,7 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
         multicast_interface=args.multicast_interface,
         rotation_order=args.rotation_order,
         idle_timeout=args.idle_timeout,
+        **({} if args.max_avatars is None else {"max_avatars": args.max_avatars}),
     )
     try:
         await rx.start()

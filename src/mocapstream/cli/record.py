@@ -45,6 +45,27 @@ def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
         help="Euler order of a BVH broadcast (default YXZ); BVH poses become records by "
         "forward kinematics",
     )
+    add_max_avatars_argument(parser)
+
+
+def _at_least_one(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
+
+
+def add_max_avatars_argument(parser: argparse.ArgumentParser) -> None:
+    """``--max-avatars N``: the receiver's cap on avatar streams (``Receiver(max_avatars=)``;
+    None keeps the receiver's default, so building the parser imports nothing heavy)."""
+    parser.add_argument(
+        "--max-avatars",
+        type=_at_least_one,
+        default=None,
+        metavar="N",
+        help="UDP/TCP: keep at most N avatar streams (default 16); frames of further avatar "
+        "indices are counted as malformed 'avatar-limit'",
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,6 +93,8 @@ def receiver_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         "skeleton": args.skeleton,
         "rotation_order": args.rotation_order,
     }
+    if getattr(args, "max_avatars", None) is not None:
+        kwargs["max_avatars"] = args.max_avatars
     if args.tcp:
         kwargs["tcp"] = args.tcp
     else:

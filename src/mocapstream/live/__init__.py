@@ -6,12 +6,13 @@
 from __future__ import annotations
 
 from .loop import run
-from .receiver import Receiver
+from .receiver import DEFAULT_MAX_AVATARS, Receiver
 from .ring import FrameRing
 from .stats import FrameNumbers
 from .subscription import POLICIES, SubscriberOverrun, Subscription
 
 __all__ = [
+    "DEFAULT_MAX_AVATARS",
     "POLICIES",
     "FrameNumbers",
     "FrameRing",

@@ -37,6 +37,10 @@ log = logging.getLogger("mocapstream.live")
 FrameCallback = Callable[[np.ndarray], Any]
 
 _DEFAULT_UDP = ("0.0.0.0", DEFAULT_PORT)
+#: Streams a receiver makes for avatar indices it sees (``max_avatars``). A stage has a handful
+#: of performers, while the avatar index is a u32 any sender may set: each stream's ring is
+#: about 20 MB once full at the default capacity, so 16 streams cap that at about 320 MB.
+DEFAULT_MAX_AVATARS = 16
 _UNSET: Any = object()
 
 # Calc header words at offset 6: u32 DataCount, u32 AvatarIndex, char[32] name, u32 FrameIndex.
@@ -133,8 +137,12 @@ class Receiver:
     ``backoff_initial``, ``backoff_max``, ``on_state`` for TCP; ``reorder_window`` and
     ``restart_jump`` for frame-number accounting (see ``stats.FrameNumbers``); ``preallocate``
     avatar indices whose streams exist from the start (default: avatar 0); other avatars get
-    theirs on their first frame. A new stream costs about 0.4 ms on the loop: its ring's pages
-    are faulted in a little ahead of the writes as it fills (see ``ring``), not all at once.
+    theirs on their first frame, while fewer than ``max_avatars`` streams exist (default
+    ``DEFAULT_MAX_AVATARS`` = 16, the preallocated and asked-for ones included): frames of
+    further avatars are counted as malformed ``avatar-limit`` and nothing is allocated for them.
+    A new stream costs about 0.4 ms on the loop: its ring's pages are faulted in a little ahead
+    of the writes as it fills (see ``ring``), not all at once. ``close()`` closes the readers
+    and drops every reference back to the receiver, so its rings are freed once it is dropped.
     """
 
     def __init__(
@@ -160,11 +168,15 @@ class Receiver:
         restart_jump: int = RESTART_JUMP,
         max_batch: int = 256,
         preallocate: Iterable[int] = (0,),
+        max_avatars: int = DEFAULT_MAX_AVATARS,
     ) -> None:
         if udp is _UNSET:
             udp = _DEFAULT_UDP if tcp is None else None
         if capacity < 2:
             raise ValueError(f"capacity must be at least 2 frames, got {capacity}")
+        if max_avatars < 1:
+            raise ValueError(f"max_avatars must be at least 1, got {max_avatars}")
+        self.max_avatars = int(max_avatars)
         self.skeleton = get_skeleton(skeleton) if isinstance(skeleton, str) else skeleton
         self._fmt = _Format(format, self.skeleton, rotation_order, allow_nonfinite)
         self.format = format
@@ -212,7 +224,6 @@ class Receiver:
             self._batch = CalcBatch(
                 min(64, max_batch, max(1, self.capacity // 2)), allow_nonfinite=allow_nonfinite
             )
-            self._sink = self._on_calc
             # per staging row, made once: its payload words as a (1, n) block and a row, and
             # its Lost words (the 1-frame decode path)
             words, w0, w1 = self._batch.words, calc_batch.HEADER // 4, _FULL_BYTES // 4
@@ -223,14 +234,14 @@ class Receiver:
                 row[calc_batch.LOST_COL :: calc_batch.BLOCK_WORDS] for row in self._payload_rows
             ]
             self._finite_one = np.empty(calc_batch.N_FLOAT, dtype=bool)
-        else:
-            self._sink = self._on_generic
 
     # -- lifecycle ----------------------------------------------------------------------------
     async def start(self) -> Receiver:
         if self._running:
             return self
         loop = asyncio.get_running_loop()
+        # not kept on self: a bound method held by its own object is a reference cycle
+        sink = self._on_calc if self._batch is not None else self._on_generic
         for avatar in self._preallocate:
             if avatar not in self._streams:
                 self._new_stream(avatar).announced = False
@@ -240,7 +251,7 @@ class Receiver:
             self._udp = UdpTransport(
                 host,
                 port,
-                self._sink,
+                sink,
                 self._end_batch,
                 drain_hook=None if self._batch is None else self._drain_calc,
                 **self._udp_opts,
@@ -255,7 +266,7 @@ class Receiver:
                 host,
                 port,
                 self._fmt.framer,
-                self._sink,
+                sink,
                 self._end_batch,
                 self.malformed.add,
                 **self._tcp_opts,
@@ -275,9 +286,13 @@ class Receiver:
             self._udp.close()
         if self._tcp is not None:
             await self._tcp.close()
+        # Readers are closed (they may still read what they hold) and every reference back to
+        # this receiver is dropped (transport callbacks, streams' cursors, callbacks): without
+        # these cycles the rings are freed as soon as the program drops the receiver, not at
+        # some later garbage collection.
         for sub in list(self._subs):
-            sub._closed = True
-            sub._wake()
+            sub.close()
+        self._callbacks.clear()
         for n, _, fut in self._frame_waiters:
             if not fut.done():
                 fut.set_exception(
@@ -329,6 +344,21 @@ class Receiver:
         self._streams[avatar] = stream
         for sub in self._any_subs:
             sub._attach(stream)
+        return stream
+
+    def _admit(self, avatar: int, name: str) -> Stream | None:
+        """The stream for a new avatar's decoded frame, or None (the frame counted as
+        ``avatar-limit``) when ``max_avatars`` streams exist: a flood of avatar indices must not
+        allocate a ring for each."""
+        if len(self._streams) >= self.max_avatars:
+            self.malformed.add(
+                "avatar-limit",
+                f"a frame of avatar {avatar} while {len(self._streams)} avatar streams exist "
+                f"(max_avatars={self.max_avatars}); its frames are not kept",
+            )
+            return None
+        stream = self._new_stream(avatar)
+        stream.name = name
         return stream
 
     def _on_calc(self, buf: Any, n: int, recv_mono_ns: int, recv_wall_ns: int) -> None:
@@ -444,8 +474,9 @@ class Receiver:
             avatar = int(rec["avatar"])
             stream = self._streams.get(avatar)
             if stream is None:
-                stream = self._new_stream(avatar)
-                stream.name = names.get(avatar, "") if names else ""
+                stream = self._admit(avatar, names.get(avatar, "") if names else "")
+                if stream is None:
+                    continue
             ring = stream.ring
             i = ring.end % ring.size
             ring.vbuf[i] = records[j]
@@ -510,8 +541,9 @@ class Receiver:
             avatar = batch.avatars[j]
             stream = self._streams.get(avatar)
             if stream is None:
-                stream = self._new_stream(avatar)
-                stream.name = _name(batch.stage[j, 14:46])
+                stream = self._admit(avatar, _name(batch.stage[j, 14:46]))
+                if stream is None:
+                    continue
             ring = stream.ring
             i = ring.end % ring.size
             stream.float_words[i] = floats[j]
@@ -821,6 +853,7 @@ class Receiver:
             "subscribers": len(self._subs),
             "capacity": self.capacity,
             "spill": self.spill,
+            "max_avatars": self.max_avatars,
         }
         if self._udp is not None:
             receiver["udp"] = self._udp.stats()
@@ -836,4 +869,4 @@ class Receiver:
         }
 
 
-__all__ = ["Receiver"]
+__all__ = ["DEFAULT_MAX_AVATARS", "Receiver"]

@@ -145,6 +145,8 @@ class TcpClient:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
         self._set_state("closed", "receiver closed")
+        # the callbacks are the receiver's bound methods: dropped, so no cycle outlives close
+        self._sink = self._end_batch = self._on_state = None  # type: ignore[assignment]
 
     def _set_state(self, state: str, reason: str = "") -> None:
         if state == self.state and reason == self.reason:

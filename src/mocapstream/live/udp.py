@@ -207,6 +207,8 @@ class UdpTransport:
 
     def close(self) -> None:
         sock, self._sock = self._sock, None
+        # the callbacks are the receiver's bound methods: dropped, so no cycle outlives close
+        self._sink = self._end_batch = self._drain_hook = None  # type: ignore[assignment]
         if sock is None:
             return
         if self._loop is not None and not self._loop.is_closed():
