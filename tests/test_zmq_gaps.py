@@ -91,3 +91,34 @@ def test_batching_does_not_change_the_counts(steps: list[int], cuts: list[int]) 
     assert [b[k] for k in ("gaps", "duplicates", "reordered", "restarts", "last_frame")] == [
         want[k] for k in ("gaps", "duplicates", "reordered", "restarts", "last_frame")
     ]
+
+
+def test_a_sequence_jump_that_cannot_be_real_is_a_publisher_restart() -> None:
+    """A forged or corrupted ``seq`` (2**62 once made ``dropped`` 4.6e18): the frame-number
+    rule decides, so a jump beyond RESTART_JUMP or back beyond REORDER_WINDOW drops nothing."""
+    g = GapCounter()
+    g.feed(0, batch([1, 2]), pub=5, seq=0)
+    g.feed(0, batch([3]), pub=5, seq=1 << 62)  # forged: a restart, no drop
+    g.feed(0, batch([4]), pub=5, seq=(1 << 62) + 1)  # in order after it
+    g.feed(0, batch([5, 6]), pub=5, seq=(1 << 62) + 2 + RESTART_JUMP + 1)  # too far: restart
+    g.feed(0, batch([7]), pub=5, seq=(1 << 62) + 2 + RESTART_JUMP + 1 + 2 + 4)  # 4 dropped
+    g.feed(0, batch([8]), pub=5, seq=10)  # far back: a restart (a publisher restarted)
+    g.feed(0, batch([9]), pub=5, seq=10 + RESTART_JUMP)  # the largest jump still a drop
+    c = g.avatars[0]
+    assert c.dropped == 4 + RESTART_JUMP - 1
+    assert c.sequence.restarts == 3
+    assert c.gaps == 0  # the frame numbers themselves ran 1..9 in order
+    # one rule: the sequence's counts are FrameNumbers' on the per-frame sequence numbers
+    ref = FrameNumbers()
+    for s, n in [(0, 2), (1 << 62, 1), ((1 << 62) + 1, 1), ((1 << 62) + 3 + RESTART_JUMP, 2),
+                 ((1 << 62) + 9 + RESTART_JUMP, 1), (10, 1), (10 + RESTART_JUMP, 1)]:
+        ref.note_many(list(range(s, s + n)))
+    assert (ref.gaps, ref.restarts) == (c.dropped, c.sequence.restarts)
+
+
+def test_dropped_never_exceeds_what_a_loss_could_be_for_any_sequence() -> None:
+    rng = np.random.default_rng(3)
+    g = GapCounter()
+    for seq in rng.integers(0, 1 << 63, 200, dtype=np.int64).tolist():
+        g.feed(0, batch([0]), pub=1, seq=seq)
+    assert g.avatars[0].dropped <= 199 * RESTART_JUMP

@@ -10,8 +10,11 @@ Two independent counts per avatar:
   newest, or more than ``RESTART_JUMP`` (1,000,000) ahead, is a restart; a late frame that was
   missing is ``reordered`` and no longer a gap; numbers wrap at 2**32.
 - ``dropped``: frames the publisher sent on this topic that never arrived (from the publisher's
-  per-topic sequence, so it is ZeroMQ's loss only). A new publisher id or a sequence that goes
-  back is a publisher restart: no drop is counted.
+  per-topic sequence, so it is ZeroMQ's loss only). The sequence is counted by the same
+  ``FrameNumbers`` rule as frame numbers, one number per frame: a sequence more than
+  ``REORDER_WINDOW`` back or more than ``RESTART_JUMP`` ahead of the expected one is a publisher
+  restart, as is a new publisher id; no drop is counted for it, so a forged or corrupted ``seq``
+  cannot make ``dropped`` larger than ``RESTART_JUMP`` per message.
 """
 
 from __future__ import annotations
@@ -30,8 +33,9 @@ class AvatarCounts:
     messages: int = 0
     dropped: int = 0
     numbers: FrameNumbers = field(default_factory=FrameNumbers, repr=False)
+    #: the publisher's per-topic sequence, one number per frame, under the frame-number rule
+    sequence: FrameNumbers = field(default_factory=FrameNumbers, repr=False)
     _pub: int | None = field(default=None, repr=False)
-    _next_seq: int | None = field(default=None, repr=False)
 
     @property
     def gaps(self) -> int:
@@ -88,12 +92,14 @@ class GapCounter:
         n = len(frames)
         c.messages += 1
         c.received += n
-        if seq >= 0:
-            if c._pub != pub or c._next_seq is None or seq < c._next_seq:
-                c._pub = pub  # first message, or another publisher / a restarted one
-            else:
-                c.dropped += seq - c._next_seq
-            c._next_seq = seq + n
+        if seq >= 0 and n:
+            sequence = c.sequence
+            if c._pub != pub:  # first message, or another publisher / a restarted one
+                c._pub = pub
+                c.sequence = sequence = FrameNumbers()
+            before = sequence.gaps
+            sequence.note_many(list(range(seq, seq + n)))
+            c.dropped += sequence.gaps - before
         if n:
             c.numbers.note_many(frames["frame"].tolist())
 
