@@ -27,6 +27,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     parser.add_argument("--json", action="store_true", help="one JSON stats line a second")
+    parser.add_argument(
+        "--hwm", type=int, default=256, metavar="N",
+        help="receive high-water mark in messages (default 256; with --max-message-bytes it "
+        "bounds what libzmq queues: 256 x 2 MiB = 512 MiB)",
+    )
+    parser.add_argument(
+        "--max-message-bytes", type=int, default=2 << 20, metavar="B",
+        help="largest message part libzmq reads (default 2 MiB); a larger one costs the "
+        "connection, which is made again and counted as a reconnect",
+    )
 
 
 def as_receiver_stats(stats: dict, rates: dict[str, float]) -> dict:
@@ -85,10 +95,22 @@ async def _main(args: argparse.Namespace) -> int:
         rates = {a: (s["received"] - last.get(a, 0)) / dt for a, s in avatars.items()}
         last = {a: s["received"] for a, s in avatars.items()}
         last_t = now
-        view.title = f"subscribe: zeromq dropped {stats.get('dropped', 0)}"
+        view.title = f"subscribe: zeromq dropped {stats.get('dropped', 0)}" + (
+            f", reconnects {stats['reconnects']}" if stats.get("reconnects") else ""
+        )
         return as_receiver_stats(stats, rates)
 
-    async with subscribe(args.url, avatars=args.avatar) as sub:
+    try:
+        sub = subscribe(
+            args.url,
+            avatars=args.avatar,
+            hwm=args.hwm,
+            max_message_bytes=args.max_message_bytes,
+        )
+    except ValueError as exc:
+        print(f"mocapstream subscribe: {exc}", file=sys.stderr)
+        return 2
+    async with sub:
         try:
             while not stop.is_set():
                 now = time.monotonic()

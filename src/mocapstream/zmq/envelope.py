@@ -43,7 +43,8 @@ DTYPE_DESCR = json.dumps(np.lib.format.dtype_to_descr(FRAME_DTYPE))
 
 TOPIC_PREFIX = b"avatar."
 
-#: Largest message a subscriber accepts (ZeroMQ's MAXMSGSIZE is set to this, too).
+#: Largest message a subscriber accepts; larger ones are counted as ``oversized`` (libzmq reads
+#: up to the subscriber's ``max_message_bytes``, above this, so they can be counted).
 MAX_MESSAGE_BYTES = MAX_FRAMES_PER_MESSAGE * FRAME_DTYPE.itemsize + 64 * 1024
 
 _UNPACK_LIMITS = {

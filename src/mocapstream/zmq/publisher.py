@@ -3,9 +3,11 @@
 High-water marks, set on purpose: ZeroMQ's default SNDHWM of 1000 messages dropped 77-89 % of a
 flooding publisher's messages here, silently. ``DEFAULT_HWM`` = 20,000 messages per subscriber:
 about 8 s of 10 performers at 240 Hz sent one frame a message (the publisher batches whatever it
-has at hand, so under load a message holds many frames and the queue spans far longer). Worst
-case that is about 100 MB of queue for a subscriber that stops reading; pass ``hwm=`` to trade
-memory for slack. Beyond it ZeroMQ drops, and subscribers count the loss from the per-topic
+has at hand, so under load a message holds many frames and the queue spans far longer). At one
+frame a message that is about 100 MB of queue for a subscriber that stops reading, but it is
+counted in messages: were every message a full batch (256 frames, 1.24 MiB) it could reach
+24 GiB; pass ``hwm=`` to trade memory for slack. (A subscriber bounds its own side in bytes:
+see ``subscriber``.) Beyond it ZeroMQ drops, and subscribers count the loss from the per-topic
 sequence numbers and frame numbers (see ``gaps.py``).
 
 The socket is an XPUB so that ``wait_for_subscriber()`` can learn when a subscription arrived:

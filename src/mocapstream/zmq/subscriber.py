@@ -7,11 +7,26 @@ silently when a high-water mark fills.
 
 The async form awaits ``poll()`` and then drains the socket with NOBLOCK receives on a plain
 shadow socket: 87k-124k msg/s here, against 34k-50k for awaiting every ``recv()``.
+
+Memory is bounded in bytes, not only in messages: libzmq queues at most ``hwm`` messages
+(ZMQ_RCVHWM, default ``DEFAULT_RCVHWM`` = 256) of at most ``max_message_bytes`` a part
+(ZMQ_MAXMSGSIZE, default ``DEFAULT_MAX_MESSAGE_BYTES`` = 2 MiB), so a subscriber that stops
+reading holds at most 256 x 2 MiB = 512 MiB in libzmq's queue (two-part messages, the shape a
+publisher sends), plus the kernel's TCP receive buffer, plus at most ``max(n, DRAIN_FRAMES)``
++ 255 decoded frames of its own. The backlog beyond that waits in the publisher's queue (its
+SNDHWM), where ZeroMQ drops and the subscriber counts (``dropped``, ``gaps``).
+
+A message larger than an envelope can be (``MAX_MESSAGE_BYTES``) but within
+``max_message_bytes`` is received, counted as malformed ``oversized`` and skipped. On a larger
+one libzmq closes the connection without reading it and would never reconnect (the
+subscription went silent): a monitor socket sees every lost connection, and the subscriber
+connects again at once (``reconnects`` in stats; frames lost meanwhile show as ``dropped``).
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from collections import deque
@@ -20,6 +35,7 @@ from collections.abc import Iterable
 import numpy as np
 import zmq
 import zmq.asyncio
+from zmq.utils.monitor import parse_monitor_message
 
 from ..record import FRAME_DTYPE
 from .envelope import (
@@ -31,24 +47,52 @@ from .envelope import (
     unpack,
 )
 from .gaps import GapCounter
-from .publisher import DEFAULT_HWM, DEFAULT_URL
+from .publisher import DEFAULT_URL
 
 log = logging.getLogger(__name__)
 
 #: Messages taken off the socket per drain before yielding to the caller.
 DRAIN_BATCH = 512
+#: A drain stops once this many frames (or as many as a read asked for) are decoded and waiting.
+DRAIN_FRAMES = 4096
+#: ZMQ_RCVHWM of a subscriber (messages): with DEFAULT_MAX_MESSAGE_BYTES, libzmq's queue holds at
+#: most 512 MiB. It costs no slack: a full queue stops libzmq reading the connection, and the
+#: backlog waits in the kernel's buffers and the publisher's 20,000-message queue.
+DEFAULT_RCVHWM = 256
+#: ZMQ_MAXMSGSIZE of a subscriber (bytes a message part): above the largest valid envelope
+#: (MAX_MESSAGE_BYTES, 1.24 MiB), so a message somewhat too large is received and counted.
+DEFAULT_MAX_MESSAGE_BYTES = 2 << 20
 
 
 class _Core:
     """Socket options, subscriptions, decoding and counting shared by both forms."""
 
-    def __init__(self, sock: zmq.Socket, url: str, avatars: Iterable[int] | None, hwm: int):
+    def __init__(
+        self,
+        sock: zmq.Socket,
+        monitor: zmq.Socket,
+        url: str,
+        avatars: Iterable[int] | None,
+        hwm: int,
+        max_message_bytes: int,
+    ):
+        if hwm < 1:
+            raise ValueError(f"hwm must be at least 1 message, got {hwm}")
+        if max_message_bytes < MAX_MESSAGE_BYTES:
+            raise ValueError(
+                f"max_message_bytes must be at least {MAX_MESSAGE_BYTES} (the largest valid "
+                f"message), got {max_message_bytes}"
+            )
         self.url = url
         self.avatars = None if avatars is None else frozenset(int(a) for a in avatars)
         self.counter = GapCounter()
         self.sock = sock
-        sock.setsockopt(zmq.RCVHWM, hwm)
-        sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
+        self.monitor = monitor  # DISCONNECTED events of ``sock`` (set up before connecting)
+        self.hwm = int(hwm)
+        self.max_message_bytes = int(max_message_bytes)
+        self.reconnects = 0
+        sock.setsockopt(zmq.RCVHWM, self.hwm)
+        sock.setsockopt(zmq.MAXMSGSIZE, self.max_message_bytes)
         sock.setsockopt(zmq.LINGER, 0)
         if "[" in url:
             sock.setsockopt(zmq.IPV6, 1)
@@ -87,11 +131,12 @@ class _Core:
         self._pending.append(env.frames)
         self._buffered += len(env.frames)
 
-    def drain(self, limit: int = DRAIN_BATCH) -> int:
-        """Take up to ``limit`` waiting messages without blocking; returns how many."""
+    def drain(self, limit: int = DRAIN_BATCH, frames: int = DRAIN_FRAMES) -> int:
+        """Take up to ``limit`` waiting messages without blocking, stopping once ``frames``
+        frames wait decoded (so what a drain holds stays bounded); returns how many."""
         recv = self.sock.recv_multipart
         n = 0
-        while n < limit and self.error is None:
+        while n < limit and self.error is None and self._buffered < frames:
             try:
                 parts = recv(zmq.NOBLOCK)
             except zmq.Again:
@@ -99,6 +144,36 @@ class _Core:
             n += 1
             self.handle(parts)
         return n
+
+    def check_connection(self) -> None:
+        """Connect again if libzmq lost the connection: after a message part over
+        MAXMSGSIZE it closes it for good, and the subscription would wait forever."""
+        lost = 0
+        while True:
+            try:
+                event = self.monitor.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            if parse_monitor_message(event)["event"] == zmq.EVENT_DISCONNECTED:
+                lost += 1
+        if not lost:
+            return
+        self.reconnects += 1
+        if self.reconnects == 1:
+            log.warning(
+                "ZeroMQ connection to %s lost (a restarted publisher, or a message over "
+                "max_message_bytes=%d); connecting again; further reconnects are counted in stats",
+                self.url,
+                self.max_message_bytes,
+            )
+        with contextlib.suppress(zmq.ZMQError):  # the endpoint may be gone already
+            self.sock.disconnect(self.url)
+        self.sock.connect(self.url)
+
+    def close(self) -> None:
+        with contextlib.suppress(zmq.ZMQError):
+            self.sock.disable_monitor()
+        self.monitor.close(0)
 
     def take(self, n: int) -> np.ndarray:
         """Up to ``n`` buffered frames as one array (empty when none)."""
@@ -144,6 +219,9 @@ class _Core:
         out = self.counter.as_dict()
         out["url"] = self.url
         out["buffered"] = self._buffered
+        out["reconnects"] = self.reconnects
+        out["rcvhwm"] = self.hwm
+        out["max_message_bytes"] = self.max_message_bytes
         out["elapsed_s"] = round(time.monotonic() - self.started, 3)
         return out
 
@@ -159,11 +237,28 @@ class Subscription:
         url: str = DEFAULT_URL,
         avatars: Iterable[int] | None = None,
         *,
-        hwm: int = DEFAULT_HWM,
+        hwm: int = DEFAULT_RCVHWM,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         context: zmq.asyncio.Context | None = None,
     ) -> None:
         self._asock = (context or zmq.asyncio.Context.instance()).socket(zmq.SUB)
-        self._core = _Core(zmq.Socket.shadow(self._asock.underlying), url, avatars, hwm)
+        self._amon = self._asock.get_monitor_socket(zmq.EVENT_DISCONNECTED)
+        self._poller = zmq.asyncio.Poller()
+        self._poller.register(self._asock, zmq.POLLIN)
+        self._poller.register(self._amon, zmq.POLLIN)
+        try:
+            self._core = _Core(
+                zmq.Socket.shadow(self._asock.underlying),
+                zmq.Socket.shadow(self._amon.underlying),
+                url,
+                avatars,
+                hwm,
+                max_message_bytes,
+            )
+        except BaseException:
+            self._amon.close(0)
+            self._asock.close(0)
+            raise
         self._closed = False
 
     async def _fill(self, timeout: float | None) -> bool:
@@ -179,12 +274,13 @@ class Subscription:
             if core.drain():
                 continue
             if deadline is None:
-                await self._asock.poll(None, zmq.POLLIN)
+                await self._poller.poll(None)
             else:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
-                await self._asock.poll(int(left * 1000) + 1, zmq.POLLIN)
+                await self._poller.poll(int(left * 1000) + 1)
+            core.check_connection()
         return True
 
     async def read(self, n: int = 1024, timeout: float | None = None) -> np.ndarray:
@@ -201,7 +297,7 @@ class Subscription:
         if not filled:
             raise TimeoutError(f"no frame from {self._core.url} within {timeout} s")
         if self._core._buffered < n:
-            self._core.drain()
+            self._core.drain(frames=n)
         return self._core.take(n)
 
     def __aiter__(self) -> Subscription:
@@ -228,6 +324,7 @@ class Subscription:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
+            self._core.close()
             self._asock.close(0)
 
     async def __aenter__(self) -> Subscription:
@@ -245,11 +342,21 @@ class BlockingSubscription:
         url: str = DEFAULT_URL,
         avatars: Iterable[int] | None = None,
         *,
-        hwm: int = DEFAULT_HWM,
+        hwm: int = DEFAULT_RCVHWM,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         context: zmq.Context | None = None,
     ) -> None:
         sock = (context or zmq.Context.instance()).socket(zmq.SUB)
-        self._core = _Core(sock, url, avatars, hwm)
+        monitor = sock.get_monitor_socket(zmq.EVENT_DISCONNECTED)
+        try:
+            self._core = _Core(sock, monitor, url, avatars, hwm, max_message_bytes)
+        except BaseException:
+            monitor.close(0)
+            sock.close(0)
+            raise
+        self._poller = zmq.Poller()
+        self._poller.register(sock, zmq.POLLIN)
+        self._poller.register(monitor, zmq.POLLIN)
         self._closed = False
 
     def _fill(self, timeout: float | None) -> bool:
@@ -261,12 +368,13 @@ class BlockingSubscription:
             if core.drain():
                 continue
             if deadline is None:
-                core.sock.poll(None, zmq.POLLIN)
+                self._poller.poll(None)
             else:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
-                core.sock.poll(int(left * 1000) + 1, zmq.POLLIN)
+                self._poller.poll(int(left * 1000) + 1)
+            core.check_connection()
         return True
 
     def read(self, n: int = 1024, timeout: float | None = None) -> np.ndarray:
@@ -276,7 +384,7 @@ class BlockingSubscription:
         if not self._fill(timeout):
             raise TimeoutError(f"no frame from {self._core.url} within {timeout} s")
         if self._core._buffered < n:
-            self._core.drain()
+            self._core.drain(frames=n)
         return self._core.take(n)
 
     def __iter__(self) -> BlockingSubscription:
@@ -297,6 +405,7 @@ class BlockingSubscription:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
+            self._core.close()
             self._core.sock.close(0)
 
     def __enter__(self) -> BlockingSubscription:
@@ -321,6 +430,8 @@ def subscribe_blocking(
 
 
 __all__ = [
+    "DEFAULT_MAX_MESSAGE_BYTES",
+    "DEFAULT_RCVHWM",
     "BlockingSubscription",
     "Subscription",
     "subscribe",
