@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
+import zmq.asyncio
 
 from mocapstream.framenumbers import RESTART_JUMP
 from mocapstream.record import empty_frames
@@ -20,6 +21,7 @@ from mocapstream.zmq.envelope import MAX_MESSAGE_BYTES
 from mocapstream.zmq.subscriber import (
     DEFAULT_MAX_MESSAGE_BYTES,
     DEFAULT_RCVHWM,
+    DRAIN_FRAMES,
     BlockingSubscription,
     Subscription,
 )
@@ -238,3 +240,30 @@ def test_a_forged_sequence_through_a_socket_is_a_restart_not_a_loss(xpub) -> Non
     assert got == [1, 2, 3, 4, 5]
     assert s["dropped"] == 5
     assert s["gaps"] == 0
+
+
+@pytest.mark.parametrize("form", FORMS)
+async def test_a_read_decodes_a_bounded_number_of_frames_ahead(form: str) -> None:
+    """Frames decoded and not yet handed out are part of the bound: a drain stops at
+    DRAIN_FRAMES (or at what the read asked for), not after 512 messages of 256 frames."""
+    ctx = zmq.Context.instance()
+    if form == "async":  # inproc needs one context: the async subscriber's
+        ctx = zmq.Context.shadow(zmq.asyncio.Context.instance().underlying)
+    sock = ctx.socket(zmq.XPUB)
+    sock.setsockopt(zmq.XPUB_VERBOSE, 1)
+    url = f"inproc://drain-budget-{form}"
+    sock.bind(url)  # inproc: a message sent is in the subscriber's queue when send returns
+    sub = FORMS[form](url)
+    try:
+        wait_subscribed(sock)
+        for k in range(40):
+            sock.send_multipart(message(range(k * 256, (k + 1) * 256), seq=k * 256))
+        got = await read_n(sub, 10)
+        assert got["frame"].tolist() == list(range(10))
+        assert sub.stats()["buffered"] <= DRAIN_FRAMES + 255 - 10
+        rest = await read_n(sub, 40 * 256 - 10)
+        assert rest["frame"].tolist() == list(range(10, 40 * 256))
+        assert sub.stats()["dropped"] == 0
+    finally:
+        sub.close()
+        sock.close(0)
