@@ -113,6 +113,16 @@ def test_the_default_cap_is_documented_everywhere() -> None:
         assert "--max-avatars" in out and f"(default {DEFAULT_MAX_AVATARS})" in out, command
     with pytest.raises(ValueError, match="max_avatars"):
         Receiver(udp=LOCAL, max_avatars=0)
+    # the commands pass --max-avatars through to the receiver they build
+    from mocapstream.cli import build_parser
+    from mocapstream.cli.record import receiver_kwargs
+
+    for argv in (["record", "--out", "x.mcap"], ["publish"]):
+        args = build_parser().parse_args([*argv, "--max-avatars", "3"])
+        assert receiver_kwargs(args)["max_avatars"] == 3
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["listen", "--max-avatars", "0"])
+    assert "max_avatars" not in receiver_kwargs(build_parser().parse_args(["publish"]))
 
 
 @pytest.mark.parametrize("reader", [None, "ring", "block", "callback", "tcp"])

@@ -14,6 +14,7 @@ import pytest
 import zmq
 import zmq.asyncio
 
+from mocapstream.cli import build_parser
 from mocapstream.framenumbers import RESTART_JUMP
 from mocapstream.record import empty_frames
 from mocapstream.zmq import pack, subscribe, subscribe_blocking, topic
@@ -133,6 +134,8 @@ def test_the_queue_bound_in_bytes_is_the_documented_one() -> None:
     assert DEFAULT_MAX_MESSAGE_BYTES > MAX_MESSAGE_BYTES
     docs = (Path(__file__).parents[1] / "docs" / "FANOUT.md").read_text()
     assert "256 x 2 MiB = 512 MiB" in docs
+    cli = build_parser().parse_args(["subscribe"])  # the command's defaults are the library's
+    assert (cli.hwm, cli.max_message_bytes) == (DEFAULT_RCVHWM, DEFAULT_MAX_MESSAGE_BYTES)
     for cls in (Subscription, BlockingSubscription):
         sub = cls("tcp://127.0.0.1:9")
         try:
