@@ -7,7 +7,10 @@ agree whichever side looks at them. The restart rule: a number more than ``REORD
 frames behind the newest, or more than ``RESTART_JUMP`` (1,000,000) ahead of it, is the sender
 starting over (Axis Studio restarting a take, a replay looping), not a gap of billions or a late
 frame. 32 frames is 133 ms at 240 Hz, longer than any reordering a LAN or ZeroMQ produces;
-1,000,000 frames is over an hour at 240 Hz.
+1,000,000 frames is over an hour at 240 Hz. A sender that starts over less than 32 frames after
+its last start (numbers going back to 0 or another number already seen) is told from a duplicate
+by the number that follows: a restart goes on from the number it went back to, a duplicate does
+not. The full rule is in docs/RECEIVER.md ("Frame-number accounting").
 """
 
 from __future__ import annotations
@@ -20,6 +23,10 @@ REORDER_WINDOW = 32
 RESTART_JUMP = 1_000_000
 
 _FIRST = -(1 << 62)  # "no frame seen yet"
+# ``last`` while an old number waits for the next one to say whether it was a restart: no frame
+# number n makes ``n == last + 1`` true, so the receiver's inlined in-order test calls
+# ``irregular`` for the next number, which settles it.
+_PENDING = -(1 << 61)
 
 
 class FrameNumbers:
@@ -30,9 +37,14 @@ class FrameNumbers:
 
     - ``n + 1`` after ``n`` (also ``0`` after ``2**32 - 1``): in order.
     - a jump forward by ``d <= restart_jump``: ``d - 1`` frames missing (``gaps``), one
-      ``gap_events``. Missing numbers within ``window`` of the newest are remembered.
-    - a number up to ``window`` behind the newest: ``reordered`` if it was missing (and it no
-      longer counts as a gap), else ``duplicates``. The same number again: ``duplicates``.
+      ``gap_events``. The missing numbers within ``window`` of the newest are remembered, however
+      long the gap (the last ``window`` numbers of a longer burst).
+    - the newest number again: ``duplicates``.
+    - a number 1 to ``window`` behind the newest: ``reordered`` if it was missing (and it no
+      longer counts as a gap), else (seen already) ``duplicates`` -- unless the next number is
+      this one + 1 and was not missing too: then the sender went back at most ``window`` frames
+      and goes on from there, a restart (``restarts``; a missing number it went back to stays a
+      gap). Until that next number arrives it counts as reordered or duplicate.
     - further back than ``window``, or forward by more than ``restart_jump``: the sender restarted
       (``restarts``); numbering continues from there and no gap is counted.
     - a negative number (a format without frame numbers, e.g. legacy BVH): nothing is counted and
@@ -40,6 +52,9 @@ class FrameNumbers:
     """
 
     __slots__ = (
+        "_candidate",
+        "_late",
+        "_newest",
         "duplicates",
         "gap_events",
         "gaps",
@@ -65,6 +80,9 @@ class FrameNumbers:
         self.restarts = 0
         self.numbered = True
         self.missing: set[int] = set()
+        self._candidate: int | None = None  # an old number that may be a restart
+        self._late = False  # whether it was a missing one (counted as reordered until then)
+        self._newest = _FIRST  # the newest number while ``last`` is _PENDING
 
     def note(self, f: int) -> None:
         """Account one frame number (the receiver inlines the in-order test before calling)."""
@@ -94,10 +112,26 @@ class FrameNumbers:
                 self.irregular(f)
 
     def irregular(self, f: int) -> None:
-        last = self.last
+        """Account a number that is not ``last + 1`` (or any number while a restart is pending)."""
         if f < 0:
             self.numbered = False
             return
+        cand = self._candidate
+        if cand is not None:
+            self._candidate = None
+            self.last = self._newest
+            if f == (cand + 1) % FRAME_NUMBER_MODULUS and not (self._late and f in self.missing):
+                # the sender went back to ``cand`` and goes on from there: a restart
+                if self._late:  # not a late frame after all: the old one stays missing
+                    self.reordered -= 1
+                    self.gaps += 1
+                else:
+                    self.duplicates -= 1
+                self.restarts += 1
+                self.missing.clear()
+                self.last = f
+                return
+        last = self.last
         if last == _FIRST:
             self.last = f
             return
@@ -114,18 +148,24 @@ class FrameNumbers:
         elif 0 < d <= self.restart_jump:
             self.gaps += d - 1
             self.gap_events += 1
-            if d - 1 <= self.window:
-                self.missing.update((last + k) % FRAME_NUMBER_MODULUS for k in range(1, d))
+            m = FRAME_NUMBER_MODULUS
+            self.missing.update((f - k) % m for k in range(1, min(d, self.window + 1)))
             self.last = f
             if len(self.missing) > 4 * self.window:
                 self._prune()
         elif -self.window <= d < 0:
-            if f in self.missing:
+            # a late frame if it was missing, else a duplicate; either way a restart if the next
+            # number is f + 1 (and that one was not missing too: then both were late)
+            self._late = f in self.missing
+            if self._late:
                 self.missing.discard(f)
                 self.gaps -= 1
                 self.reordered += 1
             else:
                 self.duplicates += 1
+            self._candidate = f
+            self._newest = last
+            self.last = _PENDING
         else:
             self.restarts += 1
             self.last = f
@@ -138,7 +178,8 @@ class FrameNumbers:
     @property
     def last_frame(self) -> int | None:
         """The newest frame number since the last restart; None before the first."""
-        return None if self.last == _FIRST else self.last
+        last = self._newest if self._candidate is not None else self.last
+        return None if last == _FIRST else last
 
     def as_dict(self) -> dict:
         return {
