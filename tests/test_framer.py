@@ -9,6 +9,8 @@ import struct
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mocapstream.codecs import Framer, calc, calc_legacy
 from mocapstream.record import FLOAT_FIELDS, empty_frames
@@ -109,16 +111,102 @@ def test_frame_with_bad_end_token_is_resynchronised():
     assert fr.skipped_bytes == len(bad)
 
 
-def test_truncated_frame_then_a_new_one():
-    # A frame cut short inside a byte stream: its header claims 504 bytes, so it takes the
-    # next frame's first bytes (length framing cannot tell); the framer then resyncs.
+def test_truncated_frame_costs_that_frame_only():
+    # A frame cut short inside a byte stream: its header claims 504 bytes, which would take the
+    # next frame's first bytes; the next frame's header inside those bytes says it was cut.
     frames = calc_frames(4, n_segments=5)
     fr = Framer("calc")
     got = fr.feed(frames[0] + frames[1][:100] + frames[2])
-    assert got[0] == frames[0] and len(got) == 2 and len(got[1]) == len(frames[1])
-    assert got[1][:100] == frames[1][:100]
+    assert got == [frames[0], frames[2]]
     assert fr.feed(frames[3]) == [frames[3]]
-    assert fr.skipped_bytes == 100  # the rest of frame 2
+    assert fr.skipped_bytes == 100  # the cut frame's bytes, nothing of the next one
+    assert fr.errors == {"too-short": 1}
+
+
+@pytest.mark.parametrize("fmt,make", [("calc", calc_frames), ("calc-legacy", legacy_frames)])
+def test_a_frame_cut_anywhere_costs_that_frame_only_at_any_read_split(fmt, make):
+    frames = make(4)
+    n = len(frames[1])
+    edges = {1, 2, 3, 61, 62, 63, 64, 65, 66, n - 66, n - 65, n - 64, n - 63, n - 3, n - 2, n - 1}
+    for k in sorted(edges | set(range(1, n, 9))):  # the second frame cut to k bytes
+        stream = frames[0] + frames[1][:k] + frames[2] + frames[3]
+        for cut in range(len(stream) + 1):
+            fr = Framer(fmt)
+            got = feed_all(fr, [stream[:cut], stream[cut:]])
+            assert got == [frames[0], frames[2], frames[3]], (k, cut)
+            assert fr.skipped_bytes == k and fr.buffered == 0, (k, cut)
+
+
+def _random_calc(rng: random.Random, i: int, segs: int) -> bytes:
+    """A Calc frame header with random payload bytes (start tokens turn up inside them)."""
+    payload = rng.randbytes(88 * segs)
+    frame = bytearray(calc_frames(1, n_segments=segs)[0][:64])
+    struct.pack_into("<I", frame, 46, i)
+    return bytes(frame + payload)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 40), sizes=st.integers(1, 3),
+       cut_p=st.floats(0, 0.5), reads=st.integers(1, 30))
+def test_truncated_frames_anywhere_every_whole_frame_is_recovered(seed, n, sizes, cut_p, reads):
+    rng = random.Random(seed)
+    segs = rng.sample(range(1, 6), sizes)
+    # the first frames show every length (see the framer's docstring), then any of them
+    frames = [_random_calc(rng, i, segs[i] if i < sizes else rng.choice(segs))
+              for i in range(sizes + n)]
+    whole, stream, cut_bytes, after_cut = [], b"", 0, False
+    for j, f in enumerate(frames):
+        if sizes <= j < len(frames) - 1 and rng.random() < cut_p:  # the last one whole
+            # right after a cut frame, one whose header is whole (a cut frame is told by the
+            # next header found inside its bytes)
+            k = rng.randint(64 if after_cut else 1, len(f) - 1)
+            stream += f[:k]
+            cut_bytes += k
+            after_cut = True
+        else:
+            stream += f
+            whole.append(f)
+            after_cut = False
+    points = sorted(rng.randint(0, len(stream)) for _ in range(reads))
+    chunks = [stream[a:b] for a, b in zip([0, *points], [*points, len(stream)], strict=True)]
+    fr = Framer("calc")
+    # finish(): a last frame with a start token among its last bytes waits for what follows
+    assert feed_all(fr, chunks) + fr.finish() == whole
+    assert fr.skipped_bytes == cut_bytes and fr.buffered == 0
+
+
+def test_a_cut_bvh_frame_costs_that_frame_only():
+    frames = [_bvh_frame(i) for i in range(3)]
+    for k in (1, 30, 64, 200, len(frames[0]) - 1):
+        fr = Framer("bvh")
+        got = feed_all(fr, [frames[0] + frames[1][:k], frames[2] + frames[0]])
+        assert got == [frames[0], frames[2], frames[0]], k
+        assert fr.skipped_bytes == k
+
+
+def test_a_start_token_at_the_end_of_a_frame_waits_for_the_next_bytes():
+    frames = calc_frames(3, n_segments=2)
+    tail = bytearray(frames[1])
+    tail[-4:] = b"\x00\xcf\xdc\x00"  # could begin a frame that cuts this one short
+    tail = bytes(tail)
+    fr = Framer("calc")
+    assert fr.feed(frames[0] + tail) == [frames[0]]
+    assert fr.feed(frames[2][:30]) == []  # not yet told: the header after the token is cut
+    assert fr.feed(frames[2][30:]) == [tail, frames[2]]
+    assert fr.skipped_bytes == 0 and not fr.errors
+    fr = Framer("calc")
+    assert fr.feed(tail) == []
+    assert fr.finish() == [tail]  # no more bytes: it was whole
+    assert fr.buffered == 0 and fr.finish() == []
+    cut = Framer("calc")
+    assert cut.feed(frames[0][:100]) == [] and cut.finish() == [] and cut.buffered == 100
+
+
+def test_a_datagram_with_a_cut_frame_then_a_whole_one():
+    frames = calc_frames(2, n_segments=3)
+    fr = Framer("calc")
+    assert fr.split(frames[0][:200] + frames[1]) == [frames[1]]
+    assert fr.skipped_bytes == 200
 
 
 def test_cut_stream_holds_the_partial_frame():
@@ -185,11 +273,11 @@ def test_advanced_bvh_is_reported_unsupported(fmt):
         assert fr.skipped_bytes == 0
 
 
-def _bvh_frame() -> bytes:
+def _bvh_frame(index: int = 5) -> bytes:
     """A BVH 1.1 frame written by hand (WithDisp 0: 180 floats), for the framer only."""
     h = (
         b"\xff\xdd" + bytes([1, 0, 1, 1]) + struct.pack("<H", 180) + bytes([0, 0])
-        + struct.pack("<I", 0) + b"\0" * 32 + struct.pack("<I", 5) + bytes(4)
+        + struct.pack("<I", 0) + b"\0" * 32 + struct.pack("<I", index) + bytes(4)
         + struct.pack("<I", 0) + bytes(4) + b"\xff\xee"
     )
     assert len(h) == 64

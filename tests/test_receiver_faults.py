@@ -163,6 +163,31 @@ async def test_tcp_stream_cut_mid_frame_is_counted_and_whole_frames_kept() -> No
     assert ("lost", "server closed the connection") in states
 
 
+async def test_tcp_whole_last_frame_is_taken_when_the_connection_ends() -> None:
+    """A frame whose last bytes could begin a frame is held until the bytes after it tell; when
+    the connection ends instead it is whole, delivered, not counted as cut."""
+    sent = make_frames(2)
+    p = packets(sent)
+    last = bytearray(p[1])
+    last[-4:] = b"\x00\xcf\xdc\x00"  # the unread word of the last segment
+    server, port = await _serve_once(p[0] + bytes(last))
+    lost = asyncio.Event()
+
+    def on_state(state: str, reason: str) -> None:
+        if state == "lost":
+            lost.set()
+
+    async with server:
+        async with Receiver(tcp=("127.0.0.1", port), on_state=on_state) as rx:
+            await asyncio.wait_for(lost.wait(), 5)
+            await rx.wait_for_frames(2, timeout=5)
+            stats = rx.stats()
+            got = rx.latest(10)
+    assert_frames_equal(got, sent)
+    assert stats["receiver"]["malformed"] == {}
+    assert stats["receiver"]["tcp"]["cut_mid_frame"] == 0
+
+
 async def test_tcp_garbage_between_frames_resyncs() -> None:
     sent = make_frames(4)
     p = packets(sent)

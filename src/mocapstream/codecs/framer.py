@@ -7,6 +7,16 @@ the framer never gives up and never raises for what the stream holds. Axis Studi
 BVH frames (``CCCC``, u32 length, gzip payload) are recognised, counted and skipped by their
 length as unsupported rather than as garbage. ``bvh-string`` is text cut at the ``||`` delimiter.
 
+A frame cut short costs that frame only. The binary formats end with no token of their own, so
+each frame's bytes are searched for a start token with a valid header (start token, end token at
++62, sane fields); if there is one, the frame was cut short there: it is dropped (``errors``
+"too-short", its bytes counted in ``skipped_bytes``) and framing goes on at that start token, so
+the next whole frame is decoded. A frame that ends where the bytes read so far end, with a start
+token among its last 63 bytes, is held until the next bytes tell (``finish`` takes it when the
+connection ends). Not told apart: a frame cut in its last 63 bytes right before another frame
+cut inside its header (no whole header inside the first one's bytes), and a whole frame whose
+payload happens to hold a complete valid header.
+
 Memory is bounded: at most ``max_buffer`` bytes are held; a frame that claims more is dropped.
 The buffer is a bytearray with a read offset, compacted when the consumed part grows, so many
 small frames per read cost O(n).
@@ -15,10 +25,11 @@ small frames per read cost O(n).
 from __future__ import annotations
 
 import importlib
+import re
 import struct
 from collections import Counter
 
-from .errors import DecodeError, Oversized
+from .errors import DecodeError, Oversized, TooShort
 
 #: Start tokens of the binary formats (first 2 bytes of a frame).
 START_TOKENS: dict[str, bytes] = {
@@ -68,6 +79,11 @@ class Framer:
         self._pos = 0
         self._discard = 0  # bytes of an unsupported frame still to skip
         self._overflow = False  # text: inside an over-long frame, skipping to its "||"
+        self._scanned = 1  # bytes after the frame start at _pos already searched for a cut
+        self._final = False  # split(): no more bytes will come
+        # the start token's search: a compiled literal runs several times faster than find()
+        self._find = re.compile(re.escape(self._start)).search if self._start else None
+        self._cut_n = 0  # the length the header at the last cut declared
         self.skipped_bytes = 0
         self.unsupported_frames = 0
         self.unsupported_bytes = 0
@@ -82,13 +98,15 @@ class Framer:
         """Forget buffered bytes (a new connection); counters are kept."""
         self._buf.clear()
         self._pos = 0
+        self._scanned = 1
         self._discard = 0
         self._overflow = False
 
     def split(self, datagram: bytes) -> list[bytes]:
         """Frames of one datagram on its own: a partial frame at its end is skipped, not kept."""
-        saved = (self._buf, self._pos, self._discard, self._overflow)
+        saved = (self._buf, self._pos, self._discard, self._overflow, self._scanned)
         self._buf, self._pos, self._discard, self._overflow = bytearray(), 0, 0, False
+        self._scanned, self._final = 1, True
         try:
             out = self.feed(datagram)
             rest = bytes(self._buf[self._pos:])
@@ -99,7 +117,24 @@ class Framer:
                 self.skipped_bytes += len(rest)
             return out
         finally:
-            self._buf, self._pos, self._discard, self._overflow = saved
+            self._buf, self._pos, self._discard, self._overflow, self._scanned = saved
+            self._final = False
+
+    def finish(self) -> list[bytes]:
+        """No more bytes will come (the connection ended): the frames still held that are
+        whole. A frame whose last bytes hold a start token is held until the bytes after it
+        show whether a frame started there; at the end it is taken. What is left is a cut
+        frame (``buffered``)."""
+        if self.text:
+            return []
+        self._final = True
+        out: list[bytes] = []
+        try:
+            self._feed_binary(out)
+        finally:
+            self._final = False
+        self.frames += len(out)
+        return out
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[bytes]:
         """Add bytes; return every frame completed by them, in order."""
@@ -123,7 +158,34 @@ class Framer:
 
     def _skip(self, n: int) -> None:
         self._pos += n
+        self._scanned = 1
         self.skipped_bytes += n
+
+    def _cut_at(self, buf: bytearray, pos: int, n: int) -> int | None:
+        """Where a frame starts inside the ``n`` bytes the header at ``pos`` claims (the frame
+        there was cut short), -1 if nowhere in the bytes held, None if it cannot be told yet (a
+        start token whose header is not all here). Resumes where the last call stopped."""
+        find, flen = self._find, self._frame_length
+        end = min(pos + n + 1, len(buf))  # a token starting at pos + n - 1 at the latest
+        i = pos + self._scanned
+        while True:
+            hit = find(buf, i, end)
+            i = -1 if hit is None else hit.start()
+            if i < 0:
+                self._scanned = max(1, end - 1 - pos)
+                if end == len(buf) and end - 1 > pos and buf[end - 1] == self._start[0]:
+                    return None  # the last byte held may begin a start token
+                return -1
+            try:
+                m = flen(buf, i)
+            except Exception:  # not a frame start (a DecodeError, or a codec bug)
+                i += 1
+                continue
+            if m is None:
+                self._scanned = i - pos
+                return None
+            self._cut_n = m
+            return i
 
     def _resync(self, buf: bytearray, pos: int) -> None:
         """Skip from ``pos`` to the next possible frame start (start token or ``CCCC``).
@@ -145,6 +207,8 @@ class Framer:
         buf = self._buf
         start0, start1 = self._start[0], self._start[1]
         flen = self._frame_length
+        checked = -1  # a position whose header was checked (where a cut frame was cut)
+        checked_n = 0
         while True:
             pos = self._pos
             avail = len(buf) - pos
@@ -152,7 +216,7 @@ class Framer:
                 return
             if buf[pos] == start0 and buf[pos + 1] == start1:
                 try:
-                    n = flen(buf, pos)
+                    n = checked_n if pos == checked else flen(buf, pos)
                 except DecodeError as e:
                     self.errors[e.kind] += 1
                     self._resync(buf, pos)
@@ -167,10 +231,17 @@ class Framer:
                     self.errors[Oversized.kind] += 1
                     self._resync(buf, pos)
                     continue
-                if avail < n:
-                    return  # wait for the rest (bounded: n <= max_buffer)
+                cut = self._cut_at(buf, pos, n)
+                if cut is not None and cut > 0:  # a frame starts inside this one: cut short
+                    self.errors[TooShort.kind] += 1
+                    self._skip(cut - pos)
+                    checked, checked_n = cut, self._cut_n
+                    continue
+                if avail < n or (cut is None and not self._final):
+                    return  # wait for the rest, or to tell (bounded: n <= max_buffer)
                 out.append(bytes(buf[pos:pos + n]))
                 self._pos = pos + n
+                self._scanned = 1
                 continue
             if buf[pos] == 0x43 and buf.startswith(ADVANCED_TOKEN[: min(avail, 4)], pos):
                 if avail < ADVANCED_HEADER + 2:
@@ -184,6 +255,7 @@ class Framer:
                     self.unsupported_frames += 1
                     self.unsupported_bytes += held
                     self._pos = pos + held
+                    self._scanned = 1
                     self._discard = total - held  # the rest arrives in later reads
                     continue
             self._resync(buf, pos)

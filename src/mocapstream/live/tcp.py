@@ -129,6 +129,7 @@ class TcpClient:
         self.reads = 0
         self.skipped_bytes = 0
         self._framer_skipped = 0
+        self._stamps = (0, 0)  # receive times of the last read
         self.backoff = backoff_initial
         self._state_event = asyncio.Event()
 
@@ -178,6 +179,7 @@ class TcpClient:
         self._got_data = True
         self.bytes += nbytes
         self.reads += 1
+        self._stamps = (recv_mono_ns, recv_wall_ns)
         framer = self._framer
         frames = framer.feed(self._mv[:nbytes])
         sink = self._sink
@@ -234,6 +236,13 @@ class TcpClient:
             self.disconnects += 1
             if self._closing:
                 break
+            finish = getattr(self._framer, "finish", None)
+            if finish is not None:  # a whole frame the framer waited on to tell: take it now
+                frames = finish()
+                for frame in frames:
+                    self._sink(frame, len(frame), *self._stamps)
+                if frames:
+                    self._end_batch()
             held = int(getattr(self._framer, "buffered", 0) or 0)
             if held:
                 self.cut_mid_frame += 1
