@@ -112,3 +112,37 @@ async def test_duration_json_counts_what_a_receiver_counted() -> None:
     assert stream["frames"] == sent and stream["gaps"] == 0
     first = int(next(read_csv(CAPTURE))["frame"][0])
     assert stream["last_frame"] == first + sent - 1
+
+
+async def test_json_says_what_a_receiver_is_expected_to_count() -> None:
+    """--restart-every 20 with drops: the summary's "expected" is the receiver's counts."""
+    async with Receiver(udp=("127.0.0.1", 0)) as rx:
+        port = rx.bound_address[1]
+        proc = await asyncio.create_subprocess_exec(
+            *replay_args(port, "--frames", "300", "--fps", "1000", "--restart-every", "20",
+                         "--drop", "0.05", "--seed", "3"),
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
+        )
+        try:
+            out, err = await asyncio.wait_for(proc.communicate(), 60)
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+                await proc.wait()
+        assert proc.returncode == 0, err.decode()
+        summary = json.loads(out)
+        await rx.wait_for_frames(summary["frames_sent"], timeout=30)
+        stream = rx.stats()["streams"][0]
+    f = summary["faults"]
+    assert f["restarts"] == 14 and f["dropped"] > 0
+    assert summary["expected"] == {"gaps": f["dropped"], "duplicates": 0, "reordered": 0,
+                                   "restarts": 14}
+    assert {k: stream[k] for k in summary["expected"]} == summary["expected"]
+
+
+def test_restart_every_1_is_refused_with_the_reason() -> None:
+    r = subprocess.run(replay_args(9, "--frames", "5", "--restart-every", "1"),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "restart_every must be at least 2" in r.stderr and "duplicates" in r.stderr

@@ -24,8 +24,10 @@ def test_config_is_checked():
         FaultConfig(drop=-0.1)
     with pytest.raises(ValueError, match="must not exceed 1"):
         FaultConfig(drop=0.6, corrupt=0.6)
-    with pytest.raises(ValueError, match="at least 1"):
+    with pytest.raises(ValueError, match="at least 2"):
         FaultConfig(restart_every=0)
+    with pytest.raises(ValueError, match="duplicates to any receiver"):
+        FaultConfig(restart_every=1)
     assert not FaultConfig().active
     assert FaultConfig(restart_every=5).active
 
@@ -131,3 +133,47 @@ def test_frames_around_a_restart_are_known():
     inj = FaultInjector(FaultConfig(reorder=1.0), _corrupt)
     assert inj.apply(0, b"a", faultable=False) == [b"a"]
     assert inj.counts["reordered"] == 0
+
+
+def test_a_loop_wrap_starts_the_counter_again():
+    num = FrameNumbering(restart_every=4)
+    got = [num.number(0, f) for f in range(100, 106)]
+    got += [num.number(0, 100, wrap=True)] + [num.number(0, f) for f in range(101, 106)]
+    # with restart_every: 0 at the wrap, and the period starts again there
+    assert got == [100, 101, 102, 103, 0, 1, 0, 1, 2, 3, 0, 1]
+    assert num.restarts == 2  # the wrap itself is a loop, not a counter restart
+    plain = FrameNumbering()
+    got = [plain.number(0, f) for f in (100, 101)] + [plain.number(0, 100, wrap=True)]
+    assert got == [100, 101, 100]  # the capture's own numbers again
+
+
+def test_frames_around_every_restart_are_protected():
+    num = FrameNumbering(restart_every=5)
+    flags = []
+    for f in range(12):
+        num.number(0, f)
+        flags.append(num.protect)
+    # the frame before a restart, the restart's frame and the one after it
+    assert flags == [False, False, False, False, True, True, True, False, False, True, True, True]
+    num = FrameNumbering()
+    flags = []
+    for f, wrap in ((0, False), (1, False), (2, False), (0, True), (1, False), (2, False)):
+        num.number(0, f, wrap)
+        flags.append(num.protect)
+    assert flags == [False, False, False, True, True, False]  # a loop wrap and the frame after
+
+
+def test_expected_is_what_a_receiver_counts_of_the_intact_packets():
+    cfg = FaultConfig(drop=0.2, duplicate=0.1, reorder=0.1, truncate=0.05, corrupt=0.05, seed=4)
+    inj = FaultInjector(cfg, _corrupt)
+    for i, p in enumerate(_packets(400)):
+        inj.apply(0, p, faultable=0 < i < 399, number=i)
+    inj.flush()
+    c = inj.counts
+    assert inj.expected() == {
+        "gaps": c["dropped"] + c["truncated"] + c["corrupted"], "duplicates": c["duplicated"],
+        "reordered": c["reordered"], "restarts": 0,
+    }
+    assert min(c.values()) > 0
+    assert FaultInjector(cfg, _corrupt).expected() == dict.fromkeys(
+        ("gaps", "duplicates", "reordered", "restarts"), 0)

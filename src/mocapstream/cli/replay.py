@@ -86,7 +86,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         faults.add_argument(f"--{name}", type=probability, default=0.0, metavar="P",
                             help=f"fraction of packets to {what}")
     faults.add_argument("--restart-every", type=positive(int), metavar="N",
-                        help="restart the frame counter at 0 every N frames")
+                        help="restart the frame counter at 0 every N frames (N >= 2)")
     faults.add_argument("--seed", type=int, default=0, metavar="S", help="fault seed (default 0)")
     parser.add_argument("--json", action="store_true",
                         help="print the final summary as one JSON object")
@@ -125,6 +125,10 @@ def format_summary(s: dict) -> str:
     if injected:
         lines.append(f"faults injected (seed {s['seed']}): "
                      + ", ".join(f"{k} {v}" for k, v in injected.items()))
+    expected = s.get("expected") or {}
+    if any(expected.values()):
+        lines.append("a receiver should count: "
+                     + ", ".join(f"{k} {v}" for k, v in expected.items()))
     if "tcp" in s:
         t = s["tcp"]
         dropped = sum(c["dropped"] for c in t["clients"])

@@ -18,7 +18,9 @@ Frame numbers on the wire are the capture's own. With ``loop`` they keep increas
 loops by default (``loop_frames="continue"``): a receiver sees one unbroken stream, as from a
 live suit. ``loop_frames="restart"`` sends each loop with the capture's numbers again, as a
 playback that repeats its take would (Axis Studio's Edit-mode Repeat plays the take's frames
-again); a receiver then counts one restart per loop.
+again); a receiver then counts one restart per loop. With ``restart_every`` as well, such a loop
+restarts the counter at 0 like every other restart, so the numbers never jump forward at a loop.
+``summary()["expected"]`` is what a receiver counts under docs/RECEIVER.md's rule.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ import numpy as np
 from ..errors import MocapstreamError
 from ..skeleton import AXIS_STUDIO, Skeleton
 from ..skeleton import get as get_skeleton
-from .faults import FAULT_KINDS, FaultConfig, FaultInjector, FrameNumbering
+from .faults import EXPECTED_KINDS, FAULT_KINDS, FaultConfig, FaultInjector, FrameNumbering
 from .pacing import JitterStats, Schedule, wait_until
 from .packets import BVH_FORMATS, Packetizer, check_format, renumber_poses
 from .sources import BATCH_FRAMES, DEFAULT_RATE_HZ, CaptureError, Source, open_sources
@@ -55,6 +57,9 @@ GATE_AFTER_NS = 150_000
 PREFILL_S = 0.3
 #: Bytes a TCP client may have pending in user space before its packets are dropped.
 TCP_CLIENT_BUFFER = 4 << 20
+
+#: Formats whose frames carry the frame number (the others: nothing for a receiver to count).
+NUMBERED_FORMATS = ("calc", "calc-legacy", "bvh")
 
 #: Per-packet flags from the producer to the sender.
 F_FAULTABLE, F_RESTART, F_LOOP = 1, 2, 4
@@ -210,8 +215,8 @@ def _captures(captures: Any) -> list:
     return out
 
 
-def _pairs(packets: list[bytes], flags: list[int]) -> list[list]:
-    return [[p, f] for p, f in zip(packets, flags, strict=True)]
+def _pairs(packets: list[bytes], flags: list[int], nums: list[int]) -> list[list]:
+    return [[p, f, n] for p, f, n in zip(packets, flags, nums, strict=True)]
 
 
 class ReplayServer:
@@ -492,12 +497,13 @@ class ReplayServer:
         these as it sends, so that the summary never counts frames still queued)."""
         num = self._numbering
         nums, flags = [], []
+        wrap = new_pass and self.loop_frames == "restart"
         for f in frames:
-            nums.append(num.number(k, f + offset))
-            protected = first_protected or num.restarted or num.before_restart(k)
+            nums.append(num.number(k, f + offset, wrap))
+            protected = first_protected or num.protect
             flags.append((0 if protected else F_FAULTABLE) | (F_RESTART if num.restarted else 0)
                          | (F_LOOP if new_pass else 0))
-            first_protected = new_pass = False
+            first_protected = new_pass = wrap = False
         return nums, flags
 
     def _source_packets(self, k: int, src: Source) -> Iterator[list[list]]:
@@ -554,7 +560,7 @@ class ReplayServer:
                     batch["frame"] = nums
                     for i in range(0, len(batch), chunk):
                         packets = pk.records(batch[i : i + chunk])
-                        yield _pairs(packets, flags[i : i + chunk]), False
+                        yield _pairs(packets, flags[i : i + chunk], nums[i : i + chunk]), False
                 else:
                     pos0 = pose_pos
                     pose_pos += len(batch)
@@ -572,7 +578,7 @@ class ReplayServer:
                     batch = renumber_poses([p for p, _ in keep], k, nums)
                     for i in range(0, len(batch), chunk):
                         packets = pk.poses(batch[i : i + chunk])
-                        yield _pairs(packets, flags[i : i + chunk]), False
+                        yield _pairs(packets, flags[i : i + chunk], nums[i : i + chunk]), False
                 emitted += len(batch)
                 if limit is not None and emitted >= limit:
                     yield [], True
@@ -725,12 +731,13 @@ class ReplayServer:
                             stopped = True
                             break
                         self._jitter.add(now - due)
-                    for avatar, packet, flags in tick:
+                    for avatar, packet, flags, number in tick:
                         if flags & F_RESTART:
                             self._restarts += 1
                         if flags & F_LOOP and avatar == 0:
                             self._loops += 1
-                        for out in injector.apply(avatar, packet, bool(flags & F_FAULTABLE)):
+                        for out in injector.apply(avatar, packet, bool(flags & F_FAULTABLE),
+                                                  number):
                             self._emit(out)
                         self._frames_played += 1
                     self._t_last = time.perf_counter_ns()
@@ -777,7 +784,11 @@ class ReplayServer:
 
         ``frames`` is frames played from the captures; ``frames_sent`` those that went out
         intact (played minus dropped, truncated and corrupted: what a receiver can count);
-        ``packets_sent`` every write including duplicates and damaged ones.
+        ``packets_sent`` every write including duplicates and damaged ones. ``expected``: the
+        gaps, duplicates, reordered and restarts a receiver that gets every packet counts,
+        summed over performers (docs/RECEIVER.md's rule; None for formats without frame
+        numbers). With the documented faults it equals the injected counts, restarts including
+        one per loop with ``loop_frames="restart"``.
         """
         counts = dict.fromkeys(FAULT_KINDS, 0)
         if self._injector is not None:
@@ -802,6 +813,9 @@ class ReplayServer:
             "bytes_sent": self._bytes,
             "loops": self._loops,
             "faults": counts,
+            "expected": (self._injector.expected() if self._injector is not None
+                         else dict.fromkeys(EXPECTED_KINDS, 0))
+            if self.format in NUMBERED_FORMATS else None,
             "seed": self.faults.seed,
             "duration_s": None if elapsed is None else round(elapsed, 6),
             "send_rate_hz": (round((self._ticks - 1) / elapsed, 3)
