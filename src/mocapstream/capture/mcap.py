@@ -30,7 +30,8 @@ import os
 import struct
 import time
 import warnings
-from collections.abc import Iterator, Mapping
+import zlib
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,8 +39,7 @@ import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import breakup_chunk
+from mcap.records import Channel, Footer, Header, Metadata, Schema
 from mcap.writer import CompressionType, IndexType, Writer
 
 from ..errors import MocapstreamError
@@ -54,23 +54,25 @@ SESSION_METADATA = "mocapstream.session"
 SUMMARY_METADATA = "mocapstream.summary"
 MAGIC = b"\x89MCAP0\r\n"
 
+#: Chunk compressions a recording can use (``--compression``); "none" writes plain chunks.
+COMPRESSIONS = ("none", "zstd", "lz4")
+DEFAULT_COMPRESSION = "none"
+#: A chunk closes at every flush, or earlier once it holds this many bytes.
+CHUNK_SIZE = 1 << 20
+_COMPRESSION_TYPES = {
+    "none": CompressionType.NONE,
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+}
+
 _ITEMSIZE = FRAME_DTYPE.itemsize
-_MSG_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end time, uncompressed size, CRC, name length
+_FOOTER_BODY = struct.Struct("<QQI")  # summary start, summary offset start, summary CRC
+_MSG_INDEX_HEAD = struct.Struct("<HI")  # channel id, bytes of (time, offset) pairs
 _U16 = struct.Struct("<H")
-_RAW = np.dtype((np.void, _ITEMSIZE))
-#: One MCAP Message record with a frame as its data (packed, 31 + 4808 bytes).
-_MESSAGE_DTYPE = np.dtype(
-    [
-        ("opcode", "u1"),
-        ("length", "<u8"),
-        ("channel", "<u2"),
-        ("sequence", "<u4"),
-        ("log_time", "<u8"),
-        ("publish_time", "<u8"),
-        ("data", _RAW),
-    ]
-)
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
 
 
 def schema_data() -> bytes:
@@ -91,7 +93,13 @@ def avatar_topic(avatar: int) -> str:
 
 
 class McapFormatError(MocapstreamError, ValueError):
-    """An MCAP file whose frame channels we cannot read (bad magic, newer schema, bad size)."""
+    """An MCAP file whose frames we cannot read (bad magic, newer schema, bad size) or that is
+    damaged (a chunk or section whose CRC does not match, a chunk that does not decode);
+    ``offset`` is the byte offset of the damaged record when known."""
+
+    def __init__(self, message: str, offset: int | None = None) -> None:
+        super().__init__(message)
+        self.offset = offset
 
 
 class McapNotClosed(MocapstreamError):
@@ -113,6 +121,12 @@ def _version_text() -> str:
 class McapWriter:
     """Write frames to an MCAP capture; ``write(frames)``, ``flush()``, ``close()``.
 
+    Chunked with CRCs through the ``mcap`` package's public ``Writer``: every ``flush()`` closes
+    the chunk in progress and hands it to the OS, so a killed recorder keeps every frame up to
+    its last flush (a chunk also closes when it exceeds ``chunk_size`` bytes). ``compression``
+    is ``"none"`` (default), ``"zstd"`` or ``"lz4"``, per chunk; it is also written in the
+    session metadata.
+
     Log time is the frame's ``recv_wall_ns``. A frame without one (0: converted from a CSV, or
     synthetic) gets ``fallback_rate_hz`` spacing from the writer's start time when that is given,
     else the wall time when it was written, so log times stay meaningful and non-decreasing.
@@ -127,22 +141,28 @@ class McapWriter:
         names: Mapping[int, str] | None = None,
         overwrite: bool = False,
         fallback_rate_hz: float | None = None,
+        compression: str = DEFAULT_COMPRESSION,
+        chunk_size: int = CHUNK_SIZE,
     ) -> None:
+        if compression not in _COMPRESSION_TYPES:
+            raise ValueError(
+                f"unknown MCAP compression {compression!r}: expected one of "
+                + ", ".join(COMPRESSIONS)
+            )
         self.path = Path(path)
+        self.compression = compression
         self._file = open(self.path, "wb" if overwrite else "xb")
         self._w = Writer(
             self._file,
-            use_chunking=False,
-            compression=CompressionType.NONE,
-            index_types=IndexType.METADATA,
+            chunk_size=chunk_size,
+            compression=_COMPRESSION_TYPES[compression],
+            index_types=IndexType.ALL,
+            use_chunking=True,
+            enable_crcs=True,
+            enable_data_crcs=True,
         )
         self._w.start(profile="", library=_version_text())
         self._schema = self._w.register_schema(SCHEMA_NAME, SCHEMA_ENCODING, schema_data())
-        # The Writer's statistics, to account for the messages this class writes itself; None
-        # (then every message goes through add_message) if a future mcap renames it.
-        self._stats = getattr(self._w, "_Writer__statistics", None)
-        if self._stats is not None and not hasattr(self._stats, "channel_message_counts"):
-            self._stats = None
         self._channels: dict[int, int] = {}
         self._names = dict(names or {})
         self.frames_written = 0
@@ -156,6 +176,7 @@ class McapWriter:
             "format_version": str(MCAP_FORMAT_VERSION),
             "record_dtype_itemsize": str(_ITEMSIZE),
             "created_wall_ns": str(self._start_ns),
+            "compression": compression,
         }
         session.update({str(k): str(v) for k, v in (metadata or {}).items()})
         self._w.add_metadata(SESSION_METADATA, session)
@@ -170,7 +191,6 @@ class McapWriter:
                 self._schema,
                 {"avatar": str(avatar), "name": self._names.get(avatar, "")},
             )
-            self._w.flush()  # the channel record goes out before messages we write directly
             self._channels[avatar] = ch
         return ch
 
@@ -204,61 +224,30 @@ class McapWriter:
             return 0
         if not arr.flags.c_contiguous:
             arr = np.ascontiguousarray(arr)
-        logs = self._log_times(arr)
+        times = self._log_times(arr).tolist()
+        seqs = (arr["frame"] & 0xFFFFFFFF).tolist()
         avatars = arr["avatar"]
         a0 = int(avatars[0])
         if n == 1 or not np.any(avatars != a0):
-            channels: np.ndarray | int = self._channel(a0)
+            chans: list[int] = [self._channel(a0)] * n
             self.per_avatar[a0] = self.per_avatar.get(a0, 0) + n
         else:
             uniq, inverse, counts = np.unique(avatars, return_inverse=True, return_counts=True)
             ids = np.array([self._channel(int(a)) for a in uniq], dtype=np.uint16)
-            channels = ids[inverse]
+            chans = ids[inverse].tolist()
             for a, c in zip(uniq.tolist(), counts.tolist(), strict=True):
                 self.per_avatar[a] = self.per_avatar.get(a, 0) + c
-        if self._stats is not None:
-            self._write_records(arr, logs, channels)
-        else:  # pragma: no cover - an mcap version whose Writer we cannot account for
-            raw = memoryview(arr.view(np.uint8).reshape(-1))
-            seqs = (arr["frame"] & 0xFFFFFFFF).tolist()
-            chans = [channels] * n if isinstance(channels, int) else channels.tolist()
-            times = logs.tolist()
-            for i in range(n):
-                self._w.add_message(
-                    chans[i], times[i], raw[i * _ITEMSIZE : (i + 1) * _ITEMSIZE], times[i], seqs[i]
-                )
+        raw = memoryview(arr.view(np.uint8).reshape(-1))
+        add = self._w.add_message
+        for i in range(n):
+            t = times[i]
+            add(chans[i], t, raw[i * _ITEMSIZE : (i + 1) * _ITEMSIZE], t, seqs[i])
         self.frames_written += n
         return n
 
-    def _write_records(self, arr: np.ndarray, logs: np.ndarray, channels: np.ndarray | int) -> None:
-        """All of a batch's Message records built at once with numpy and written in one call
-        (the same bytes ``mcap.Writer.add_message`` writes, at a fraction of its per-message
-        cost); the Writer's statistics are kept in step so its summary stays right."""
-        n = len(arr)
-        rec = np.empty(n, dtype=_MESSAGE_DTYPE)
-        rec["opcode"] = Opcode.MESSAGE
-        rec["length"] = 22 + _ITEMSIZE
-        rec["channel"] = channels
-        rec["sequence"] = arr["frame"] & 0xFFFFFFFF
-        rec["log_time"] = logs
-        rec["publish_time"] = logs
-        rec["data"] = arr.view(_RAW)
-        self._file.write(rec.view(np.uint8).data)
-        st = self._stats
-        lo, hi = int(logs.min()), int(logs.max())
-        st.message_start_time = lo if st.message_count == 0 else min(lo, st.message_start_time)
-        st.message_end_time = max(hi, st.message_end_time)
-        st.message_count += n
-        if isinstance(channels, int):
-            st.channel_message_counts[channels] += n
-        else:
-            ids, counts = np.unique(channels, return_counts=True)
-            for ch, c in zip(ids.tolist(), counts.tolist(), strict=True):
-                st.channel_message_counts[ch] += c
-
     def flush(self, fsync: bool = False) -> None:
-        """Hand everything written so far to the OS (whole records only)."""
-        self._file.flush()
+        """Close the chunk in progress and hand it to the OS (whole, CRC-checked chunks only)."""
+        self._w.flush()
         if fsync:
             os.fsync(self._file.fileno())
 
@@ -274,6 +263,7 @@ class McapWriter:
         info.update(
             {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in (summary or {}).items()}
         )
+        self._w.flush()  # the last chunk, then the summary metadata after it
         self._w.add_metadata(SUMMARY_METADATA, info)
         self._w.finish()
         self._file.close()
@@ -296,8 +286,24 @@ class ChannelInfo:
 
 
 @dataclass
+class Damage:
+    """One damaged part of a file: ``what`` is ``"chunk"``, ``"data section"`` or ``"summary"``;
+    ``offset`` the byte offset of its record; ``messages`` how many of our messages a skipped
+    chunk held (from the message index records after it; None when it has none)."""
+
+    what: str
+    offset: int
+    reason: str
+    messages: int | None = None
+
+    def as_dict(self) -> dict:
+        return {"what": self.what, "offset": self.offset, "reason": self.reason,
+                "messages": self.messages}
+
+
+@dataclass
 class McapCapture:
-    """What a read found: metadata by name, channels, and whether the file was closed."""
+    """What a read found: metadata by name, channels, integrity, and whether it was closed."""
 
     path: Path
     library: str = ""
@@ -305,16 +311,68 @@ class McapCapture:
     channels: dict[int, ChannelInfo] = field(default_factory=dict)
     messages: int = 0
     skipped_messages: int = 0  # on channels that are not ours
+    orphan_messages: int = 0  # on channels never defined (their chunk was damaged)
     closed: bool | None = None  # None until the read reached the end
     torn_bytes: int = 0  # bytes of a record cut short at the end
+    chunks: int = 0  # chunks read whole
+    chunks_with_crc: int = 0
+    compressions: set[str] = field(default_factory=set)
+    data_crc: str = "absent"  # "ok", "mismatch" or "absent" (0 or no DataEnd record)
+    summary_crc: str = "absent"
+    damage: list[Damage] = field(default_factory=list)  # what ``skip_damaged`` skipped
 
     @property
     def session(self) -> dict[str, str]:
         return self.metadata.get(SESSION_METADATA, {})
 
-    def batches(self, batch_size: int = 1024, *, strict: bool = False) -> Iterator[np.ndarray]:
-        """Stream the frames as ``FRAME_DTYPE`` batches, in file order."""
-        yield from _read(self, batch_size, strict)
+    @property
+    def damaged_chunks(self) -> int:
+        return sum(1 for d in self.damage if d.what == "chunk")
+
+    @property
+    def messages_lost(self) -> int | None:
+        """Messages in skipped chunks; None when a skipped chunk had no message index."""
+        counts = [d.messages for d in self.damage if d.what == "chunk"]
+        return None if None in counts else sum(counts)  # type: ignore[arg-type]
+
+    def damage_summary(self) -> dict:
+        """The damage as JSON: chunk count, messages lost, and every damaged part."""
+        return {
+            "chunks": self.damaged_chunks,
+            "messages_lost": self.messages_lost,
+            "orphan_messages": self.orphan_messages,
+            "parts": [d.as_dict() for d in self.damage],
+        }
+
+    def damage_text(self) -> str:
+        """The damage in words, for stderr; "" when there is none."""
+        if not self.damage and not self.orphan_messages:
+            return ""
+        parts = []
+        n = self.damaged_chunks
+        if n:
+            lost = self.messages_lost
+            at = ", ".join(str(d.offset) for d in self.damage if d.what == "chunk")
+            parts.append(
+                f"skipped {n} damaged chunk{'s' if n != 1 else ''} (at byte{'s' if n != 1 else ''}"
+                f" {at}; {'an unknown number of' if lost is None else lost} frames lost)"
+            )
+        for d in self.damage:
+            if d.what != "chunk":
+                parts.append(f"{d.what} damaged at byte {d.offset} ({d.reason})")
+        if self.orphan_messages:
+            parts.append(f"{self.orphan_messages} messages on channels whose definition was lost")
+        return f"{self.path}: " + "; ".join(parts)
+
+    def batches(
+        self, batch_size: int = 1024, *, strict: bool = False, skip_damaged: bool = False
+    ) -> Iterator[np.ndarray]:
+        """Stream the frames as ``FRAME_DTYPE`` batches, in file order.
+
+        A damaged chunk (CRC mismatch, undecodable) raises ``McapFormatError`` naming its byte
+        offset; with ``skip_damaged`` it is skipped and recorded in ``damage`` instead.
+        """
+        yield from _read(self, batch_size, strict, skip_damaged)
 
 
 def open_mcap(path: str | os.PathLike[str]) -> McapCapture:
@@ -323,14 +381,20 @@ def open_mcap(path: str | os.PathLike[str]) -> McapCapture:
 
 
 def read_mcap(
-    path: str | os.PathLike[str], *, batch_size: int = 1024, strict: bool = False
+    path: str | os.PathLike[str],
+    *,
+    batch_size: int = 1024,
+    strict: bool = False,
+    skip_damaged: bool = False,
 ) -> Iterator[np.ndarray]:
     """Every frame of an MCAP capture as ``FRAME_DTYPE`` batches (any avatars, file order).
 
-    A file that was not closed (killed recorder) yields every whole message, then warns with
-    ``McapNotClosedWarning`` (raises ``McapNotClosed`` when ``strict``).
+    A file that was not closed (killed recorder) yields every whole chunk / message, then warns
+    with ``McapNotClosedWarning`` (raises ``McapNotClosed`` when ``strict``). A damaged chunk
+    or CRC raises ``McapFormatError``; ``skip_damaged`` skips damaged chunks (``open_mcap``
+    then ``.batches()`` says which, in ``McapCapture.damage``).
     """
-    yield from open_mcap(path).batches(batch_size, strict=strict)
+    yield from open_mcap(path).batches(batch_size, strict=strict, skip_damaged=skip_damaged)
 
 
 def _check_schema(schema: Schema, path: Path) -> bool:
@@ -352,8 +416,64 @@ def _check_schema(schema: Schema, path: Path) -> bool:
     return True
 
 
-def _read(cap: McapCapture, batch_size: int, strict: bool) -> Iterator[np.ndarray]:
+class _Damaged(Exception):
+    """Inside the reader: the chunk being read is damaged (why)."""
+
+
+#: What a corrupt record body makes the mcap record parsers (or ours) raise.
+_PARSE_ERRORS = (McapError, UnicodeDecodeError, ValueError, struct.error, KeyError, IndexError,
+                 OverflowError, EOFError)
+
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    if compression == "":
+        return data
+    try:
+        if compression == "zstd":
+            import zstandard
+
+            return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        if compression == "lz4":
+            import lz4.frame
+
+            return lz4.frame.decompress(data)
+    except Exception as exc:  # each library raises its own kinds on corrupt input
+        raise _Damaged(f"{compression} data does not decompress: {exc}") from None
+    raise _Damaged(f"unsupported chunk compression {compression!r}")
+
+
+def _chunk_data(mm: mmap.mmap, start: int, end: int) -> tuple[bytes, str, int]:
+    """A Chunk record's uncompressed records, checked against its size and CRC."""
+    if end - start < _CHUNK_HEAD.size + 8:
+        raise _Damaged("chunk record too short")
+    _t0, _t1, usize, crc, clen = _CHUNK_HEAD.unpack_from(mm, start)
+    p = start + _CHUNK_HEAD.size
+    if p + clen + 8 > end:
+        raise _Damaged("compression name runs past the record")
+    try:
+        compression = mm[p : p + clen].decode()
+    except UnicodeDecodeError:
+        raise _Damaged("compression name is not text") from None
+    p += clen
+    (rlen,) = _U64.unpack_from(mm, p)
+    p += 8
+    if p + rlen > end:
+        raise _Damaged(f"records ({rlen} bytes) run past the record")
+    data = _decompress(compression, mm[p : p + rlen], usize)
+    if len(data) != usize:
+        raise _Damaged(f"{len(data)} bytes uncompressed, the chunk says {usize}")
+    if crc:
+        got = zlib.crc32(data)
+        if got != crc:
+            raise _Damaged(f"CRC mismatch (stored {crc:#010x}, computed {got:#010x})")
+    return data, compression, crc
+
+
+def _read(
+    cap: McapCapture, batch_size: int, strict: bool, skip_damaged: bool
+) -> Iterator[np.ndarray]:
     path = cap.path
+    cap.damage = []
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
         if size < len(MAGIC):
@@ -372,6 +492,15 @@ def _read(cap: McapCapture, batch_size: int, strict: bool) -> Iterator[np.ndarra
         k = 0
         pos = len(MAGIC)
         closed = False
+        lost_to: Damage | None = None  # the skipped chunk the next message indexes belong to
+
+        def damaged(what: str, offset: int, reason: str) -> Damage:
+            if not skip_damaged:
+                raise McapFormatError(f"{path}: damaged {what} at byte {offset}: {reason}",
+                                      offset=offset)
+            d = Damage(what, offset, reason)
+            cap.damage.append(d)
+            return d
 
         def on_record(opcode: int, body: bytes | None, rec: object = None) -> None:
             if opcode == Opcode.SCHEMA:
@@ -379,6 +508,8 @@ def _read(cap: McapCapture, batch_size: int, strict: bool) -> Iterator[np.ndarra
                 ours[s.id] = _check_schema(s, path)
             elif opcode == Opcode.CHANNEL:
                 c = rec or Channel.read(_stream(body))
+                if c.id in cap.channels:  # channels are repeated in the summary section
+                    return
                 mine = ours.get(c.schema_id, False)
                 channel_ours[c.id] = mine
                 avatar = c.metadata.get("avatar")
@@ -395,6 +526,27 @@ def _read(cap: McapCapture, batch_size: int, strict: bool) -> Iterator[np.ndarra
             elif opcode == Opcode.HEADER:
                 cap.library = Header.read(_stream(body)).library
 
+        footer = _footer(mm, size)
+        if footer is not None:
+            _read_summary(cap, mm, footer, on_record, damaged)
+
+        def take(data: bytes | mmap.mmap, s: int, e: int) -> bool:
+            """One Message record's frame into the batch buffer; True when the batch is full."""
+            nonlocal k
+            ch = _U16.unpack_from(data, s)[0]
+            mine = channel_ours.get(ch)
+            if not mine:
+                if mine is None:
+                    cap.orphan_messages += 1
+                else:
+                    cap.skipped_messages += 1
+                return False
+            buf[k * _ITEMSIZE : (k + 1) * _ITEMSIZE] = data[s + 22 : e]
+            cap.channels[ch].messages += 1
+            cap.messages += 1
+            k += 1
+            return k == batch_size
+
         while True:
             if pos + 9 > size:
                 cap.torn_bytes = size - pos
@@ -403,48 +555,52 @@ def _read(cap: McapCapture, batch_size: int, strict: bool) -> Iterator[np.ndarra
             start = pos + 9
             end = start + length
             if end > size:
+                if footer is not None:  # a closed file: this is no cut, the record is damaged
+                    raise McapFormatError(
+                        f"{path}: damaged record at byte {pos}: it claims {length} bytes, past "
+                        "the end of the file", offset=pos)
                 cap.torn_bytes = size - pos
                 break
+            if opcode != Opcode.MESSAGE_INDEX:
+                lost_to = None
             try:
                 if opcode == Opcode.MESSAGE:
-                    ch = _MSG_HEAD.unpack_from(mm, start)[0]
-                    if channel_ours.get(ch):
-                        if length - 22 != _ITEMSIZE:
-                            raise McapFormatError(
-                                f"{path}: message at byte {pos} holds {length - 22} bytes, "
-                                f"expected {_ITEMSIZE}"
-                            )
-                        buf[k * _ITEMSIZE : (k + 1) * _ITEMSIZE] = mm[start + 22 : end]
-                        cap.channels[ch].messages += 1
-                        cap.messages += 1
-                        k += 1
-                        if k == batch_size:
-                            yield np.frombuffer(bytes(buf), dtype=FRAME_DTYPE)
-                            k = 0
-                    else:
-                        cap.skipped_messages += 1
+                    ch = _U16.unpack_from(mm, start)[0] if length >= 22 else None
+                    if ch is None or (channel_ours.get(ch) and length - 22 != _ITEMSIZE):
+                        raise McapFormatError(
+                            f"{path}: message at byte {pos} holds {length - 22} bytes, "
+                            f"expected {_ITEMSIZE}", offset=pos)
+                    if take(mm, start, end):
+                        yield np.frombuffer(bytes(buf), dtype=FRAME_DTYPE)
+                        k = 0
                 elif opcode == Opcode.CHUNK:
-                    chunk = Chunk.read(_stream(mm[start:end]))
-                    for rec in breakup_chunk(chunk):
-                        if isinstance(rec, Message):
-                            if channel_ours.get(rec.channel_id):
-                                if len(rec.data) != _ITEMSIZE:
-                                    raise McapFormatError(
-                                    f"{path}: message of {len(rec.data)} bytes"
-                                )
-                                buf[k * _ITEMSIZE : (k + 1) * _ITEMSIZE] = rec.data
-                                cap.channels[rec.channel_id].messages += 1
-                                cap.messages += 1
-                                k += 1
-                                if k == batch_size:
-                                    yield np.frombuffer(bytes(buf), dtype=FRAME_DTYPE)
-                                    k = 0
-                            else:
-                                cap.skipped_messages += 1
-                        elif isinstance(rec, Schema):
-                            on_record(Opcode.SCHEMA, None, rec)
-                        elif isinstance(rec, Channel):
-                            on_record(Opcode.CHANNEL, None, rec)
+                    try:
+                        data, compression, crc = _chunk_data(mm, start, end)
+                        msgs = _chunk_records(data, on_record, channel_ours)
+                    except McapFormatError:
+                        raise
+                    except _Damaged as exc:
+                        lost_to = damaged("chunk", pos, str(exc))
+                    except _PARSE_ERRORS as exc:
+                        lost_to = damaged("chunk", pos, f"records do not parse: {exc}")
+                    else:
+                        cap.chunks += 1
+                        cap.chunks_with_crc += bool(crc)
+                        cap.compressions.add(compression or "none")
+                        for s, e in msgs:
+                            if take(data, s, e):
+                                yield np.frombuffer(bytes(buf), dtype=FRAME_DTYPE)
+                                k = 0
+                elif opcode == Opcode.MESSAGE_INDEX:
+                    if lost_to is not None and length >= 6:
+                        ch, rlen = _MSG_INDEX_HEAD.unpack_from(mm, start)
+                        if channel_ours.get(ch, True):
+                            lost_to.messages = (lost_to.messages or 0) + rlen // 16
+                elif opcode == Opcode.DATA_END:
+                    _check_data_crc(cap, mm, pos, start, length, damaged)
+                    if footer is not None:  # the summary was read from the footer
+                        closed = True
+                        break
                 elif opcode == Opcode.FOOTER:
                     Footer.read(_stream(mm[start:end]))
                     closed = mm[end : end + len(MAGIC)] == MAGIC
@@ -452,18 +608,14 @@ def _read(cap: McapCapture, batch_size: int, strict: bool) -> Iterator[np.ndarra
                         cap.torn_bytes = size - end
                     break
                 elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA, Opcode.HEADER):
-                    repeated = (
-                        opcode == Opcode.CHANNEL and _U16.unpack_from(mm, start)[0] in cap.channels
-                    )
-                    if not repeated:  # channels are repeated in the summary section
-                        on_record(opcode, mm[start:end])
+                    on_record(opcode, mm[start:end])
             except McapFormatError:
                 raise
-            except (McapError, UnicodeDecodeError, ValueError, struct.error, KeyError,
-                    IndexError, OverflowError) as exc:
+            except _PARSE_ERRORS as exc:
                 # a corrupt record body: say where, as our own error, not the library's
                 raise McapFormatError(
-                    f"{path}: corrupt record (opcode {opcode:#x}) at byte {pos}: {exc}"
+                    f"{path}: corrupt record (opcode {opcode:#x}) at byte {pos}: {exc}",
+                    offset=pos,
                 ) from exc
             pos = end
         if k:
@@ -473,6 +625,106 @@ def _read(cap: McapCapture, batch_size: int, strict: bool) -> Iterator[np.ndarra
     cap.closed = closed
     if not closed:
         _not_closed(cap, strict)
+
+
+def _chunk_records(
+    data: bytes, on_record: Callable[..., None], channel_ours: Mapping[int, bool]
+) -> list[tuple[int, int]]:
+    """Parse a chunk's records whole before any is used: schemas and channels go to
+    ``on_record``; returns the (start, end) of each Message record body."""
+    msgs: list[tuple[int, int]] = []
+    p, n = 0, len(data)
+    while p < n:
+        if p + 9 > n:
+            raise _Damaged(f"a record header is cut short at chunk byte {p}")
+        opcode, length = _RECORD_HEAD.unpack_from(data, p)
+        s, e = p + 9, p + 9 + length
+        if e > n:
+            raise _Damaged(f"the record at chunk byte {p} runs past the chunk")
+        if opcode == Opcode.MESSAGE:
+            if length < 22:
+                raise _Damaged(f"the message at chunk byte {p} is too short")
+            if channel_ours.get(_U16.unpack_from(data, s)[0]) and length - 22 != _ITEMSIZE:
+                raise _Damaged(f"the message at chunk byte {p} holds {length - 22} bytes, "
+                               f"expected {_ITEMSIZE}")
+            msgs.append((s, e))
+        elif opcode == Opcode.SCHEMA:
+            on_record(opcode, None, Schema.read(_stream(data[s:e])))
+        elif opcode == Opcode.CHANNEL:
+            on_record(opcode, None, Channel.read(_stream(data[s:e])))
+        p = e
+    return msgs
+
+
+def _footer(mm: mmap.mmap, size: int) -> tuple[int, int, int] | None:
+    """(footer offset, summary start, summary CRC) when the file ends with a footer and magic."""
+    at = size - len(MAGIC) - 9 - _FOOTER_BODY.size
+    if at < len(MAGIC) or mm[size - len(MAGIC) :] != MAGIC:
+        return None
+    opcode, length = _RECORD_HEAD.unpack_from(mm, at)
+    if opcode != Opcode.FOOTER or length != _FOOTER_BODY.size:
+        return None
+    summary_start, _offsets, crc = _FOOTER_BODY.unpack_from(mm, at + 9)
+    return at, summary_start, crc
+
+
+def _read_summary(
+    cap: McapCapture,
+    mm: mmap.mmap,
+    footer: tuple[int, int, int],
+    on_record: Callable[..., None],
+    damaged: Callable[[str, int, str], Damage],
+) -> None:
+    """Check the summary CRC and learn the schemas and channels from the summary section, so
+    that a damaged chunk holding a channel's definition costs only its own frames."""
+    at, start, crc = footer
+    if start and not len(MAGIC) <= start <= at:
+        damaged("summary", at, f"the footer's summary start {start} is outside the file")
+        return
+    if crc:
+        got = zlib.crc32(mm[start or at : at + 9 + 16])
+        if got != crc:
+            cap.summary_crc = "mismatch"
+            damaged("summary", start or at,
+                    f"summary CRC mismatch (stored {crc:#010x}, computed {got:#010x})")
+            return
+        cap.summary_crc = "ok"
+    pos = start
+    try:
+        while start and pos + 9 <= at:
+            opcode, length = _RECORD_HEAD.unpack_from(mm, pos)
+            end = pos + 9 + length
+            if end > at:
+                raise _Damaged(f"the record at byte {pos} runs past the footer")
+            if opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                on_record(opcode, mm[pos + 9 : end])
+            pos = end
+    except McapFormatError:
+        raise
+    except (_Damaged, *_PARSE_ERRORS) as exc:
+        damaged("summary", pos, f"summary records do not parse: {exc}")
+
+
+def _check_data_crc(
+    cap: McapCapture,
+    mm: mmap.mmap,
+    pos: int,
+    start: int,
+    length: int,
+    damaged: Callable[[str, int, str], Damage],
+) -> None:
+    """The DataEnd record's CRC of every byte before it (checked when not 0)."""
+    crc = _U32.unpack_from(mm, start)[0] if length >= 4 else 0
+    if not crc:
+        return
+    with memoryview(mm) as view:
+        got = zlib.crc32(view[:pos])
+    if got == crc:
+        cap.data_crc = "ok"
+        return
+    cap.data_crc = "mismatch"
+    damaged("data section", pos,
+            f"data section CRC mismatch (stored {crc:#010x}, computed {got:#010x})")
 
 
 def _stream(body: bytes | None) -> ReadDataStream:
@@ -491,13 +743,14 @@ def _not_closed(cap: McapCapture, strict: bool) -> None:
 
 
 def mcap_info(path: str | os.PathLike[str]) -> dict:
-    """Frames per avatar, session metadata and closed state, from one pass over the file."""
+    """Frames per avatar, session metadata, closed state and integrity, from one pass over the
+    file. Damaged chunks are skipped and listed under ``damaged`` (nothing raises for them)."""
     cap = open_mcap(path)
     frames: dict[int, int] = {}
     first = last = None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", McapNotClosedWarning)
-        for batch in cap.batches(4096):
+        for batch in cap.batches(4096, skip_damaged=True):
             for a, c in zip(*np.unique(batch["avatar"], return_counts=True), strict=True):
                 frames[int(a)] = frames.get(int(a), 0) + int(c)
             walls = batch["recv_wall_ns"]
@@ -513,14 +766,24 @@ def mcap_info(path: str | os.PathLike[str]) -> dict:
         "session": cap.session,
         "summary": cap.metadata.get(SUMMARY_METADATA, {}),
         "duration_s": (last - first) / 1e9 if first and last else None,
+        "integrity": {
+            "chunks": cap.chunks,
+            "chunks_with_crc": cap.chunks_with_crc,
+            "compression": sorted(cap.compressions),
+            "data_crc": cap.data_crc,
+            "summary_crc": cap.summary_crc,
+        },
+        "damaged": cap.damage_summary() if cap.damage or cap.orphan_messages else None,
     }
 
 
 __all__ = [
+    "COMPRESSIONS",
     "MCAP_FORMAT_VERSION",
     "MESSAGE_ENCODING",
     "SCHEMA_ENCODING",
     "SCHEMA_NAME",
+    "Damage",
     "McapCapture",
     "McapFormatError",
     "McapNotClosed",

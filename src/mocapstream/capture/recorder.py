@@ -7,8 +7,9 @@ is dropped: when the queue is full the loop stops reading, the receiver's block 
 frames in its spill, and only if that overflows too does the receiver skip frames; the recorder
 then says so loudly (log error) and counts them in ``skipped_by_receiver``.
 
-The writer flushes whole rows / whole MCAP messages at least every ``flush_interval`` s (0.5 s by
-default), so a SIGKILL loses at most that much, and never leaves a torn row or record.
+The writer flushes whole rows / whole MCAP chunks (each flush closes the chunk in progress, with
+its CRC) at least every ``flush_interval`` s (0.5 s by default), so a SIGKILL loses at most that
+much, and never leaves a torn row or record.
 
 Sinks (one per output format):
 
@@ -86,11 +87,14 @@ class McapSink:
         metadata: Mapping[str, str] | None = None,
         overwrite: bool = False,
         names: Callable[[], Mapping[int, str]] | None = None,
+        compression: str = "none",
     ) -> None:
         from .mcap import McapWriter
 
         self.path = Path(out)
-        self._w = McapWriter(self.path, metadata=metadata, overwrite=overwrite)
+        self._w = McapWriter(
+            self.path, metadata=metadata, overwrite=overwrite, compression=compression
+        )
         self._names = names
         self._seen: set[int] = set()
 
@@ -105,7 +109,7 @@ class McapSink:
         self._w.write(frames)
 
     def flush(self) -> None:
-        self._w.flush()
+        self._w.flush()  # closes the MCAP chunk in progress: it is on disk whole, with its CRC
 
     def close(self, summary: Mapping[str, Any]) -> None:
         self._w.close(summary)
@@ -170,10 +174,14 @@ def open_sink(
     metadata: Mapping[str, str] | None = None,
     names: Callable[[], Mapping[int, str]] | None = None,
     skeleton: Any = None,
+    compression: str = "none",
 ) -> Sink:
-    """The sink for ``out`` by its extension; refuses an existing file unless ``overwrite``."""
+    """The sink for ``out`` by its extension; refuses an existing file unless ``overwrite``.
+    ``compression`` (``none``, ``zstd``, ``lz4``) is the MCAP chunk compression."""
     if output_format(out) == "mcap":
-        return McapSink(out, metadata=metadata, overwrite=overwrite, names=names)
+        return McapSink(
+            out, metadata=metadata, overwrite=overwrite, names=names, compression=compression
+        )
     return CsvSink(out, overwrite=overwrite, skeleton=skeleton)
 
 

@@ -39,6 +39,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="MCAP log-time spacing for frames without receive times (default 60)",
     )
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
+    parser.add_argument(
+        "--skip-damaged",
+        action="store_true",
+        help="MCAP input: skip damaged chunks (counted and reported) instead of stopping",
+    )
+    parser.add_argument(
+        "--compression",
+        choices=("none", "zstd", "lz4"),
+        default="none",
+        help="MCAP output chunk compression (default none)",
+    )
 
 
 class Progress:
@@ -86,7 +97,9 @@ def _kind(path: str) -> str:
     return output_format(path)
 
 
-def _batches(path: str, avatar: int | None) -> tuple[Iterator[np.ndarray], int | None, Any]:
+def _batches(
+    path: str, avatar: int | None, skip_damaged: bool = False
+) -> tuple[Iterator[np.ndarray], int | None, Any]:
     """Input batches, an estimate of the frame count (for the bar), and the MCAP capture."""
     if _kind(path) == "mcap":
         from mocapstream.capture.mcap import open_mcap
@@ -95,7 +108,7 @@ def _batches(path: str, avatar: int | None) -> tuple[Iterator[np.ndarray], int |
         from mocapstream.record import FRAME_DTYPE
 
         estimate = os.path.getsize(path) // (FRAME_DTYPE.itemsize + 31)
-        return cap.batches(4096), estimate, cap
+        return cap.batches(4096, skip_damaged=skip_damaged), estimate, cap
     from mocapstream.capture.csv import read_csv
 
     reader = read_csv(path, batch_size=1024, avatar=avatar or 0, allow_torn_tail=True)
@@ -110,13 +123,18 @@ def convert(
     avatar: int | None = None,
     rate_hz: float = 60.0,
     progress: Progress | None = None,
+    skip_damaged: bool = False,
+    compression: str = "none",
 ) -> dict:
-    """Convert ``src`` to ``dst`` by their extensions; returns a summary dict."""
+    """Convert ``src`` to ``dst`` by their extensions; returns a summary dict.
+
+    A damaged MCAP chunk stops the conversion (``McapFormatError``) unless ``skip_damaged``;
+    then the summary's ``damaged`` says what was skipped."""
     from mocapstream.capture.recorder import CsvSink
 
     if Path(src).resolve() == Path(dst).resolve():
         raise ValueError("input and output are the same file")
-    batches, estimate, cap = _batches(src, avatar)
+    batches, estimate, cap = _batches(src, avatar, skip_damaged)
     if progress is not None:
         progress.total = estimate
     out_kind = _kind(dst)
@@ -133,7 +151,11 @@ def convert(
         # frames without receive times (a dataset CSV) get log times spaced at ``rate_hz``
         try:
             sink: Any = McapWriter(
-                dst, metadata=metadata, overwrite=overwrite, fallback_rate_hz=rate_hz
+                dst,
+                metadata=metadata,
+                overwrite=overwrite,
+                fallback_rate_hz=rate_hz,
+                compression=compression,
             )
         except FileExistsError:  # the same words as a CSV output (and ``record``) has
             raise FileExistsError(f"{dst} exists (pass --overwrite to replace it)") from None
@@ -166,6 +188,8 @@ def convert(
         summary["files"] = {str(a): dst for a in per_avatar}
     if cap is not None:
         summary["input_closed"] = cap.closed
+        summary["damaged"] = cap.damage_summary() if cap.damage or cap.orphan_messages else None
+        summary["damage_text"] = cap.damage_text()
     return summary
 
 
@@ -195,15 +219,21 @@ def run(args: argparse.Namespace) -> int:
                 avatar=args.avatar,
                 rate_hz=args.rate,
                 progress=bar,
+                skip_damaged=args.skip_damaged,
+                compression=args.compression,
             )
     except (FileExistsError, FileNotFoundError, ValueError, MocapstreamError) as exc:
         if bar.done:
             bar.close()
-        print(f"mocapstream convert: {exc}", file=sys.stderr)
+        hint = "; --skip-damaged skips it" if getattr(exc, "offset", None) is not None else ""
+        print(f"mocapstream convert: {exc}{hint}", file=sys.stderr)
         return 2
     bar.close()
     for w in seen:
         print(f"mocapstream convert: warning: {w.message}", file=sys.stderr)
+    damage = summary.pop("damage_text", "")
+    if damage:
+        print(f"mocapstream convert: {damage}", file=sys.stderr)
     if args.json:
         print(json.dumps(summary))
     else:

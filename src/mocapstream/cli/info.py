@@ -1,5 +1,7 @@
 """``mocapstream info PATH``: what a capture holds. CSV: frames, rate, duration, gaps and Lost per
-segment; MCAP (as ``mocapstream record`` writes it): frames per avatar, session, closed or not."""
+segment; MCAP (as ``mocapstream record`` writes it): frames per avatar, session, closed or not,
+chunks and CRCs. A damaged MCAP file (a chunk or CRC that does not check) is reported in full
+(which chunks, at which byte offsets, frames lost) and the exit status is 1."""
 
 from __future__ import annotations
 
@@ -71,9 +73,10 @@ def _run_mcap(args: argparse.Namespace) -> int:
     except (McapFormatError, OSError) as exc:
         print(f"mocapstream info: {args.path}: {exc}", file=sys.stderr)
         return 1
+    damaged = info["damaged"]
     if args.json:
         print(json.dumps(info, default=str))
-        return 0
+        return 1 if damaged else 0
     lines = [info["path"], f"  {'frames':<10} {info['frames']}"]
     for avatar, n in info["per_avatar"].items():
         lines.append(f"  {'avatar ' + avatar:<10} {n} frames")
@@ -84,8 +87,30 @@ def _run_mcap(args: argparse.Namespace) -> int:
     if not info["closed"]:
         lines.append(f"  {'note':<10} the file was not closed (recorder killed?): "
                      "every whole message is counted")
+    lines.append(f"  {'integrity':<10} {_integrity(info['integrity'])}")
+    if damaged:
+        lost = damaged["messages_lost"]
+        if damaged["chunks"]:
+            lines.append(f"  {'DAMAGED':<10} {damaged['chunks']} chunk(s), "
+                         f"{'an unknown number of' if lost is None else lost} frames not counted")
+        for part in damaged["parts"]:
+            lines.append(f"  {'':<10} {part['what']} at byte {part['offset']}: {part['reason']}")
+        if damaged["orphan_messages"]:
+            lines.append(f"  {'':<10} {damaged['orphan_messages']} messages on channels whose "
+                         "definition was lost")
     print("\n".join(lines))
-    return 0
+    if damaged:
+        print(f"mocapstream info: {args.path}: the file is damaged (see above)", file=sys.stderr)
+    return 1 if damaged else 0
+
+
+def _integrity(i: dict[str, Any]) -> str:
+    chunks = (
+        f"{i['chunks']} chunks ({', '.join(i['compression'])}), {i['chunks_with_crc']} with CRC"
+        if i["chunks"]
+        else "unchunked"
+    )
+    return f"{chunks}; data section CRC {i['data_crc']}; summary CRC {i['summary_crc']}"
 
 
 def format_info(info: dict[str, Any]) -> str:

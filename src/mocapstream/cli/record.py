@@ -63,6 +63,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="flush to the OS at least every S seconds (default 0.5, at most 1)",
     )
+    parser.add_argument(
+        "--compression",
+        choices=("none", "zstd", "lz4"),
+        default="none",
+        help="MCAP chunk compression (default none); chunks close at every flush",
+    )
 
 
 def receiver_kwargs(args: argparse.Namespace) -> dict[str, Any]:
@@ -118,6 +124,9 @@ async def _main(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"mocapstream record: {exc}", file=sys.stderr)
         return 2
+    if args.compression != "none" and kind != "mcap":
+        print("mocapstream record: --compression applies to .mcap output", file=sys.stderr)
+        return 2
     if args.flush_interval <= 0 or args.flush_interval > 1.0:
         print("mocapstream record: --flush-interval must be in (0, 1] s", file=sys.stderr)
         return 2
@@ -145,6 +154,7 @@ async def _main(args: argparse.Namespace) -> int:
             metadata=session,
             names=lambda: source_names(stats_of[0]()),
             skeleton=args.skeleton,
+            compression=args.compression,
         )
     except FileExistsError as exc:
         print(f"mocapstream record: {exc}", file=sys.stderr)

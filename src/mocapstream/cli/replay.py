@@ -91,6 +91,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true",
                         help="print the final summary as one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+    parser.add_argument("--skip-damaged", action="store_true",
+                        help="MCAP: skip damaged chunks (counted and reported) instead of stopping")
 
 
 def _err(msg: str) -> None:
@@ -183,7 +185,8 @@ async def _main(args: argparse.Namespace) -> int:
             captures, format=args.format, fps=args.fps, speed=args.speed,
             max_speed=args.max_speed, loop=args.loop, loop_frames=args.loop_frames,
             start=args.start, frames=args.frames, duration=args.duration, faults=faults,
-            skeleton=skeleton, wait_for_clients=args.wait_clients, **kwargs,
+            skeleton=skeleton, wait_for_clients=args.wait_clients,
+            skip_damaged=args.skip_damaged, **kwargs,
         )
     except (ValueError, KeyError) as exc:
         _err(str(exc).strip("'\""))
@@ -227,17 +230,30 @@ async def _main(args: argparse.Namespace) -> int:
             else:
                 done.cancel()
     except (MocapstreamError, ValueError, OSError) as exc:
-        _err(str(exc))
+        _err(_with_hint(exc))
         return 1
     summary = server.summary()
     if args.json:
         print(json.dumps(summary))
     else:
         print(format_summary(summary))
+    damaged = summary.get("damaged")
+    if damaged and damaged["parts"]:
+        lost = damaged["messages_lost"]
+        at = ", ".join(f"{p['path']} byte {p['offset']}" for p in damaged["parts"])
+        _err(f"skipped {damaged['chunks']} damaged chunk(s) ({at}; "
+             f"{'an unknown number of' if lost is None else lost} frames lost)")
     if error is not None:
-        _err(str(error))
+        _err(_with_hint(error))
         return 1
     return 0
+
+
+def _with_hint(exc: BaseException) -> str:
+    """A damaged MCAP chunk's error names its offset; say how to read the rest anyway."""
+    if getattr(exc, "offset", None) is not None:
+        return f"{exc}; --skip-damaged skips it"
+    return str(exc)
 
 
 def run(args: argparse.Namespace) -> int:

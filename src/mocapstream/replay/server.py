@@ -230,6 +230,8 @@ class ReplayServer:
     first frame number to send (BVH files: frame position), ``frames`` how many frames per
     performer, ``duration`` seconds of schedule. ``wait_for_clients`` holds the start until that
     many TCP clients are connected (tests, and scripts that must not miss the start).
+    A damaged MCAP chunk stops the replay with ``McapFormatError`` unless ``skip_damaged``: then
+    it is skipped and ``summary()["damaged"]`` counts it.
     """
 
     def __init__(
@@ -253,6 +255,7 @@ class ReplayServer:
         wait_for_clients: int = 0,
         tcp_client_buffer: int = TCP_CLIENT_BUFFER,
         tcp_stall_s: float | None = 10.0,
+        skip_damaged: bool = False,
     ) -> None:
         self._captures = _captures(captures)
         if udp is _UNSET:
@@ -286,6 +289,8 @@ class ReplayServer:
         self.wait_for_clients = int(wait_for_clients)
         self.tcp_client_buffer = int(tcp_client_buffer)
         self.tcp_stall_s = tcp_stall_s
+        #: damaged MCAP chunks skipped (``skip_damaged``), by (path, offset); else they raise
+        self.damaged: dict | None = {} if skip_damaged else None
 
         self.sources: list[Source] = []
         self.rate_hz: float | None = None
@@ -402,7 +407,8 @@ class ReplayServer:
     def _open_sources(self) -> None:
         for capture in self._captures:
             self.sources.extend(open_sources(
-                capture, batch_frames=MAX_SPEED_CHUNK if self.max_speed else BATCH_FRAMES))
+                capture, batch_frames=MAX_SPEED_CHUNK if self.max_speed else BATCH_FRAMES,
+                damage=self.damaged))
         kinds = {s.kind for s in self.sources}
         if "poses" in kinds and self.format not in BVH_FORMATS:
             bvh = next(s.name for s in self.sources if s.kind == "poses")
@@ -813,6 +819,14 @@ class ReplayServer:
             "error": None if self._error is None else str(self._error),
             "notes": list(self.notes),
         }
+        if self.damaged is not None:
+            parts = list(self.damaged.items())  # the producer thread may add more
+            lost = [d.messages for _, d in parts if d.what == "chunk"]
+            out["damaged"] = {
+                "chunks": len(lost),
+                "messages_lost": None if None in lost else sum(lost),
+                "parts": [{"path": path, **d.as_dict()} for (path, _), d in parts],
+            }
         if self._udp_sock is not None:
             host, port = self._udp_addr[:2]
             out["udp"] = {"target": f"{host}:{port}", "send_errors": self._send_errors}

@@ -124,15 +124,24 @@ def _array_batches(frames: np.ndarray, size: int) -> Iterator[np.ndarray]:
         yield frames[i : i + size]
 
 
-def _mcap_batches(path: Path, size: int, avatar: int | None = None) -> Iterator[np.ndarray]:
-    from ..capture.mcap import read_mcap
+def _mcap_batches(path: Path, size: int, avatar: int | None = None,
+                  damage: dict | None = None) -> Iterator[np.ndarray]:
+    """An MCAP capture's frames. A damaged chunk raises ``McapFormatError``; given a ``damage``
+    dict, damaged chunks are skipped instead and recorded there by (path, offset)."""
+    from ..capture.mcap import open_mcap
 
-    for item in read_mcap(path, batch_size=size):
-        arr = as_frames(np.asarray(item))
-        if avatar is not None:
-            arr = arr[arr["avatar"] == avatar]
-        if len(arr):
-            yield arr
+    cap = open_mcap(path)
+    try:
+        for item in cap.batches(size, skip_damaged=damage is not None):
+            arr = as_frames(np.asarray(item))
+            if avatar is not None:
+                arr = arr[arr["avatar"] == avatar]
+            if len(arr):
+                yield arr
+    finally:
+        if damage is not None:
+            for d in cap.damage:
+                damage[(str(path), d.offset)] = d
 
 
 def _pose_batches(motion: Any, size: int) -> Iterator[list]:
@@ -147,10 +156,11 @@ def _pose_batches(motion: Any, size: int) -> Iterator[list]:
 
 
 def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES,
-                 child: bool | None = None) -> list[Source]:
+                 child: bool | None = None, damage: dict | None = None) -> list[Source]:
     """The performers in one capture: one, except for a recording (MCAP, array) that holds
-    several avatars, which becomes one source per avatar (ascending), each reading its own."""
-    src = open_source(capture, batch_frames=batch_frames, child=child)
+    several avatars, which becomes one source per avatar (ascending), each reading its own.
+    ``damage``: skip damaged MCAP chunks and record them there (see ``_mcap_batches``)."""
+    src = open_source(capture, batch_frames=batch_frames, child=child, damage=damage)
     if src.kind != "records" or isinstance(capture, np.ndarray) or src.first is None:
         if isinstance(capture, np.ndarray):
             avatars = np.unique(as_frames(capture)["avatar"])
@@ -166,11 +176,12 @@ def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int =
     path = Path(capture)
     out = []
     for a in avatars:
-        it = _mcap_batches(path, batch_frames, a)
+        it = _mcap_batches(path, batch_frames, a, damage)
         first = next(it)
         rate = infer_rate(first)
         out.append(Source(f"{path} avatar {a}", "records", rate, "recv times" if rate else None,
-                          lambda a=a: _mcap_batches(path, batch_frames, a), first=first,
+                          lambda a=a: _mcap_batches(path, batch_frames, a, damage),
+                          first=first,
                           rest=it))
     return out
 
@@ -215,7 +226,7 @@ def _child_csv_source(path: Path, batch_frames: int) -> Source:
 
 
 def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES,
-                child: bool | None = None) -> Source:
+                child: bool | None = None, damage: dict | None = None) -> Source:
     """Open and check one capture (reads its first batch). Raises the reader's error."""
     if isinstance(capture, np.ndarray):
         frames = as_frames(capture)
@@ -258,7 +269,7 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
     else:
 
         def opener() -> Iterator[np.ndarray]:
-            return _mcap_batches(path, batch_frames)
+            return _mcap_batches(path, batch_frames, damage=damage)
 
     it = opener()
     first = None
