@@ -34,8 +34,10 @@ def test_info_json_counts_frames_per_avatar(tmp_path, capsys) -> None:
 
 def test_info_says_a_cut_file_was_not_closed(tmp_path, capsys) -> None:
     path = tmp_path / "take.mcap"
-    with McapWriter(path) as w:
-        w.write(_frames(50, avatars=1))
+    with McapWriter(path) as w:  # a chunk per flush, as the recorder writes
+        for i in range(0, 50, 5):
+            w.write(_frames(50, avatars=1)[i : i + 5])
+            w.flush()
     data = path.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])

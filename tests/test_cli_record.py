@@ -78,9 +78,12 @@ def pub():
     p.close(0)
 
 
-def test_sigkill_leaves_every_flushed_frame_whole(tmp_path, pub: Publisher) -> None:
+@pytest.mark.parametrize("compression", ["none", "zstd"])
+def test_sigkill_leaves_every_flushed_frame_whole(tmp_path, pub: Publisher, compression) -> None:
+    """Each flush closes an MCAP chunk (with its CRC): a SIGKILL keeps every flushed chunk."""
     out = tmp_path / "take.mcap"
-    proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--flush-interval", "0.2")
+    proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--flush-interval", "0.2",
+                    "--compression", compression)
     try:
         wait_for_recorder(pub, proc)
         sent = 0
@@ -110,6 +113,8 @@ def test_sigkill_leaves_every_flushed_frame_whole(tmp_path, pub: Publisher) -> N
     assert got["frame"].tolist() == list(range(len(got)))  # whole messages, none missing
     check_values(got)
     assert cap.session["source"] == pub.endpoint  # metadata was written first
+    assert cap.chunks >= 2 and cap.chunks_with_crc == cap.chunks and cap.damage == []
+    assert cap.compressions == {compression} and cap.session["compression"] == compression
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])

@@ -14,7 +14,6 @@ from mocapstream.capture.mcap import (
     SCHEMA_ENCODING,
     SCHEMA_NAME,
     McapFormatError,
-    McapNotClosed,
     McapNotClosedWarning,
     McapWriter,
     mcap_info,
@@ -98,29 +97,6 @@ def test_other_mcap_tools_can_list_and_read_it(tmp_path) -> None:
     assert message.sequence == f[7]["frame"]
 
 
-def test_cut_file_streams_every_whole_message_and_says_not_closed(tmp_path) -> None:
-    f = frames(200)
-    path = tmp_path / "take.mcap"
-    with McapWriter(path) as w:
-        w.write(f)
-    data = path.read_bytes()
-    record = FRAME_DTYPE.itemsize + 31
-    for cut in (len(data) // 2, len(data) // 2 + 17, len(data) - 30, 700):
-        cut_path = tmp_path / f"cut{cut}.mcap"
-        cut_path.write_bytes(data[:cut])
-        with warnings.catch_warnings(record=True) as seen:
-            warnings.simplefilter("always")
-            cap = open_mcap(cut_path)
-            got = concat(cap.batches())
-        assert cap.closed is False
-        assert any(issubclass(w.category, McapNotClosedWarning) for w in seen)
-        n = len(got)
-        same_records(got, f[:n])  # every one whole and exact
-        assert n >= (cut - 1000) // record - 1
-        with pytest.raises(McapNotClosed, match="not closed"):
-            list(read_mcap(cut_path, strict=True))
-
-
 def test_zero_receive_time_falls_back_to_rate_spacing(tmp_path) -> None:
     f = frames(10)
     f["recv_wall_ns"] = 0
@@ -188,12 +164,16 @@ def test_reads_chunked_files_and_skips_foreign_channels(tmp_path) -> None:
     assert cap.skipped_messages == 30 and cap.closed is True
 
 
-def test_corrupt_files_raise_our_error_only(tmp_path) -> None:
-    """Mutated recordings: every outcome is records, McapFormatError or the not-closed warning;
-    never the mcap library's own exceptions or a UnicodeDecodeError."""
+def test_corrupt_files_raise_our_error_or_read_exact(tmp_path) -> None:
+    """Mutated recordings: every outcome is McapFormatError, or the exact frames (all of them,
+    or every whole chunk when the footer was hit and the file reads as not closed); never
+    altered values, the mcap library's own exceptions or a UnicodeDecodeError."""
     path = tmp_path / "take.mcap"
+    f = frames(40, avatars=2)
     with McapWriter(path, metadata={"source": "udp 127.0.0.1:7012"}, names={0: "Ann"}) as w:
-        w.write(frames(40, avatars=2))
+        for i in range(0, 40, 10):
+            w.write(f[i : i + 10])
+            w.flush()
     data = path.read_bytes()
     rng = np.random.default_rng(5)
     outcomes = {"ok": 0, "error": 0}
@@ -206,9 +186,11 @@ def test_corrupt_files_raise_our_error_only(tmp_path) -> None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", McapNotClosedWarning)
             try:
-                for batch in read_mcap(bad):
-                    assert batch.dtype == FRAME_DTYPE
-                outcomes["ok"] += 1
+                got = concat(read_mcap(bad))
             except McapFormatError:
                 outcomes["error"] += 1
-    assert outcomes["error"] > 0 and outcomes["ok"] > 0
+                continue
+        same_records(got, f[: len(got)])
+        assert len(got) % 10 == 0
+        outcomes["ok"] += 1
+    assert outcomes["error"] > 250

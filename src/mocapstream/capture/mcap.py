@@ -713,7 +713,8 @@ def _check_data_crc(
     length: int,
     damaged: Callable[[str, int, str], Damage],
 ) -> None:
-    """The DataEnd record's CRC of every byte before it (checked when not 0)."""
+    """The DataEnd record's CRC of every byte before it (checked when not 0). A mismatch is
+    damage of its own only when no skipped chunk explains it."""
     crc = _U32.unpack_from(mm, start)[0] if length >= 4 else 0
     if not crc:
         return
@@ -723,6 +724,8 @@ def _check_data_crc(
         cap.data_crc = "ok"
         return
     cap.data_crc = "mismatch"
+    if cap.damaged_chunks:  # the skipped chunks explain it: not counted twice
+        return
     damaged("data section", pos,
             f"data section CRC mismatch (stored {crc:#010x}, computed {got:#010x})")
 
