@@ -246,14 +246,17 @@ def test_mcap_to_csv_is_bit_exact(tmp_path, compression) -> None:
     assert out.read_bytes() == direct.read_bytes()
 
 
-@pytest.fixture
-def damaged(tmp_path) -> tuple[Path, int, np.ndarray]:
+@pytest.fixture(params=["ours", "package"])
+def damaged(tmp_path, request) -> tuple[Path, int, np.ndarray]:
     """A 200-frame recording (4 chunks) with chunk 1 damaged: (path, its offset, frames)."""
     from mocapstream.synth import generate
 
     f = generate(200, 240.0, seed=5)
     path = tmp_path / "take.mcap"
-    write_ours(path, f)
+    if request.param == "ours":
+        write_ours(path, f)
+    else:
+        write_package(path, f, "none")
     offset, length = chunk_spans(path)[1]
     return flip(path, offset + length - 100), offset, f
 
