@@ -6,11 +6,14 @@
    gaps (frame numbers) and ZeroMQ drops (publisher sequence). Paced at increasing rates; the
    figure is the highest rate delivered with zero gaps. Baseline: raw pyzmq PUB -> SUB of the
    same 4.8 KB bytes between two processes (no receiver, no envelope).
-2. Recording: the ``mcap`` package's own unchunked writer storing the same bytes per frame
-   (baseline, no logic of ours) against ``McapWriter`` and against the whole recorder (queue,
-   writer thread, flushes) writing MCAP and CSV. CSV goal: 10 performers x 240 Hz = 2400 /s.
+2. Recording, frames/s and bytes per frame, each compression (none, zstd, lz4): the ``mcap``
+   package's own writer (unchunked; and chunked with CRCs, a chunk per 240-frame flush) storing
+   the same bytes per frame (baselines, no logic of ours); the unchunked numpy writer mocapstream
+   used before chunked recordings (no CRCs); ``McapWriter`` (chunked, CRC-checked, a chunk per
+   flush); and the whole recorder (queue, writer thread, flushes) writing MCAP and CSV. Goal:
+   10 performers x 240 Hz = 2400 /s with at least 5x headroom.
 3. Live: ``mocapstream replay`` of 10 performers at 240 Hz -> Receiver -> recorder, to CSV,
-   CSV.gz and MCAP: every frame written, none skipped, in real time.
+   CSV.gz and MCAP (each compression): every frame written, none skipped, in real time.
 
 Usage: ``python tools/bench_fanout.py [--rates 20000,50000,80000] [--seconds 3] [--quick]``
 """
@@ -294,37 +297,89 @@ def zmq_raw_baseline(count: int) -> dict:
 # ---- 2. recording ------------------------------------------------------------------------------
 
 
-def mcap_baseline(frames: np.ndarray, path: Path) -> float:
+def mcap_baseline(frames: np.ndarray, path: Path, compression: str | None = None) -> float:
+    """The mcap package's Writer, a message per frame: unchunked (``compression`` None), or
+    chunked with CRCs and a ``flush()`` (closing the chunk) every 240 frames."""
     from mcap.writer import CompressionType, IndexType, Writer
 
     datas = [frames[i : i + 1].tobytes() for i in range(len(frames))]
     times = frames["recv_wall_ns"].tolist()
     t0 = time.perf_counter()
     with open(path, "wb") as fh:
-        w = Writer(
-            fh,
-            use_chunking=False,
-            compression=CompressionType.NONE,
-            index_types=IndexType.METADATA,
-        )
+        if compression is None:
+            w = Writer(
+                fh,
+                use_chunking=False,
+                compression=CompressionType.NONE,
+                index_types=IndexType.METADATA,
+            )
+        else:
+            w = Writer(
+                fh,
+                compression=CompressionType[compression.upper()],
+                enable_crcs=True,
+                enable_data_crcs=True,
+            )
         w.start()
         s = w.register_schema("frame", "x", b"")
         c = w.register_channel("/avatar/0", "x", s)
         for i, d in enumerate(datas):
             w.add_message(c, times[i], d, times[i])
-            if i % 2000 == 1999:
-                fh.flush()
+            if i % 240 == 239:
+                if compression is None:
+                    fh.flush()
+                else:
+                    w.flush()
         w.finish()
     return len(frames) / (time.perf_counter() - t0)
 
 
-def mcap_ours(frames: np.ndarray, path: Path) -> float:
+def mcap_unchunked_numpy(frames: np.ndarray, path: Path) -> float:
+    """The writer mocapstream used before chunked recordings: every batch's Message records
+    built at once with numpy and written in one call into an unchunked file (no CRCs). Only
+    the cost of the records is kept here (its summary statistics are not)."""
+    from mcap.opcode import Opcode
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    from mocapstream.record import FRAME_DTYPE
+
+    raw = np.dtype((np.void, FRAME_DTYPE.itemsize))
+    rec_dtype = np.dtype(
+        [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
+         ("log_time", "<u8"), ("publish_time", "<u8"), ("data", raw)]
+    )
+    t0 = time.perf_counter()
+    with open(path, "wb") as fh:
+        w = Writer(fh, use_chunking=False, compression=CompressionType.NONE,
+                   index_types=IndexType.METADATA)
+        w.start()
+        s = w.register_schema("frame", "x", b"")
+        c = w.register_channel("/avatar/0", "x", s)
+        w.flush()
+        for i in range(0, len(frames), 240):
+            arr = frames[i : i + 240]
+            rec = np.empty(len(arr), dtype=rec_dtype)
+            rec["opcode"] = Opcode.MESSAGE
+            rec["length"] = 22 + FRAME_DTYPE.itemsize
+            rec["channel"] = c
+            rec["sequence"] = arr["frame"] & 0xFFFFFFFF
+            rec["log_time"] = arr["recv_wall_ns"]
+            rec["publish_time"] = arr["recv_wall_ns"]
+            rec["data"] = arr.view(raw)
+            fh.write(rec.view(np.uint8).data)
+            fh.flush()
+        w.finish()
+    return len(frames) / (time.perf_counter() - t0)
+
+
+def mcap_ours(frames: np.ndarray, path: Path, compression: str = "none") -> float:
     from mocapstream.capture.mcap import McapWriter
 
     t0 = time.perf_counter()
-    with McapWriter(path, overwrite=True) as w:
+    with McapWriter(path, overwrite=True, compression=compression) as w:
         for i in range(0, len(frames), 240):
             w.write(frames[i : i + 240])
+            w.flush()  # as the recorder does: each flush closes a chunk
     return len(frames) / (time.perf_counter() - t0)
 
 
@@ -338,14 +393,14 @@ class _ListSource:
         return b.copy()
 
 
-def recorder_rate(frames: np.ndarray, path: Path) -> float:
+def recorder_rate(frames: np.ndarray, path: Path, compression: str = "none") -> float:
     from mocapstream.capture.recorder import open_sink, record
 
     if path.exists():
         path.unlink()
     for p in path.parent.glob(path.name.split(".")[0] + ".avatar*"):
         p.unlink()
-    sink = open_sink(path, overwrite=True)
+    sink = open_sink(path, overwrite=True, compression=compression)
     t0 = time.perf_counter()
     summary = asyncio.run(record(_ListSource(frames, 240), sink))
     dt = time.perf_counter() - t0
@@ -353,7 +408,10 @@ def recorder_rate(frames: np.ndarray, path: Path) -> float:
     return len(frames) / dt
 
 
-def live_recording(capture: Path, out: Path, performers: int, rate: float, seconds: float) -> dict:
+def live_recording(
+    capture: Path, out: Path, performers: int, rate: float, seconds: float,
+    compression: str = "none",
+) -> dict:
     """``mocapstream replay`` (another process) of ``performers`` avatars at ``rate`` Hz over UDP
     -> Receiver -> recorder (block policy, writer thread) -> ``out``; counts what arrived."""
 
@@ -364,7 +422,7 @@ def live_recording(capture: Path, out: Path, performers: int, rate: float, secon
         async with Receiver(udp=("127.0.0.1", 0)) as rx:
             port = rx.bound_address[1]
             sub = rx.subscribe(policy="block")
-            sink = open_sink(out, overwrite=True)
+            sink = open_sink(out, overwrite=True, compression=compression)
             n = int(performers * rate * seconds)
             stop = asyncio.Event()
             task = asyncio.create_task(
@@ -475,22 +533,38 @@ def main() -> int:
         frames = np.concatenate([frames] * reps)[:n]
         frames["frame"] = np.arange(n)
         frames["recv_wall_ns"] = time.time_ns() + np.arange(n) * 416_667
-        # alternate baseline and ours three times; medians (the machine is noisy)
-        runs: dict[str, list[float]] = {"base": [], "ours": [], "rec": []}
+        # alternate the writers three times; medians (the machine is noisy)
+        comps = ("none", "zstd", "lz4")
+        kinds = [
+            ("base", "mcap.Writer unchunked (baseline)", lambda p: mcap_baseline(frames, p)),
+            ("legacy", "old unchunked numpy writer (no CRCs)",
+             lambda p: mcap_unchunked_numpy(frames, p)),
+        ]
+        for c in comps:
+            kinds.append((f"pkg-{c}", f"mcap.Writer chunked+CRC, {c}",
+                          lambda p, c=c: mcap_baseline(frames, p, c)))
+            kinds.append((f"ours-{c}", f"McapWriter chunked+CRC, {c}",
+                          lambda p, c=c: mcap_ours(frames, p, c)))
+            kinds.append((f"rec-{c}", f"recorder -> MCAP (flush 0.5 s), {c}",
+                          lambda p, c=c: recorder_rate(frames, p, c)))
+        runs: dict[str, list[float]] = {k: [] for k, _, _ in kinds}
+        sizes: dict[str, int] = {}
         for _ in range(3):
-            runs["base"].append(mcap_baseline(frames, tmp / "base.mcap"))
-            runs["ours"].append(mcap_ours(frames, tmp / "ours.mcap"))
-            runs["rec"].append(recorder_rate(frames, tmp / "rec.mcap"))
-        base_mcap, ours_mcap, rec = (float(np.median(runs[k])) for k in ("base", "ours", "rec"))
-        print(f"baseline mcap.Writer unchunked, same bytes: {base_mcap:,.0f} frames/s")
-        print(
-            f"McapWriter:                                 {ours_mcap:,.0f} frames/s "
-            f"({ours_mcap / base_mcap:.2f} of baseline; goal >= 0.80)"
-        )
-        print(
-            f"recorder -> MCAP (queue + writer thread):   {rec:,.0f} frames/s "
-            f"({rec / base_mcap:.2f} of baseline)"
-        )
+            for key, _, fn in kinds:
+                path = tmp / f"{key}.mcap"
+                runs[key].append(fn(path))
+                sizes[key] = path.stat().st_size
+                path.unlink()
+        print(f"{n:,} frames of 4808 bytes, a flush every 240 frames; median of 3; "
+              f"machine load {os.getloadavg()[0]:.2f} (1 min)")
+        base_mcap = float(np.median(runs["base"]))
+        for key, label, _ in kinds:
+            rate = float(np.median(runs[key]))
+            print(
+                f"{label:<40} {rate:>9,.0f} frames/s {sizes[key] / n:>7,.0f} B/frame  "
+                f"{rate / base_mcap:5.2f} of baseline, {rate / 2400:5.1f}x real time "
+                "(10 x 240 Hz; goal >= 5)"
+            )
         ncsv = min(n, 12_000)
         csv_rate = recorder_rate(frames[:ncsv], tmp / "rec.csv")
         print(
@@ -506,11 +580,15 @@ def main() -> int:
             f"== live: replay 10 performers at 240 Hz -> receiver -> recorder, "
             f"{args.live_seconds} s =="
         )
-        for name in ("live.csv", "live.csv.gz", "live.mcap"):
-            r = live_recording(capture, tmp / name, 10, 240.0, args.live_seconds)
+        live = [("live.csv", "none"), ("live.csv.gz", "none"), ("live.mcap", "none"),
+                ("live.mcap", "zstd"), ("live.mcap", "lz4")]
+        for name, comp in live:
+            r = live_recording(capture, tmp / name, 10, 240.0, args.live_seconds, comp)
+            if name.endswith(".mcap"):
+                name = f"{name} {comp}"
             ok = r["frames_written"] == r["received"] and not r["skipped_by_receiver"]
             print(
-                f"{name:<12} written {r['frames_written']:,} of {r['received']:,} received "
+                f"{name:<15} written {r['frames_written']:,} of {r['received']:,} received "
                 f"({r['expected']:,} sent; UDP gaps {r.get('gaps')}), skipped by the receiver "
                 f"{r['skipped_by_receiver']}, max queued {r['max_queued_frames']}: "
                 f"{'kept up in real time' if ok else 'DID NOT KEEP UP'}"

@@ -15,10 +15,25 @@ Layout, so that any MCAP tool can list and read a capture:
   version, ...) written first, and ``mocapstream.summary`` (frames per avatar, loss counters)
   written on close.
 
-Crash safety: the file is written unchunked (a chunked file loses the chunk still in memory when
-killed); every message is a complete record on disk once flushed. A file cut short has no summary
-or footer: ``read_mcap`` streams every whole message and then reports that the file was not
-closed (``McapNotClosedWarning``, or ``McapNotClosed`` with ``strict=True``).
+Chunks and crash safety: the file is chunked with CRCs (the ``mcap`` package's public
+``Writer``): ``McapWriter.flush()`` - which the recorder calls at least every flush interval -
+closes the chunk in progress and hands it to the OS, so a SIGKILL keeps every chunk up to the
+last flush (a chunk also closes once it exceeds ``CHUNK_SIZE``, 1 MiB). Chunks are compressed
+with ``compression`` (``none``, the default; ``zstd`` or ``lz4``), also written in the session
+metadata. A file cut short has no summary or footer: ``read_mcap`` streams every whole chunk and
+then reports that the file was not closed (``McapNotClosedWarning``, or ``McapNotClosed`` with
+``strict=True``).
+
+Integrity checks on read (any MCAP file): each chunk's uncompressed CRC (when not 0), its size
+and that it decompresses and parses; the data-section CRC in the DataEnd record and the summary
+CRC in the footer (when not 0); a record of a closed file that runs past its end. A failure
+raises ``McapFormatError`` naming the byte offset of the chunk / record (``.offset``). With
+``skip_damaged=True`` damaged chunks are skipped instead and listed in ``McapCapture.damage``
+(offset, reason, and the frames lost, from the message index records after the chunk);
+``damage_text()`` says it in words. The data-section CRC covers records outside chunks too
+(metadata, unchunked messages), so for an unchunked file a mismatch is only known at the end,
+after its frames were read. Schemas and channels come from the summary section when the file is
+closed, so a damaged chunk that held a channel's definition costs only its own frames.
 """
 
 from __future__ import annotations
