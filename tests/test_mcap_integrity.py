@@ -318,3 +318,26 @@ def test_info_on_a_whole_file_shows_its_crcs(tmp_path, capsys) -> None:
     assert main(["info", str(path)]) == 0
     out = capsys.readouterr().out
     assert "2 chunks (lz4), 2 with CRC; data section CRC ok; summary CRC ok" in out
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_convert_writes_the_compression_asked_for(tmp_path, compression, capsys) -> None:
+    from mocapstream.synth import generate
+
+    f = generate(300, 240.0, seed=9)
+    src = tmp_path / "take.mcap"
+    write_ours(src, f)
+    out = tmp_path / "packed.mcap"
+    assert main(["convert", str(src), str(out), "--compression", compression]) == 0
+    cap = open_mcap(out)
+    same_records(concat(cap.batches()), f)
+    assert cap.compressions == {compression} and cap.chunks_with_crc == cap.chunks >= 1
+    assert cap.session["compression"] == compression
+    assert out.stat().st_size < src.stat().st_size
+
+
+def test_record_refuses_compression_for_csv(tmp_path, capsys) -> None:
+    out = tmp_path / "take.csv"
+    assert main(["record", "--udp", "127.0.0.1:0", "--out", str(out), "--compression", "zstd"]) == 2
+    assert "--compression applies to .mcap output" in capsys.readouterr().err
+    assert not out.exists()
