@@ -341,3 +341,27 @@ def test_record_refuses_compression_for_csv(tmp_path, capsys) -> None:
     assert main(["record", "--udp", "127.0.0.1:0", "--out", str(out), "--compression", "zstd"]) == 2
     assert "--compression applies to .mcap output" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_unchunked_files_still_read_and_their_data_crc_is_checked(tmp_path) -> None:
+    """Recordings from before chunking (unchunked): read as before; with a data-section CRC
+    (the mcap package's ``enable_data_crcs``) a flipped byte is found at the end."""
+    f = frames(30, avatars=2)
+    path = tmp_path / "flat.mcap"
+    with open(path, "wb") as fh:
+        w = Writer(fh, use_chunking=False, compression=CompressionType.NONE,
+                   enable_data_crcs=True)
+        w.start()
+        s = w.register_schema(SCHEMA_NAME, SCHEMA_ENCODING, schema_data())
+        chans = [w.register_channel(avatar_topic(a), MESSAGE_ENCODING, s, {"avatar": str(a)})
+                 for a in (0, 1)]
+        for i in range(30):
+            t = int(f["recv_wall_ns"][i])
+            w.add_message(chans[int(f["avatar"][i])], t, f[i : i + 1].tobytes(), t, i)
+        w.finish()
+    cap = open_mcap(path)
+    same_records(concat(cap.batches(batch_size=7)), f)
+    assert (cap.chunks, cap.data_crc, cap.summary_crc) == (0, "ok", "ok")
+    bad = flip(path, path.read_bytes().index(f[12:13].tobytes()[100:140]) + 5)
+    with pytest.raises(McapFormatError, match="data section CRC mismatch"):
+        list(read_mcap(bad))

@@ -85,6 +85,14 @@ _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end time, uncompressed size, CRC, name length
 _FOOTER_BODY = struct.Struct("<QQI")  # summary start, summary offset start, summary CRC
 _MSG_INDEX_HEAD = struct.Struct("<HI")  # channel id, bytes of (time, offset) pairs
+_RAW = np.dtype((np.void, _ITEMSIZE))
+#: A Message record holding one frame: opcode, length, channel, sequence, 2 times, then the frame.
+_MSG_RECORD = np.dtype({"names": ["data"], "formats": [_RAW], "offsets": [31],
+                        "itemsize": 31 + _ITEMSIZE})
+#: The head of such a record: opcode, length, channel.
+_MSG_HEAD_VIEW = np.dtype({"names": ["opcode", "length", "channel"],
+                           "formats": ["u1", "<u8", "<u2"], "offsets": [0, 1, 9],
+                           "itemsize": 31 + _ITEMSIZE})
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
@@ -503,7 +511,8 @@ def _read(
             raise McapFormatError(f"{path}: not an MCAP file (bad magic)")
         ours: dict[int, bool] = {}  # schema id -> ours
         channel_ours: dict[int, bool] = {}
-        buf = bytearray(batch_size * _ITEMSIZE)
+        out = np.empty(batch_size, dtype=FRAME_DTYPE)  # the batch being filled, then yielded
+        outraw = out.view(_RAW)
         k = 0
         pos = len(MAGIC)
         closed = False
@@ -545,7 +554,7 @@ def _read(
         if footer is not None:
             _read_summary(cap, mm, footer, on_record, damaged)
 
-        def take(data: bytes | mmap.mmap, s: int, e: int) -> bool:
+        def take(data: mmap.mmap, s: int, e: int) -> bool:
             """One Message record's frame into the batch buffer; True when the batch is full."""
             nonlocal k
             ch = _U16.unpack_from(data, s)[0]
@@ -556,7 +565,7 @@ def _read(
                 else:
                     cap.skipped_messages += 1
                 return False
-            buf[k * _ITEMSIZE : (k + 1) * _ITEMSIZE] = data[s + 22 : e]
+            outraw[k] = data[s + 22 : e]
             cap.channels[ch].messages += 1
             cap.messages += 1
             k += 1
@@ -586,7 +595,9 @@ def _read(
                             f"{path}: message at byte {pos} holds {length - 22} bytes, "
                             f"expected {_ITEMSIZE}", offset=pos)
                     if take(mm, start, end):
-                        yield np.frombuffer(bytes(buf), dtype=FRAME_DTYPE)
+                        yield out
+                        out = np.empty(batch_size, dtype=FRAME_DTYPE)
+                        outraw = out.view(_RAW)
                         k = 0
                 elif opcode == Opcode.CHUNK:
                     try:
@@ -602,10 +613,26 @@ def _read(
                         cap.chunks += 1
                         cap.chunks_with_crc += bool(crc)
                         cap.compressions.add(compression or "none")
-                        for s, e in msgs:
-                            if take(data, s, e):
-                                yield np.frombuffer(bytes(buf), dtype=FRAME_DTYPE)
-                                k = 0
+                        starts, chans, skipped, orphans = msgs
+                        cap.skipped_messages += skipped
+                        cap.orphan_messages += orphans
+                        if starts:
+                            ids, counts = np.unique(chans, return_counts=True)
+                            for ch, c in zip(ids.tolist(), counts.tolist(), strict=True):
+                                cap.channels[ch].messages += c
+                            cap.messages += len(starts)
+                            raw = _payloads(data, starts)
+                            i = 0
+                            while i < len(raw):  # into the batch buffer, whole batches out
+                                m = min(batch_size - k, len(raw) - i)
+                                outraw[k : k + m] = raw[i : i + m]
+                                k += m
+                                i += m
+                                if k == batch_size:
+                                    yield out
+                                    out = np.empty(batch_size, dtype=FRAME_DTYPE)
+                                    outraw = out.view(_RAW)
+                                    k = 0
                 elif opcode == Opcode.MESSAGE_INDEX:
                     if lost_to is not None and length >= 6:
                         ch, rlen = _MSG_INDEX_HEAD.unpack_from(mm, start)
@@ -634,7 +661,7 @@ def _read(
                 ) from exc
             pos = end
         if k:
-            yield np.frombuffer(bytes(buf[: k * _ITEMSIZE]), dtype=FRAME_DTYPE)
+            yield out[:k]
     finally:
         mm.close()
     cap.closed = closed
@@ -644,10 +671,13 @@ def _read(
 
 def _chunk_records(
     data: bytes, on_record: Callable[..., None], channel_ours: Mapping[int, bool]
-) -> list[tuple[int, int]]:
+) -> tuple[list[int], list[int], int, int]:
     """Parse a chunk's records whole before any is used: schemas and channels go to
-    ``on_record``; returns the (start, end) of each Message record body."""
-    msgs: list[tuple[int, int]] = []
+    ``on_record``. Returns the record offsets and channels of our messages, and how many
+    messages were on foreign and on undefined channels."""
+    starts: list[int] = []
+    chans: list[int] = []
+    skipped = orphans = 0
     p, n = 0, len(data)
     while p < n:
         if p + 9 > n:
@@ -656,19 +686,58 @@ def _chunk_records(
         s, e = p + 9, p + 9 + length
         if e > n:
             raise _Damaged(f"the record at chunk byte {p} runs past the chunk")
+        if opcode == Opcode.MESSAGE and length == 22 + _ITEMSIZE:
+            run = _message_run(data, p, channel_ours)
+            if len(run):  # a run of whole frame messages on our channels, checked at once
+                starts.extend(range(p, p + len(run) * _MSG_RECORD.itemsize, _MSG_RECORD.itemsize))
+                chans.extend(run.tolist())
+                p += len(run) * _MSG_RECORD.itemsize
+                continue
         if opcode == Opcode.MESSAGE:
             if length < 22:
                 raise _Damaged(f"the message at chunk byte {p} is too short")
-            if channel_ours.get(_U16.unpack_from(data, s)[0]) and length - 22 != _ITEMSIZE:
-                raise _Damaged(f"the message at chunk byte {p} holds {length - 22} bytes, "
-                               f"expected {_ITEMSIZE}")
-            msgs.append((s, e))
+            ch = _U16.unpack_from(data, s)[0]
+            mine = channel_ours.get(ch)
+            if mine:
+                if length - 22 != _ITEMSIZE:
+                    raise _Damaged(f"the message at chunk byte {p} holds {length - 22} bytes, "
+                                   f"expected {_ITEMSIZE}")
+                starts.append(p)
+                chans.append(ch)
+            elif mine is None:
+                orphans += 1
+            else:
+                skipped += 1
         elif opcode == Opcode.SCHEMA:
             on_record(opcode, None, Schema.read(_stream(data[s:e])))
         elif opcode == Opcode.CHANNEL:
             on_record(opcode, None, Channel.read(_stream(data[s:e])))
         p = e
-    return msgs
+    return starts, chans, skipped, orphans
+
+
+def _message_run(data: bytes, p: int, channel_ours: Mapping[int, bool]) -> np.ndarray:
+    """The channel ids of the Message records that follow each other from ``p``, each one frame
+    long and on one of our channels (empty when the first is not)."""
+    m = (len(data) - p) // _MSG_RECORD.itemsize
+    head = np.frombuffer(data, dtype=_MSG_HEAD_VIEW, count=m, offset=p)
+    mine = np.array([c for c, v in channel_ours.items() if v], dtype=np.uint16)
+    ok = (head["opcode"] == Opcode.MESSAGE) & (head["length"] == 22 + _ITEMSIZE)
+    ok &= np.isin(head["channel"], mine)
+    n = m if ok.all() else int(np.argmin(ok))
+    return head["channel"][:n]
+
+
+def _payloads(data: bytes, starts: list[int]) -> np.ndarray:
+    """The frames of the Message records at ``starts`` (record offsets in ``data``), as one
+    array of raw records: a strided view when the records follow each other (our files, and
+    any one-channel file of frames), else gathered one by one."""
+    n = len(starts)
+    if starts[-1] - starts[0] == (n - 1) * _MSG_RECORD.itemsize and (
+        n < 3 or np.all(np.diff(starts) == _MSG_RECORD.itemsize)
+    ):
+        return np.frombuffer(data, dtype=_MSG_RECORD, count=n, offset=starts[0])["data"]
+    return np.frombuffer(b"".join(data[p + 31 : p + 31 + _ITEMSIZE] for p in starts), _RAW)
 
 
 def _footer(mm: mmap.mmap, size: int) -> tuple[int, int, int] | None:
