@@ -40,6 +40,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="MCAP log-time spacing for frames without receive times (default 60)",
     )
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
+    parser.add_argument(
+        "--skip-damaged",
+        action="store_true",
+        help="MCAP input: skip damaged chunks (counted and reported) instead of stopping",
+    )
+    parser.add_argument(
+        "--compression",
+        choices=("none", "zstd", "lz4"),
+        default="none",
+        help="MCAP output chunk compression (default none)",
+    )
 
 
 class Progress:
@@ -87,7 +98,9 @@ def _kind(path: str) -> str:
     return output_format(path)
 
 
-def _batches(path: str, avatar: int | None) -> tuple[Iterator[np.ndarray], int | None, Any]:
+def _batches(
+    path: str, avatar: int | None, skip_damaged: bool = False
+) -> tuple[Iterator[np.ndarray], int | None, Any]:
     """Input batches, an estimate of the frame count (for the bar), and the MCAP capture."""
     if _kind(path) == "mcap":
         from mocapstream.capture.mcap import open_mcap
@@ -96,7 +109,7 @@ def _batches(path: str, avatar: int | None) -> tuple[Iterator[np.ndarray], int |
         from mocapstream.record import FRAME_DTYPE
 
         estimate = os.path.getsize(path) // (FRAME_DTYPE.itemsize + 31)
-        return cap.batches(4096), estimate, cap
+        return cap.batches(4096, skip_damaged=skip_damaged), estimate, cap
     from mocapstream.capture.csv import read_csv
 
     reader = read_csv(path, batch_size=1024, avatar=avatar or 0, allow_torn_tail=True)
@@ -111,11 +124,15 @@ def convert(
     avatar: int | None = None,
     rate_hz: float = 60.0,
     progress: Progress | None = None,
+    skip_damaged: bool = False,
+    compression: str = "none",
 ) -> dict:
     """Convert ``src`` to ``dst`` by their extensions; returns a summary dict.
 
-    The output appears only when complete (``capture.output_files.StagedOutputs``): a failure or an
-    interruption leaves no output, and an existing ``dst`` stays as it was.
+    The output appears only when complete (``capture.output_files.StagedOutputs``): a failure
+    or an interruption leaves no output, and an existing ``dst`` stays as it was. A damaged MCAP
+    chunk stops the conversion (``McapFormatError``) unless ``skip_damaged``; then the summary's
+    ``damaged`` says what was skipped.
     """
     from mocapstream.capture.output_files import StagedOutputs, check_output
     from mocapstream.capture.recorder import CsvSink
@@ -123,7 +140,7 @@ def convert(
     if Path(src).resolve() == Path(dst).resolve():
         raise ValueError("input and output are the same file")
     out_kind = _kind(dst)
-    batches, estimate, cap = _batches(src, avatar)
+    batches, estimate, cap = _batches(src, avatar, skip_damaged)
     check_output(dst, overwrite=overwrite)  # before converting anything: the error names dst
     if progress is not None:
         progress.total = estimate
@@ -143,7 +160,11 @@ def convert(
 
             # frames without receive times (a dataset CSV) get log times spaced at ``rate_hz``
             sink = McapWriter(
-                staging.stage(dst), metadata=metadata, overwrite=True, fallback_rate_hz=rate_hz
+                staging.stage(dst),
+                metadata=metadata,
+                overwrite=True,
+                fallback_rate_hz=rate_hz,
+                compression=compression,
             )
             if cap is not None:
                 for ch in cap.channels.values():
@@ -178,6 +199,8 @@ def convert(
         summary["files"] = {str(a): dst for a in per_avatar}
     if cap is not None:
         summary["input_closed"] = cap.closed
+        summary["damaged"] = cap.damage_summary() if cap.damage or cap.orphan_messages else None
+        summary["damage_text"] = cap.damage_text()
     return summary
 
 
@@ -213,6 +236,8 @@ def run(args: argparse.Namespace) -> int:
                 avatar=args.avatar,
                 rate_hz=args.rate,
                 progress=bar,
+                skip_damaged=args.skip_damaged,
+                compression=args.compression,
             )
     except KeyboardInterrupt:
         if bar.done:
@@ -222,13 +247,17 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError, MocapstreamError) as exc:
         if bar.done:
             bar.close()
-        print(f"mocapstream convert: {exc}", file=sys.stderr)
+        hint = "; --skip-damaged skips it" if getattr(exc, "offset", None) is not None else ""
+        print(f"mocapstream convert: {exc}{hint}", file=sys.stderr)
         return 2
     finally:
         signal.signal(signal.SIGTERM, previous)
     bar.close()
     for w in seen:
         print(f"mocapstream convert: warning: {w.message}", file=sys.stderr)
+    damage = summary.pop("damage_text", "")
+    if damage:
+        print(f"mocapstream convert: {damage}", file=sys.stderr)
     if args.json:
         print(json.dumps(summary))
     else:
