@@ -166,8 +166,8 @@ import mocapstream.cli.convert as convert
 real = convert._batches
 
 
-def stalling(path, avatar):
-    batches, estimate, cap = real(path, avatar)
+def stalling(*args, **kwargs):
+    batches, estimate, cap = real(*args, **kwargs)
 
     def gen():
         yield next(batches)
