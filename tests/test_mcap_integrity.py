@@ -264,10 +264,12 @@ def damaged(tmp_path, request) -> tuple[Path, int, np.ndarray]:
 def test_convert_refuses_a_damaged_chunk_unless_asked_to_skip(tmp_path, damaged, capsys) -> None:
     path, offset, f = damaged
     out = tmp_path / "out.csv"
+    before = sorted(p.name for p in tmp_path.iterdir())
     assert main(["convert", str(path), str(out)]) != 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # a refusal leaves no output
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"chunk at byte {offset}" in err[0] and "--skip-damaged" in err[0]
-    assert main(["convert", str(path), str(out), "--overwrite", "--skip-damaged", "--json"]) == 0
+    assert main(["convert", str(path), str(out), "--skip-damaged", "--json"]) == 0
     captured = capsys.readouterr()
     summary = json.loads(captured.out)
     assert summary["frames"] == 150
