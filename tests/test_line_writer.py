@@ -303,3 +303,14 @@ def test_the_command_line_logs_through_the_writer_thread() -> None:
     finally:
         logging.getLogger("mocapstream").removeHandler(handler)
         handler.writer.close(timeout=5)
+
+
+def test_a_library_view_writes_at_once_and_leaves_no_thread() -> None:
+    import io
+
+    before = threading.active_count()
+    out = io.StringIO()
+    view = LiveView(out, json_lines=True)  # a script's view: no final() needed
+    view.update({"receiver": {"frames": 3}, "streams": {}})
+    assert json.loads(out.getvalue())["receiver"]["frames"] == 3
+    assert threading.active_count() == before

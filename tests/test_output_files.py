@@ -314,3 +314,21 @@ def test_loss_words_say_where_frames_went() -> None:
     words = loss_words({"gaps": 7, "dropped_by_zeromq": 7, "skipped_by_receiver": 3})
     assert [w.split(":")[0] for w in words] == ["INCOMPLETE"] * 3
     assert "publisher dropped 7 frames" in words[1] and "3 frames arrived" in words[2]
+
+
+def test_staged_files_get_the_mode_a_plain_open_would_give(tmp_path) -> None:
+    old = os.umask(0o027)
+    try:
+        staging = StagedOutputs()
+        staging.stage(tmp_path / "new.mcap").write_bytes(b"x")
+        kept = tmp_path / "kept.csv"
+        kept.write_bytes(b"old")
+        os.chmod(kept, 0o644)
+        overwrite = StagedOutputs(overwrite=True)
+        overwrite.stage(kept).write_bytes(b"new")
+        staging.commit()
+        overwrite.commit()
+    finally:
+        os.umask(old)
+    assert (tmp_path / "new.mcap").stat().st_mode & 0o777 == 0o640  # 0o666 less the umask
+    assert kept.stat().st_mode & 0o777 == 0o644  # a replaced file keeps its mode

@@ -120,9 +120,13 @@ class McapFormatError(MocapstreamError, ValueError):
     damaged (a chunk or section whose CRC does not match, a chunk that does not decode);
     ``offset`` is the byte offset of the damaged record when known."""
 
-    def __init__(self, message: str, offset: int | None = None) -> None:
+    def __init__(
+        self, message: str, offset: int | None = None, *, skippable: bool = False
+    ) -> None:
         super().__init__(message)
         self.offset = offset
+        #: ``skip_damaged=True`` (``--skip-damaged``) would read on past this damage.
+        self.skippable = skippable
 
 
 class McapNotClosed(MocapstreamError):
@@ -520,8 +524,11 @@ def _read(
 
         def damaged(what: str, offset: int, reason: str) -> Damage:
             if not skip_damaged:
-                raise McapFormatError(f"{path}: damaged {what} at byte {offset}: {reason}",
-                                      offset=offset)
+                raise McapFormatError(
+                    f"{path}: damaged {what} at byte {offset}: {reason}",
+                    offset=offset,
+                    skippable=True,
+                )
             d = Damage(what, offset, reason)
             cap.damage.append(d)
             return d

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
 from pathlib import Path
 
@@ -72,6 +73,16 @@ def check_output(path: str | os.PathLike[str], *, overwrite: bool = False) -> Pa
     return out
 
 
+def _mode_for(out: Path) -> int:
+    """The permission bits ``out`` keeps (when it exists) or would get from ``open`` now."""
+    try:
+        return stat.S_IMODE(out.stat().st_mode)
+    except OSError:
+        umask = os.umask(0o022)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
 class StagedOutputs:
     """Hidden working files renamed to their final paths by ``commit``, removed by ``abort``."""
 
@@ -89,7 +100,10 @@ class StagedOutputs:
             fd, work = tempfile.mkstemp(dir=out.parent, prefix=f".{stem}.", suffix=f".partial{ext}")
         except OSError as exc:
             raise OutputError(f"{out}: cannot create files in {out.parent} ({_why(exc)})") from exc
-        os.close(fd)
+        try:  # mkstemp makes it owner-only: give it the mode the file would have had
+            os.fchmod(fd, _mode_for(out))
+        finally:
+            os.close(fd)
         self._staged[out] = Path(work)
         return Path(work)
 
@@ -98,19 +112,25 @@ class StagedOutputs:
         return list(self._staged)
 
     def commit(self) -> None:
-        """Move every working file to its final path (all were written and closed)."""
-        if not self.overwrite:
-            for out in self._staged:
-                if out.exists():  # appeared while we worked: not ours to replace
-                    self.abort()
-                    raise FileExistsError(f"{out} exists (pass --overwrite to replace it)")
-        try:
-            for out, work in list(self._staged.items()):
-                os.replace(work, out)
-                del self._staged[out]
-        except OSError as exc:
-            self.abort()
-            raise OutputError(f"{out}: cannot move the finished file in ({_why(exc)})") from exc
+        """Move every working file to its final path (all were written and closed).
+
+        Without ``overwrite`` a file that appeared meanwhile is never replaced (a hard link
+        refuses an existing name atomically). Several files are moved one by one: a failure
+        part-way leaves the ones already moved in place and removes the rest."""
+        for out, work in list(self._staged.items()):
+            try:
+                if self.overwrite:
+                    os.replace(work, out)
+                else:
+                    os.link(work, out)
+                    os.unlink(work)
+            except FileExistsError:  # appeared while we worked: not ours to replace
+                self.abort()
+                raise FileExistsError(f"{out} exists (pass --overwrite to replace it)") from None
+            except OSError as exc:
+                self.abort()
+                raise OutputError(f"{out}: cannot move the finished file in ({_why(exc)})") from exc
+            del self._staged[out]
 
     def abort(self) -> None:
         """Remove every working file not yet committed."""

@@ -60,7 +60,14 @@ def live_view(out: Any = None, *, json_lines: bool = False, title: str | None = 
     written by a thread, so a consumer that stops reading drops view lines, never frames."""
     from ..live.view import LiveView
 
-    return LiveView(out, json_lines=json_lines, title=title, on_broken=on_broken)
+    return LiveView(
+        out, json_lines=json_lines, title=title, background=True, on_broken=on_broken
+    )
+
+
+#: How long the notes about undelivered output may wait for stderr (after the summary's own
+#: ``FINAL_TIMEOUT_S``): a stderr as stalled as stdout must not hold the exit much longer.
+NOTES_TIMEOUT_S = 2.0
 
 
 def report_output(command: str, view: Any, *, what: str = "stdout") -> None:
@@ -70,8 +77,9 @@ def report_output(command: str, view: Any, *, what: str = "stdout") -> None:
     from ..live.line_writer import write_bounded
     from ..live.view import output_report
 
-    for note in output_report(view, what=what):
-        write_bounded(sys.stderr, f"mocapstream {command}: {note}\n")
+    notes = "".join(f"mocapstream {command}: {n}\n" for n in output_report(view, what=what))
+    if notes:
+        write_bounded(sys.stderr, notes, timeout=NOTES_TIMEOUT_S)
 
 
 __all__ = ["AddressError", "host_port_type", "live_view", "parse_host_port", "report_output"]

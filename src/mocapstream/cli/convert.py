@@ -140,8 +140,10 @@ def convert(
     if Path(src).resolve() == Path(dst).resolve():
         raise ValueError("input and output are the same file")
     out_kind = _kind(dst)
+    if compression != "none" and out_kind != "mcap":
+        raise ValueError(f"{dst}: --compression applies to .mcap output only")
+    check_output(dst, overwrite=overwrite)  # before reading anything: the error names dst
     batches, estimate, cap = _batches(src, avatar, skip_damaged)
-    check_output(dst, overwrite=overwrite)  # before converting anything: the error names dst
     if progress is not None:
         progress.total = estimate
     per_avatar: dict[int, int] = {}
@@ -247,7 +249,7 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError, MocapstreamError) as exc:
         if bar.done:
             bar.close()
-        hint = "; --skip-damaged skips it" if getattr(exc, "offset", None) is not None else ""
+        hint = "; --skip-damaged reads past it" if getattr(exc, "skippable", False) else ""
         print(f"mocapstream convert: {exc}{hint}", file=sys.stderr)
         return 2
     finally:

@@ -114,7 +114,7 @@ async def _main(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, stop.set)
-    view = None if args.json else LiveView(title="mocapstream demo")
+    view = None if args.json else LiveView(title="mocapstream demo", background=True)
     try:
         rx = Receiver(udp=("127.0.0.1", 0), format=args.format, capacity=8192)
     except ValueError as exc:

@@ -93,7 +93,7 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
     if args.frames:
         waiters.append(asyncio.ensure_future(rx.wait_for_frames(args.frames)))
     # off the loop: a stdout nobody reads drops view lines, never frames; its reader gone: stop
-    view = LiveView(json_lines=args.json, title="mocapstream listen",
+    view = LiveView(json_lines=args.json, title="mocapstream listen", background=True,
                     on_broken=lambda: loop.call_soon_threadsafe(stop.set))
     start = loop.time()
     try:

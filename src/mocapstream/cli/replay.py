@@ -255,8 +255,8 @@ async def _main(args: argparse.Namespace) -> int:
 
 def _with_hint(exc: BaseException) -> str:
     """A damaged MCAP chunk's error names its offset; say how to read the rest anyway."""
-    if getattr(exc, "offset", None) is not None:
-        return f"{exc}; --skip-damaged skips it"
+    if getattr(exc, "skippable", False):
+        return f"{exc}; --skip-damaged reads past it"
     return str(exc)
 
 

@@ -126,12 +126,13 @@ def format_plain(stats: dict) -> str:
 class LiveView:
     """Writes successive stats: in place on a TTY, a plain line otherwise, JSON when asked.
 
-    The writing is done by a ``LineWriter`` thread (``background=True``, the default): an update
-    never blocks the caller, which is a receiver's event loop. An update the output cannot take
-    now is dropped and counted (``dropped``); every update that does get through carries the
-    count so far (``output_lines_dropped`` in JSON, words in the other forms). ``final`` waits,
-    at most ``timeout`` seconds, until the summary is written. ``background=False`` writes
-    synchronously (for tests and callers that own their thread).
+    With ``background=True`` (what the commands use) the writing is done by a ``LineWriter``
+    thread: an update never blocks the caller, which is a receiver's event loop. An update the
+    output cannot take now is dropped and counted (``dropped``); every update that does get
+    through carries the count so far (``output_lines_dropped`` in JSON, words in the other
+    forms). ``final`` waits, at most ``timeout`` seconds, until the summary is written.
+    ``background=False``, the default, writes synchronously: nothing is left unwritten or
+    running when a script exits without ``final``.
     """
 
     def __init__(
@@ -141,7 +142,7 @@ class LiveView:
         json_lines: bool = False,
         tty: bool | None = None,
         title: str | None = None,
-        background: bool = True,
+        background: bool = False,
         on_broken: Callable[[], Any] | None = None,
     ) -> None:
         self.out = out or sys.stdout
