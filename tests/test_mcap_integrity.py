@@ -367,3 +367,14 @@ def test_unchunked_files_still_read_and_their_data_crc_is_checked(tmp_path) -> N
     bad = flip(path, path.read_bytes().index(f[12:13].tobytes()[100:140]) + 5)
     with pytest.raises(McapFormatError, match="data section CRC mismatch"):
         list(read_mcap(bad))
+
+
+def test_an_lz4_chunk_cannot_inflate_past_the_size_it_states() -> None:
+    import lz4.frame
+
+    from mocapstream.capture.mcap import _Damaged, _decompress
+
+    data = lz4.frame.compress(b"\x00" * 1_000_000)
+    assert len(_decompress("lz4", data, 1_000_000)) == 1_000_000
+    with pytest.raises(_Damaged, match="more than the 4096 bytes"):
+        _decompress("lz4", data, 4096)

@@ -332,3 +332,10 @@ def test_staged_files_get_the_mode_a_plain_open_would_give(tmp_path) -> None:
         os.umask(old)
     assert (tmp_path / "new.mcap").stat().st_mode & 0o777 == 0o640  # 0o666 less the umask
     assert kept.stat().st_mode & 0o777 == 0o644  # a replaced file keeps its mode
+
+
+def test_kernel_drops_alone_are_said_too() -> None:
+    from mocapstream.cli.record import loss_words
+
+    words = loss_words({"gaps": 0, "kernel_drops": 12})
+    assert len(words) == 1 and words[0].startswith("INCOMPLETE: the kernel dropped 12 datagrams")

@@ -463,9 +463,16 @@ def _decompress(compression: str, data: bytes, size: int) -> bytes:
         if compression == "lz4":
             import lz4.frame
 
-            return lz4.frame.decompress(data)
+            # bounded like zstd: a forged chunk cannot make the reader allocate past its size
+            d = lz4.frame.LZ4FrameDecompressor()
+            out = d.decompress(data, max_length=size + 1)
+            whole = d.eof
     except Exception as exc:  # each library raises its own kinds on corrupt input
         raise _Damaged(f"{compression} data does not decompress: {exc}") from None
+    if compression == "lz4":
+        if len(out) > size or not whole:
+            raise _Damaged(f"lz4 data holds more than the {size} bytes the chunk states")
+        return out
     raise _Damaged(f"unsupported chunk compression {compression!r}")
 
 

@@ -220,7 +220,7 @@ async def _main(args: argparse.Namespace) -> int:
         finally:
             await rx.close()
     summary = {"out": args.out, "format": kind, "source": label, **summary}
-    losses = ("gaps", "skipped_by_receiver", "dropped_by_zeromq")
+    losses = ("gaps", "kernel_drops", "skipped_by_receiver", "dropped_by_zeromq")
     summary["complete"] = not any(summary.get(k) for k in losses)
     if args.json:
         print(json.dumps(summary), flush=True)
@@ -253,9 +253,9 @@ def loss_words(s: dict) -> list[str]:
     """What was lost before (or by) the recorder, in words: numbers alone are easy to miss."""
     out = []
     gaps = int(s.get("gaps") or 0)
+    drops = int(s.get("kernel_drops") or 0)
     if gaps:
         where = "lost on the way or never sent"
-        drops = s.get("kernel_drops")
         if drops:
             where = (
                 f"the kernel dropped {drops:,} datagrams because the socket's receive buffer "
@@ -264,6 +264,11 @@ def loss_words(s: dict) -> list[str]:
         out.append(
             f"INCOMPLETE: {gaps:,} frames never reached the recorder (gaps in the sender's frame "
             f"numbers; {where}). The file holds every frame that arrived."
+        )
+    elif drops:  # no gap seen: the datagrams lost were the last ones, or not frames at all
+        out.append(
+            f"INCOMPLETE: the kernel dropped {drops:,} datagrams because the socket's receive "
+            "buffer was full (no gap in the frame numbers shows them: the last ones sent?)."
         )
     zmq_dropped = int(s.get("dropped_by_zeromq") or 0)
     if zmq_dropped:
