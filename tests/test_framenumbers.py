@@ -148,3 +148,21 @@ def test_counts_are_exact_for_any_mix_of_the_replays_faults(first, blocks, back)
     many = FrameNumbers()
     many.note_many(wire)
     assert counts(many) == counts(fn)
+
+
+@given(
+    st.lists(
+        st.tuples(st.integers(min_value=-40, max_value=60), st.integers(min_value=1, max_value=40)),
+        max_size=40,
+    )
+)
+def test_note_run_counts_as_note_many_on_the_numbers(runs) -> None:
+    """Runs that go on (delta 0), jump ahead, or go back a little (restarts, duplicates)."""
+    a, b = FrameNumbers(), FrameNumbers()
+    end = 0
+    for delta, n in runs:
+        first = max(0, end + delta)
+        a.note_run(first, n)
+        b.note_many(list(range(first, first + n)))
+        assert a.as_dict() == b.as_dict()
+        end = first + n

@@ -296,12 +296,15 @@ def test_the_command_line_logs_through_the_writer_thread() -> None:
     from mocapstream.live.line_writer import LineLogHandler
 
     handler = _log_off_the_loop()
+    logger = logging.getLogger("mocapstream")
     try:
         assert isinstance(handler, LineLogHandler)
-        assert handler in logging.getLogger("mocapstream").handlers
+        assert handler in logger.handlers
         assert handler.level == logging.WARNING
+        assert logger.propagate is False  # printed once, not again by a host's root handler
     finally:
-        logging.getLogger("mocapstream").removeHandler(handler)
+        logger.removeHandler(handler)
+        logger.propagate = True
         handler.writer.close(timeout=5)
 
 

@@ -164,3 +164,11 @@ async def test_rings_of_a_closed_receiver_are_freed_without_the_garbage_collecto
         gc.enable()
         server.close()
         await server.wait_closed()
+
+
+def test_more_preallocated_avatars_than_the_cap_are_refused() -> None:
+    from mocapstream import Receiver
+
+    with pytest.raises(ValueError, match="max_avatars"):
+        Receiver(udp=("127.0.0.1", 0), preallocate=range(20), max_avatars=16)
+    assert Receiver(udp=("127.0.0.1", 0), preallocate=range(16), max_avatars=16).max_avatars == 16

@@ -111,6 +111,24 @@ class FrameNumbers:
             else:
                 self.irregular(f)
 
+    def note_run(self, first: int, n: int) -> None:
+        """Account ``first, first + 1, ..., first + n - 1`` (a ZeroMQ message's sequence numbers)
+        without building them: the same counts as ``note_many`` on the list."""
+        if n <= 0:
+            return
+        if first >= 0 and (first == self.last + 1 or self.last == _FIRST):
+            self.last = first + n - 1
+            return
+        self.note(first)  # irregular; a restart may be pending until the next number
+        if n == 1:
+            return
+        self.note(first + 1)
+        if n > 2:
+            if self.last == first + 1:
+                self.last = first + n - 1
+            else:  # pragma: no cover - a negative run (no numbers) counts nothing either way
+                self.note_many(list(range(first + 2, first + n)))
+
     def irregular(self, f: int) -> None:
         """Account a number that is not ``last + 1`` (or any number while a restart is pending)."""
         if f < 0:

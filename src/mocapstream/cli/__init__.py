@@ -69,6 +69,8 @@ def _log_off_the_loop() -> Any:
     handler.setFormatter(logging.Formatter("%(message)s"))
     logger = logging.getLogger("mocapstream")
     logger.addHandler(handler)
+    handler.propagated = logger.propagate  # type: ignore[attr-defined]
+    logger.propagate = False  # a host's root handlers would print each line a second time
     return handler
 
 
@@ -86,5 +88,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:
         return 0
     finally:
-        logging.getLogger("mocapstream").removeHandler(handler)
+        logger = logging.getLogger("mocapstream")
+        logger.removeHandler(handler)
+        logger.propagate = handler.propagated
         handler.writer.close(timeout=2.0)  # what is still queued, if stderr takes it

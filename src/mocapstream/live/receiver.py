@@ -185,7 +185,12 @@ class Receiver:
         self.spill = int(capacity if spill is None else spill)
         self._stream_opts = {"reorder_window": reorder_window, "restart_jump": restart_jump}
         self._streams: dict[int, Stream] = {}
-        self._preallocate = tuple(int(a) for a in preallocate)
+        self._preallocate = tuple(dict.fromkeys(int(a) for a in preallocate))
+        if len(self._preallocate) > self.max_avatars:
+            raise ValueError(
+                f"{len(self._preallocate)} avatars to preallocate but max_avatars is "
+                f"{self.max_avatars}: raise max_avatars (--max-avatars)"
+            )
         self._any_subs: set[Subscription] = set()  # avatar=None subscriptions
         self._subs: list[Subscription] = []
         self._callbacks: list[tuple[FrameCallback, int | None]] = []

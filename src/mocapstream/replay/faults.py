@@ -142,12 +142,17 @@ class FaultInjector:
         self._expected: dict[int, FrameNumbers] = {}
 
     def _intact(self, avatar: int, number: int | None, times: int = 1) -> None:
-        if number is not None:
-            fn = self._expected.get(avatar)
-            if fn is None:
-                fn = self._expected[avatar] = FrameNumbers()
-            for _ in range(times):
-                fn.note(number % FRAME_NUMBER_MODULUS)
+        if number is None:
+            return
+        fn = self._expected.get(avatar)
+        if fn is None:
+            fn = self._expected[avatar] = FrameNumbers()
+        number %= FRAME_NUMBER_MODULUS
+        if times == 1 and number == fn.last + 1:  # in order: what note() does, without a call
+            fn.last = number
+            return
+        for _ in range(times):
+            fn.note(number)
 
     def apply(self, avatar: int, packet: bytes, faultable: bool = True,
               number: int | None = None) -> list[bytes]:

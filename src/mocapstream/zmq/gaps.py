@@ -98,7 +98,7 @@ class GapCounter:
                 c._pub = pub
                 c.sequence = sequence = FrameNumbers()
             before = sequence.gaps
-            sequence.note_many(list(range(seq, seq + n)))
+            sequence.note_run(seq, n)
             c.dropped += sequence.gaps - before
         if n:
             c.numbers.note_many(frames["frame"].tolist())
