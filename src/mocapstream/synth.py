@@ -49,7 +49,8 @@ from .skeleton import AXIS_STUDIO, Skeleton
 #: Standard gravity, m/s^2, along -Y (world up is +Y).
 GRAVITY = np.array([0.0, -9.81, 0.0])
 
-#: A Perception Neuron Studio body suit's 17 sensors (WIRE_FORMATS.md, "Axis Studio's CSV export").
+#: A Perception Neuron Studio body suit's 17 sensors; in real exports the joints without a sensor
+#: of their own carry copies of the nearest parent sensor's data.
 BODY_SENSORS: tuple[str, ...] = (
     "Hips", "RightUpLeg", "RightLeg", "RightFoot", "LeftUpLeg", "LeftLeg", "LeftFoot",
     "RightShoulder", "RightArm", "RightForeArm", "RightHand",

@@ -603,7 +603,7 @@ def decode_pnl(
 # --- time words (PNL bits 8/9; same layouts as BVH's time code) ---------------------------
 
 
-# The PNL time words use the BVH bit layouts (WIRE_FORMATS.md): one implementation, with its
+# The PNL time words use the BVH bit layouts (docs/PROTOCOL.md): one implementation, with its
 # range checks, under the names this module has always had.
 decode_timecode = decode_smpte
 encode_timecode = encode_smpte

@@ -2,7 +2,7 @@
 
 Why not asyncio's datagram transport: the stock selector transport reads every datagram with a
 fresh 256 KiB ``recvfrom``, about 7x the cost of draining into one preallocated buffer
-(``../shared/reference/PERFORMANCE.md``). ``add_reader`` works the same on uvloop and on the stock
+(docs/RECEIVER.md, "Transports"). ``add_reader`` works the same on uvloop and on the stock
 loop. Each wake-up drains up to ``max_batch`` datagrams, stamping each one with
 ``time.monotonic_ns()`` / ``time.time_ns()`` as it is read, before anything decodes it; the
 receiver then runs its end-of-batch work (stats, wake-ups, callbacks) once per wake-up.
