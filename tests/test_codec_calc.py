@@ -355,6 +355,24 @@ def _with(data: bytes, offset: int, raw: bytes) -> bytes:
 
 GOOD = full_pns_golden()
 
+
+@pytest.mark.parametrize("mask", [0x01FF, 0x81FF, 0xFF00 | 0x00FF])
+def test_unknown_mask_bits_decode_exactly_as_the_known_fields(mask: int) -> None:
+    # Noitom's library decodes a PNS frame with mask 0x1FF exactly as 0xFF: where DataCount is
+    # whole blocks of the known fields, the unknown bits are ignored (and said: see
+    # calc.unknown_mask_bits, which the receiver notes).
+    odd = _with(GOOD, 54, struct.pack("<H", mask))
+    got, want = calc.decode(odd), calc.decode(GOOD)
+    assert got.tobytes() == want.tobytes()
+    assert calc.parse_header(odd).field_mask == mask
+    assert calc.parse_header(odd).n_segments == 59
+    assert calc.unknown_mask_bits(odd) == mask & ~0xFF
+    assert calc.unknown_mask_bits(GOOD) == 0
+    # a partial body with an unknown bit: still the known fields' blocks
+    three = header(3 * 16, mask=0x0102) + GOOD[64:64 + 3 * 16]
+    assert calc.decode(three)["sensor_quat"].shape == (1, 59, 4)
+    assert calc.frame_length(odd) == len(GOOD)
+
 BAD_CASES = [
     (b"", TooShort, "calc: 0 bytes, a header needs 64"),
     (GOOD[:63], TooShort, "calc: 63 bytes, a header needs 64"),
@@ -368,10 +386,12 @@ BAD_CASES = [
      "calc: device type 0, expected 1 (PNS) or 2 (PNL)"),
     (_with(GOOD, 54, struct.pack("<H", 0)), BadFieldMask,
      "calc: field mask 0x0000 selects no field (zero block size)"),
-    (_with(GOOD, 54, struct.pack("<H", 0x01FF)), BadFieldMask,
-     "calc: field mask 0x01FF sets bits undefined for PNS (valid 0x00FF)"),
-    (header(72, device=2, mask=0x07FF) + bytes(72), BadFieldMask,
-     "calc: field mask 0x07FF sets bits undefined for PNL (valid 0x03FF)"),
+    (header(59 * 92, mask=0x01FF) + bytes(59 * 92), BadFieldMask,
+     "calc: field mask 0x01FF sets bits undefined for PNS (valid 0x00FF) and DataCount 5428 "
+     "is not a whole number of the known fields' 88-byte blocks"),
+    (header(76, device=2, mask=0x07FF) + bytes(76), BadFieldMask,
+     "calc: field mask 0x07FF sets bits undefined for PNL (valid 0x03FF) and DataCount 76 "
+     "is not a whole number of the known fields' 72-byte blocks"),
     (_with(GOOD, 6, struct.pack("<I", 5191)), BadDataCount,
      "calc: DataCount 5191 is not a whole number of 88-byte blocks"),
     (_with(GOOD, 6, struct.pack("<I", 0)), BadDataCount, "calc: DataCount 0 (no segment blocks)"),

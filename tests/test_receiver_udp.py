@@ -444,3 +444,25 @@ async def test_closing_ends_a_pending_wait_with_a_clear_error() -> None:
     await rx.close()
     with pytest.raises(MocapstreamError, match="receiver closed before 10 frames"):
         await waiter
+
+
+async def test_unknown_calc_mask_bits_are_a_note_not_malformed() -> None:
+    import struct
+
+    sent = make_frames(5)
+    odd = []
+    for p in packets(sent):
+        b = bytearray(p)
+        b[54:56] = struct.pack("<H", 0x01FF)
+        odd.append(bytes(b))
+    async with Receiver(udp=LOCAL) as rx:
+        sub = rx.subscribe("ring")
+        with Sender(rx.bound_address) as tx:
+            tx.send(*odd)
+        await rx.wait_for_frames(5, timeout=5)
+        got = sub.read_nowait(10)
+        stats = rx.stats()["receiver"]
+    assert_frames_equal(got, sent)
+    assert stats["malformed_total"] == 0
+    assert stats["notes"] == {"calc-unknown-mask-bits": 5}
+    assert "0x01FF" in stats["note_messages"]["calc-unknown-mask-bits"]

@@ -348,14 +348,18 @@ def _check(buf, offset: int, avail: int) -> tuple[tuple, int, int]:
     device, mask, count = h[9], h[10], h[5]
     if device not in _VALID_BITS:
         raise UnknownDeviceType(f"calc: device type {device}, expected 1 (PNS) or 2 (PNL)")
-    if mask & ~_VALID_BITS[device]:
-        raise BadFieldMask(
-            f"calc: field mask 0x{mask:04X} sets bits undefined for "
-            f"{DEVICE_NAMES[device].upper()} (valid 0x{_VALID_BITS[device]:04X})"
-        )
-    bsize = block_size(device, mask)
+    known = mask & _VALID_BITS[device]
+    bsize = block_size(device, known)
     if bsize == 0:
         raise BadFieldMask(f"calc: field mask 0x{mask:04X} selects no field (zero block size)")
+    if count % bsize and known != mask:
+        # Bits we do not know, and the blocks are not those of the known fields alone: the
+        # unknown fields take room whose size we cannot tell, so the blocks cannot be found.
+        raise BadFieldMask(
+            f"calc: field mask 0x{mask:04X} sets bits undefined for "
+            f"{DEVICE_NAMES[device].upper()} (valid 0x{_VALID_BITS[device]:04X}) and DataCount "
+            f"{count} is not a whole number of the known fields' {bsize}-byte blocks"
+        )
     if count % bsize:
         raise BadDataCount(
             f"calc: DataCount {count} is not a whole number of {bsize}-byte blocks"
@@ -424,7 +428,8 @@ def _scan(data, skeleton: Skeleton) -> list[tuple[int, tuple, _Plan]]:
             raise BadDataCount(
                 f"calc: DataCount {h[5]} needs {need} bytes, the packet holds {avail}"
             )
-        frames.append((off, h, _plan(h[9], h[10], n, (h[4], h[3], h[2], h[1]))))
+        known = h[10] & _VALID_BITS[h[9]]  # unknown bits: decoded as if clear (see _check)
+        frames.append((off, h, _plan(h[9], known, n, (h[4], h[3], h[2], h[1]))))
         off += need
         if off == total:
             return frames
@@ -838,6 +843,18 @@ def _encode_chunk(frames, idx, plan, version, name_b, lost_as, unknown_lost, all
         ) + payload[row].tobytes()
 
 
+def unknown_mask_bits(data: Buffer, offset: int = 0) -> int:
+    """The field-mask bits of the Calc header at ``offset`` that its device does not define
+    (0 for none, or when the header is too short or its device unknown). A frame whose
+    DataCount is whole blocks of the known fields decodes as if they were clear (Noitom's
+    library does the same); a receiver notes them rather than dropping the frame."""
+    if len(data) - offset < HEADER_SIZE:
+        return 0
+    device, mask = struct.unpack_from("<IH", data, offset + 50)
+    valid = _VALID_BITS.get(device)
+    return 0 if valid is None else mask & ~valid
+
+
 def field_mask_invalid(device: int, mask: int) -> bool:
     """True when ``mask`` sets bits the device does not define or selects no field."""
     return bool(mask & ~_VALID_BITS[device]) or block_size(device, mask) == 0
@@ -868,4 +885,5 @@ __all__ = [
     "encode_walltime",
     "frame_length",
     "parse_header",
+    "unknown_mask_bits",
 ]

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from ..codecs import calc_batch
+from ..codecs.calc import unknown_mask_bits
 from ..codecs.calc_batch import CalcBatch, decode_rows, is_full_pns
 from ..codecs.errors import DecodeError
 from ..errors import MocapstreamError
@@ -27,7 +28,7 @@ from ..framenumbers import REORDER_WINDOW, RESTART_JUMP
 from ..record import FRAME_DTYPE
 from ..skeleton import AXIS_STUDIO, Skeleton
 from ..skeleton import get as get_skeleton
-from .stats import MalformedCounter
+from .stats import MalformedCounter, NoteCounter
 from .stream import Stream
 from .subscription import Subscription
 from .udp import DEFAULT_PORT, DEFAULT_RCVBUF, UdpTransport
@@ -192,6 +193,8 @@ class Receiver:
         self._callback_errors = 0
         self._frame_waiters: list[tuple[int, int | None, asyncio.Future]] = []
         self.malformed = MalformedCounter()
+        #: said once per kind: field-mask bits we do not know, NaN positions, bone offsets
+        self.notes = NoteCounter()
         self.frames = 0
         self.internal_errors = 0
         self._started_mono = 0
@@ -377,6 +380,10 @@ class Receiver:
                     return
             if self._batch.k:
                 self._decode_batch()
+            if n >= 64 and (unknown := unknown_mask_bits(buf)):
+                self._generic(bytes(buf[:n]), recv_mono_ns, recv_wall_ns)
+                self._note_mask_bits(unknown, buf)  # decoded: a note, not a malformed frame
+                return
             if n >= 64:
                 count, avatar, number = _CALC_PEEK.unpack_from(buf, 6)
                 stream = self._streams.get(avatar)
@@ -406,6 +413,17 @@ class Receiver:
             self.malformed.add(exc.kind, str(exc))
         except Exception as exc:  # a bug must not stop the receiver; count and log it once
             self._internal_error(exc)
+
+    def _note_mask_bits(self, unknown: int, buf: Any) -> None:
+        """Counted per decoded frame, said once (a frame whose DataCount does not fit the known
+        fields' blocks raises before this and is counted as malformed)."""
+        mask = int.from_bytes(bytes(buf[54:56]), "little")
+        self.notes.add(
+            "calc-unknown-mask-bits",
+            f"Calc frames with field mask 0x{mask:04X} set bits 0x{unknown:04X} that no known "
+            "field uses: the known fields are decoded, the unknown bits ignored (as Noitom's "
+            "library does)",
+        )
 
     def _drain_calc(self, sock: Any, max_batch: int) -> tuple[int, int]:
         """The UDP hot loop for Calc, fused: receive each datagram straight into the next
@@ -848,6 +866,8 @@ class Receiver:
             "frames": self.frames,
             "malformed": self.malformed.as_dict(),
             "malformed_total": self.malformed.total,
+            "notes": self.notes.as_dict(),
+            "note_messages": dict(self.notes.messages),
             "callback_errors": self._callback_errors,
             "internal_errors": self.internal_errors,
             "subscribers": len(self._subs),

@@ -97,4 +97,28 @@ class MalformedCounter:
         return dict(self.kinds)
 
 
-__all__ = ["FRAME_NUMBER_MODULUS", "FrameNumbers", "LatencyWindow", "MalformedCounter"]
+class NoteCounter:
+    """Things worth saying about good frames (not malformed ones), by kind: the first of a kind
+    is logged and its message kept (``messages``, which the live view shows once), all counted.
+    """
+
+    __slots__ = ("kinds", "logger", "messages")
+
+    def __init__(self, logger: logging.Logger = log) -> None:
+        self.kinds: dict[str, int] = {}
+        self.messages: dict[str, str] = {}
+        self.logger = logger
+
+    def add(self, kind: str, message: str, count: int = 1) -> None:
+        n = self.kinds.get(kind, 0)
+        self.kinds[kind] = n + count
+        if n == 0:
+            self.messages[kind] = message
+            self.logger.warning("note (%s): %s", kind, message)
+
+    def as_dict(self) -> dict:
+        return dict(self.kinds)
+
+
+__all__ = ["FRAME_NUMBER_MODULUS", "FrameNumbers", "LatencyWindow", "MalformedCounter",
+           "NoteCounter"]
