@@ -49,6 +49,10 @@ class BvhFormatError(MocapstreamError, ValueError):
         super().__init__(f"{where}: {message}" if where else message)
 
 
+class BvhSettingsError(BvhFormatError):
+    """A skeleton or rotation order was asked for that the file's joints or CHANNELS contradict."""
+
+
 @dataclass
 class BvhJoint:
     name: str
@@ -124,6 +128,53 @@ class BvhMotion:
                 )
         return "YXZ" if "YXZ" in fitting else fitting[0]
 
+    @property
+    def per_joint_translation(self) -> bool:
+        """Every joint has position channels (a per-frame translation, as WithDisp = 1 sends)."""
+        return all(
+            any(c.lower().endswith("position") for c in j.channels) for j in self.joints
+        )
+
+    def settings(
+        self, skeleton: Skeleton | str | None = None, rotation_order: str | None = None
+    ) -> tuple[Skeleton, str]:
+        """The skeleton (from the joint names) and rotation order (from the CHANNELS lines) the
+        file states; one given that contradicts them raises ``BvhSettingsError`` naming the
+        file and what it says (a ZXY export read as YXZ puts positions a metre off; a legacy
+        skeleton read as Axis Studio's, the shoulders 10-12 cm). None takes the file's."""
+        order = self.rotation_order()
+        if rotation_order is not None:
+            asked = rotation_order.upper()
+            if asked not in self._fitting_orders():
+                raise BvhSettingsError(
+                    f"its CHANNELS lines give rotation order {order}, not {asked} as asked; "
+                    "leave the rotation order out to use the file's",
+                    path=self.path,
+                )
+            order = asked
+        if skeleton is None:
+            return self.detect_skeleton(), order
+        skel = get_skeleton(skeleton)
+        try:
+            own = self.detect_skeleton()
+        except BvhFormatError:
+            return skel, order  # the names do not say: the mapping checks them
+        if own is not skel:
+            said = "legacy (Spine3, no Neck1)" if own is LEGACY else "axis-studio (Neck1)"
+            raise BvhSettingsError(
+                f"its joint names are the {said} skeleton, not {skel.name} as asked; "
+                "leave the skeleton out to use the file's",
+                path=self.path,
+            )
+        return skel, order
+
+    def _fitting_orders(self) -> list[str]:
+        fitting = list(ROTATION_ORDERS)
+        for j in self.joints:
+            axes = [c[0].upper() for c in j.channels if c.lower().endswith("rotation")]
+            fitting = [o for o in fitting if [a for a in o if a in axes] == axes]
+        return fitting
+
     def iter_batches(self, batch_size: int = 1024) -> Iterator[np.ndarray]:
         """The MOTION values, (<= batch_size, n_channels) float32 at a time, from memory when
         loaded, else streamed from the file."""
@@ -145,11 +196,12 @@ class BvhMotion:
         *,
         skeleton: Skeleton | str | None = None,
         batch_size: int = 1024,
+        rotation_order: str | None = None,
     ) -> Iterator[Pose]:
         """One Pose per frame (frame_index = frame number in the file, from 0), values reordered
-        into the wire layout. ``skeleton`` None detects it from the joint names."""
-        skel = self.detect_skeleton() if skeleton is None else get_skeleton(skeleton)
-        order = self.rotation_order()
+        into the wire layout. ``skeleton`` / ``rotation_order`` None take the file's; one that
+        contradicts the file raises ``BvhSettingsError`` (see ``settings``)."""
+        skel, order = self.settings(skeleton, rotation_order)
         rot_idx, pos_idx, base, ref_idx = self._gather(skel, order)
         with_disp = bool((pos_idx[:] >= 0).all())
         frame = 0
@@ -171,6 +223,30 @@ class BvhMotion:
                     skeleton=skel.name,
                 )
                 frame += 1
+
+    def to_frames(
+        self,
+        avatar_index: int = 0,
+        *,
+        skeleton: Skeleton | str | None = None,
+        rotation_order: str | None = None,
+        batch_size: int = 1024,
+    ) -> Iterator[np.ndarray]:
+        """FRAME_DTYPE batches by the forward kinematics a live BVH stream goes through
+        (``codecs.bvh_convert.poses_to_frames``): ``bone_quat`` and ``joint_posi`` (m; a joint
+        without position channels is placed by its OFFSET), ``frame`` = frame in the file,
+        ``avatar``; the sensor fields NaN and Lost unknown (a BVH file has none)."""
+        from ..codecs.bvh_convert import poses_to_frames
+
+        batch: list[Pose] = []
+        for pose in self.to_poses(avatar_index, skeleton=skeleton, batch_size=batch_size,
+                                  rotation_order=rotation_order):
+            batch.append(pose)
+            if len(batch) == batch_size:
+                yield poses_to_frames(batch)
+                batch = []
+        if batch:
+            yield poses_to_frames(batch)
 
     def _gather(self, skel: Skeleton, order: str):
         """Column indices (-1: none) for each wire joint's three angles and x, y, z positions."""
@@ -389,6 +465,53 @@ def _read_values(f, motion: BvhMotion, batch_size: int) -> Iterator[np.ndarray]:
         raise lines.error(f"more frames than the {motion.n_frames} that Frames: declares")
 
 
+def is_bvh(path: str | Path) -> bool:
+    """The file starts with HIERARCHY (gzip or not), whatever its name."""
+    try:
+        with _open_text(path) as f:
+            return f.read(64).lstrip().upper().startswith("HIERARCHY")
+    except (OSError, EOFError, zlib.error, UnicodeError):
+        return False
+
+
+def bvh_info(path: str | Path) -> dict:
+    """What a BVH motion file holds, for ``mocapstream info``: frames, rate, duration, joints,
+    skeleton and rotation order (as the file states them), whether every joint carries a
+    per-frame translation, and where the positions of a conversion come from. Reads the
+    header only (the frame count is the file's ``Frames:``)."""
+    motion = read_bvh(path, load=False)
+    try:
+        skeleton: str | None = motion.detect_skeleton().name
+    except BvhFormatError:
+        skeleton = None
+    try:
+        order: str | None = motion.rotation_order()
+    except BvhFormatError:
+        order = None
+    per_joint = motion.per_joint_translation
+    return {
+        "path": str(path),
+        "kind": "bvh",
+        "frames": motion.n_frames,
+        "frame_time_s": motion.frame_time,
+        "rate_hz": round(motion.rate_hz, 6),
+        "duration_s": round(motion.n_frames * motion.frame_time, 6),
+        "joints": len(motion.joints),
+        "channels": motion.n_channels,
+        "skeleton": skeleton,
+        "rotation_order": order,
+        "per_joint_translation": per_joint,
+        "root_translation": any(
+            c.lower().endswith("position") for c in motion.joints[0].channels
+        ),
+        "reference_node": REFERENCE_JOINT in motion.names,
+        "positions": (
+            "every joint's per-frame translation" if per_joint
+            else "the root's translation channels and every other joint's OFFSET"
+        ),
+    }
+
+
 def read_bvh(path: str | Path, *, load: bool = True) -> BvhMotion:
     """Parse a .bvh / .bvh.gz file; ``load=False`` reads the header only (values streamed later
     through ``iter_batches`` / ``to_poses``). Errors are BvhFormatError naming file and line."""
@@ -414,4 +537,5 @@ def read_bvh(path: str | Path, *, load: bool = True) -> BvhMotion:
     return motion
 
 
-__all__ = ["REFERENCE_JOINT", "BvhFormatError", "BvhJoint", "BvhMotion", "read_bvh"]
+__all__ = ["REFERENCE_JOINT", "BvhFormatError", "BvhJoint", "BvhMotion", "BvhSettingsError",
+           "bvh_info", "is_bvh", "read_bvh"]

@@ -1,4 +1,5 @@
-"""``mocapstream convert IN OUT``: MCAP capture <-> dataset CSV (and MCAP -> MCAP, CSV -> CSV).
+"""``mocapstream convert IN OUT``: MCAP capture <-> dataset CSV (and MCAP -> MCAP, CSV -> CSV);
+a BVH motion file to either, by the forward kinematics of a live BVH stream.
 
 CSV output follows ``record``'s rule: the first avatar writes OUT exactly, any other avatar k
 writes ``<stem>.avatar<k><suffix>`` next to it. CSV input carries no avatar index in the dataset
@@ -19,11 +20,13 @@ from typing import IO, Any
 
 import numpy as np
 
-HELP = "Convert a capture between MCAP and CSV (.csv, .csv.gz), with a progress bar."
+HELP = "Convert a capture between MCAP and CSV (.csv, .csv.gz), or a BVH file to either."
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("input", help="capture to read: .mcap, .csv or .csv.gz")
+    parser.add_argument(
+        "input", help="capture to read: .mcap, .csv, .csv.gz, or a BVH motion file (.bvh, .bvh.gz)"
+    )
     parser.add_argument("output", help="file to write: .mcap, .csv or .csv.gz")
     parser.add_argument("--overwrite", action="store_true", help="replace existing output")
     parser.add_argument(
@@ -40,6 +43,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="MCAP log-time spacing for frames without receive times (default 60)",
     )
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
+    parser.add_argument(
+        "--skeleton", choices=("axis-studio", "legacy"), default=None,
+        help="BVH input: the file's skeleton (default: its joint names say; a contradiction "
+        "is refused)",
+    )
+    parser.add_argument(
+        "--rotation-order", default=None, metavar="ORDER",
+        help="BVH input: the file's rotation order (default: its CHANNELS say; a "
+        "contradiction is refused)",
+    )
     parser.add_argument(
         "--skip-damaged",
         action="store_true",
@@ -98,11 +111,29 @@ def _kind(path: str) -> str:
     return output_format(path)
 
 
+def _input_kind(path: str) -> str:
+    """``csv``, ``mcap`` or ``bvh`` from the input's name; an unknown one names the input."""
+    name = path.lower()
+    if name.endswith((".bvh", ".bvh.gz")):
+        return "bvh"
+    try:
+        return _kind(path)
+    except ValueError:
+        raise ValueError(
+            f"{path}: unknown input format (use .mcap, .csv, .csv.gz, .bvh or .bvh.gz)"
+        ) from None
+
+
 def _batches(
-    path: str, avatar: int | None, skip_damaged: bool = False
+    path: str, avatar: int | None, skip_damaged: bool = False, bvh: Any = None
 ) -> tuple[Iterator[np.ndarray], int | None, Any]:
-    """Input batches, an estimate of the frame count (for the bar), and the MCAP capture."""
-    if _kind(path) == "mcap":
+    """Input batches, an estimate of the frame count (for the bar), and the MCAP capture.
+    ``bvh``: the opened ``BvhMotion`` and its (skeleton, rotation order) for BVH input."""
+    if bvh is not None:
+        motion, skel, order = bvh
+        frames = motion.to_frames(avatar or 0, skeleton=skel, rotation_order=order)
+        return frames, motion.n_frames, None
+    if _input_kind(path) == "mcap":
         from mocapstream.capture.mcap import open_mcap
 
         cap = open_mcap(path)
@@ -126,8 +157,16 @@ def convert(
     progress: Progress | None = None,
     skip_damaged: bool = False,
     compression: str = "none",
+    skeleton: str | None = None,
+    rotation_order: str | None = None,
 ) -> dict:
     """Convert ``src`` to ``dst`` by their extensions; returns a summary dict.
+
+    A BVH motion file (``.bvh``, ``.bvh.gz``) becomes records by the forward kinematics of a
+    live BVH stream (``BvhMotion.to_frames``), with the skeleton and rotation order the file
+    states; ``skeleton`` / ``rotation_order`` that contradict it are refused
+    (``BvhSettingsError``), and they apply to BVH input only. MCAP log times follow the file's
+    Frame Time.
 
     The output appears only when complete (``capture.output_files.StagedOutputs``): a failure
     or an interruption leaves no output, and an existing ``dst`` stays as it was. A damaged MCAP
@@ -139,13 +178,27 @@ def convert(
 
     if Path(src).resolve() == Path(dst).resolve():
         raise ValueError("input and output are the same file")
+    in_kind = _input_kind(src)
     out_kind = _kind(dst)
-    batches, estimate, cap = _batches(src, avatar, skip_damaged)
+    bvh = None
+    if in_kind == "bvh":
+        from mocapstream.capture.bvh_file import read_bvh
+
+        motion = read_bvh(src, load=False)
+        skel, order = motion.settings(skeleton, rotation_order)  # refuses a contradiction
+        bvh = (motion, skel, order)
+        rate_hz = motion.rate_hz
+    elif skeleton is not None or rotation_order is not None:
+        raise ValueError(f"{src}: a skeleton or rotation order applies to BVH input only")
+    batches, estimate, cap = _batches(src, avatar, skip_damaged, bvh)
     check_output(dst, overwrite=overwrite)  # before converting anything: the error names dst
     if progress is not None:
         progress.total = estimate
     per_avatar: dict[int, int] = {}
     metadata: dict[str, str] = {"converted_from": os.path.basename(src)}
+    if bvh is not None:
+        metadata.update(skeleton=bvh[1].name, rotation_order=bvh[2],
+                        records_from=f"BVH poses by forward kinematics ({bvh[2]})")
     if cap is not None:
         # the source's session metadata travels along (first batch reads it)
         first = next(batches, None)
@@ -171,7 +224,8 @@ def convert(
                     if ch.avatar is not None and ch.name:
                         sink.set_name(ch.avatar, ch.name)
         else:
-            sink = CsvSink(dst, overwrite=overwrite, staging=staging)
+            sink = CsvSink(dst, overwrite=overwrite, staging=staging,
+                           skeleton=None if bvh is None else bvh[1].name)
         for b in batches:
             sink.write(b)
             n += len(b)
@@ -197,6 +251,9 @@ def convert(
         summary["files"] = {str(a): p for a, p in sink.files().items()}
     else:
         summary["files"] = {str(a): dst for a in per_avatar}
+    if bvh is not None:
+        summary["skeleton"], summary["rotation_order"] = bvh[1].name, bvh[2]
+        summary["per_joint_translation"] = bvh[0].per_joint_translation
     if cap is not None:
         summary["input_closed"] = cap.closed
         summary["damaged"] = cap.damage_summary() if cap.damage or cap.orphan_messages else None
@@ -238,6 +295,8 @@ def run(args: argparse.Namespace) -> int:
                 progress=bar,
                 skip_damaged=args.skip_damaged,
                 compression=args.compression,
+                skeleton=args.skeleton,
+                rotation_order=args.rotation_order,
             )
     except KeyboardInterrupt:
         if bar.done:

@@ -1,7 +1,8 @@
 """``mocapstream info PATH``: what a capture holds. CSV: frames, rate, duration, gaps and Lost per
 segment; MCAP (as ``mocapstream record`` writes it): frames per avatar, session, closed or not,
-chunks and CRCs. A damaged MCAP file (a chunk or CRC that does not check) is reported in full
-(which chunks, at which byte offsets, frames lost) and the exit status is 1."""
+chunks and CRCs; BVH motion file: frames, rate, joints, skeleton, rotation order, whether every
+joint carries translation. A damaged MCAP file (a chunk or CRC that does not check) is reported
+in full (which chunks, at which byte offsets, frames lost) and the exit status is 1."""
 
 from __future__ import annotations
 
@@ -10,11 +11,12 @@ import json
 import sys
 from typing import Any
 
-HELP = "Summarise a capture (.csv, .csv.gz, .mcap): frames, rate, duration, gaps, Lost per segment"
+HELP = "Summarise a capture (.csv, .csv.gz, .mcap, .bvh): frames, rate, duration, gaps, Lost"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("path", metavar="PATH", help="capture (.csv, .csv.gz or .mcap)")
+    parser.add_argument("path", metavar="PATH",
+                        help="capture (.csv, .csv.gz, .mcap, or a BVH motion file .bvh/.bvh.gz)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument(
         "--rate",
@@ -41,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if _is_mcap(args.path):
         return _run_mcap(args)
+    if _is_bvh(args.path):
+        return _run_bvh(args)
     try:
         info = csv_info(args.path, rate_hz=args.rate, skeleton=args.skeleton)
     except CsvFormatError as exc:
@@ -63,6 +67,44 @@ def _is_mcap(path: str) -> bool:
             return f.read(5) == b"\x89MCAP"
     except OSError:
         return False
+
+
+def _is_bvh(path: str) -> bool:
+    from ..capture.bvh_file import is_bvh
+
+    return path.lower().endswith((".bvh", ".bvh.gz")) or is_bvh(path)
+
+
+def _run_bvh(args: argparse.Namespace) -> int:
+    from ..capture.bvh_file import BvhFormatError, bvh_info
+
+    if args.rate is not None or args.skeleton is not None:
+        print(f"mocapstream info: {args.path}: a BVH file states its rate and skeleton "
+              "(--rate and --skeleton are for CSV)", file=sys.stderr)
+        return 2
+    try:
+        info = bvh_info(args.path)
+    except BvhFormatError as exc:
+        print(f"mocapstream info: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    rows = [
+        ("kind", "BVH motion file"),
+        ("frames", str(info["frames"])),
+        ("rate", f"{info['rate_hz']:g} Hz (Frame Time {info['frame_time_s']:g} s)"),
+        ("duration", f"{info['duration_s']:.3f} s"),
+        ("joints", f"{info['joints']} ({info['channels']} channels a frame)"
+         + ("; a Reference node" if info["reference_node"] else "")),
+        ("skeleton", info["skeleton"] or "unknown (no Spine3 or Neck1 joint)"),
+        ("rotation", info["rotation_order"] or "mixed (joints use different orders)"),
+        ("translation", "every joint (6 channels each)" if info["per_joint_translation"]
+         else "root only" if info["root_translation"] else "none"),
+        ("positions", f"from {info['positions']}"),
+    ]
+    print("\n".join([info["path"], *(f"  {k:<11} {v}" for k, v in rows)]))
+    return 0
 
 
 def _run_mcap(args: argparse.Namespace) -> int:
