@@ -147,4 +147,50 @@ def poses_to_frames(
     return out
 
 
-__all__ = ["forward_kinematics", "frames_to_poses", "pose_array_to_frames", "poses_to_frames"]
+#: How far (cm) a stream's per-joint translation may be from the chosen skeleton's standard
+#: offset, on the joints where the two skeletons differ, before ``offset_mismatch`` speaks.
+#: Real bodies differ from the standard by a few cm (Axis Neuron's default actor: at most 2 cm
+#: on those joints), while the wrong skeleton puts most of them 5-10 cm off.
+OFFSET_TOLERANCE_CM = 4.0
+
+
+def _differing_joints() -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Indices where the two skeletons' standard offsets (Noitom's tree) differ, and those
+    offsets in cm per skeleton."""
+    from ..skeleton import LEGACY, SKELETONS
+    from ..synth import bone_offsets
+
+    std = {n: bone_offsets(s, bvh=True) * 100.0 for n, s in SKELETONS.items()}
+    diff = np.linalg.norm(std[AXIS_STUDIO.name] - std[LEGACY.name], axis=1) > 1.0
+    return np.flatnonzero(diff), std
+
+
+def offset_mismatch(
+    translation_cm: np.ndarray, skeleton: Skeleton | str, tolerance_cm: float = OFFSET_TOLERANCE_CM
+) -> str | None:
+    """A warning when a stream's per-joint translation (one frame, (59, 3) cm in the parent's
+    frame, as BVH with WithDisp = 1 carries it) contradicts ``skeleton``: on the joints where
+    the two skeletons differ (the neck chain and the shoulders), a joint farther than
+    ``tolerance_cm`` from the skeleton's standard offset. None when it fits, or when the frame
+    carries no per-joint translation (NaN). Says whether the other skeleton fits instead."""
+    skel = get_skeleton(skeleton)
+    t = np.asarray(translation_cm, dtype=np.float64)
+    idx, std = _differing_joints()
+    if not np.isfinite(t[idx]).all():
+        return None
+    off = np.linalg.norm(t[idx] - std[skel.name][idx], axis=1)
+    if not (off > tolerance_cm).any():
+        return None
+    worst = int(idx[int(np.argmax(off))])
+    other = next(n for n in std if n != skel.name)
+    fits_other = bool((np.linalg.norm(t[idx] - std[other][idx], axis=1) <= tolerance_cm).all())
+    return (
+        f"the stream's bone offsets do not fit the {skel.name} skeleton "
+        f"({skel.names[worst]} is {float(off.max()):.1f} cm from its standard offset)"
+        + (f"; they fit the {other} skeleton: give --skeleton {other}" if fits_other else "")
+        + "; positions of the neck, head and shoulders may be off by 10 cm or more"
+    )
+
+
+__all__ = ["OFFSET_TOLERANCE_CM", "forward_kinematics", "frames_to_poses", "offset_mismatch",
+           "pose_array_to_frames", "poses_to_frames"]

@@ -2,6 +2,11 @@
 otherwise, or one JSON line per update. Shared by ``mocapstream listen`` and the other commands
 that show a live stream (``demo``, ``subscribe``, ``publish``).
 
+Receiver notes (``stats()["receiver"]["note_messages"]``: unknown Calc mask bits, NaN positions
+of a BVH stream without per-joint translation, bone offsets that contradict the skeleton) are
+shown once: a ``note:`` line of the table, or a line of their own before the first plain line
+that carries them.
+
 Input is the dict ``Receiver.stats()`` returns (stream keys may be ints or, after a JSON round
 trip, strings); nothing here touches sockets. The writing is done off the caller's thread
 (``mocapstream.live.line_writer.LineWriter``): a receiver never waits for its own output.
@@ -100,7 +105,14 @@ def format_view(stats: dict, *, title: str | None = None) -> list[str]:
     if malformed:
         kinds = ", ".join(f"{k} {n}" for k, n in sorted(malformed.items()))
         lines.append(f"malformed: {kinds}")
+    lines.extend(note_lines(receiver))
     return lines
+
+
+def note_lines(receiver: dict, skip: set[str] | frozenset[str] = frozenset()) -> list[str]:
+    """``note: ...`` for each kind of receiver note (``Receiver.notes``) not in ``skip``."""
+    messages = receiver.get("note_messages") or {}
+    return [f"note: {m}" for k, m in sorted(messages.items()) if k not in skip]
 
 
 def format_plain(stats: dict) -> str:
@@ -151,6 +163,7 @@ class LiveView:
         self.writer = LineWriter(self.out, on_broken=on_broken) if background else None
         self.final_written: bool | None = None  # set by final()/close()
         self._drawn = 0
+        self._noted: set[str] = set()  # note kinds already written (plain lines)
 
     @property
     def dropped(self) -> int:
@@ -185,7 +198,10 @@ class LiveView:
         line = format_plain(stats)
         if dropped:
             line += f" | output lines dropped {dropped}"
-        return line + "\n", 0
+        receiver = stats.get("receiver", {})
+        notes = note_lines(receiver, self._noted)  # each kind once, on its own line
+        self._noted.update((receiver.get("note_messages") or {}).keys())
+        return "".join(n + "\n" for n in notes) + line + "\n", 0
 
     def update(self, stats: dict) -> None:
         text, drawn = self._text(stats)
@@ -235,6 +251,7 @@ __all__ = [
     "LiveView",
     "format_plain",
     "format_view",
+    "note_lines",
     "output_report",
     "source_line",
     "stream_line",
