@@ -11,6 +11,7 @@ import pytest
 from mocapstream import Receiver
 from mocapstream.codecs.bvh_convert import frames_to_poses
 from mocapstream.replay import FaultConfig, ReplayServer
+from mocapstream.skeleton import for_format
 from mocapstream.synth import generate
 
 
@@ -78,8 +79,10 @@ async def test_two_performers_over_tcp():
 @pytest.mark.parametrize("fmt", ["bvh", "bvh-legacy", "bvh-string"])
 async def test_records_as_bvh_go_through_bvh_convert(fmt):
     frames = generate(50, 60.0, seed=3)
-    poses = frames_to_poses(frames)
+    # each format's own skeleton on both ends: legacy for Axis Neuron's bvh-legacy, bvh-string
+    poses = frames_to_poses(frames, skeleton=for_format(fmt))
     async with Receiver(udp=("127.0.0.1", 0), format=fmt) as rx:
+        assert rx.skeleton is for_format(fmt)
         async with ReplayServer(frames, udp=rx.bound_address, format=fmt, fps=500) as srv:
             await srv.wait_done(10)
         await _settle(rx, 50)

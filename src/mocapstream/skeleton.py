@@ -207,4 +207,20 @@ def get(skeleton: str | Skeleton) -> Skeleton:
         ) from None
 
 
-__all__ = ["AXIS_STUDIO", "LEGACY", "N_SEGMENTS", "SKELETONS", "Skeleton", "get"]
+#: Axis Neuron's wire formats. Axis Neuron broadcasts the legacy skeleton (Spine3, no Neck1), so
+#: a stream in one of these formats is read as legacy unless a skeleton is given.
+LEGACY_FORMATS = ("bvh-legacy", "bvh-string", "calc-legacy")
+
+
+def for_format(format: str, skeleton: str | Skeleton | None = None) -> Skeleton:
+    """The skeleton a stream of ``format`` is read (or sent) with: ``skeleton`` when given, else
+    the format's own: legacy for Axis Neuron's formats (``LEGACY_FORMATS``), Axis Studio for the
+    others. The one place this default is decided (Receiver, ReplayServer and the CLI use it);
+    reading a legacy stream as Axis Studio's puts the shoulders 10-12 cm off."""
+    if skeleton is not None:
+        return get(skeleton)
+    return LEGACY if format in LEGACY_FORMATS else AXIS_STUDIO
+
+
+__all__ = ["AXIS_STUDIO", "LEGACY", "LEGACY_FORMATS", "N_SEGMENTS", "SKELETONS", "Skeleton",
+           "for_format", "get"]

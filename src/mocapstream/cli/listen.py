@@ -25,8 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--format", choices=list(FORMATS), default="calc",
                         help="wire format (default calc)")
-    parser.add_argument("--skeleton", choices=["axis-studio", "legacy"], default="axis-studio",
-                        help="segment order the sender uses (default axis-studio)")
+    from .record import SKELETON_HELP
+
+    parser.add_argument("--skeleton", choices=["axis-studio", "legacy"], default=None,
+                        help=SKELETON_HELP)
     parser.add_argument("--rotation-order", default="YXZ",
                         help="Euler order of a BVH broadcast (default YXZ)")
     parser.add_argument("--json", action="store_true",

@@ -8,7 +8,13 @@ import sys
 import time
 from typing import Any
 
-from .record import add_source_arguments, install_stop_signals, receiver_kwargs, source_label
+from .record import (
+    add_source_arguments,
+    install_stop_signals,
+    receiver_kwargs,
+    resolve_skeleton,
+    source_label,
+)
 
 HELP = "Receive a stream (UDP or TCP) and publish every frame over ZeroMQ (msgpack envelopes)."
 
@@ -62,6 +68,7 @@ async def _main(args: argparse.Namespace) -> int:
         return 2
     from mocapstream.capture.pose_records import FrameRecords
 
+    resolve_skeleton(args)
     records = FrameRecords(None, skeleton=args.skeleton, rotation_order=args.rotation_order)
     stop = asyncio.Event()
     install_stop_signals(stop)

@@ -17,6 +17,19 @@ def host_port(text: str) -> tuple[str, int]:
     return host_port_type()(text)
 
 
+SKELETON_HELP = (
+    "segment order the sender uses (default: the format's own: legacy for Axis Neuron's "
+    "bvh-legacy, bvh-string and calc-legacy, axis-studio otherwise)"
+)
+
+
+def resolve_skeleton(args: argparse.Namespace) -> None:
+    """``args.skeleton`` None becomes the format's own (``skeleton.for_format``)."""
+    from mocapstream.skeleton import for_format
+
+    args.skeleton = for_format(args.format, args.skeleton).name
+
+
 def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
     src = parser.add_mutually_exclusive_group()
     src.add_argument(
@@ -33,9 +46,9 @@ def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
     )
     parser.add_argument(
         "--skeleton",
-        default="axis-studio",
+        default=None,
         choices=["axis-studio", "legacy"],
-        help="segment order the sender uses (default axis-studio)",
+        help=SKELETON_HELP,
     )
     parser.add_argument(
         "--rotation-order",
@@ -141,6 +154,7 @@ async def _main(args: argparse.Namespace) -> int:
         source_summary,
     )
 
+    resolve_skeleton(args)
     try:
         kind = output_format(args.out)
         # before the source opens: an output we cannot write is said first, naming it

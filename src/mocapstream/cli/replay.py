@@ -60,8 +60,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="serve TCP clients on this address (port 0: any free port)")
     parser.add_argument("--format", default="calc",
                         help="calc (default), calc-legacy, bvh, bvh-legacy, bvh-string")
-    parser.add_argument("--skeleton", default="axis-studio",
-                        help="segment order for BVH from records: axis-studio or legacy")
+    parser.add_argument("--skeleton", default=None, choices=("axis-studio", "legacy"),
+                        help="segment order that goes out (default: a BVH file's own, else the "
+                        "format's: legacy for bvh-legacy, bvh-string, calc-legacy, axis-studio "
+                        "otherwise); one that contradicts a BVH file is refused")
+    parser.add_argument("--rotation-order", default=None, metavar="ORDER",
+                        help="Euler order of BVH from CSV/MCAP captures (default YXZ; a BVH file "
+                        "goes out in its own, and a contradicting order is refused)")
     pace = parser.add_argument_group("pacing")
     pace.add_argument("--fps", type=positive(float), metavar="N",
                       help="frames per second (default: the capture's rate, else 60)")
@@ -138,6 +143,11 @@ def format_summary(s: dict) -> str:
                      "for clients that lagged")
     if "udp" in s and s["udp"]["send_errors"]:
         lines.append(f"udp: {s['udp']['send_errors']} send errors")
+    if s["format"] in ("bvh", "bvh-legacy", "bvh-string"):
+        for a in s.get("sent_as") or []:
+            lines.append(f"sent as: {a['capture']}: rotation order {a['rotation_order']} "
+                         f"({a['rotation_order_origin']}), skeleton {a['skeleton']} "
+                         f"({a['skeleton_origin']})")
     lines.append(f"ended: {s['ended']}")
     return "\n".join(lines)
 
@@ -179,7 +189,7 @@ async def _main(args: argparse.Namespace) -> int:
         faults = FaultConfig(drop=args.drop, duplicate=args.duplicate, reorder=args.reorder,
                              truncate=args.truncate, corrupt=args.corrupt,
                              restart_every=args.restart_every, seed=args.seed)
-        skeleton = get_skeleton(args.skeleton.replace("_", "-"))
+        skeleton = None if args.skeleton is None else get_skeleton(args.skeleton)
         kwargs: dict[str, Any] = {}
         if args.tcp_listen is not None:
             kwargs["tcp_listen"] = args.tcp_listen
@@ -189,7 +199,8 @@ async def _main(args: argparse.Namespace) -> int:
             captures, format=args.format, fps=args.fps, speed=args.speed,
             max_speed=args.max_speed, loop=args.loop, loop_frames=args.loop_frames,
             start=args.start, frames=args.frames, duration=args.duration, faults=faults,
-            skeleton=skeleton, wait_for_clients=args.wait_clients,
+            skeleton=skeleton, rotation_order=args.rotation_order,
+            wait_for_clients=args.wait_clients,
             skip_damaged=args.skip_damaged, **kwargs,
         )
     except (ValueError, KeyError) as exc:

@@ -26,8 +26,7 @@ from ..codecs.errors import DecodeError
 from ..errors import MocapstreamError
 from ..framenumbers import REORDER_WINDOW, RESTART_JUMP
 from ..record import FRAME_DTYPE
-from ..skeleton import AXIS_STUDIO, Skeleton
-from ..skeleton import get as get_skeleton
+from ..skeleton import Skeleton, for_format
 from .stats import MalformedCounter, NoteCounter
 from .stream import Stream
 from .subscription import Subscription
@@ -134,7 +133,9 @@ class Receiver:
     each ``block`` subscriber may keep beyond the ring (default = capacity); ``rcvbuf`` bytes
     asked for SO_RCVBUF (granted size in stats); ``sources`` accept UDP datagrams only from these
     hosts; ``multicast_interface`` for joining a group; ``allow_nonfinite`` keeps frames with
-    NaN / inf (default: dropped and counted as malformed ``non-finite``); ``idle_timeout``,
+    NaN / inf (default: dropped and counted as malformed ``non-finite``); ``skeleton`` the
+    sender's segment order, None (default) for the format's own (``skeleton.for_format``: legacy
+    for Axis Neuron's bvh-legacy, bvh-string and calc-legacy); ``idle_timeout``,
     ``backoff_initial``, ``backoff_max``, ``on_state`` for TCP; ``reorder_window`` and
     ``restart_jump`` for frame-number accounting (see ``stats.FrameNumbers``); ``preallocate``
     avatar indices whose streams exist from the start (default: avatar 0); other avatars get
@@ -151,7 +152,7 @@ class Receiver:
         udp: tuple[str, int] | None = _UNSET,
         tcp: tuple[str, int] | None = None,
         format: str = "calc",
-        skeleton: Skeleton | str = AXIS_STUDIO,
+        skeleton: Skeleton | str | None = None,
         capacity: int = 4096,
         *,
         spill: int | None = None,
@@ -178,10 +179,12 @@ class Receiver:
         if max_avatars < 1:
             raise ValueError(f"max_avatars must be at least 1, got {max_avatars}")
         self.max_avatars = int(max_avatars)
-        self.skeleton = get_skeleton(skeleton) if isinstance(skeleton, str) else skeleton
+        self.skeleton = for_format(format, skeleton)  # None: the format's own (legacy for
+        # Axis Neuron's bvh-legacy, bvh-string, calc-legacy; Axis Studio otherwise)
         self._fmt = _Format(format, self.skeleton, rotation_order, allow_nonfinite)
         self.format = format
         self.dtype: np.dtype = self._fmt.dtype
+        self._poses = self.dtype != FRAME_DTYPE  # a BVH format: poses, not records
         self.capacity = int(capacity)
         self.spill = int(capacity if spill is None else spill)
         self._stream_opts = {"reorder_window": reorder_window, "restart_jump": restart_jump}
@@ -195,6 +198,7 @@ class Receiver:
         self.malformed = MalformedCounter()
         #: said once per kind: field-mask bits we do not know, NaN positions, bone offsets
         self.notes = NoteCounter()
+        self._checked: set[int] = set()  # BVH streams whose first frame was checked
         self.frames = 0
         self.internal_errors = 0
         self._started_mono = 0
@@ -502,8 +506,30 @@ class Receiver:
             stream.wall[i] = recv_wall_ns
             stream.commit()
             stream.numbers.note(int(rec["frame"]))
+            if self._poses and avatar not in self._checked:
+                self._check_pose_stream(avatar, rec)
             if ring.end - stream.batch_start >= stream.flush_every:
                 self._flush(stream)
+
+    def _check_pose_stream(self, avatar: int, rec: Any) -> None:
+        """Once per BVH stream, on its first frame: say that records made from it have NaN
+        positions (no per-joint translation), or that its bone offsets contradict the skeleton
+        it is read with (``bvh_convert.offset_mismatch``)."""
+        from ..codecs.bvh_convert import offset_mismatch
+
+        self._checked.add(avatar)
+        t = rec["translation"]
+        if not np.isfinite(t[1:]).all():
+            self.notes.add(
+                "bvh-no-joint-translation",
+                f"avatar {avatar}: the BVH stream carries no per-joint translation (sent without "
+                "displacement): records made from it (record, publish) have joint_posi NaN for "
+                "every joint but Hips; bone_quat is complete",
+            )
+            return
+        message = offset_mismatch(t, self.skeleton)
+        if message is not None:
+            self.notes.add("bvh-bone-offsets", f"avatar {avatar}: {message}")
 
     def _decode_batch(self) -> None:
         """Decode the staged full PNS frames straight into their rings, per avatar in order."""

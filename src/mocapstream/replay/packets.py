@@ -34,9 +34,10 @@ class Packetizer:
     """Encodes batches for one wire format. ``avatar`` and frame numbers are set by the caller."""
 
     def __init__(self, format: str = "calc", *, skeleton: Skeleton = AXIS_STUDIO,
-                 avatar_name: str = "") -> None:
+                 avatar_name: str = "", rotation_order: str = "YXZ") -> None:
         self.format = check_format(format)
         self.skeleton = skeleton
+        self.rotation_order = rotation_order  # of BVH from records
         self.avatar_name = avatar_name
         if format == "calc":
             from ..codecs import calc as mod
@@ -58,7 +59,8 @@ class Packetizer:
             return [enc(frames[i], avatar_name=name) for i in range(len(frames))]
         from ..codecs.bvh_convert import frames_to_poses
 
-        poses = frames_to_poses(frames, skeleton=self.skeleton)
+        poses = frames_to_poses(frames, skeleton=self.skeleton,
+                                rotation_order=self.rotation_order)
         if self.avatar_name:
             for p in poses:
                 p.avatar_name = self.avatar_name

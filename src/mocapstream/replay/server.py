@@ -38,8 +38,9 @@ from typing import Any
 
 import numpy as np
 
+from ..codecs.bvh import _check_order
 from ..errors import MocapstreamError
-from ..skeleton import AXIS_STUDIO, Skeleton
+from ..skeleton import Skeleton, for_format
 from ..skeleton import get as get_skeleton
 from .faults import EXPECTED_KINDS, FAULT_KINDS, FaultConfig, FaultInjector, FrameNumbering
 from .pacing import JitterStats, Schedule, wait_until
@@ -237,6 +238,12 @@ class ReplayServer:
     many TCP clients are connected (tests, and scripts that must not miss the start).
     A damaged MCAP chunk stops the replay with ``McapFormatError`` unless ``skip_damaged``: then
     it is skipped and ``summary()["damaged"]`` counts it.
+    ``skeleton``: the segment order BVH from records goes out in; None (default) is the format's
+    own (``skeleton.for_format``: legacy for bvh-legacy, bvh-string, calc-legacy). A BVH file
+    goes out with the skeleton its joint names say and the rotation order its CHANNELS say; a
+    ``skeleton`` or ``rotation_order`` that contradicts them is refused (``BvhSettingsError``).
+    ``rotation_order``: the Euler order of BVH from records (default YXZ).
+    ``summary()["sent_as"]`` says, per capture, which skeleton and rotation order went out.
     """
 
     def __init__(
@@ -255,7 +262,8 @@ class ReplayServer:
         frames: int | None = None,
         duration: float | None = None,
         faults: FaultConfig | None = None,
-        skeleton: Skeleton | str = AXIS_STUDIO,
+        skeleton: Skeleton | str | None = None,
+        rotation_order: str | None = None,
         avatar_names: Sequence[str] | None = None,
         wait_for_clients: int = 0,
         tcp_client_buffer: int = TCP_CLIENT_BUFFER,
@@ -289,7 +297,12 @@ class ReplayServer:
         self.frames = frames
         self.duration = duration
         self.faults = faults or FaultConfig()
-        self.skeleton = get_skeleton(skeleton)
+        #: as asked (None: a BVH file's own, else the format's: ``skeleton.for_format``)
+        self._skeleton_asked = None if skeleton is None else get_skeleton(skeleton)
+        self.skeleton = for_format(self.format, skeleton)
+        self._order_asked = None if rotation_order is None else _check_order(rotation_order)
+        #: the Euler order BVH from records goes out in (BVH files: their own)
+        self.rotation_order = self._order_asked or "YXZ"
         self.avatar_names = list(avatar_names or [])
         self.wait_for_clients = int(wait_for_clients)
         self.tcp_client_buffer = int(tcp_client_buffer)
@@ -413,7 +426,8 @@ class ReplayServer:
         for capture in self._captures:
             self.sources.extend(open_sources(
                 capture, batch_frames=MAX_SPEED_CHUNK if self.max_speed else BATCH_FRAMES,
-                damage=self.damaged))
+                damage=self.damaged, bvh_skeleton=self._skeleton_asked,
+                bvh_rotation_order=self._order_asked))
         kinds = {s.kind for s in self.sources}
         if "poses" in kinds and self.format not in BVH_FORMATS:
             bvh = next(s.name for s in self.sources if s.kind == "poses")
@@ -439,7 +453,7 @@ class ReplayServer:
                     "(set one with fps=)"
                 )
         self._packetizers = [
-            Packetizer(self.format, skeleton=self.skeleton,
+            Packetizer(self.format, skeleton=self.skeleton, rotation_order=self.rotation_order,
                        avatar_name=self.avatar_names[k] if k < len(self.avatar_names) else "")
             for k in range(len(self.sources))
         ]
@@ -785,6 +799,25 @@ class ReplayServer:
 
     # --- results --------------------------------------------------------------------------
 
+    def sent_as(self) -> list[dict]:
+        """Per capture, for the BVH formats, the skeleton (segment order and joint tree) and the
+        rotation order that go out, and whence: a BVH file's own, the option, or the default
+        (None for Calc, which sends the records' segments as they are)."""
+        out = []
+        for src in self.sources:
+            if src.kind == "poses":
+                skel, order = src.info.get("skeleton"), src.info.get("rotation_order")
+                origin = order_origin = "the BVH file"
+            elif self.format in BVH_FORMATS:  # computed from the records: our choice
+                skel, order = self.skeleton.name, self.rotation_order
+                origin = "option" if self._skeleton_asked is not None else "format default"
+                order_origin = "option" if self._order_asked is not None else "default"
+            else:  # Calc: the records' own segment order, no Euler angles
+                skel = order = origin = order_origin = None
+            out.append({"capture": src.name, "skeleton": skel, "skeleton_origin": origin,
+                        "rotation_order": order, "rotation_order_origin": order_origin})
+        return out
+
     def summary(self) -> dict:
         """Plain JSON-able dict of what was sent and injected.
 
@@ -832,6 +865,7 @@ class ReplayServer:
             "ended": self._ended,
             "error": None if self._error is None else str(self._error),
             "notes": list(self.notes),
+            "sent_as": self.sent_as(),
         }
         if self.damaged is not None:
             parts = list(self.damaged.items())  # the producer thread may add more

@@ -144,9 +144,11 @@ def _mcap_batches(path: Path, size: int, avatar: int | None = None,
                 damage[(str(path), d.offset)] = d
 
 
-def _pose_batches(motion: Any, size: int) -> Iterator[list]:
+def _pose_batches(motion: Any, size: int, skeleton: Any = None,
+                  rotation_order: str | None = None) -> Iterator[list]:
     batch: list = []
-    for pose in motion.to_poses(batch_size=size):
+    for pose in motion.to_poses(batch_size=size, skeleton=skeleton,
+                                rotation_order=rotation_order):
         batch.append(pose)
         if len(batch) >= size:
             yield batch
@@ -156,11 +158,15 @@ def _pose_batches(motion: Any, size: int) -> Iterator[list]:
 
 
 def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES,
-                 child: bool | None = None, damage: dict | None = None) -> list[Source]:
+                 child: bool | None = None, damage: dict | None = None,
+                 bvh_skeleton: Any = None, bvh_rotation_order: str | None = None) -> list[Source]:
     """The performers in one capture: one, except for a recording (MCAP, array) that holds
     several avatars, which becomes one source per avatar (ascending), each reading its own.
-    ``damage``: skip damaged MCAP chunks and record them there (see ``_mcap_batches``)."""
-    src = open_source(capture, batch_frames=batch_frames, child=child, damage=damage)
+    ``damage``: skip damaged MCAP chunks and record them there (see ``_mcap_batches``).
+    ``bvh_skeleton`` / ``bvh_rotation_order``: what a BVH file must state (None: whatever it
+    states); a contradiction raises ``BvhSettingsError``."""
+    src = open_source(capture, batch_frames=batch_frames, child=child, damage=damage,
+                      bvh_skeleton=bvh_skeleton, bvh_rotation_order=bvh_rotation_order)
     if src.kind != "records" or isinstance(capture, np.ndarray) or src.first is None:
         if isinstance(capture, np.ndarray):
             avatars = np.unique(as_frames(capture)["avatar"])
@@ -226,7 +232,8 @@ def _child_csv_source(path: Path, batch_frames: int) -> Source:
 
 
 def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES,
-                child: bool | None = None, damage: dict | None = None) -> Source:
+                child: bool | None = None, damage: dict | None = None,
+                bvh_skeleton: Any = None, bvh_rotation_order: str | None = None) -> Source:
     """Open and check one capture (reads its first batch). Raises the reader's error."""
     if isinstance(capture, np.ndarray):
         frames = as_frames(capture)
@@ -243,16 +250,18 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
         from ..capture.bvh_file import read_bvh
 
         motion = read_bvh(path, load=False)  # header now, values streamed
+        skel, order = motion.settings(bvh_skeleton, bvh_rotation_order)  # refuses contradictions
         frame_time = float(motion.frame_time)
-        it = _pose_batches(motion, batch_frames)
+        it = _pose_batches(motion, batch_frames, skel, order)
         first = next(it, None)  # reads the first frames: a bad one fails here
         if not first:
             raise CaptureError(f"{path}: the BVH file holds no frames")
         src = Source(str(path), "poses", 1.0 / frame_time if frame_time > 0 else None,
                      "BVH Frame Time" if frame_time > 0 else None,
-                     lambda: _pose_batches(motion, batch_frames), first=first, rest=it)
+                     lambda: _pose_batches(motion, batch_frames, skel, order), first=first,
+                     rest=it)
         src.info.update(frames=motion.n_frames, frame_time=frame_time,
-                        skeleton=first[0].skeleton)
+                        skeleton=first[0].skeleton, rotation_order=order)
         return src
 
     if kind == "csv" and (CHILD_READER if child is None else child):
