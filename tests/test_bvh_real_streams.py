@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mocapstream import Receiver, read_csv
+from mocapstream import Receiver, read_csv, write_csv
 from mocapstream.capture.bvh_file import BvhSettingsError, read_bvh
-from mocapstream.capture.mcap import read_mcap
+from mocapstream.capture.mcap import McapWriter, read_mcap
 from mocapstream.capture.pose_records import FrameRecords
 from mocapstream.cli import build_parser, main
 from mocapstream.cli.record import resolve_skeleton
@@ -302,7 +302,7 @@ async def test_bone_offsets_that_contradict_the_skeleton_warn_once():
     assert right["notes"] == {} and right["skeleton"] == "legacy"
 
 
-async def test_nan_positions_of_a_stream_without_translation_are_said_once():
+async def test_nan_positions_of_a_stream_without_translation_are_said_once(tmp_path, capsys):
     poses = legacy_poses()
     async with Receiver(udp=("127.0.0.1", 0), format="bvh-legacy") as rx:
         sub = FrameRecords(rx.subscribe("ring"), skeleton=rx.skeleton)
@@ -325,6 +325,16 @@ async def test_nan_positions_of_a_stream_without_translation_are_said_once():
     out = io.StringIO()
     LiveView(out, tty=True, background=False).update(stats)
     assert out.getvalue().count(text) == 1
+    # and info on a recording of it says so
+    records["frame"] = np.arange(len(records))  # the legacy header has none
+    write_csv(tmp_path / "rec.csv", records, skeleton=LEGACY)
+    with McapWriter(tmp_path / "rec.mcap") as w:
+        w.write(records)
+    for name in ("rec.csv", "rec.mcap"):
+        assert main(["info", str(tmp_path / name)]) == 0
+        assert "positions  joint_posi NaN for every joint but Hips" in capsys.readouterr().out
+        assert main(["info", str(tmp_path / name), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["joint_posi_segments"] == 1
 
 
 # --- README ---------------------------------------------------------------------------------

@@ -63,6 +63,7 @@ def csv_info(
     lost_count = np.zeros(len(names), dtype=np.int64)
     known_count = np.zeros(len(names), dtype=np.int64)
     unknown_frames = 0
+    posi_seen = np.zeros(len(names), dtype=bool)  # segments with a joint position somewhere
     with reader, warnings.catch_warnings():
         warnings.simplefilter("ignore", TornRowWarning)  # reported as torn_last_row instead
         for batch in reader:
@@ -84,6 +85,7 @@ def csv_info(
             lost_count += (lost == 1).sum(axis=0)
             known_count += known.sum(axis=0)
             unknown_frames += int((~known).any(axis=1).sum())
+            posi_seen |= np.isfinite(batch["joint_posi"]).all(axis=2).any(axis=0)
             frames += len(batch)
     source = None
     if rate_hz is not None:
@@ -122,6 +124,9 @@ def csv_info(
             round(100.0 * int(lost_count.sum()) / total_known, 4) if total_known else None
         ),
         "lost_unknown_frames": unknown_frames,
+        # segments whose joint_posi is not NaN in every frame (1: Hips only, as records made
+        # from a BVH stream without per-joint translation are)
+        "joint_posi_segments": int(posi_seen.sum()) if frames else None,
         "torn_last_row": reader.torn_tail,
         "stream_cut": reader.stream_cut,
     }

@@ -59,6 +59,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from ..errors import MocapstreamError
 from ..record import FRAME_DTYPE, as_frames
+from ..skeleton import N_SEGMENTS
 
 #: Version of our schema's layout; a reader refuses newer versions by name.
 MCAP_FORMAT_VERSION = 1
@@ -835,9 +836,11 @@ def mcap_info(path: str | os.PathLike[str]) -> dict:
     cap = open_mcap(path)
     frames: dict[int, int] = {}
     first = last = None
+    posi_seen = np.zeros(N_SEGMENTS, dtype=bool)  # segments with a joint position somewhere
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", McapNotClosedWarning)
         for batch in cap.batches(4096, skip_damaged=True):
+            posi_seen |= np.isfinite(batch["joint_posi"]).all(axis=2).any(axis=0)
             for a, c in zip(*np.unique(batch["avatar"], return_counts=True), strict=True):
                 frames[int(a)] = frames.get(int(a), 0) + int(c)
             walls = batch["recv_wall_ns"]
@@ -853,6 +856,7 @@ def mcap_info(path: str | os.PathLike[str]) -> dict:
         "session": cap.session,
         "summary": cap.metadata.get(SUMMARY_METADATA, {}),
         "duration_s": (last - first) / 1e9 if first and last else None,
+        "joint_posi_segments": int(posi_seen.sum()) if frames else None,
         "integrity": {
             "chunks": cap.chunks,
             "chunks_with_crc": cap.chunks_with_crc,

@@ -124,6 +124,8 @@ def _run_mcap(args: argparse.Namespace) -> int:
         lines.append(f"  {'avatar ' + avatar:<10} {n} frames")
     if info["duration_s"] is not None:
         lines.append(f"  {'duration':<10} {info['duration_s']:.3f} s (receive times)")
+    if _positions(info):
+        lines.append(f"  {'positions':<10} {_positions(info)}")
     for key, value in sorted((info["session"] or {}).items()):
         lines.append(f"  {key:<10} {value}")
     if not info["closed"]:
@@ -144,6 +146,17 @@ def _run_mcap(args: argparse.Namespace) -> int:
     if damaged:
         print(f"mocapstream info: {args.path}: the file is damaged (see above)", file=sys.stderr)
     return 1 if damaged else 0
+
+
+def _positions(info: dict[str, Any]) -> str | None:
+    """Words for joint positions that are NaN throughout (None when every segment has some)."""
+    n = info.get("joint_posi_segments")
+    if n is None or n == 59:
+        return None
+    if n == 1:
+        return ("joint_posi NaN for every joint but Hips (records from a BVH stream without "
+                "per-joint translation)")
+    return f"joint_posi NaN throughout for {59 - n} of 59 segments"
 
 
 def _integrity(i: dict[str, Any]) -> str:
@@ -174,6 +187,8 @@ def format_info(info: dict[str, Any]) -> str:
         row("note", "the last row was cut short (writer killed?) and is not counted")
     if info.get("stream_cut"):
         row("note", "the gzip stream is cut short (writer killed?): every whole row is counted")
+    if _positions(info):
+        row("positions", _positions(info))
     if info["rate_hz"] is None:
         row("rate", "unknown (the CSV stores none; give --rate HZ)")
         row("duration", "unknown")
