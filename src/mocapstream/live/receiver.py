@@ -20,14 +20,14 @@ from typing import Any
 import numpy as np
 
 from ..codecs import calc_batch
+from ..codecs.calc import unknown_mask_bits
 from ..codecs.calc_batch import CalcBatch, decode_rows, is_full_pns
 from ..codecs.errors import DecodeError
 from ..errors import MocapstreamError
 from ..framenumbers import REORDER_WINDOW, RESTART_JUMP
 from ..record import FRAME_DTYPE
-from ..skeleton import AXIS_STUDIO, Skeleton
-from ..skeleton import get as get_skeleton
-from .stats import MalformedCounter
+from ..skeleton import Skeleton, for_format
+from .stats import MalformedCounter, NoteCounter
 from .stream import Stream
 from .subscription import Subscription
 from .udp import DEFAULT_PORT, DEFAULT_RCVBUF, UdpTransport
@@ -133,7 +133,9 @@ class Receiver:
     each ``block`` subscriber may keep beyond the ring (default = capacity); ``rcvbuf`` bytes
     asked for SO_RCVBUF (granted size in stats); ``sources`` accept UDP datagrams only from these
     hosts; ``multicast_interface`` for joining a group; ``allow_nonfinite`` keeps frames with
-    NaN / inf (default: dropped and counted as malformed ``non-finite``); ``idle_timeout``,
+    NaN / inf (default: dropped and counted as malformed ``non-finite``); ``skeleton`` the
+    sender's segment order, None (default) for the format's own (``skeleton.for_format``: legacy
+    for Axis Neuron's bvh-legacy, bvh-string and calc-legacy); ``idle_timeout``,
     ``backoff_initial``, ``backoff_max``, ``on_state`` for TCP; ``reorder_window`` and
     ``restart_jump`` for frame-number accounting (see ``stats.FrameNumbers``); ``preallocate``
     avatar indices whose streams exist from the start (default: avatar 0); other avatars get
@@ -150,7 +152,7 @@ class Receiver:
         udp: tuple[str, int] | None = _UNSET,
         tcp: tuple[str, int] | None = None,
         format: str = "calc",
-        skeleton: Skeleton | str = AXIS_STUDIO,
+        skeleton: Skeleton | str | None = None,
         capacity: int = 4096,
         *,
         spill: int | None = None,
@@ -177,10 +179,12 @@ class Receiver:
         if max_avatars < 1:
             raise ValueError(f"max_avatars must be at least 1, got {max_avatars}")
         self.max_avatars = int(max_avatars)
-        self.skeleton = get_skeleton(skeleton) if isinstance(skeleton, str) else skeleton
+        self.skeleton = for_format(format, skeleton)  # None: the format's own (legacy for
+        # Axis Neuron's bvh-legacy, bvh-string, calc-legacy; Axis Studio otherwise)
         self._fmt = _Format(format, self.skeleton, rotation_order, allow_nonfinite)
         self.format = format
         self.dtype: np.dtype = self._fmt.dtype
+        self._poses = self.dtype != FRAME_DTYPE  # a BVH format: poses, not records
         self.capacity = int(capacity)
         self.spill = int(capacity if spill is None else spill)
         self._stream_opts = {"reorder_window": reorder_window, "restart_jump": restart_jump}
@@ -197,6 +201,9 @@ class Receiver:
         self._callback_errors = 0
         self._frame_waiters: list[tuple[int, int | None, asyncio.Future]] = []
         self.malformed = MalformedCounter()
+        #: said once per kind: field-mask bits we do not know, NaN positions, bone offsets
+        self.notes = NoteCounter()
+        self._checked: set[int] = set()  # BVH streams whose first frame was checked
         self.frames = 0
         self.internal_errors = 0
         self._started_mono = 0
@@ -382,6 +389,10 @@ class Receiver:
                     return
             if self._batch.k:
                 self._decode_batch()
+            if n >= 64 and (unknown := unknown_mask_bits(buf)):
+                self._generic(bytes(buf[:n]), recv_mono_ns, recv_wall_ns)
+                self._note_mask_bits(unknown, buf)  # decoded: a note, not a malformed frame
+                return
             if n >= 64:
                 count, avatar, number = _CALC_PEEK.unpack_from(buf, 6)
                 stream = self._streams.get(avatar)
@@ -411,6 +422,17 @@ class Receiver:
             self.malformed.add(exc.kind, str(exc))
         except Exception as exc:  # a bug must not stop the receiver; count and log it once
             self._internal_error(exc)
+
+    def _note_mask_bits(self, unknown: int, buf: Any) -> None:
+        """Counted per decoded frame, said once (a frame whose DataCount does not fit the known
+        fields' blocks raises before this and is counted as malformed)."""
+        mask = int.from_bytes(bytes(buf[54:56]), "little")
+        self.notes.add(
+            "calc-unknown-mask-bits",
+            f"Calc frames with field mask 0x{mask:04X} set bits 0x{unknown:04X} that no known "
+            "field uses: the known fields are decoded, the unknown bits ignored (as Noitom's "
+            "library does)",
+        )
 
     def _drain_calc(self, sock: Any, max_batch: int) -> tuple[int, int]:
         """The UDP hot loop for Calc, fused: receive each datagram straight into the next
@@ -489,8 +511,30 @@ class Receiver:
             stream.wall[i] = recv_wall_ns
             stream.commit()
             stream.numbers.note(int(rec["frame"]))
+            if self._poses and avatar not in self._checked:
+                self._check_pose_stream(avatar, rec)
             if ring.end - stream.batch_start >= stream.flush_every:
                 self._flush(stream)
+
+    def _check_pose_stream(self, avatar: int, rec: Any) -> None:
+        """Once per BVH stream, on its first frame: say that records made from it have NaN
+        positions (no per-joint translation), or that its bone offsets contradict the skeleton
+        it is read with (``bvh_convert.offset_mismatch``)."""
+        from ..codecs.bvh_convert import offset_mismatch
+
+        self._checked.add(avatar)
+        t = rec["translation"]
+        if not np.isfinite(t[1:]).all():
+            self.notes.add(
+                "bvh-no-joint-translation",
+                f"avatar {avatar}: the BVH stream carries no per-joint translation (sent without "
+                "displacement): records made from it (record, publish) have joint_posi NaN for "
+                "every joint but Hips; bone_quat is complete",
+            )
+            return
+        message = offset_mismatch(t, self.skeleton)
+        if message is not None:
+            self.notes.add("bvh-bone-offsets", f"avatar {avatar}: {message}")
 
     def _decode_batch(self) -> None:
         """Decode the staged full PNS frames straight into their rings, per avatar in order."""
@@ -853,6 +897,8 @@ class Receiver:
             "frames": self.frames,
             "malformed": self.malformed.as_dict(),
             "malformed_total": self.malformed.total,
+            "notes": self.notes.as_dict(),
+            "note_messages": dict(self.notes.messages),
             "callback_errors": self._callback_errors,
             "internal_errors": self.internal_errors,
             "subscribers": len(self._subs),
