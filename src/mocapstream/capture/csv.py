@@ -807,10 +807,13 @@ class CsvWriter:
             )
         self._pending: list[Any] = []
         self._pending_bytes = 0
+        self._drained_bytes = 0  # text handed to the file (or to gzip) so far
         self._hold = np.empty(self._ROWS_PER_FORMAT, dtype=FRAME_DTYPE)
         self._held = 0
         self._closed = False
-        self._append(np.frombuffer(header_line(self.skeleton), dtype=np.uint8))
+        header = np.frombuffer(header_line(self.skeleton), dtype=np.uint8)
+        self._header_bytes = header.nbytes
+        self._append(header)
 
     def write(self, frames: np.ndarray) -> None:
         """Format and queue whole rows (written out once about 1 MiB is pending)."""
@@ -846,6 +849,7 @@ class CsvWriter:
             self._drain()
 
     def _drain(self) -> None:
+        self._drained_bytes += self._pending_bytes
         pending, self._pending, self._pending_bytes = self._pending, [], 0
         for rows in pending:
             if self._gz is not None:
@@ -870,6 +874,25 @@ class CsvWriter:
         except OSError as exc:
             self._broken = exc
             raise
+
+    @property
+    def size_estimate(self) -> int:
+        """Bytes the file holds once the rows written so far are flushed: what is on disk, plus
+        the text still held, compressed at the ratio so far for ``.gz`` (an estimate that
+        ``record --split-size`` decides by)."""
+        if self._closed:
+            return self.path.stat().st_size
+        if self._held and self._held == self.frames_written:
+            self._format_held()  # no row formatted yet: their length depends on the values
+        on_disk = self._raw.tell()
+        held = self._pending_bytes
+        if self._held:
+            text = self._drained_bytes + self._pending_bytes - self._header_bytes
+            held += self._held * text // (self.frames_written - self._held)
+        if self._gz is not None:
+            ratio = on_disk / self._drained_bytes if self._drained_bytes and on_disk else 0.25
+            held = int(held * ratio)
+        return on_disk + held
 
     def flush(self, fsync: bool = False) -> None:
         """Hand every whole row written so far to the OS (a gzip stream gets a sync flush)."""

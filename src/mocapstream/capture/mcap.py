@@ -184,6 +184,9 @@ class McapWriter:
             enable_crcs=True,
             enable_data_crcs=True,
         )
+        self._chunk_size = chunk_size
+        self._pending = 0  # record bytes written since the last flush (for ``size_estimate``)
+        self._tell_at_flush = 0
         self._w.start(profile="", library=_version_text())
         self._schema = self._w.register_schema(SCHEMA_NAME, SCHEMA_ENCODING, schema_data())
         self._channels: dict[int, int] = {}
@@ -266,11 +269,24 @@ class McapWriter:
             t = times[i]
             add(chans[i], t, raw[i * _ITEMSIZE : (i + 1) * _ITEMSIZE], t, seqs[i])
         self.frames_written += n
+        self._pending += n * (31 + _ITEMSIZE)
         return n
+
+    @property
+    def size_estimate(self) -> int:
+        """Bytes the file holds once what was written so far is flushed: what is on disk, plus
+        the chunk in progress counted uncompressed (``record --split-size`` decides by it)."""
+        tell = self._file.tell()
+        pending = self._pending
+        if tell != self._tell_at_flush:  # chunks closed on their own (chunk_size) since
+            pending %= self._chunk_size
+        return tell + pending
 
     def flush(self, fsync: bool = False) -> None:
         """Close the chunk in progress and hand it to the OS (whole, CRC-checked chunks only)."""
         self._w.flush()
+        self._pending = 0
+        self._tell_at_flush = self._file.tell()
         if fsync:
             os.fsync(self._file.fileno())
 

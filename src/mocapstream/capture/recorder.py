@@ -110,10 +110,18 @@ class McapSink:
     def files(self) -> dict[int, str]:
         return {a: str(self.path) for a in self._w.per_avatar}
 
+    def outputs(self) -> list[dict]:
+        """Every file written, with its frame count."""
+        return [{"path": str(self.path), "frames": self._w.frames_written}]
+
+    def size(self) -> int:
+        return self._w.size_estimate
+
 
 class CsvSink:
     """With ``staging``, each file is written under a working name and ``staging.commit()``
-    moves them into place (``convert``); without, files are written where they belong."""
+    moves them into place (``convert``); without, files are written where they belong.
+    ``main_avatar`` is the avatar that writes ``out`` itself (default: the first one seen)."""
 
     def __init__(
         self,
@@ -122,8 +130,10 @@ class CsvSink:
         overwrite: bool = False,
         skeleton: Any = None,
         staging: StagedOutputs | None = None,
+        main_avatar: int | None = None,
     ) -> None:
         self.out = Path(out)
+        self.main_avatar = main_avatar
         self.overwrite = overwrite
         self.skeleton = skeleton or "axis-studio"
         self.staging = staging
@@ -135,7 +145,9 @@ class CsvSink:
     def _writer(self, avatar: int) -> Any:
         from .csv import CsvWriter
 
-        path = self.out if not self._paths else avatar_path(self.out, avatar)
+        if self.main_avatar is None:
+            self.main_avatar = avatar
+        path = self.out if avatar == self.main_avatar else avatar_path(self.out, avatar)
         target, overwrite = path, self.overwrite
         if self.staging is not None:
             target, overwrite = self.staging.stage(path), True  # a new empty working file
@@ -171,6 +183,16 @@ class CsvSink:
     def files(self) -> dict[int, str]:
         return {a: str(p) for a, p in self._paths.items()}
 
+    def outputs(self) -> list[dict]:
+        """Every file written (one per avatar, in order of appearance), with its frame count."""
+        return [
+            {"path": str(self._paths[a]), "frames": w.frames_written}
+            for a, w in self._writers.items()
+        ]
+
+    def size(self) -> int:
+        return sum(w.size_estimate for w in self._writers.values())
+
 
 def open_sink(
     out: str | os.PathLike[str],
@@ -180,14 +202,38 @@ def open_sink(
     names: Callable[[], Mapping[int, str]] | None = None,
     skeleton: Any = None,
     compression: str = "none",
+    split_duration: float | None = None,
+    split_size: int | None = None,
 ) -> Sink:
     """The sink for ``out`` by its extension; refuses an existing file unless ``overwrite``.
-    ``compression`` (``none``, ``zstd``, ``lz4``) is the MCAP chunk compression."""
-    if output_format(out) == "mcap":
-        return McapSink(
-            out, metadata=metadata, overwrite=overwrite, names=names, compression=compression
-        )
-    return CsvSink(out, overwrite=overwrite, skeleton=skeleton)
+    ``compression`` (``none``, ``zstd``, ``lz4``) is the MCAP chunk compression.
+    ``split_duration`` (s) / ``split_size`` (bytes): numbered parts, each complete on its own
+    (``capture.split``)."""
+    kind = output_format(out)
+
+    def one(path: str | os.PathLike[str], main: int | None = None, part: int = 0) -> Sink:
+        if kind == "mcap":
+            meta = dict(metadata or {})
+            if part:
+                meta["split_part"] = str(part)
+            return McapSink(
+                path, metadata=meta, overwrite=overwrite, names=names, compression=compression
+            )
+        return CsvSink(path, overwrite=overwrite, skeleton=skeleton, main_avatar=main)
+
+    if split_duration is None and split_size is None:
+        return one(out)
+    from .split import SplitSink, part_path
+
+    first = part_path(out, 1)
+    if first.exists() and not overwrite:
+        raise FileExistsError(f"{first} exists (pass --overwrite to replace it)")
+    return SplitSink(
+        out,
+        one,
+        duration_s=split_duration,
+        size_bytes=split_size,
+    )
 
 
 _STOP = object()
@@ -286,6 +332,9 @@ async def record(
     """Move frames from ``source`` (``await source.read(n, timeout)``) into ``sink`` until
     ``frames`` are written, ``duration`` s pass, ``stop`` is set or the source closes.
 
+    ``on_progress`` is called on the event loop after each batch and each idle read (at least
+    every 0.25 s) with ``{"frames": handed to the writer, "queued": not yet written}``.
+
     Returns the summary (also stored in the sink on close, for MCAP).
     """
     loop = asyncio.get_running_loop()
@@ -321,6 +370,8 @@ async def record(
             try:
                 got = await source.read(want, timeout=timeout)
             except TimeoutError:
+                if on_progress is not None:  # a stream that stalls shows it: the rate falls
+                    on_progress({"frames": taken, "queued": writer.queued})
                 continue
             except overrun_types as exc:
                 lost = int(getattr(exc, "lost", 0))
@@ -394,6 +445,9 @@ async def record(
         summary.update(extra)
     for a, path in sink.files().items():
         summary["per_avatar"].setdefault(str(a), {"frames": 0})["file"] = path
+    outputs = getattr(sink, "outputs", None)
+    if outputs is not None:
+        summary["files"] = outputs()  # every file, in order (several with splitting)
     await asyncio.to_thread(sink.close, summary)
     if skipped:
         log.error("recording is missing %d frames the receiver had to skip", skipped)

@@ -12,12 +12,13 @@ import contextlib
 import json
 import os
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
+
+from ..live.progress import Progress
 
 HELP = "Convert a capture between MCAP and CSV (.csv, .csv.gz), with a progress bar."
 
@@ -51,45 +52,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="none",
         help="MCAP output chunk compression (default none)",
     )
-
-
-class Progress:
-    """A one-line progress bar on a stream (no dependency), redrawn at most 10 times a second."""
-
-    def __init__(self, total: int | None, stream: IO[str], enabled: bool, unit: str = "frames"):
-        self.total = total
-        self.stream = stream
-        self.enabled = enabled
-        self.unit = unit
-        self.done = 0
-        self.started = time.monotonic()
-        self._drawn = 0.0
-
-    def update(self, n: int) -> None:
-        self.done += n
-        now = time.monotonic()
-        if self.enabled and now - self._drawn >= 0.1:
-            self._drawn = now
-            self._draw(now)
-
-    def _draw(self, now: float) -> None:
-        rate = self.done / max(now - self.started, 1e-9)
-        text = f"{self.done:,} {self.unit} {rate:,.0f}/s"
-        if self.total:
-            frac = min(self.done / self.total, 1.0)
-            width = 30
-            fill = int(frac * width)
-            text = f"[{'#' * fill}{'.' * (width - fill)}] {100 * frac:3.0f}% {text}"
-        self.stream.write("\r\x1b[K" + text)
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            if self.total and self.done < self.total:
-                self.total = self.done  # the estimate was high: end at 100 %
-            self._draw(time.monotonic())
-            self.stream.write("\n")
-            self.stream.flush()
 
 
 def _kind(path: str) -> str:
