@@ -53,6 +53,26 @@ def _at_least_one(text: str) -> int:
     return n
 
 
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return v
+
+
+def _not_negative_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"must not be negative, got {text}")
+    return v
+
+
 def add_max_avatars_argument(parser: argparse.ArgumentParser) -> None:
     """``--max-avatars N``: the receiver's cap on avatar streams (``Receiver(max_avatars=)``;
     None keeps the receiver's default, so building the parser imports nothing heavy)."""
@@ -69,7 +89,10 @@ def add_max_avatars_argument(parser: argparse.ArgumentParser) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_source_arguments(parser, zmq=True)
     parser.add_argument(
-        "--out", required=True, metavar="PATH", help="output file: .csv, .csv.gz or .mcap"
+        "--out",
+        metavar="PATH",
+        help="output file: .csv, .csv.gz or .mcap (default mocapstream-YYYYMMDD-HHMMSS.mcap "
+        "in the current directory)",
     )
     parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
@@ -81,6 +104,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.5,
         metavar="S",
         help="flush to the OS at least every S seconds (default 0.5, at most 1)",
+    )
+    parser.add_argument(
+        "--split-duration",
+        type=_positive_float,
+        metavar="S",
+        help="start a new file every S seconds of receive time (take_0001.mcap, take_0002...)",
+    )
+    parser.add_argument(
+        "--split-size",
+        type=_positive_float,
+        metavar="MB",
+        help="start a new file once the current one holds MB megabytes (10^6 bytes)",
+    )
+    parser.add_argument(
+        "--progress-interval",
+        type=_not_negative_float,
+        default=5.0,
+        metavar="S",
+        help="off a terminal, a progress line on stderr every S seconds (default 5; 0: no "
+        "progress line, on a terminal either)",
     )
     parser.add_argument(
         "--compression",
@@ -140,11 +183,21 @@ async def _main(args: argparse.Namespace) -> int:
         source_names,
         source_summary,
     )
+    from mocapstream.capture.split import default_name, existing_parts, part_path
 
+    split = args.split_duration is not None or args.split_size is not None
+    if args.out is None:
+        args.out = str(default_name(".", ".mcap", split=split))
     try:
         kind = output_format(args.out)
         # before the source opens: an output we cannot write is said first, naming it
-        check_output(args.out, overwrite=args.overwrite)
+        if split:
+            check_output(part_path(args.out, 1), overwrite=args.overwrite)
+            taken = existing_parts(args.out)
+            if taken and not args.overwrite:
+                raise FileExistsError(f"{taken[0]} exists (pass --overwrite to replace it)")
+        else:
+            check_output(args.out, overwrite=args.overwrite)
     except (ValueError, FileExistsError, OutputError) as exc:
         print(f"mocapstream record: {exc}", file=sys.stderr)
         return 2
@@ -181,19 +234,27 @@ async def _main(args: argparse.Namespace) -> int:
                 names=lambda: source_names(stats()),
                 skeleton=args.skeleton,
                 compression=args.compression,
+                split_duration=args.split_duration,
+                split_size=None if args.split_size is None else int(args.split_size * 1e6),
             )
         except OSError as exc:
             raise OutputError(f"{args.out}: cannot write ({exc.strerror or exc})") from exc
-        print(f"mocapstream record: {label} -> {args.out}", file=sys.stderr, flush=True)
-        return await record(
-            source,
-            sink,
-            frames=args.frames,
-            duration=args.duration,
-            stop=stop,
-            flush_interval=args.flush_interval,
-            summary_extra=lambda: source_summary(stats()),
-        )
+        shown = f"{part_path(args.out, 1)}, ..." if split else args.out
+        print(f"mocapstream record: {label} -> {shown}", file=sys.stderr, flush=True)
+        progress = RecordProgress(sys.stderr, sink, stats, interval=args.progress_interval)
+        try:
+            return await record(
+                source,
+                sink,
+                frames=args.frames,
+                duration=args.duration,
+                stop=stop,
+                flush_interval=args.flush_interval,
+                summary_extra=lambda: source_summary(stats()),
+                on_progress=progress.update if progress.line.enabled else None,
+            )
+        finally:
+            progress.line.close()
 
     if getattr(args, "zmq", None):
         from mocapstream.zmq import subscribe
@@ -229,13 +290,52 @@ async def _main(args: argparse.Namespace) -> int:
     return 1 if summary.get("skipped_by_receiver") else 0
 
 
+class RecordProgress:
+    """``record``'s progress line: frames written, rate, gaps, the file being written."""
+
+    def __init__(self, stream: Any, sink: Any, stats: Any, *, interval: float) -> None:
+        from mocapstream.live.progress import ProgressLine, RateMeter
+
+        tty = stream.isatty()
+        self.line = ProgressLine(stream, tty=tty, interval=interval)
+        if not interval:
+            self.line.enabled = False
+        self.rate = RateMeter()
+        self.sink = sink
+        self.stats = stats
+        self.frames = 0
+
+    def update(self, state: dict) -> None:
+        self.frames = int(state["frames"])
+        rate = self.rate.add(self.frames)
+        self.line.update(lambda: self.text(rate, state.get("queued", 0)))
+
+    def text(self, rate: float | None, queued: int = 0) -> str:
+        from mocapstream.capture.recorder import source_summary
+
+        gaps = source_summary(self.stats()).get("gaps", 0) or 0
+        parts = [
+            f"recording: {self.frames:,} frames",
+            "-" if rate is None else f"{rate:,.1f} frames/s",
+            f"gaps {gaps:,}",
+        ]
+        if queued:
+            parts.append(f"{queued:,} queued for disk")
+        current = getattr(self.sink, "current", None)
+        if current is not None:
+            parts.append(f"file {getattr(self.sink, 'parts', 1)}: {current}")
+        return "  ".join(parts)
+
+
 class SourceError(Exception):
     """The source could not be opened; the output was not touched."""
 
 
 def _human(s: dict) -> str:
+    files = s.get("files") or []
+    where = s["out"] if len(files) <= 1 else f"{len(files)} files"
     lines = [
-        f"recorded {s['frames_written']} frames to {s['out']} in {s['duration_s']} s "
+        f"recorded {s['frames_written']} frames to {where} in {s['duration_s']} s "
         f"({s['stop_reason']}); gaps {s.get('gaps', 0)}, malformed {s.get('malformed', 0)}"
         + (f", LOST {s['skipped_by_receiver']} (disk too slow)" if s["skipped_by_receiver"] else "")
     ]
@@ -245,6 +345,8 @@ def _human(s: dict) -> str:
             f"  avatar {a}{name}: {p.get('frames', 0)} frames, gaps {p.get('gaps', 0)}"
             + (f" -> {p['file']}" if p.get("file") else "")
         )
+    if len(files) > 1:
+        lines.extend(f"  {f['path']}: {f['frames']} frames" for f in files)
     lines.extend(loss_words(s))
     return "\n".join(lines)
 
