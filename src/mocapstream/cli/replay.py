@@ -47,6 +47,16 @@ def positive(kind: type):
     return parse
 
 
+def not_negative(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"must not be negative, got {text}")
+    return v
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "captures", nargs="*", metavar="CAPTURE",
@@ -73,7 +83,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pace.add_argument("--loop-frames", choices=("continue", "restart"), default="continue",
                       help="frame numbers on a loop: keep increasing (default) or restart as "
                       "a repeated playback does")
-    pace.add_argument("--start", type=int, metavar="FRAME", help="first frame number to send")
+    where = pace.add_mutually_exclusive_group()
+    where.add_argument("--start", type=int, metavar="FRAME", help="first frame number to send")
+    where.add_argument("--start-time", type=not_negative, metavar="S",
+                       help="start at the first frame S seconds or more into each capture (by "
+                       "its receive times, else by position at its rate)")
     pace.add_argument("--frames", type=int, metavar="N", help="stop after N frames per avatar")
     pace.add_argument("--duration", type=positive(float), metavar="S",
                       help="stop after S seconds")
@@ -91,6 +105,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true",
                         help="print the final summary as one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+    parser.add_argument("--progress-interval", type=positive(float), metavar="S",
+                        help="off a terminal too, a progress line on stderr every S seconds")
     parser.add_argument("--skip-damaged", action="store_true",
                         help="MCAP: skip damaged chunks (counted and reported) instead of stopping")
 
@@ -160,12 +176,26 @@ def progress_line(s: dict) -> str:
     return "  ".join(parts)
 
 
+def position_text(p: dict) -> str:
+    """Where the replay is (``ReplayServer.progress()``): position, total and time left."""
+    from ..live.progress import duration_text
+
+    if p["total"]:
+        pct = min(100.0, 100.0 * p["ticks"] / p["total"])
+        return (f"{p['ticks']:,}/{p['total']:,} frames ({pct:.0f}%)  "
+                f"{duration_text(p['position_s'])} of {duration_text(p['total_s'])}  "
+                f"{duration_text(p['left_s'])} left")
+    return f"{p['ticks']:,} frames  at {duration_text(p['position_s'])}"
+
+
 async def _main(args: argparse.Namespace) -> int:
     import asyncio
     import signal
 
     from ..errors import MocapstreamError
+    from ..live.progress import ProgressLine
     from ..replay import FaultConfig, ReplayServer
+    from ..replay.server import StartTimeError
     from ..skeleton import get as get_skeleton
 
     captures = list(args.captures)
@@ -188,7 +218,8 @@ async def _main(args: argparse.Namespace) -> int:
         server = ReplayServer(
             captures, format=args.format, fps=args.fps, speed=args.speed,
             max_speed=args.max_speed, loop=args.loop, loop_frames=args.loop_frames,
-            start=args.start, frames=args.frames, duration=args.duration, faults=faults,
+            start=args.start, start_time=args.start_time, frames=args.frames,
+            duration=args.duration, faults=faults,
             skeleton=skeleton, wait_for_clients=args.wait_clients,
             skip_damaged=args.skip_damaged, **kwargs,
         )
@@ -216,15 +247,19 @@ async def _main(args: argparse.Namespace) -> int:
                      + ("; Ctrl-C stops" if args.loop or sys.stderr.isatty() else ""))
             done = asyncio.ensure_future(server.wait_done())
             stopper = asyncio.ensure_future(stop.wait())
-            live = sys.stderr.isatty() and not args.quiet
+            # written by a thread: a stderr nobody reads never holds up the loop
+            line = ProgressLine(sys.stderr, interval=args.progress_interval)
+            line.enabled = line.enabled and not args.quiet
+
+            def text() -> str:
+                return position_text(server.progress()) + "  " + progress_line(server.summary())
+
             while not done.done() and not stopper.done():
-                await asyncio.wait({done, stopper}, timeout=1.0 if live else None,
+                await asyncio.wait({done, stopper}, timeout=0.25 if line.enabled else None,
                                    return_when=asyncio.FIRST_COMPLETED)
-                if live:
-                    sys.stderr.write("\r" + progress_line(server.summary()) + "\x1b[K")
-                    sys.stderr.flush()
-            if live:
-                sys.stderr.write("\n")
+                line.update(text)
+            if line.enabled:
+                await asyncio.to_thread(line.close, text() if line.tty else None)
             stopper.cancel()
             if done.done():
                 try:
@@ -233,6 +268,9 @@ async def _main(args: argparse.Namespace) -> int:
                     error = exc
             else:
                 done.cancel()
+    except StartTimeError as exc:  # a usage error: nothing was sent
+        _err(str(exc).replace("start time", "--start-time", 1))
+        return 2
     except (MocapstreamError, ValueError, OSError) as exc:
         _err(_with_hint(exc))
         return 1

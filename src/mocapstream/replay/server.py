@@ -71,6 +71,10 @@ class ReplayError(MocapstreamError):
     """The server cannot start or stream (address in use, host unknown, bad options)."""
 
 
+class StartTimeError(ReplayError, ValueError):
+    """The start time is past the end of a capture: nothing would be sent."""
+
+
 class _End:
     """Queue marker: the captures are done (``error`` set when a reader failed)."""
 
@@ -237,6 +241,11 @@ class ReplayServer:
     many TCP clients are connected (tests, and scripts that must not miss the start).
     A damaged MCAP chunk stops the replay with ``McapFormatError`` unless ``skip_damaged``: then
     it is skipped and ``summary()["damaged"]`` counts it.
+    ``start_time`` (s) starts each capture at its first frame at or after that time from its
+    own first frame: by receive times where the capture has them (``recv_mono_ns``, else
+    ``recv_wall_ns``), else by position at the capture's rate. A capture that ends before it
+    raises ``StartTimeError`` on opening, before anything is sent. ``progress()`` says where
+    the replay is.
     """
 
     def __init__(
@@ -252,6 +261,7 @@ class ReplayServer:
         loop: bool = False,
         loop_frames: str = "continue",
         start: int | None = None,
+        start_time: float | None = None,
         frames: int | None = None,
         duration: float | None = None,
         faults: FaultConfig | None = None,
@@ -280,12 +290,20 @@ class ReplayServer:
             raise ValueError(f"frames must not be negative, got {frames!r}")
         if duration is not None and duration < 0:
             raise ValueError(f"duration must not be negative, got {duration!r}")
+        if start_time is not None and not start_time >= 0:
+            raise ValueError(f"start time must not be negative, got {start_time!r}")
         self.fps = fps
         self.speed = float(speed)
         self.max_speed = bool(max_speed)
         self.loop = bool(loop)
         self.loop_frames = loop_frames
         self.start = start
+        self.start_time = start_time
+        #: per source: where ``start_time`` falls (("time", field, ns) or ("pos", index))
+        self._start_rules: list[tuple] = []
+        #: per source: frames it holds (None: not known, or not yet counted)
+        self._lengths: list[int | None] = []
+        self._skips: list[int] = []  # per source: frames before the start time
         self.frames = frames
         self.duration = duration
         self.faults = faults or FaultConfig()
@@ -447,6 +465,71 @@ class ReplayServer:
         for k, src in enumerate(self.sources):
             if src.kind == "records" and src.first is not None:
                 self._packetizers[k].records(src.first[:1].copy())
+        if self.start_time is not None:
+            self._start_rules = [self._seek(src) for src in self.sources]
+        self._lengths = [None] * len(self.sources)
+        threading.Thread(target=self._count, name="replay-count", daemon=True).start()
+
+    def _count(self) -> None:
+        """Frames in each capture, for ``progress()`` (CSV lines are read in full: a thread)."""
+        from .sources import count_frames
+
+        for k, src in enumerate(list(self.sources)):
+            if self._stop.is_set():
+                return
+            self._lengths[k] = count_frames(src)
+
+    def _start_rule(self, src: Source, first: Any) -> tuple:
+        if src.kind == "records":
+            for field in ("recv_mono_ns", "recv_wall_ns"):
+                if len(first) and int(first[field].min()) > 0:
+                    t0 = int(first[field][0])
+                    return ("time", field, t0 + round(self.start_time * 1e9), t0)
+        rate = float(src.rate_hz or self.rate_hz or DEFAULT_RATE_HZ)
+        return ("pos", int(np.ceil(self.start_time * rate - 1e-6)), rate)
+
+    def _seek(self, src: Source) -> tuple:
+        """Pass over ``src``'s frames before ``start_time`` (its first pass resumes at the
+        batch holding the start); raise ``StartTimeError`` when it ends before."""
+        batches = src.batches()
+        rule: tuple = ()
+        pos = 0
+        last = None
+        for batch in batches:
+            n = len(batch)
+            if not rule:
+                if not n:
+                    continue
+                rule = self._start_rule(src, batch)  # from the capture's first frames
+            if rule[0] == "time":
+                t = batch[rule[1]]
+                hit = bool(n) and bool((t >= rule[2]).any())
+                if n:
+                    last = (int(t.max()) - rule[3]) / 1e9
+            else:
+                hit = pos + n > rule[1]
+                last = (pos + n - 1) / rule[2]
+            if hit:
+                src.first, src.rest, src.skipped = batch, batches, pos
+                if rule[0] == "time":
+                    self._skips.append(pos + int(np.argmax(batch[rule[1]] >= rule[2])))
+                else:
+                    self._skips.append(rule[1])
+                return rule
+            pos += n
+        ends = "" if last is None else f" (it ends at {last:.3f} s)"
+        raise StartTimeError(
+            f"start time {self.start_time:g} s is past the end of {src.name}{ends}"
+        )
+
+    def _at_start(self, rule: tuple | None, batch: Any, pos: int) -> Any:
+        """The part of ``batch`` (first frame at position ``pos``) at or after the start."""
+        if rule is None:
+            return batch
+        if rule[0] == "time":
+            return batch[batch[rule[1]] >= rule[2]]
+        skip = rule[1] - pos
+        return batch[skip:] if skip > 0 else batch
 
     def _open_sockets(self) -> None:
         if self.udp is not None:
@@ -542,13 +625,18 @@ class ReplayServer:
         if limit == 0:
             return
         fresh = new_pass = False
+        rule = self._start_rules[k] if self._start_rules else None
         while True:
             first = last = None
-            pose_pos = 0
+            pose_pos = src.take_skipped()
+            pos = pose_pos
             for batch in src.batches():
                 if self._stop.is_set():
                     return
                 if src.kind == "records":
+                    n_read = len(batch)
+                    batch = self._at_start(rule, batch, pos)
+                    pos += n_read
                     if start is not None:
                         batch = batch[batch["frame"] >= start]
                     if not len(batch):
@@ -570,7 +658,8 @@ class ReplayServer:
                 else:
                     pos0 = pose_pos
                     pose_pos += len(batch)
-                    keep = [(p, pos0 + j) for j, p in enumerate(batch) if pos0 + j >= (start or 0)]
+                    begin = max(start or 0, rule[1] if rule is not None else 0)
+                    keep = [(p, pos0 + j) for j, p in enumerate(batch) if pos0 + j >= begin]
                     if not keep:
                         continue
                     if first is None:
@@ -785,6 +874,49 @@ class ReplayServer:
 
     # --- results --------------------------------------------------------------------------
 
+    def _total_ticks(self) -> int | None:
+        """Ticks the replay will send in all; None when it cannot be told (``loop``, ``start``,
+        a capture not counted yet)."""
+        if self.loop or self.start is not None or not self._lengths:
+            return None
+        lengths = list(self._lengths)
+        if any(n is None for n in lengths):
+            total = None
+        else:
+            left = [max(0, n - (self._skips[k] if k < len(self._skips) else 0))
+                    for k, n in enumerate(lengths)]
+            if self.frames is not None:
+                left = [min(n, self.frames) for n in left]
+            total = max(left, default=0)
+        if self.duration is not None and not self.max_speed:
+            cap = int(np.ceil(self.duration * float(self.rate_hz or DEFAULT_RATE_HZ)
+                              * self.speed - 1e-9))
+            total = cap if total is None else min(total, cap)
+        return total
+
+    def progress(self) -> dict:
+        """Where the replay is: ``ticks`` sent (a frame per performer each), ``total`` it will
+        send (None: not known), ``position_s`` and ``total_s`` in the capture's time (from its
+        start, ``start_time`` included), ``left_s`` of sending at the pace so far, ``loops``."""
+        ticks = self._ticks
+        total = self._total_ticks()
+        rate = float(self.rate_hz or DEFAULT_RATE_HZ)
+        offset = self.start_time or 0.0
+        pace = rate * self.speed
+        if self.max_speed:  # as fast as it goes: the pace so far
+            elapsed = (None if self._t_first is None or self._t_last is None
+                       else (self._t_last - self._t_first) / 1e9)
+            pace = ticks / elapsed if elapsed and ticks > 1 else 0.0
+        left = None if total is None or not pace else max(0, total - ticks) / pace
+        return {
+            "ticks": ticks,
+            "total": total,
+            "position_s": offset + ticks / rate,
+            "total_s": None if total is None else offset + total / rate,
+            "left_s": left,
+            "loops": self._loops,
+        }
+
     def summary(self) -> dict:
         """Plain JSON-able dict of what was sent and injected.
 
@@ -855,4 +987,4 @@ class ReplayServer:
         return out
 
 
-__all__ = ["CHUNK_TICKS", "TCP_CLIENT_BUFFER", "ReplayError", "ReplayServer"]
+__all__ = ["CHUNK_TICKS", "TCP_CLIENT_BUFFER", "ReplayError", "ReplayServer", "StartTimeError"]

@@ -58,6 +58,14 @@ class Source:
     current: Any = None  # the iterator of the pass in progress
     reader: Any = None  # what reads the file (``rows_read``): a CsvReader or a ChildReader
     closer: Callable[[], None] | None = None
+    skipped: int = 0  # frames before ``first`` already passed over (a start time was sought)
+    path: Path | None = None
+    avatar: int | None = None  # the avatar read from a multi-avatar recording
+
+    def take_skipped(self) -> int:
+        """Frames the pass about to start has already passed over (only its first pass)."""
+        n, self.skipped = self.skipped, 0
+        return n
 
     def batches(self) -> Iterator[Batch]:
         """The capture from its start; the first call reuses the batch read while opening."""
@@ -182,7 +190,7 @@ def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int =
         out.append(Source(f"{path} avatar {a}", "records", rate, "recv times" if rate else None,
                           lambda a=a: _mcap_batches(path, batch_frames, a, damage),
                           first=first,
-                          rest=it))
+                          rest=it, path=path, avatar=a))
     return out
 
 
@@ -222,7 +230,7 @@ def _child_csv_source(path: Path, batch_frames: int) -> Source:
     if rate is None:
         rate, origin = rate_from_name(path), "file name"
     return Source(str(path), "records", rate, origin if rate else None, opener, first=first,
-                  rest=it, reader=child, closer=child.close)
+                  rest=it, reader=child, closer=child.close, path=path)
 
 
 def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES,
@@ -286,8 +294,46 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
 
         rate, origin = rate_from_name(path), "file name"
     return Source(str(path), "records", rate, origin if rate else None, opener,
-                  first=first, rest=it)
+                  first=first, rest=it, path=path)
 
 
-__all__ = ["BATCH_FRAMES", "DEFAULT_RATE_HZ", "CaptureError", "Source", "infer_rate",
+def count_frames(src: Source) -> int | None:
+    """How many frames a source holds, for a progress line: an array's or a BVH file's own
+    count, an MCAP's summary statistics (no frame is read), a CSV's lines (read, not parsed);
+    None when it cannot be told."""
+    if "frames" in src.info:
+        return int(src.info["frames"])
+    path = src.path
+    if path is None:
+        return None
+    try:
+        if _kind_of(path) == "mcap":
+            from mcap.reader import make_reader
+
+            with open(path, "rb") as f:
+                summary = make_reader(f).get_summary()
+            if summary is None or summary.statistics is None:
+                return None
+            counts = summary.statistics.channel_message_counts
+            return sum(
+                n for cid, n in counts.items()
+                if src.avatar is None
+                or summary.channels[cid].metadata.get("avatar") == str(src.avatar)
+            )
+        import gzip
+
+        opener = gzip.open if path.name.lower().endswith(".gz") else open
+        lines = 0
+        last = b"\n"
+        with opener(path, "rb") as f:
+            while block := f.read(1 << 20):
+                lines += block.count(b"\n")
+                last = block[-1:]
+        return max(0, lines - 1 + (last != b"\n"))  # the header line; a last line unended
+    except Exception:  # a progress total is a nicety: any failure leaves it unknown
+        return None
+
+
+__all__ = ["BATCH_FRAMES", "DEFAULT_RATE_HZ", "CaptureError", "Source", "count_frames",
+           "infer_rate",
            "open_source", "open_sources"]
