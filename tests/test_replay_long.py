@@ -14,7 +14,6 @@ import pytest
 
 from mocapstream.capture.csv import write_csv
 from mocapstream.replay import ReplayServer
-from mocapstream.replay.server import StartTimeError
 from mocapstream.synth import generate
 
 from .test_record_long import Lines
@@ -87,6 +86,8 @@ async def test_start_time_in_a_bvh_file_keeps_positions_as_frame_numbers(tmp_pat
 
 
 async def test_start_time_past_the_end_refuses_before_sending(udp_sink) -> None:
+    from mocapstream.replay.server import StartTimeError
+
     frames = _numbered(100, 100.0, recv=True)
     server = ReplayServer(frames, udp=udp_sink.address, start_time=2.0)
     with pytest.raises(StartTimeError, match=r"past the end of array \(it ends at 1\.090 s\)"):

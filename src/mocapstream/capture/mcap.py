@@ -276,6 +276,8 @@ class McapWriter:
     def size_estimate(self) -> int:
         """Bytes the file holds once what was written so far is flushed: what is on disk, plus
         the chunk in progress counted uncompressed (``record --split-size`` decides by it)."""
+        if self._closed:
+            return self.path.stat().st_size
         tell = self._file.tell()
         pending = self._pending
         if tell != self._tell_at_flush:  # chunks closed on their own (chunk_size) since

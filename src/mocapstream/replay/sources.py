@@ -326,7 +326,7 @@ def count_frames(src: Source) -> int | None:
         lines = 0
         last = b"\n"
         with opener(path, "rb") as f:
-            while block := f.read(1 << 20):
+            while block := f.read(1 << 18):  # small reads: short holds of the GIL
                 lines += block.count(b"\n")
                 last = block[-1:]
         return max(0, lines - 1 + (last != b"\n"))  # the header line; a last line unended
