@@ -311,3 +311,39 @@ def test_split_sink_never_splits_an_empty_part(tmp_path) -> None:
         [0, 1], [2], [3, 4], [5, 6], [7, 8], [9]
     ]
     assert not (tmp_path / "s_0007.mcap").exists()
+
+
+async def test_split_recording_of_a_replayed_udp_stream(tmp_path) -> None:
+    """Receive times from a real receiver: the parts put together are the stream sent."""
+    import asyncio
+    import socket
+
+    from mocapstream import ReplayServer
+    from mocapstream.synth import generate
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "udp.mcap"
+    proc = recorder("--udp", f"127.0.0.1:{port}", "--out", str(out), "--frames", "480",
+                    "--split-duration", "0.5", "--json")
+    source = generate(480, 240.0, seed=3)
+    try:
+        line = await asyncio.wait_for(asyncio.to_thread(proc.stderr.readline), 30)
+        assert b"udp_0001.mcap" in line, line
+        async with ReplayServer(source, udp=("127.0.0.1", port), fps=480.0) as server:
+            await server.wait_done(timeout=30)
+        stdout, stderr = await asyncio.to_thread(proc.communicate, timeout=30)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == 0, stderr
+    summary = json.loads(stdout)
+    paths = [Path(f["path"]) for f in summary["files"]]
+    assert paths == [tmp_path / f"udp_{k:04d}.mcap" for k in range(1, len(paths) + 1)]
+    parts = [strict_mcap(p) for p in paths]
+    for k in range(1, len(parts)):  # consecutive slots of receive time
+        assert parts[k - 1]["recv_wall_ns"].max() <= parts[k]["recv_wall_ns"].min()
+    got = concat(parts)
+    np.testing.assert_array_equal(got["frame"], source["frame"])
+    np.testing.assert_array_equal(got["bone_quat"], source["bone_quat"])
