@@ -105,9 +105,9 @@ def test_cli_start_time_past_the_end_is_a_usage_error(tmp_path) -> None:
         capture_output=True, text=True, timeout=60,
     )
     assert r.returncode == 2
-    assert r.stderr.splitlines()[-1] == (
+    assert r.stderr.splitlines() == [
         f"mocapstream replay: --start-time 1.5 s is past the end of {path} (it ends at 0.983 s)"
-    )
+    ]
     assert "Traceback" not in r.stderr and r.stdout == ""
 
 
