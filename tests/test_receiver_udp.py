@@ -444,3 +444,81 @@ async def test_closing_ends_a_pending_wait_with_a_clear_error() -> None:
     await rx.close()
     with pytest.raises(MocapstreamError, match="receiver closed before 10 frames"):
         await waiter
+
+
+def _unnumbered_packets(fmt: str, n: int, name: str = "Alice") -> list[bytes]:
+    """Frames of a wire without a frame index (Axis Neuron's BVH header, BVH string)."""
+    from mocapstream.codecs import bvh, bvh_string
+    from mocapstream.codecs.bvh_convert import frames_to_poses
+
+    poses = frames_to_poses(make_frames(n))
+    for p in poses:
+        p.frame_index, p.avatar_name = None, name
+    if fmt == "bvh-string":
+        return [bvh_string.encode(p) for p in poses]
+    return [bvh.encode(p, header="bvh-legacy") for p in poses]
+
+
+@pytest.mark.parametrize("fmt", ["bvh-legacy", "bvh-string"])
+async def test_frames_without_a_frame_index_are_numbered_by_arrival(fmt: str) -> None:
+    """No frame index on the wire: the stream numbers frames 0, 1, 2, ... as they arrive, says
+    so, and counts nothing (no gap or duplicate can be known), however many frames come."""
+    async with Receiver(udp=LOCAL, format=fmt) as rx:
+        sub = rx.subscribe("block")
+        with Sender(rx.bound_address) as tx:
+            tx.send(*_unnumbered_packets(fmt, 40))
+        await rx.wait_for_frames(40, timeout=5)
+        got = sub.read_nowait(100)
+        s = rx.stats()["streams"][0]
+    assert got["frame"].tolist() == list(range(40))
+    assert s["frame_numbers"] == "arrival" and s["numbered"] is False
+    assert (s["frames"], s["duplicates"], s["gaps"], s["reordered"], s["restarts"]) == (
+        40, 0, 0, 0, 0)
+    assert s["name"] == "Alice"
+
+
+async def test_numbered_streams_say_their_numbers_are_the_senders() -> None:
+    async with Receiver(udp=LOCAL) as rx:
+        with Sender(rx.bound_address) as tx:
+            tx.send(*packets(make_frames(3, start=7)))
+        await rx.wait_for_frames(3, timeout=5)
+        s = rx.stats()["streams"][0]
+    assert s["frame_numbers"] == "sender" and s["last_frame"] == 9
+
+
+@pytest.mark.parametrize("shape", ["full", "partial"])
+async def test_avatar_names_are_kept_for_every_avatar_and_followed(shape: str) -> None:
+    """Avatar 0's stream exists before its first frame (preallocated): its name still comes
+    from the wire; a renamed avatar shows its newest name. Full PNS frames take the batched
+    path, others (no Lost word) the codec's."""
+    from mocapstream.codecs import calc
+
+    mask = None if shape == "full" else 0x02 | 0x80
+
+    def enc(frames: np.ndarray, name: str) -> list[bytes]:
+        return [calc.encode(f, avatar_name=name, field_mask=mask) for f in frames]
+
+    a0, a1 = make_frames(6), make_frames(6, avatar=1, seed=1)
+    async with Receiver(udp=LOCAL) as rx:
+        with Sender(rx.bound_address) as tx:
+            tx.send(*enc(a0[:3], "Alice"), *enc(a1[:3], "Bob"))
+            await rx.wait_for_frames(6, timeout=5)
+            first = {a: s["name"] for a, s in rx.stats()["streams"].items()}
+            tx.send(*enc(a0[3:], "Alice 2"), *enc(a1[3:], "Bob"))
+            await rx.wait_for_frames(12, timeout=5)
+        streams = rx.stats()["streams"]
+        renames = rx.stream(0).renames, rx.stream(1).renames
+    assert first == {0: "Alice", 1: "Bob"}
+    assert (streams[0]["name"], streams[1]["name"]) == ("Alice 2", "Bob")
+    assert renames == (1, 0)
+
+
+async def test_bvh_avatar_names_are_kept_for_the_preallocated_avatar() -> None:
+    async with Receiver(udp=LOCAL, format="bvh-legacy") as rx:
+        with Sender(rx.bound_address) as tx:
+            tx.send(*_unnumbered_packets("bvh-legacy", 2, "Carol"))
+            await rx.wait_for_frames(2, timeout=5)
+            tx.send(*_unnumbered_packets("bvh-legacy", 2, "Dave"))
+            await rx.wait_for_frames(4, timeout=5)
+            name = rx.stats()["streams"][0]["name"]
+    assert name == "Dave"

@@ -52,11 +52,10 @@ async def test_real_axis_neuron_take_end_to_end(fmt):
     assert s["frames_sent"] == n and len(got) == n
     np.testing.assert_array_equal(got["euler"], euler)
     np.testing.assert_array_equal(got["translation"][:, 0], hips)
-    if fmt == "bvh":
-        np.testing.assert_array_equal(got["frame"], np.arange(n))
-        assert st["gaps"] == 0
-    else:
-        assert (got["frame"] == -1).all()  # Axis Neuron's header has no frame index
+    np.testing.assert_array_equal(got["frame"], np.arange(n))
+    assert st["gaps"] == st["duplicates"] == 0
+    # Axis Neuron's header has no frame index: the receiver numbers the frames by arrival
+    assert st["frame_numbers"] == ("sender" if fmt == "bvh" else "arrival")
 
 
 @pytest.mark.skipif(not TAKE.is_file(), reason=f"real take not available ({TAKE} is absent)")

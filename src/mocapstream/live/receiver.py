@@ -358,7 +358,7 @@ class Receiver:
             )
             return None
         stream = self._new_stream(avatar)
-        stream.name = name
+        stream.rename(name)
         return stream
 
     def _on_calc(self, buf: Any, n: int, recv_mono_ns: int, recv_wall_ns: int) -> None:
@@ -393,6 +393,8 @@ class Receiver:
                         allow_nonfinite=self._allow_nonfinite,
                     )
                     stream.commit()
+                    if buf[14:46] != stream.name_raw:
+                        self._rename(stream, buf)
                     numbers = stream.numbers
                     if number == numbers.last + 1:
                         numbers.last = number
@@ -467,23 +469,36 @@ class Receiver:
         except Exception as exc:
             self._internal_error(exc)
 
+    @staticmethod
+    def _rename(stream: Stream, buf: Any) -> None:
+        """A Calc frame whose AvatarName field differs from the stream's last one."""
+        raw = bytes(buf[14:46])
+        stream.rename(_name(raw), raw)
+
     def _generic(self, data: bytes, recv_mono_ns: int, recv_wall_ns: int) -> None:
         frames, names = self._fmt.decode(data)
         records = frames.view(np.dtype((np.void, frames.dtype.itemsize)))
         for j, rec in enumerate(frames):
             avatar = int(rec["avatar"])
+            name = names.get(avatar) if names else None
             stream = self._streams.get(avatar)
             if stream is None:
-                stream = self._admit(avatar, names.get(avatar, "") if names else "")
+                stream = self._admit(avatar, name or "")
                 if stream is None:
                     continue
+            elif name is not None and name != stream.name:
+                stream.rename(name)
             ring = stream.ring
             i = ring.end % ring.size
             ring.vbuf[i] = records[j]
             stream.mono[i] = recv_mono_ns
             stream.wall[i] = recv_wall_ns
+            number = int(rec["frame"])
+            if number < 0:  # no frame index on this wire: numbered by arrival
+                stream.frame_field[i] = ring.end
+                stream.by_arrival = True
             stream.commit()
-            stream.numbers.note(int(rec["frame"]))
+            stream.numbers.note(number)
             if ring.end - stream.batch_start >= stream.flush_every:
                 self._flush(stream)
 
@@ -504,6 +519,16 @@ class Receiver:
                 self._write_rows(first, None)
             else:
                 self._write_mixed()
+            # the avatar names the batch's last frame of each avatar carries
+            rows, streams = batch.rows, self._streams
+            if avatars.count(first) == k:
+                last: Any = ((first, k - 1),)
+            else:
+                last = {a: j for j, a in enumerate(avatars)}.items()
+            for avatar, j in last:
+                stream = streams.get(avatar)
+                if stream is not None and rows[j][14:46] != stream.name_raw:
+                    self._rename(stream, rows[j])
         except Exception as exc:
             self._internal_error(exc)
         finally:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -14,6 +15,8 @@ from .stats import FrameNumbers, LatencyWindow
 
 if TYPE_CHECKING:
     from .subscription import Cursor, Subscription
+
+log = logging.getLogger("mocapstream.live")
 
 
 class Stream:
@@ -31,6 +34,11 @@ class Stream:
     ) -> None:
         self.avatar = int(avatar)
         self.name = ""
+        self.name_raw = b""  # the name field as the wire carried it (Calc: 32 bytes)
+        self.renames = 0  # times the wire's name changed after the first one
+        # True once a frame came without a frame index (legacy BVH, BVH string): the stream
+        # numbers its frames 0, 1, 2, ... by arrival (its position in the stream)
+        self.by_arrival = False
         self.announced = True  # False: preallocated, not seen or asked for yet (hidden in stats)
         self.ring = FrameRing(capacity, dtype, scratch=scratch)
         self.numbers = FrameNumbers(window=reorder_window, restart_jump=restart_jump)
@@ -62,6 +70,17 @@ class Stream:
     @property
     def frames(self) -> int:
         return self.ring.end
+
+    def rename(self, name: str, raw: bytes = b"") -> None:
+        """The wire's avatar name for this stream (called when it differs from ``name_raw``):
+        the newest is kept, and a change after the first name is logged once per change."""
+        self.name_raw = raw
+        if name == self.name:
+            return
+        if self.name:
+            self.renames += 1
+            log.info("avatar %d is now named %r (was %r)", self.avatar, name, self.name)
+        self.name = name
 
     def commit(self) -> None:
         """The scratch slot holds a decoded frame: publish it, spill what block readers need."""
@@ -145,6 +164,7 @@ class Stream:
             "name": self.name,
             "frames": self.frames,
             "rate_hz": self.rate_hz(now_ns),
+            "frame_numbers": "arrival" if self.by_arrival else "sender",
             **self.numbers.as_dict(),
             "lost_pct": round(100.0 * sum(known) / len(known), 3) if known else None,
             "lost_rate": rates,
