@@ -15,6 +15,8 @@ not. The full rule is in docs/RECEIVER.md ("Frame-number accounting").
 
 from __future__ import annotations
 
+import numpy as np
+
 #: Frame numbers on the Calc / BVH wire are u32: they wrap here.
 FRAME_NUMBER_MODULUS = 1 << 32
 #: A number at most this many frames behind the newest is late (reordered) or a duplicate.
@@ -193,4 +195,44 @@ class FrameNumbers:
         }
 
 
-__all__ = ["FRAME_NUMBER_MODULUS", "REORDER_WINDOW", "RESTART_JUMP", "FrameNumbers"]
+class OrderNumbers:
+    """Frame numbers by order for records that have none (a negative ``frame``: a wire without
+    a frame index, recorded before the receiver numbered such frames by arrival): each becomes
+    its position in its avatar's stream, 0, 1, 2, ... -- the number the receiver gives a frame
+    of such a stream today. Feed every batch of a capture in order; other records are kept."""
+
+    __slots__ = ("seen",)
+
+    def __init__(self) -> None:
+        self.seen: dict[int, int] = {}  # records seen per avatar
+
+    def fill(self, frames: np.ndarray) -> np.ndarray:
+        """``frames``, or a copy with its negative frame numbers replaced by positions."""
+        n = len(frames)
+        if n == 0:
+            return frames
+        avatar = frames["avatar"]
+        first = int(avatar[0])
+        single = bool((avatar == first).all())
+        neg = frames["frame"] < 0
+        if not neg.any():
+            if single:
+                self.seen[first] = self.seen.get(first, 0) + n
+            else:
+                for a, c in zip(*np.unique(avatar, return_counts=True), strict=True):
+                    self.seen[int(a)] = self.seen.get(int(a), 0) + int(c)
+            return frames
+        out = frames.copy()
+        field = out["frame"]
+        for a in [first] if single else np.unique(avatar).tolist():
+            idx = np.arange(n) if single else np.flatnonzero(avatar == a)
+            base = self.seen.get(a, 0)
+            pos = np.arange(base, base + len(idx), dtype=np.int64)
+            sel = neg[idx]
+            field[idx[sel]] = pos[sel]
+            self.seen[a] = base + len(idx)
+        return out
+
+
+__all__ = ["FRAME_NUMBER_MODULUS", "REORDER_WINDOW", "RESTART_JUMP", "FrameNumbers",
+           "OrderNumbers"]

@@ -35,6 +35,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..errors import MocapstreamError
+from ..framenumbers import OrderNumbers
 from .output_files import StagedOutputs, split_name
 
 log = logging.getLogger("mocapstream.record")
@@ -113,7 +114,11 @@ class McapSink:
 
 class CsvSink:
     """With ``staging``, each file is written under a working name and ``staging.commit()``
-    moves them into place (``convert``); without, files are written where they belong."""
+    moves them into place (``convert``); without, files are written where they belong.
+
+    Frame-No must be a number: records without one (a negative ``frame``, e.g. an MCAP of a
+    stream without frame indices made before the receiver numbered them by arrival) are
+    numbered by their position in their avatar's stream (``framenumbers.OrderNumbers``)."""
 
     def __init__(
         self,
@@ -131,6 +136,7 @@ class CsvSink:
             raise FileExistsError(f"{self.out} exists (pass --overwrite to replace it)")
         self._writers: dict[int, Any] = {}
         self._paths: dict[int, Path] = {}
+        self._order = OrderNumbers()
 
     def _writer(self, avatar: int) -> Any:
         from .csv import CsvWriter
@@ -151,6 +157,9 @@ class CsvSink:
         return w
 
     def write(self, frames: np.ndarray) -> None:
+        if not len(frames):
+            return
+        frames = self._order.fill(frames)
         avatars = frames["avatar"]
         first = int(avatars[0])
         if not np.any(avatars != first):

@@ -109,7 +109,7 @@ def _batches(
         from mocapstream.record import FRAME_DTYPE
 
         estimate = os.path.getsize(path) // (FRAME_DTYPE.itemsize + 31)
-        return cap.batches(4096, skip_damaged=skip_damaged), estimate, cap
+        return _numbered(cap.batches(4096, skip_damaged=skip_damaged)), estimate, cap
     from mocapstream.capture.csv import read_csv
 
     reader = read_csv(path, batch_size=1024, avatar=avatar or 0, allow_torn_tail=True)
@@ -202,6 +202,16 @@ def convert(
         summary["damaged"] = cap.damage_summary() if cap.damage or cap.orphan_messages else None
         summary["damage_text"] = cap.damage_text()
     return summary
+
+
+def _numbered(batches: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
+    """Records without frame numbers (an MCAP made before the receiver numbered such streams by
+    arrival) numbered by their position in their avatar's stream, in every output format."""
+    from mocapstream.framenumbers import OrderNumbers
+
+    order = OrderNumbers()
+    for b in batches:
+        yield order.fill(b)
 
 
 def _chain(first: np.ndarray | None, rest: Iterator[np.ndarray]) -> Iterator[np.ndarray]:

@@ -14,12 +14,14 @@ Three parts, so that reading a file rarely delays a send and no client can stall
   whole packets, so its byte stream stays well framed), and a client that stays full for
   ``tcp_stall_s`` is disconnected. The others are unaffected.
 
-Frame numbers on the wire are the capture's own. With ``loop`` they keep increasing across
-loops by default (``loop_frames="continue"``): a receiver sees one unbroken stream, as from a
-live suit. ``loop_frames="restart"`` sends each loop with the capture's numbers again, as a
-playback that repeats its take would (Axis Studio's Edit-mode Repeat plays the take's frames
-again); a receiver then counts one restart per loop. With ``restart_every`` as well, such a loop
-restarts the counter at 0 like every other restart, so the numbers never jump forward at a loop.
+Frame numbers on the wire are the capture's own; records without any (a negative ``frame``: a stream
+without frame indices recorded before the receiver numbered them) are numbered by their position in
+the capture, so a replayed stream is always numbered. With ``loop`` they keep increasing across
+loops by default (``loop_frames="continue"``): a receiver sees one unbroken stream, as from a live
+suit. ``loop_frames="restart"`` sends each loop with the capture's numbers again, as a playback that
+repeats its take would (Axis Studio's Edit-mode Repeat plays the take's frames again); a receiver
+then counts one restart per loop. With ``restart_every`` as well, such a loop restarts the counter
+at 0 like every other restart, so the numbers never jump forward at a loop.
 ``summary()["expected"]`` is what a receiver counts under docs/RECEIVER.md's rule.
 """
 
@@ -39,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import MocapstreamError
+from ..framenumbers import OrderNumbers
 from ..skeleton import AXIS_STUDIO, Skeleton
 from ..skeleton import get as get_skeleton
 from .faults import EXPECTED_KINDS, FAULT_KINDS, FaultConfig, FaultInjector, FrameNumbering
@@ -545,10 +548,12 @@ class ReplayServer:
         while True:
             first = last = None
             pose_pos = 0
+            order = OrderNumbers()  # records without frame numbers: numbered by position
             for batch in src.batches():
                 if self._stop.is_set():
                     return
                 if src.kind == "records":
+                    batch = order.fill(batch)
                     if start is not None:
                         batch = batch[batch["frame"] >= start]
                     if not len(batch):

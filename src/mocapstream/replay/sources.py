@@ -88,19 +88,29 @@ class Source:
 
 
 def infer_rate(frames: np.ndarray) -> float | None:
-    """Rate from recorded receive times (median interval per frame step), or None without them."""
+    """Rate from recorded receive times, or None without them: the median receive interval per
+    frame step, or, where the frame numbers say nothing (no step forward: a stream without frame
+    numbers recorded as such), the median receive interval itself. Medians, so that jitter and
+    the odd gap do not move it. ``recv_mono_ns``, else ``recv_wall_ns``."""
     frames = as_frames(frames)
     if len(frames) < 2:
         return None
-    t = frames["recv_mono_ns"].astype(np.int64)
-    if t.size == 0 or (t == 0).any():
+    for field_name in ("recv_mono_ns", "recv_wall_ns"):
+        t = frames[field_name].astype(np.int64)
+        if not (t == 0).any():
+            break
+    else:
         return None
     dt = np.diff(t)
-    df = np.diff(frames["frame"].astype(np.int64))
+    fr = frames["frame"].astype(np.int64)
+    df = np.diff(fr)
     ok = (dt > 0) & (df > 0)
-    if not ok.any():
+    if ok.any() and not (fr < 0).any():
+        period = float(np.median(dt[ok] / df[ok]))
+    elif (dt > 0).any():  # frame numbers say nothing: one frame per arrival
+        period = float(np.median(dt[dt > 0]))
+    else:
         return None
-    period = float(np.median(dt[ok] / df[ok]))
     if period <= 0:
         return None
     rate = 1e9 / period
