@@ -128,3 +128,32 @@ def test_info_reports_a_torn_last_row(tmp_path: Path, capsys) -> None:
     out = capsys.readouterr().out
     assert "frames     19 (Frame-No 0 .. 18)" in out and "cut short" in out
     assert csv_info(p)["torn_last_row"] is True
+
+
+def test_csv_info_counts_frame_numbers_by_the_receivers_rule(tmp_path: Path, capsys) -> None:
+    """Reordered rows fill the gaps they left, as the receiver counts them: 5 numbers missing
+    are 5 missing frames, whatever the order of the others (one rule: ``framenumbers``)."""
+    from mocapstream.framenumbers import FrameNumbers
+
+    order = [n for n in range(100) if n not in (10, 30, 31, 50, 70)]
+    for a in (20, 40, 60, 80):  # four pairs swapped
+        i = order.index(a)
+        order[i], order[i + 1] = order[i + 1], order[i]
+    order.insert(order.index(90) + 1, 90)  # one repeat
+    frames = capture(len(order))
+    frames["frame"] = order
+    p = tmp_path / "reordered-60hz.csv"
+    write_csv(p, frames)
+    info = csv_info(p, batch_size=16)
+    rx = FrameNumbers()
+    for n in order:
+        rx.note(n)
+    assert info["missing_frames"] == rx.gaps == 5
+    assert (info["gaps"], info["reordered"], info["duplicates"]) == (
+        rx.gap_events, rx.reordered, rx.duplicates) == (8, 4, 1)
+    assert info["restarts"] == 0 and info["out_of_order"] == 5
+    assert info["gap_list"][:2] == [[9, 11], [19, 21]]
+    assert main(["info", str(p)]) == 0
+    out = capsys.readouterr().out
+    assert "gaps       8 (5 frames missing): 9->11, 19->21" in out
+    assert "order      4 late (reordered), 1 duplicated, 0 restarts" in out

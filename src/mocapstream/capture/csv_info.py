@@ -2,8 +2,9 @@
 
 The dataset's CSV has no timestamps, so the frame rate cannot be measured from it: it is the
 ``rate_hz`` argument when given, else a rate in the file name (``walk-60hz.csv.gz``, the
-fixtures' convention), else unknown, and then there is no duration either. Gaps are jumps of
-more than one in Frame-No; a step back or a repeat counts as out of order.
+fixtures' convention), else unknown, and then there is no duration either. Frame-No is
+accounted by the receiver's rule (``mocapstream.framenumbers.FrameNumbers``, docs/RECEIVER.md):
+a late (reordered) row fills the gap it left, a repeat is a duplicate, a far step back a restart.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from ..framenumbers import FrameNumbers
 from ..record import LOST_UNKNOWN
 from ..skeleton import Skeleton
 
@@ -33,6 +35,20 @@ def rate_from_name(path: str | os.PathLike) -> float | None:
     return rate if rate > 0 else None
 
 
+def _account(numbers: FrameNumbers, fr: np.ndarray, gap_list: list[list[int]]) -> None:
+    """One batch of Frame-No through the receiver's accounting; the first jumps forward listed.
+    A batch that goes on in order from the last number costs one check."""
+    prev = numbers.last_frame
+    if (prev is None or int(fr[0]) == prev + 1) and (len(fr) < 2 or (np.diff(fr) == 1).all()):
+        numbers.note_many(fr.tolist())
+        return
+    for f in fr.tolist():
+        before, prev = numbers.gap_events, numbers.last_frame
+        numbers.note(f)
+        if numbers.gap_events > before and len(gap_list) < MAX_GAPS_LISTED:
+            gap_list.append([prev, f])
+
+
 def csv_info(
     path: str | os.PathLike,
     *,
@@ -43,9 +59,11 @@ def csv_info(
     """Frames, frame numbers, gaps, rate, duration and Lost per segment, as a JSON-able dict.
 
     Keys: path, skeleton, frames, declared_frames (Axis Studio's count line or None),
-    has_frame_column, first_frame, last_frame, rate_hz, rate_source ("argument", "file name"
-    or None), duration_s (None without a rate), gaps (count of jumps), missing_frames, gap_list
-    ([after, next] pairs, the first few), out_of_order, lost_percent ({segment: percent of the
+    has_frame_column, first_frame, last_frame (of the file's last row), rate_hz, rate_source
+    ("argument", "file name" or None), duration_s (None without a rate); by the receiver's
+    frame-number rule: gaps (jumps forward, its ``gap_events``), missing_frames (numbers still
+    missing at the end, its ``gaps``), gap_list ([after, next] of the first jumps), duplicates,
+    reordered, restarts, out_of_order (their sum); lost_percent ({segment: percent of the
     frames whose Lost is known, or None}), lost_percent_all, lost_unknown_frames, torn_last_row
     (a last row cut short by a killed writer, not counted), stream_cut (a gzip stream that ends
     without its end: a writer killed before closing it; every whole row before the cut counts).
@@ -58,7 +76,7 @@ def csv_info(
     names = reader.skeleton.names
     frames = 0
     first = last = None
-    gaps = missing = out_of_order = 0
+    numbers = FrameNumbers()
     gap_list: list[list[int]] = []
     lost_count = np.zeros(len(names), dtype=np.int64)
     known_count = np.zeros(len(names), dtype=np.int64)
@@ -69,15 +87,7 @@ def csv_info(
             fr = batch["frame"]
             if first is None:
                 first = int(fr[0])
-            seq = fr if last is None else np.concatenate([np.array([last], np.int64), fr])
-            steps = np.diff(seq)
-            jumps = np.flatnonzero(steps > 1)
-            if jumps.size:
-                gaps += int(jumps.size)
-                missing += int((steps[jumps] - 1).sum())
-                for j in jumps[: max(0, MAX_GAPS_LISTED - len(gap_list))]:
-                    gap_list.append([int(seq[j]), int(seq[j + 1])])
-            out_of_order += int((steps <= 0).sum())
+            _account(numbers, fr, gap_list)
             last = int(fr[-1])
             lost = batch["lost"]
             known = lost != LOST_UNKNOWN
@@ -93,6 +103,8 @@ def csv_info(
     else:
         rate_hz = rate_from_name(path)
         source = "file name" if rate_hz is not None else None
+    gaps, missing = numbers.gap_events, numbers.gaps
+    out_of_order = numbers.duplicates + numbers.reordered + numbers.restarts
     duration = None
     if rate_hz is not None and frames:
         span = (last - first + 1) if (out_of_order == 0 and last is not None) else frames
@@ -114,6 +126,9 @@ def csv_info(
         "gaps": gaps,
         "missing_frames": missing,
         "gap_list": gap_list,
+        "duplicates": numbers.duplicates,
+        "reordered": numbers.reordered,
+        "restarts": numbers.restarts,
         "out_of_order": out_of_order,
         "lost_percent": {
             n: None if np.isnan(p) else round(float(p), 4) for n, p in zip(names, pct, strict=True)

@@ -145,7 +145,8 @@ def format_info(info: dict[str, Any]) -> str:
     else:
         row("gaps", "none")
     if info["out_of_order"]:
-        row("order", f"{info['out_of_order']} steps back or repeated frame numbers")
+        row("order", f"{info.get('reordered', 0)} late (reordered), "
+            f"{info.get('duplicates', 0)} duplicated, {info.get('restarts', 0)} restarts")
     if info["lost_percent_all"] is None:
         row("Lost", "unknown in every frame (empty Lost fields)")
         return "\n".join(lines)
