@@ -455,3 +455,71 @@ async def test_record_a_bvh_broadcast_as_records(tmp_path) -> None:
     )
     np.testing.assert_allclose(got["joint_posi"], source["joint_posi"], atol=1e-4)
     assert np.all(np.isnan(got["sensor_quat"])) and np.all(got["lost"] == 255)
+
+
+@pytest.mark.parametrize("fmt", ["bvh-legacy", "bvh-string"])
+async def test_record_a_stream_without_frame_index_to_csv(tmp_path, fmt) -> None:
+    """Axis Neuron's BVH header and the BVH string carry no frame index: the receiver numbers
+    the frames by arrival, so the CSV (whose Frame-No must be a number) gets every frame."""
+    import asyncio
+    import socket
+
+    from mocapstream import ReplayServer
+    from mocapstream.capture.csv import read_csv
+    from mocapstream.synth import generate
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "take.csv"
+    proc = recorder("--udp", f"127.0.0.1:{port}", "--format", fmt, "--out", str(out),
+                    "--frames", "90", "--json")
+    source = generate(90, 240.0, seed=4, start_frame=500)
+    try:
+        line = await asyncio.wait_for(asyncio.to_thread(proc.stderr.readline), 30)
+        assert "->" in line, line
+        async with ReplayServer(source, udp=("127.0.0.1", port), format=fmt, fps=600.0) as srv:
+            await srv.wait_done(timeout=30)
+        stdout, stderr = await asyncio.to_thread(proc.communicate, timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, stderr
+    summary = json.loads(stdout)
+    assert summary["frames_written"] == 90
+    assert summary["gaps"] == 0 and summary.get("duplicates", 0) == 0
+    got = concat(list(read_csv(out)))
+    assert got["frame"].tolist() == list(range(90))  # by arrival, not the sender's 500...
+    np.testing.assert_allclose(got["joint_posi"], source["joint_posi"], atol=1e-4)
+
+
+def test_convert_an_mcap_without_frame_numbers(tmp_path) -> None:
+    """An MCAP recorded before such streams were numbered holds frame -1: convert numbers its
+    records by their position in their avatar's stream, in every output format."""
+    from mocapstream.capture.csv import read_csv
+    from mocapstream.capture.mcap import McapWriter
+
+    src = tmp_path / "old.mcap"
+    a0, a1 = frames(300), frames(300, avatar=1)
+    mixed = np.empty(600, dtype=a0.dtype)
+    mixed[0::2], mixed[1::2] = a0, a1
+    mixed["frame"] = -1
+    with McapWriter(src) as w:
+        w.write(mixed)
+    for out in ("a.csv", "a.csv.gz", "a.mcap"):
+        r = subprocess.run(
+            [sys.executable, "-m", "mocapstream", "convert", str(src), str(tmp_path / out),
+             "--json"],
+            capture_output=True, text=True, timeout=60,
+        )
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["frames"] == 600
+    for avatar, exp in ((0, a0), (1, a1)):
+        for name in ("a.csv", "a.csv.gz"):
+            p = tmp_path / name
+            path = p if avatar == 0 else p.with_name(p.name.replace("a.", "a.avatar1.", 1))
+            got = concat(list(read_csv(path)))
+            assert got["frame"].tolist() == list(range(300)), path
+            np.testing.assert_array_equal(got["joint_posi"], exp["joint_posi"])
+    got = concat(read_mcap(tmp_path / "a.mcap"))
+    for avatar in (0, 1):
+        assert got["frame"][got["avatar"] == avatar].tolist() == list(range(300))

@@ -92,8 +92,8 @@ async def test_records_as_bvh_go_through_bvh_convert(fmt):
     np.testing.assert_allclose(got["translation"], want_trans, atol=1e-6)
     if fmt == "bvh":
         np.testing.assert_array_equal(got["frame"], frames["frame"])
-    if fmt == "bvh-legacy":
-        assert (got["frame"] == -1).all()  # the legacy header has no frame index
+    else:  # the legacy header and the text have no frame index: numbered by arrival
+        np.testing.assert_array_equal(got["frame"], np.arange(50))
 
 
 async def test_calc_legacy():
@@ -155,3 +155,52 @@ async def test_a_two_avatar_mcap_recording_replays_as_two_performers(tmp_path):
             got = rx.latest(120, avatar=avatar)
             np.testing.assert_array_equal(got["frame"], src["frame"])
             np.testing.assert_array_equal(got["bone_quat"], src["bone_quat"])
+
+
+def _unnumbered_mcap(path, n: int, rate_hz: float, seed: int = 0):
+    """An MCAP as recorded before streams without a frame index were numbered by arrival:
+    frame -1 in every record, the receive times of a ``rate_hz`` stream with jitter."""
+    from mocapstream.capture.mcap import McapWriter
+
+    frames = generate(n, rate_hz, seed=seed)
+    rng = np.random.default_rng(seed)
+    period = 1e9 / rate_hz
+    t = 5_000_000_000 + np.arange(n) * period + rng.normal(0, 0.1 * period, n)
+    frames["recv_mono_ns"] = np.sort(t).astype(np.int64)
+    frames["recv_wall_ns"] = frames["recv_mono_ns"] + 1_760_000_000_000_000_000
+    frames["frame"] = -1
+    with McapWriter(path) as w:
+        w.write(frames)
+    return frames
+
+
+@pytest.mark.parametrize("rate", [96.0, 125.0])
+def test_a_capture_without_frame_numbers_takes_its_rate_from_receive_times(tmp_path, rate):
+    from mocapstream.replay.sources import infer_rate, open_source
+
+    frames = _unnumbered_mcap(tmp_path / "old.mcap", 64, rate)
+    assert infer_rate(frames) == rate
+    src = open_source(tmp_path / "old.mcap")
+    try:
+        assert (src.rate_hz, src.rate_origin) == (rate, "recv times")
+    finally:
+        src.close()
+
+
+async def test_a_capture_without_frame_numbers_replays_numbered_at_its_rate(tmp_path):
+    """Frame -1 in every record: the replay numbers them by position (FrameIndex 0, 1, 2, ...,
+    never 4294967295 in every packet) at the rate of the receive times; nothing is counted."""
+    n = 300
+    frames = _unnumbered_mcap(tmp_path / "old.mcap", n, 96.0)
+    async with Receiver(udp=("127.0.0.1", 0), capacity=1024) as rx:
+        async with ReplayServer(tmp_path / "old.mcap", udp=rx.bound_address, speed=8) as srv:
+            s = await srv.wait_done(20)
+        await _settle(rx, n)
+        got = rx.latest(n, avatar=0)
+        st = _stream(rx)
+    assert (s["rate_hz"], s["rate_origin"]) == (96.0, "recv times")
+    assert s["frames_sent"] == st["frames"] == n
+    np.testing.assert_array_equal(got["frame"], np.arange(n))
+    np.testing.assert_array_equal(got["bone_quat"], frames["bone_quat"])
+    assert st["duplicates"] == st["gaps"] == st["restarts"] == st["reordered"] == 0
+    assert st["numbered"] is True and st["last_frame"] == n - 1

@@ -30,6 +30,8 @@ BATCH_FRAMES = 32
 CHILD_READER = True
 #: Rates this close (relative) to a whole number of Hz are taken as that number.
 _SNAP = 0.005
+#: Frames per span of receive times in ``infer_rate``.
+_SPAN = 4
 
 
 class CaptureError(MocapstreamError, ValueError):
@@ -88,10 +90,11 @@ class Source:
 
 
 def infer_rate(frames: np.ndarray) -> float | None:
-    """Rate from recorded receive times, or None without them: the median receive interval per
-    frame step, or, where the frame numbers say nothing (no step forward: a stream without frame
-    numbers recorded as such), the median receive interval itself. Medians, so that jitter and
-    the odd gap do not move it. ``recv_mono_ns``, else ``recv_wall_ns``."""
+    """Rate from recorded receive times, or None without them: the median receive time per frame
+    step over spans of ``_SPAN`` frames, or, where the frame numbers say nothing (negative, or
+    no step forward: a stream without frame numbers recorded as such), per frame received. A
+    median, so that the odd pause or gap does not move it; spans of a few frames, so that
+    arrival jitter mostly cancels. ``recv_mono_ns``, else ``recv_wall_ns``."""
     frames = as_frames(frames)
     if len(frames) < 2:
         return None
@@ -101,14 +104,14 @@ def infer_rate(frames: np.ndarray) -> float | None:
             break
     else:
         return None
-    dt = np.diff(t)
+    k = min(_SPAN, len(t) - 1)
     fr = frames["frame"].astype(np.int64)
-    df = np.diff(fr)
+    dt, df = t[k:] - t[:-k], fr[k:] - fr[:-k]
     ok = (dt > 0) & (df > 0)
     if ok.any() and not (fr < 0).any():
         period = float(np.median(dt[ok] / df[ok]))
     elif (dt > 0).any():  # frame numbers say nothing: one frame per arrival
-        period = float(np.median(dt[dt > 0]))
+        period = float(np.median(dt[dt > 0])) / k
     else:
         return None
     if period <= 0:
