@@ -204,3 +204,28 @@ async def test_a_capture_without_frame_numbers_replays_numbered_at_its_rate(tmp_
     np.testing.assert_array_equal(got["bone_quat"], frames["bone_quat"])
     assert st["duplicates"] == st["gaps"] == st["restarts"] == st["reordered"] == 0
     assert st["numbered"] is True and st["last_frame"] == n - 1
+
+
+async def test_an_mcap_replays_with_its_recorded_avatar_names(tmp_path):
+    from mocapstream.capture.mcap import McapWriter
+
+    a, b = generate(20, 60.0, seed=1), generate(20, 60.0, seed=2, avatar=1)
+    with McapWriter(tmp_path / "two.mcap") as w:
+        w.set_name(0, "Alice")
+        w.set_name(1, "Bob")
+        w.write(a)
+        w.write(b)
+    with McapWriter(tmp_path / "one.mcap") as w:
+        w.set_name(0, "Carol")
+        w.write(a)
+    async with Receiver(udp=("127.0.0.1", 0)) as rx:
+        async with ReplayServer(tmp_path / "two.mcap", udp=rx.bound_address, fps=600) as srv:
+            await srv.wait_done(10)
+        await _settle(rx, 40)
+        names = {k: s["name"] for k, s in rx.stats()["streams"].items()}
+    assert names == {0: "Alice", 1: "Bob"}
+    async with Receiver(udp=("127.0.0.1", 0)) as rx:
+        async with ReplayServer(tmp_path / "one.mcap", udp=rx.bound_address, fps=600) as srv:
+            await srv.wait_done(10)
+        await _settle(rx, 20)
+        assert _stream(rx)["name"] == "Carol"

@@ -234,7 +234,9 @@ class ReplayServer:
     ``udp`` defaults to 127.0.0.1:7012 (Axis Studio's broadcast port) unless ``tcp_listen`` is
     given. ``fps`` overrides the capture's rate (from recorded receive times, a BVH file's Frame
     Time, or a rate in a CSV's file name such as ``walk-60hz.csv.gz``; else 60 Hz, with a note:
-    ``summary()["rate_origin"]`` says which). ``start`` is the
+    ``summary()["rate_origin"]`` says which; receive times give the rate of a stream recorded
+    without frame numbers too, see ``sources.infer_rate``). ``avatar_names`` per capture
+    (default: an MCAP's recorded name, else none). ``start`` is the
     first frame number to send (BVH files: frame position), ``frames`` how many frames per
     performer, ``duration`` seconds of schedule. ``wait_for_clients`` holds the start until that
     many TCP clients are connected (tests, and scripts that must not miss the start).
@@ -443,8 +445,9 @@ class ReplayServer:
                 )
         self._packetizers = [
             Packetizer(self.format, skeleton=self.skeleton,
-                       avatar_name=self.avatar_names[k] if k < len(self.avatar_names) else "")
-            for k in range(len(self.sources))
+                       avatar_name=self.avatar_names[k] if k < len(self.avatar_names)
+                       else src.info.get("avatar_name", ""))
+            for k, src in enumerate(self.sources)
         ]
         # Encode one frame of each capture now: an encoder that rejects the data fails here.
         for k, src in enumerate(self.sources):

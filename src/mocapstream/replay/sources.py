@@ -138,9 +138,10 @@ def _array_batches(frames: np.ndarray, size: int) -> Iterator[np.ndarray]:
 
 
 def _mcap_batches(path: Path, size: int, avatar: int | None = None,
-                  damage: dict | None = None) -> Iterator[np.ndarray]:
+                  damage: dict | None = None, names: dict | None = None) -> Iterator[np.ndarray]:
     """An MCAP capture's frames. A damaged chunk raises ``McapFormatError``; given a ``damage``
-    dict, damaged chunks are skipped instead and recorded there by (path, offset)."""
+    dict, damaged chunks are skipped instead and recorded there by (path, offset). ``names``
+    gets the avatar names of the channels read so far."""
     from ..capture.mcap import open_mcap
 
     cap = open_mcap(path)
@@ -149,6 +150,9 @@ def _mcap_batches(path: Path, size: int, avatar: int | None = None,
             arr = as_frames(np.asarray(item))
             if avatar is not None:
                 arr = arr[arr["avatar"] == avatar]
+            if names is not None:
+                names.update({ch.avatar: ch.name for ch in cap.channels.values()
+                              if ch.avatar is not None and ch.name})
             if len(arr):
                 yield arr
     finally:
@@ -189,13 +193,14 @@ def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int =
     path = Path(capture)
     out = []
     for a in avatars:
-        it = _mcap_batches(path, batch_frames, a, damage)
+        names: dict[int, str] = {}
+        it = _mcap_batches(path, batch_frames, a, damage, names)
         first = next(it)
         rate = infer_rate(first)
         out.append(Source(f"{path} avatar {a}", "records", rate, "recv times" if rate else None,
                           lambda a=a: _mcap_batches(path, batch_frames, a, damage),
                           first=first,
-                          rest=it))
+                          rest=it, info={"avatar_name": names.get(a, "")}))
     return out
 
 
@@ -280,11 +285,13 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
         def opener() -> Iterator[np.ndarray]:
             return read_csv(path, batch_size=batch_frames, allow_torn_tail=True)
     else:
+        names: dict[int, str] = {}
 
         def opener() -> Iterator[np.ndarray]:
             return _mcap_batches(path, batch_frames, damage=damage)
 
-    it = opener()
+    it = opener() if kind == "csv" else _mcap_batches(path, batch_frames, damage=damage,
+                                                       names=names)
     first = None
     for batch in it:
         batch = as_frames(batch)
@@ -298,8 +305,11 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
         from ..capture.csv_info import rate_from_name
 
         rate, origin = rate_from_name(path), "file name"
-    return Source(str(path), "records", rate, origin if rate else None, opener,
-                  first=first, rest=it)
+    src = Source(str(path), "records", rate, origin if rate else None, opener,
+                 first=first, rest=it)
+    if kind == "mcap":  # the recorded avatar name goes out again (unless one is given)
+        src.info["avatar_name"] = names.get(int(first["avatar"][0]), "")
+    return src
 
 
 __all__ = ["BATCH_FRAMES", "DEFAULT_RATE_HZ", "CaptureError", "Source", "infer_rate",
