@@ -30,8 +30,11 @@ BATCH_FRAMES = 32
 CHILD_READER = True
 #: Rates this close (relative) to a whole number of Hz are taken as that number.
 _SNAP = 0.005
-#: Frames per span of receive times in ``infer_rate``.
-_SPAN = 4
+#: Longest window of frames in ``infer_rate`` (about 1 s at 240 Hz, 2 s at 125 Hz): longer
+#: than the bursts of a loaded receiver, a quarter of ``RATE_SAMPLE``.
+_SPAN = 256
+#: Frames of an MCAP whose receive times give its rate.
+RATE_SAMPLE = 1024
 
 
 class CaptureError(MocapstreamError, ValueError):
@@ -90,13 +93,19 @@ class Source:
 
 
 def infer_rate(frames: np.ndarray) -> float | None:
-    """Rate from recorded receive times, or None without them: the median receive time per frame
-    step over spans of ``_SPAN`` frames, or, where the frame numbers say nothing (negative, or
-    no step forward: a stream without frame numbers recorded as such), per frame received. A
-    median, so that the odd pause or gap does not move it; spans of a few frames, so that
-    arrival jitter mostly cancels. ``recv_mono_ns``, else ``recv_wall_ns``."""
+    """Rate from recorded receive times, or None without them.
+
+    The median, over windows of ``k`` frames (a quarter of the sample, at most ``_SPAN``), of
+    frame steps per receive time: the steps of the frame numbers, or, where those say nothing
+    (negative, or never a step forward: a stream without frame numbers), one per frame
+    received. Windows, so that jitter and a loaded receiver's bursts (frames stamped together
+    when its loop wakes late) mostly cancel; a median, so that the odd pause or gap does not
+    move it. ``recv_mono_ns``, else ``recv_wall_ns``. Rates within 0.5 % of a whole number of Hz
+    are taken as that number.
+    """
     frames = as_frames(frames)
-    if len(frames) < 2:
+    n = len(frames)
+    if n < 2:
         return None
     for field_name in ("recv_mono_ns", "recv_wall_ns"):
         t = frames[field_name].astype(np.int64)
@@ -104,7 +113,7 @@ def infer_rate(frames: np.ndarray) -> float | None:
             break
     else:
         return None
-    k = min(_SPAN, len(t) - 1)
+    k = max(1, min(_SPAN, (n - 1) // 4))
     fr = frames["frame"].astype(np.int64)
     dt, df = t[k:] - t[:-k], fr[k:] - fr[:-k]
     ok = (dt > 0) & (df > 0)
@@ -119,6 +128,26 @@ def infer_rate(frames: np.ndarray) -> float | None:
     rate = 1e9 / period
     whole = round(rate)
     return float(whole) if whole > 0 and abs(rate - whole) <= _SNAP * whole else rate
+
+
+def _mcap_rate(path: Path, avatar: int | None = None) -> float | None:
+    """``infer_rate`` over the first ``RATE_SAMPLE`` frames of an MCAP (of one avatar)."""
+    got, size = [], 0
+    it = _mcap_batches(path, 4096, avatar)
+    try:
+        for batch in it:
+            got.append(batch)
+            size += len(batch)
+            if size >= RATE_SAMPLE:
+                break
+    finally:
+        it.close()
+    if not got:
+        return None
+    sample = np.concatenate(got)[:RATE_SAMPLE]
+    if avatar is None:
+        sample = sample[sample["avatar"] == sample["avatar"][0]]
+    return infer_rate(sample)
 
 
 def _kind_of(path: Path) -> str:
@@ -196,7 +225,7 @@ def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int =
         names: dict[int, str] = {}
         it = _mcap_batches(path, batch_frames, a, damage, names)
         first = next(it)
-        rate = infer_rate(first)
+        rate = _mcap_rate(path, a)
         out.append(Source(f"{path} avatar {a}", "records", rate, "recv times" if rate else None,
                           lambda a=a: _mcap_batches(path, batch_frames, a, damage),
                           first=first,
@@ -300,7 +329,7 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
             break
     if first is None:
         raise CaptureError(f"{path}: the capture holds no frames")
-    rate, origin = infer_rate(first), "recv times"
+    rate, origin = (infer_rate(first) if kind == "csv" else _mcap_rate(path)), "recv times"
     if rate is None and kind == "csv":
         from ..capture.csv_info import rate_from_name
 
