@@ -28,6 +28,7 @@ def test_info_json_counts_frames_per_avatar(tmp_path, capsys) -> None:
     info = json.loads(capsys.readouterr().out)
     assert info["frames"] == 300
     assert info["per_avatar"] == {"0": 100, "1": 100, "2": 100}
+    assert info["rate_hz"] == {"0": 80.0, "1": 80.0, "2": 80.0}  # each 3 x 4.17 ms
     assert info["closed"] is True
     assert abs(info["duration_s"] - 299 * 4_166_667 / 1e9) < 1e-9
 
@@ -53,3 +54,18 @@ def test_info_on_a_missing_file_is_one_line_and_status_1(tmp_path, capsys) -> No
     assert main(["info", str(tmp_path / "nope.mcap")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nope.mcap" in err[0]
+
+
+def test_info_gives_the_rate_of_a_recording_without_frame_numbers(tmp_path, capsys) -> None:
+    """Frame -1 throughout (a stream without frame indices, recorded before the receiver
+    numbered them): the rate comes from the receive intervals, as replay takes it."""
+    path = tmp_path / "take.mcap"
+    f = _frames(200, avatars=1)
+    f["frame"] = -1
+    f["recv_wall_ns"] = 1_760_000_000_000_000_000 + np.arange(200) * 10_416_667  # 96 Hz
+    with McapWriter(path) as w:
+        w.write(f)
+    assert main(["info", str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["rate_hz"] == {"0": 96.0}
+    assert main(["info", str(path)]) == 0
+    assert "avatar 0   200 frames at 96 Hz (receive times)" in capsys.readouterr().out

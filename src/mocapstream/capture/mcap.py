@@ -831,15 +831,23 @@ def _not_closed(cap: McapCapture, strict: bool) -> None:
 
 def mcap_info(path: str | os.PathLike[str]) -> dict:
     """Frames per avatar, session metadata, closed state and integrity, from one pass over the
-    file. Damaged chunks are skipped and listed under ``damaged`` (nothing raises for them)."""
+    file. Damaged chunks are skipped and listed under ``damaged`` (nothing raises for them).
+    ``rate_hz`` per avatar: what replay takes from the receive times (``replay.sources.
+    infer_rate`` over the avatar's first ``RATE_SAMPLE`` frames), None without them."""
+    from ..replay.sources import RATE_SAMPLE, infer_rate
+
     cap = open_mcap(path)
     frames: dict[int, int] = {}
+    samples: dict[int, list[np.ndarray]] = {}
     first = last = None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", McapNotClosedWarning)
         for batch in cap.batches(4096, skip_damaged=True):
             for a, c in zip(*np.unique(batch["avatar"], return_counts=True), strict=True):
-                frames[int(a)] = frames.get(int(a), 0) + int(c)
+                n = frames.get(int(a), 0)
+                if n < RATE_SAMPLE:
+                    samples.setdefault(int(a), []).append(batch[batch["avatar"] == a])
+                frames[int(a)] = n + int(c)
             walls = batch["recv_wall_ns"]
             if first is None:
                 first = int(walls[0])
@@ -848,6 +856,9 @@ def mcap_info(path: str | os.PathLike[str]) -> dict:
         "path": str(cap.path),
         "frames": sum(frames.values()),
         "per_avatar": {str(a): n for a, n in sorted(frames.items())},
+        "rate_hz": {
+            str(a): infer_rate(np.concatenate(samples[a])[:RATE_SAMPLE]) for a in sorted(samples)
+        },
         "channels": {c.topic: c.messages for c in cap.channels.values()},
         "closed": cap.closed,
         "session": cap.session,

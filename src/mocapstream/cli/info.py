@@ -79,7 +79,9 @@ def _run_mcap(args: argparse.Namespace) -> int:
         return 1 if damaged else 0
     lines = [info["path"], f"  {'frames':<10} {info['frames']}"]
     for avatar, n in info["per_avatar"].items():
-        lines.append(f"  {'avatar ' + avatar:<10} {n} frames")
+        rate = info.get("rate_hz", {}).get(avatar)
+        at = f" at {rate:.6g} Hz (receive times)" if rate else ""
+        lines.append(f"  {'avatar ' + avatar:<10} {n} frames{at}")
     if info["duration_s"] is not None:
         lines.append(f"  {'duration':<10} {info['duration_s']:.3f} s (receive times)")
     for key, value in sorted((info["session"] or {}).items()):
