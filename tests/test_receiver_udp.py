@@ -507,10 +507,9 @@ async def test_avatar_names_are_kept_for_every_avatar_and_followed(shape: str) -
             tx.send(*enc(a0[3:], "Alice 2"), *enc(a1[3:], "Bob"))
             await rx.wait_for_frames(12, timeout=5)
         streams = rx.stats()["streams"]
-        renames = rx.stream(0).renames, rx.stream(1).renames
-    assert first == {0: "Alice", 1: "Bob"}
-    assert (streams[0]["name"], streams[1]["name"]) == ("Alice 2", "Bob")
-    assert renames == (1, 0)
+        assert first == {0: "Alice", 1: "Bob"}
+        assert (streams[0]["name"], streams[1]["name"]) == ("Alice 2", "Bob")
+        assert (rx.stream(0).renames, rx.stream(1).renames) == (1, 0)
 
 
 async def test_bvh_avatar_names_are_kept_for_the_preallocated_avatar() -> None:
