@@ -131,9 +131,10 @@ def infer_rate(frames: np.ndarray) -> float | None:
 
 
 def _mcap_rate(path: Path, avatar: int | None = None) -> float | None:
-    """``infer_rate`` over the first ``RATE_SAMPLE`` frames of an MCAP (of one avatar)."""
+    """``infer_rate`` over the first ``RATE_SAMPLE`` frames of an MCAP (of one avatar). Damaged
+    chunks are left out of the sample: the replay's own read reports them (or skips them)."""
     got, size = [], 0
-    it = _mcap_batches(path, 4096, avatar)
+    it = _mcap_batches(path, 4096, avatar, damage={})
     try:
         for batch in it:
             got.append(batch)
