@@ -121,7 +121,9 @@ def _run_mcap(args: argparse.Namespace) -> int:
         return 1 if damaged else 0
     lines = [info["path"], f"  {'frames':<10} {info['frames']}"]
     for avatar, n in info["per_avatar"].items():
-        lines.append(f"  {'avatar ' + avatar:<10} {n} frames")
+        rate = info.get("rate_hz", {}).get(avatar)
+        at = f" at {rate:.6g} Hz (receive times)" if rate else ""
+        lines.append(f"  {'avatar ' + avatar:<10} {n} frames{at}")
     if info["duration_s"] is not None:
         lines.append(f"  {'duration':<10} {info['duration_s']:.3f} s (receive times)")
     if _positions(info):
@@ -202,7 +204,8 @@ def format_info(info: dict[str, Any]) -> str:
     else:
         row("gaps", "none")
     if info["out_of_order"]:
-        row("order", f"{info['out_of_order']} steps back or repeated frame numbers")
+        row("order", f"{info.get('reordered', 0)} late (reordered), "
+            f"{info.get('duplicates', 0)} duplicated, {info.get('restarts', 0)} restarts")
     if info["lost_percent_all"] is None:
         row("Lost", "unknown in every frame (empty Lost fields)")
         return "\n".join(lines)

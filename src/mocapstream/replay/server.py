@@ -14,12 +14,14 @@ Three parts, so that reading a file rarely delays a send and no client can stall
   whole packets, so its byte stream stays well framed), and a client that stays full for
   ``tcp_stall_s`` is disconnected. The others are unaffected.
 
-Frame numbers on the wire are the capture's own. With ``loop`` they keep increasing across
-loops by default (``loop_frames="continue"``): a receiver sees one unbroken stream, as from a
-live suit. ``loop_frames="restart"`` sends each loop with the capture's numbers again, as a
-playback that repeats its take would (Axis Studio's Edit-mode Repeat plays the take's frames
-again); a receiver then counts one restart per loop. With ``restart_every`` as well, such a loop
-restarts the counter at 0 like every other restart, so the numbers never jump forward at a loop.
+Frame numbers on the wire are the capture's own; records without any (a negative ``frame``: a stream
+without frame indices recorded before the receiver numbered them) are numbered by their position in
+the capture, so a replayed stream is always numbered. With ``loop`` they keep increasing across
+loops by default (``loop_frames="continue"``): a receiver sees one unbroken stream, as from a live
+suit. ``loop_frames="restart"`` sends each loop with the capture's numbers again, as a playback that
+repeats its take would (Axis Studio's Edit-mode Repeat plays the take's frames again); a receiver
+then counts one restart per loop. With ``restart_every`` as well, such a loop restarts the counter
+at 0 like every other restart, so the numbers never jump forward at a loop.
 ``summary()["expected"]`` is what a receiver counts under docs/RECEIVER.md's rule.
 """
 
@@ -40,6 +42,7 @@ import numpy as np
 
 from ..codecs.bvh import _check_order
 from ..errors import MocapstreamError
+from ..framenumbers import OrderNumbers
 from ..skeleton import Skeleton, for_format
 from ..skeleton import get as get_skeleton
 from .faults import EXPECTED_KINDS, FAULT_KINDS, FaultConfig, FaultInjector, FrameNumbering
@@ -236,7 +239,9 @@ class ReplayServer:
     ``udp`` defaults to 127.0.0.1:7012 (Axis Studio's broadcast port) unless ``tcp_listen`` is
     given. ``fps`` overrides the capture's rate (from recorded receive times, a BVH file's Frame
     Time, or a rate in a CSV's file name such as ``walk-60hz.csv.gz``; else 60 Hz, with a note:
-    ``summary()["rate_origin"]`` says which). ``start`` is the
+    ``summary()["rate_origin"]`` says which; receive times give the rate of a stream recorded
+    without frame numbers too, see ``sources.infer_rate``). ``avatar_names`` per capture
+    (default: an MCAP's recorded name, else none). ``start`` is the
     first frame number to send (BVH files: frame position), ``frames`` how many frames per
     performer, ``duration`` seconds of schedule. ``wait_for_clients`` holds the start until that
     many TCP clients are connected (tests, and scripts that must not miss the start).
@@ -472,8 +477,9 @@ class ReplayServer:
                 )
         self._packetizers = [
             Packetizer(self.format, skeleton=self.skeleton, rotation_order=self.rotation_order,
-                       avatar_name=self.avatar_names[k] if k < len(self.avatar_names) else "")
-            for k in range(len(self.sources))
+                       avatar_name=self.avatar_names[k] if k < len(self.avatar_names)
+                       else src.info.get("avatar_name", ""))
+            for k, src in enumerate(self.sources)
         ]
         # Encode one frame of each capture now: an encoder that rejects the data fails here.
         for k, src in enumerate(self.sources):
@@ -644,10 +650,12 @@ class ReplayServer:
             first = last = None
             pose_pos = src.take_skipped()
             pos = pose_pos
+            order = OrderNumbers()  # records without frame numbers: numbered by position
             for batch in src.batches():
                 if self._stop.is_set():
                     return
                 if src.kind == "records":
+                    batch = order.fill(batch)
                     n_read = len(batch)
                     batch = self._at_start(rule, batch, pos)
                     pos += n_read

@@ -30,6 +30,11 @@ BATCH_FRAMES = 32
 CHILD_READER = True
 #: Rates this close (relative) to a whole number of Hz are taken as that number.
 _SNAP = 0.005
+#: Longest window of frames in ``infer_rate`` (about 1 s at 240 Hz, 2 s at 125 Hz): longer
+#: than the bursts of a loaded receiver, a quarter of ``RATE_SAMPLE``.
+_SPAN = 256
+#: Frames of an MCAP whose receive times give its rate.
+RATE_SAMPLE = 1024
 
 
 class CaptureError(MocapstreamError, ValueError):
@@ -96,24 +101,62 @@ class Source:
 
 
 def infer_rate(frames: np.ndarray) -> float | None:
-    """Rate from recorded receive times (median interval per frame step), or None without them."""
+    """Rate from recorded receive times, or None without them.
+
+    The median, over windows of ``k`` frames (a quarter of the sample, at most ``_SPAN``), of
+    frame steps per receive time: the steps of the frame numbers, or, where those say nothing
+    (negative, or never a step forward: a stream without frame numbers), one per frame
+    received. Windows, so that jitter and a loaded receiver's bursts (frames stamped together
+    when its loop wakes late) mostly cancel; a median, so that the odd pause or gap does not
+    move it. ``recv_mono_ns``, else ``recv_wall_ns``. Rates within 0.5 % of a whole number of Hz
+    are taken as that number.
+    """
     frames = as_frames(frames)
-    if len(frames) < 2:
+    n = len(frames)
+    if n < 2:
         return None
-    t = frames["recv_mono_ns"].astype(np.int64)
-    if t.size == 0 or (t == 0).any():
+    for field_name in ("recv_mono_ns", "recv_wall_ns"):
+        t = frames[field_name].astype(np.int64)
+        if not (t == 0).any():
+            break
+    else:
         return None
-    dt = np.diff(t)
-    df = np.diff(frames["frame"].astype(np.int64))
+    k = max(1, min(_SPAN, (n - 1) // 4))
+    fr = frames["frame"].astype(np.int64)
+    dt, df = t[k:] - t[:-k], fr[k:] - fr[:-k]
     ok = (dt > 0) & (df > 0)
-    if not ok.any():
+    if ok.any() and not (fr < 0).any():
+        period = float(np.median(dt[ok] / df[ok]))
+    elif (dt > 0).any():  # frame numbers say nothing: one frame per arrival
+        period = float(np.median(dt[dt > 0])) / k
+    else:
         return None
-    period = float(np.median(dt[ok] / df[ok]))
     if period <= 0:
         return None
     rate = 1e9 / period
     whole = round(rate)
     return float(whole) if whole > 0 and abs(rate - whole) <= _SNAP * whole else rate
+
+
+def _mcap_rate(path: Path, avatar: int | None = None) -> float | None:
+    """``infer_rate`` over the first ``RATE_SAMPLE`` frames of an MCAP (of one avatar). Damaged
+    chunks are left out of the sample: the replay's own read reports them (or skips them)."""
+    got, size = [], 0
+    it = _mcap_batches(path, 4096, avatar, damage={})
+    try:
+        for batch in it:
+            got.append(batch)
+            size += len(batch)
+            if size >= RATE_SAMPLE:
+                break
+    finally:
+        it.close()
+    if not got:
+        return None
+    sample = np.concatenate(got)[:RATE_SAMPLE]
+    if avatar is None:
+        sample = sample[sample["avatar"] == sample["avatar"][0]]
+    return infer_rate(sample)
 
 
 def _kind_of(path: Path) -> str:
@@ -133,9 +176,10 @@ def _array_batches(frames: np.ndarray, size: int) -> Iterator[np.ndarray]:
 
 
 def _mcap_batches(path: Path, size: int, avatar: int | None = None,
-                  damage: dict | None = None) -> Iterator[np.ndarray]:
+                  damage: dict | None = None, names: dict | None = None) -> Iterator[np.ndarray]:
     """An MCAP capture's frames. A damaged chunk raises ``McapFormatError``; given a ``damage``
-    dict, damaged chunks are skipped instead and recorded there by (path, offset)."""
+    dict, damaged chunks are skipped instead and recorded there by (path, offset). ``names``
+    gets the avatar names of the channels read so far."""
     from ..capture.mcap import open_mcap
 
     cap = open_mcap(path)
@@ -144,6 +188,9 @@ def _mcap_batches(path: Path, size: int, avatar: int | None = None,
             arr = as_frames(np.asarray(item))
             if avatar is not None:
                 arr = arr[arr["avatar"] == avatar]
+            if names is not None:
+                names.update({ch.avatar: ch.name for ch in cap.channels.values()
+                              if ch.avatar is not None and ch.name})
             if len(arr):
                 yield arr
     finally:
@@ -190,13 +237,15 @@ def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int =
     path = Path(capture)
     out = []
     for a in avatars:
-        it = _mcap_batches(path, batch_frames, a, damage)
+        names: dict[int, str] = {}
+        it = _mcap_batches(path, batch_frames, a, damage, names)
         first = next(it)
-        rate = infer_rate(first)
+        rate = _mcap_rate(path, a)
         out.append(Source(f"{path} avatar {a}", "records", rate, "recv times" if rate else None,
                           lambda a=a: _mcap_batches(path, batch_frames, a, damage),
                           first=first,
-                          rest=it, path=path, avatar=a))
+                          rest=it, path=path, avatar=a,
+                          info={"avatar_name": names.get(a, "")}))
     return out
 
 
@@ -284,11 +333,13 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
         def opener() -> Iterator[np.ndarray]:
             return read_csv(path, batch_size=batch_frames, allow_torn_tail=True)
     else:
+        names: dict[int, str] = {}
 
         def opener() -> Iterator[np.ndarray]:
             return _mcap_batches(path, batch_frames, damage=damage)
 
-    it = opener()
+    it = opener() if kind == "csv" else _mcap_batches(path, batch_frames, damage=damage,
+                                                       names=names)
     first = None
     for batch in it:
         batch = as_frames(batch)
@@ -297,13 +348,16 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
             break
     if first is None:
         raise CaptureError(f"{path}: the capture holds no frames")
-    rate, origin = infer_rate(first), "recv times"
+    rate, origin = (infer_rate(first) if kind == "csv" else _mcap_rate(path)), "recv times"
     if rate is None and kind == "csv":
         from ..capture.csv_info import rate_from_name
 
         rate, origin = rate_from_name(path), "file name"
-    return Source(str(path), "records", rate, origin if rate else None, opener,
-                  first=first, rest=it, path=path)
+    src = Source(str(path), "records", rate, origin if rate else None, opener,
+                 first=first, rest=it, path=path)
+    if kind == "mcap":  # the recorded avatar name goes out again (unless one is given)
+        src.info["avatar_name"] = names.get(int(first["avatar"][0]), "")
+    return src
 
 
 def count_frames(src: Source) -> int | None:
