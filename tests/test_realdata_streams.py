@@ -6,8 +6,9 @@ wire), no duplicate or gap is counted, and the take's rate (125 Hz) is kept.
 The first replay runs at the take's own rate (about 17 s, both formats at once): the rate of the
 recordings comes from their receive times. The recordings replay as Calc: records of a BVH stream
 without displacement hold no joint position but the root's, which neither the BVH encoders nor a
-Calc field mask take yet (the NaN-positions work, elsewhere). The skeleton is given explicitly
-(``LEGACY``) on every hop; which skeleton a format chooses by default is decided elsewhere.
+Calc field mask take yet. The live BVH hop relies on the defaults: Axis Neuron's formats choose
+the legacy skeleton by themselves (``skeleton.for_format``); the Calc hop, whose default is Axis
+Studio's, is given the recording's (``LEGACY``).
 """
 
 from __future__ import annotations
@@ -41,16 +42,17 @@ def _out(tmp: Path, fmt: str, ext: str) -> Path:
 async def _record_take(take: Path, fmt: str, tmp: Path) -> tuple[dict, dict]:
     """Replay the take live as ``fmt`` into a receiver that records it to every format."""
     outs = {ext: _out(tmp, fmt, ext) for ext in EXTS}
-    async with Receiver(udp=LOCAL, format=fmt, skeleton=LEGACY, capacity=4096) as rx:
+    async with Receiver(udp=LOCAL, format=fmt, capacity=4096) as rx:  # the format's skeleton
+        assert rx.stats()["receiver"]["skeleton"] == LEGACY.name
         tasks = []
         for path in outs.values():
             sub = FrameRecords(rx.subscribe("block"), skeleton=LEGACY)
             sink = open_sink(path, names=lambda rx=rx: source_names(rx.stats()),
                              skeleton=LEGACY)
             tasks.append(asyncio.create_task(record(sub, sink, frames=N, flush_interval=0.5)))
-        async with ReplayServer(take, udp=rx.bound_address, format=fmt,
-                                skeleton=LEGACY) as srv:
+        async with ReplayServer(take, udp=rx.bound_address, format=fmt) as srv:
             sent = await srv.wait_done(120)
+            assert [a["skeleton"] for a in srv.sent_as()] == [LEGACY.name]
         summaries = await asyncio.wait_for(asyncio.gather(*tasks), 60)
         stream = rx.stats()["streams"][0]
     assert sent["frames_sent"] == N and sent["rate_hz"] == 125.0
