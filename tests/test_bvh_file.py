@@ -12,7 +12,9 @@ from mocapstream.capture.bvh_file import BvhFormatError, read_bvh
 from mocapstream.codecs import bvh, bvh_string
 from mocapstream.skeleton import AXIS_STUDIO, LEGACY, Skeleton
 
-REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
+from .conftest import SHARED
+
+REALDATA = SHARED / "realdata"
 TAKE = REALDATA / "axis-neuron-legacy-take.bvh.gz"
 needs_take = pytest.mark.skipif(not TAKE.exists(), reason=f"real take not found at {TAKE}")
 

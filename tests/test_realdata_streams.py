@@ -46,7 +46,8 @@ async def _record_take(take: Path, fmt: str, tmp: Path) -> tuple[dict, dict]:
         assert rx.stats()["receiver"]["skeleton"] == LEGACY.name
         tasks = []
         for path in outs.values():
-            sub = FrameRecords(rx.subscribe("block"), skeleton=LEGACY)
+            sub = FrameRecords(rx.subscribe("block"))  # the receiver's skeleton
+            assert sub.skeleton is LEGACY
             sink = open_sink(path, names=lambda rx=rx: source_names(rx.stats()),
                              skeleton=LEGACY)
             tasks.append(asyncio.create_task(record(sub, sink, frames=N, flush_interval=0.5)))

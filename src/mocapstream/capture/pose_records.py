@@ -20,12 +20,22 @@ from ..skeleton import Skeleton
 
 class FrameRecords:
     """Wraps a subscription (``await read(n, timeout)``) so that it always returns
-    ``FRAME_DTYPE``: pose batches of a BVH receiver are converted, records pass through."""
+    ``FRAME_DTYPE``: pose batches of a BVH receiver are converted, records pass through.
+
+    ``skeleton`` None (the default) is the receiver's own (a ``Receiver`` subscription's, which
+    follows its format: ``skeleton.for_format``), else Axis Studio's."""
 
     def __init__(
-        self, source: Any, *, skeleton: Skeleton | str = "axis-studio", rotation_order: str = "YXZ"
+        self,
+        source: Any,
+        *,
+        skeleton: Skeleton | str | None = None,
+        rotation_order: str = "YXZ",
     ) -> None:
         self.source = source
+        if skeleton is None:
+            rx = getattr(source, "_rx", None)
+            skeleton = getattr(rx, "skeleton", None) or "axis-studio"
         self.skeleton = skeleton
         self.rotation_order = rotation_order
 
