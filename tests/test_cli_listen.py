@@ -74,20 +74,22 @@ def test_ctrl_c_ends_cleanly_with_a_summary() -> None:
 
 
 @pytest.mark.parametrize(
-    "args, message",
+    "args, message, status",
     [
-        (["--udp", "no-port"], "bad --udp address 'no-port'"),
-        (["--udp", "127.0.0.1:70000"], "port must be a number"),
-        (["--udp", "10.255.255.1:7012"], "cannot listen on UDP 10.255.255.1:7012"),
-        (["--tcp", "[::1"], "bad --tcp address"),
+        (["--udp", "no-port"], "bad --udp address 'no-port'", 2),
+        (["--udp", "127.0.0.1:70000"], "port must be a number", 2),
+        (["--udp", "10.255.255.1:7012"], "cannot listen on UDP 10.255.255.1:7012", 1),
+        (["--tcp", "[::1"], "bad --tcp address", 2),
     ],
 )
-def test_bad_address_is_one_clear_line_and_exit_2(args: list[str], message: str) -> None:
+def test_bad_address_is_one_clear_line_and_the_documented_status(
+    args: list[str], message: str, status: int
+) -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "mocapstream", "listen", *args],
         capture_output=True, text=True, env=ENV, timeout=30,
     )
-    assert proc.returncode == 2
+    assert proc.returncode == status
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], proc.stderr
 

@@ -351,7 +351,7 @@ def test_record_reports_an_address_in_use(tmp_path) -> None:
             text=True,
             timeout=30,
         )
-    assert r.returncode == 2 and "cannot receive" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 1 and "cannot receive" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "x.mcap").exists()  # no empty capture left in the way
 
 

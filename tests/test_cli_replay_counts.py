@@ -145,4 +145,4 @@ def test_restart_every_1_is_refused_with_the_reason() -> None:
     r = subprocess.run(replay_args(9, "--frames", "5", "--restart-every", "1"),
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
-    assert "restart_every must be at least 2" in r.stderr and "duplicates" in r.stderr
+    assert "--restart-every must be at least 2" in r.stderr and "duplicates" in r.stderr

@@ -146,11 +146,11 @@ def test_convert_that_fails_leaves_no_output_and_keeps_the_old_one(tmp_path) -> 
         old = tmp_path / out
         old.write_bytes(b"previous conversion")
         r = run("convert", str(src), str(old), "--overwrite")
-        assert r.returncode == 2 and "line 2501" in r.stderr and "Traceback" not in r.stderr
+        assert r.returncode == 1 and "line 2501" in r.stderr and "Traceback" not in r.stderr
         assert old.read_bytes() == b"previous conversion"
         old.unlink()
         r = run("convert", str(src), str(old))
-        assert r.returncode == 2 and not old.exists()
+        assert r.returncode == 1 and not old.exists()
         assert leftovers(tmp_path) == []
     src.write_bytes(b"\n".join([*lines[:2500], b""]))  # mended: the retry needs no --overwrite
     r = run("convert", str(src), str(tmp_path / "out.mcap"))
@@ -219,9 +219,12 @@ def test_convert_interrupted_leaves_no_output(tmp_path, out, sig) -> None:
 def test_convert_output_errors_name_the_output(tmp_path) -> None:
     src = tmp_path / "in.csv"
     capture_csv(src, 10)
-    for dst in (tmp_path / "no" / "out.mcap", tmp_path, read_only_dir() / "out.csv"):
+    # a directory that is not there or not writable: a failure (1); a directory as OUT, which
+    # has no extension: a usage error (2)
+    for dst, status in ((tmp_path / "no" / "out.mcap", 1), (tmp_path, 2),
+                        (read_only_dir() / "out.csv", 1)):
         r = run("convert", str(src), str(dst) if dst != tmp_path else f"{dst}/")
-        assert r.returncode == 2 and "Traceback" not in r.stderr
+        assert r.returncode == status and "Traceback" not in r.stderr
         assert str(dst) in r.stderr and str(src) not in r.stderr.replace(str(dst), "")
 
 
@@ -251,7 +254,7 @@ def test_record_overwrite_keeps_the_old_file_when_the_source_fails(tmp_path) -> 
             old = tmp_path / name
             old.write_bytes(b"yesterday's take")
             r = run("record", "--udp", f"127.0.0.1:{port}", "--out", str(old), "--overwrite")
-            assert r.returncode == 2 and "cannot receive" in r.stderr, r.stderr
+            assert r.returncode == 1 and "cannot receive" in r.stderr, r.stderr
             assert old.read_bytes() == b"yesterday's take"
     assert leftovers(tmp_path) == []
 
@@ -260,10 +263,11 @@ def test_record_output_errors_come_first_and_name_the_output(tmp_path) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
         busy.bind(("127.0.0.1", 0))  # the source would fail too: the output is said first
         port = busy.getsockname()[1]
-        for out in (tmp_path / "no" / "take.csv", tmp_path, read_only_dir() / "take.mcap"):
+        for out, status in ((tmp_path / "no" / "take.csv", 1), (tmp_path, 2),
+                            (read_only_dir() / "take.mcap", 1)):
             r = run("record", "--udp", f"127.0.0.1:{port}", "--out", str(out))
-            assert r.returncode == 2 and "Traceback" not in r.stderr
-            assert r.stderr.startswith(f"mocapstream record: {out}"), r.stderr
+            assert r.returncode == status and "Traceback" not in r.stderr
+            assert str(out) in r.stderr.splitlines()[0], r.stderr
             assert "cannot receive" not in r.stderr
 
 

@@ -1,8 +1,14 @@
 """The ``mocapstream`` command. Each subcommand lives in its own module of this package.
 
-A module ``mocapstream.cli.<name>`` defines ``HELP`` (one line), ``add_arguments(parser)`` and
-``run(args) -> int``. ``--help`` imports every command module, so keep their module-level imports
-light and import heavy machinery inside ``run``.
+A module ``mocapstream.cli.<name>`` defines ``HELP`` (one line), ``add_arguments(parser)``,
+``run(args) -> int`` and ``LIVE`` (True for a command that runs until stopped: Ctrl-C or SIGTERM
+ends it with success; False for finite work: Ctrl-C is status 130). ``--help`` imports every
+command module, so keep their module-level imports light and import heavy machinery inside
+``run``.
+
+Errors follow ``mocapstream.cli.contract``: a command raises (``UsageError``, ``Failure``, a
+library error, an ``OSError``), and ``main`` alone turns it into one line on stderr and the
+exit status of ``contract.EXIT_STATUSES``.
 """
 
 from __future__ import annotations
@@ -41,7 +47,9 @@ def _available() -> dict[str, object]:
 def build_parser() -> argparse.ArgumentParser:
     from mocapstream import __version__
 
-    parser = argparse.ArgumentParser(
+    from .contract import ArgumentParser
+
+    parser = ArgumentParser(
         prog="mocapstream",
         description="Receive, record and replay Noitom Perception Neuron motion-capture streams.",
     )
@@ -51,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
         # argparse %-formats help strings: a literal "%" in a HELP line must be doubled.
         p = sub.add_parser(command, help=module.HELP.replace("%", "%%"), description=module.HELP)
         module.add_arguments(p)
-        p.set_defaults(_run=module.run)
+        p.set_defaults(_run=module.run, _command=command, _live=getattr(module, "LIVE", False))
     return parser
 
 
@@ -73,18 +81,37 @@ def _log_off_the_loop() -> Any:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from .contract import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, describe
+
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version (0) or a usage error (2, its line written)
+        return int(exc.code or 0) if not isinstance(exc.code, str) else EXIT_USAGE
     if getattr(args, "_run", None) is None:
         parser.print_help(sys.stderr)
-        return 2
+        return EXIT_USAGE
     handler = _log_off_the_loop()
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
-        return 130
+        return EXIT_OK if args._live else EXIT_INTERRUPTED
     except BrokenPipeError:
-        return 0
+        return EXIT_OK
+    except Exception as exc:
+        known = describe(exc)
+        if known is None:
+            raise  # a bug: its traceback helps more than any sentence
+        status, message = known
+        handler.writer.close(timeout=2.0)  # the library's warnings first, then the error
+        _error_line(f"mocapstream {args._command}: {message}")
+        return status
     finally:
         logging.getLogger("mocapstream").removeHandler(handler)
         handler.writer.close(timeout=2.0)  # what is still queued, if stderr takes it
+
+
+def _error_line(text: str) -> None:
+    from mocapstream.live.line_writer import write_bounded
+
+    write_bounded(sys.stderr, text + "\n", timeout=2.0)

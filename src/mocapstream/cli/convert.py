@@ -21,6 +21,8 @@ import numpy as np
 
 HELP = "Convert a capture between MCAP and CSV (.csv, .csv.gz), with a progress bar."
 
+LIVE = False  # finite work: Ctrl-C leaves no output and is status 130
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", help="capture to read: .mcap, .csv or .csv.gz")
@@ -31,10 +33,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="show the progress bar even when stderr is not a terminal",
     )
-    parser.add_argument("--avatar", type=int, metavar="N", help="avatar index for CSV input")
+    from .contract import non_negative_int, positive_float
+
+    parser.add_argument("--avatar", type=non_negative_int, metavar="N",
+                        help="avatar index for CSV input")
     parser.add_argument(
         "--rate",
-        type=float,
+        type=positive_float,
         default=60.0,
         metavar="HZ",
         help="MCAP log-time spacing for frames without receive times (default 60)",
@@ -222,6 +227,13 @@ def run(args: argparse.Namespace) -> int:
     from mocapstream.capture.mcap import McapNotClosedWarning
     from mocapstream.errors import MocapstreamError
 
+    from .contract import UsageError, check_readable
+
+    check_readable(args.input)  # a missing input is said as such, not by its extension
+    try:
+        _kind(args.input)
+    except ValueError as exc:
+        raise UsageError(str(exc).replace("output format", "input format")) from None
     enabled = args.progress or sys.stderr.isatty()
     bar = Progress(None, sys.stderr, enabled)
     previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM cleans up as Ctrl-C does
@@ -247,9 +259,15 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError, MocapstreamError) as exc:
         if bar.done:
             bar.close()
-        hint = "; --skip-damaged skips it" if getattr(exc, "offset", None) is not None else ""
-        print(f"mocapstream convert: {exc}{hint}", file=sys.stderr)
-        return 2
+        from .contract import CliError, Failure, UsageError
+
+        if isinstance(exc, ValueError) and not isinstance(exc, MocapstreamError):
+            raise UsageError(str(exc)) from None  # an unknown extension, IN and OUT the same
+        if getattr(exc, "offset", None) is not None:
+            raise Failure(str(exc), "--skip-damaged skips it") from None
+        if isinstance(exc, (OSError, CliError)):
+            raise
+        raise Failure(str(exc)) from None
     finally:
         signal.signal(signal.SIGTERM, previous)
     bar.close()

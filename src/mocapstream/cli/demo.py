@@ -16,24 +16,24 @@ HELP = "Replay the bundled capture to a receiver on loopback and show it live, t
 
 DEFAULT_FIXTURE = "walk-60hz.csv.gz"
 
+LIVE = True  # Ctrl-C ends the stream early; the summary still counts what was sent
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seconds", type=float, default=5.0, metavar="S",
+    from ..codecs import FORMATS
+    from .contract import positive_float
+
+    parser.add_argument("--seconds", type=positive_float, default=5.0, metavar="S",
                         help="how long to stream (default 5; Ctrl-C stops earlier)")
-    parser.add_argument("--format", default="calc",
+    parser.add_argument("--format", default="calc", choices=list(FORMATS),
                         help="wire format: calc (default), calc-legacy, bvh, bvh-legacy, "
                         "bvh-string")
     parser.add_argument("--capture", default=None, metavar="PATH",
                         help=f"stream this capture instead of the bundled {DEFAULT_FIXTURE}")
-    parser.add_argument("--interval", type=float, default=1.0, metavar="S",
+    parser.add_argument("--interval", type=positive_float, default=1.0, metavar="S",
                         help="live view refresh (default 1 s)")
     parser.add_argument("--json", action="store_true",
                         help="no live view; print the summary as one JSON object")
-
-
-def _fail(message: str) -> int:
-    print(f"mocapstream demo: {message}", file=sys.stderr)
-    return 2
 
 
 def summarize(replay: dict, stats: dict, skeleton_names: tuple[str, ...]) -> dict:
@@ -115,15 +115,14 @@ async def _main(args: argparse.Namespace) -> int:
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, stop.set)
     view = None if args.json else LiveView(title="mocapstream demo")
-    try:
-        rx = Receiver(udp=("127.0.0.1", 0), format=args.format, capacity=8192)
-    except ValueError as exc:
-        return _fail(str(exc))
+    from .contract import Failure
+
+    rx = Receiver(udp=("127.0.0.1", 0), format=args.format, capacity=8192)
     try:
         await rx.start()
     except OSError as exc:
         await rx.close()
-        return _fail(f"cannot listen on UDP 127.0.0.1: {exc.strerror or exc}")
+        raise Failure(f"cannot listen on UDP 127.0.0.1: {exc.strerror or exc}") from None
     rx.on_frame(lambda frames: None)  # delivery latency is measured at the callback
     try:
         server = ReplayServer(capture, udp=rx.bound_address, format=args.format, loop=True,
@@ -148,8 +147,10 @@ async def _main(args: argparse.Namespace) -> int:
         with contextlib.suppress(TimeoutError):
             await rx.wait_for_frames(replay["frames_sent"], timeout=2.0)
         stats = rx.stats()
-    except (MocapstreamError, ValueError, OSError) as exc:
-        return _fail(str(exc))
+    except ValueError as exc:  # the capture cannot go out in --format (a CaptureError is one)
+        if isinstance(exc, MocapstreamError):
+            raise
+        raise Failure(str(exc)) from None
     finally:
         host, port = rx.bound_address or ("127.0.0.1", 0)
         await rx.close()
@@ -170,8 +171,4 @@ async def _main(args: argparse.Namespace) -> int:
 def run(args: argparse.Namespace) -> int:
     import asyncio
 
-    if not args.seconds > 0:
-        return _fail("--seconds must be positive")
-    if not args.interval > 0:
-        return _fail("--interval must be positive")
     return asyncio.run(_main(args))

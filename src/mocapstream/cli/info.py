@@ -12,13 +12,17 @@ from typing import Any
 
 HELP = "Summarise a capture (.csv, .csv.gz, .mcap): frames, rate, duration, gaps, Lost per segment"
 
+LIVE = False  # finite work: Ctrl-C is "interrupted" (130)
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("path", metavar="PATH", help="capture (.csv, .csv.gz or .mcap)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    from .contract import positive_float
+
     parser.add_argument(
         "--rate",
-        type=float,
+        type=positive_float,
         metavar="HZ",
         default=None,
         help="frame rate of the capture (the CSV does not store one; default: a rate written "
@@ -34,21 +38,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..capture.csv_info import csv_info
-    from ..errors import CsvFormatError
+    from .contract import Failure
 
-    if args.rate is not None and not args.rate > 0:
-        print("mocapstream info: --rate must be > 0", file=sys.stderr)
-        return 2
     if _is_mcap(args.path):
         return _run_mcap(args)
     try:
         info = csv_info(args.path, rate_hz=args.rate, skeleton=args.skeleton)
-    except CsvFormatError as exc:
-        print(f"mocapstream info: {exc}", file=sys.stderr)
-        return 1
-    except OSError as exc:
-        print(f"mocapstream info: {args.path}: {exc.strerror or exc}", file=sys.stderr)
-        return 1
+    except OSError as exc:  # the contract's line, naming the file
+        from .contract import describe
+
+        raise Failure(f"{args.path}: {describe(exc)[1].removeprefix(f'{args.path}: ')}") from None
     if args.json:
         print(json.dumps(info))
     else:
@@ -67,12 +66,12 @@ def _is_mcap(path: str) -> bool:
 
 def _run_mcap(args: argparse.Namespace) -> int:
     from ..capture.mcap import McapFormatError, mcap_info
+    from .contract import Failure
 
     try:
         info = mcap_info(args.path)
     except (McapFormatError, OSError) as exc:
-        print(f"mocapstream info: {args.path}: {exc}", file=sys.stderr)
-        return 1
+        raise Failure(f"{args.path}: {exc}") from None
     damaged = info["damaged"]
     if args.json:
         print(json.dumps(info, default=str))

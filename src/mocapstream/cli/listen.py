@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 HELP = "Receive a live stream (UDP or TCP) and show per-avatar rate, gaps, Lost % and latency."
 
 DEFAULT_UDP = "0.0.0.0:7012"
 
+LIVE = True  # runs until stopped: Ctrl-C is a normal end
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..codecs import FORMATS
+    from .contract import positive_float, positive_int
 
     src = parser.add_mutually_exclusive_group()
     src.add_argument(
@@ -31,28 +33,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Euler order of a BVH broadcast (default YXZ)")
     parser.add_argument("--json", action="store_true",
                         help="print one JSON stats line per interval instead of the view")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
-    parser.add_argument("--interval", type=float, default=1.0, metavar="S",
+    parser.add_argument("--duration", type=positive_float, metavar="S",
+                        help="stop after S seconds")
+    parser.add_argument("--frames", type=positive_int, metavar="N", help="stop after N frames")
+    parser.add_argument("--interval", type=positive_float, default=1.0, metavar="S",
                         help="refresh interval (default 1 s)")
     parser.add_argument("--source", action="append", metavar="HOST",
                         help="accept UDP datagrams only from this sender (repeatable)")
     parser.add_argument("--multicast-interface", metavar="IF",
                         help="interface for a multicast group (IPv4 address; IPv6 name/index)")
-    parser.add_argument("--capacity", type=int, default=4096,
+    parser.add_argument("--capacity", type=positive_int, default=4096,
                         help="ring frames per avatar (default 4096)")
-    parser.add_argument("--rcvbuf", type=int, default=8 << 20,
+    parser.add_argument("--rcvbuf", type=positive_int, default=8 << 20,
                         help="UDP receive buffer to ask for, bytes (default 8 MiB)")
-    parser.add_argument("--idle-timeout", type=float, default=5.0, metavar="S",
+    parser.add_argument("--idle-timeout", type=positive_float, default=5.0, metavar="S",
                         help="TCP: reconnect after S seconds without data (default 5)")
     from .record import add_max_avatars_argument
 
     add_max_avatars_argument(parser)
-
-
-def _fail(message: str) -> int:
-    print(f"mocapstream listen: {message}", file=sys.stderr)
-    return 2
 
 
 async def _main(args: argparse.Namespace, udp, tcp) -> int:
@@ -63,26 +61,32 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
     from ..live import Receiver
     from ..live.view import LiveView
     from ._common import report_output
+    from .contract import Failure, UsageError
 
-    rx = Receiver(
-        udp=udp,
-        tcp=tcp,
-        format=args.format,
-        skeleton=args.skeleton,
-        capacity=args.capacity,
-        rcvbuf=args.rcvbuf,
-        sources=args.source,
-        multicast_interface=args.multicast_interface,
-        rotation_order=args.rotation_order,
-        idle_timeout=args.idle_timeout,
-        **({} if args.max_avatars is None else {"max_avatars": args.max_avatars}),
-    )
+    try:
+        rx = Receiver(
+            udp=udp,
+            tcp=tcp,
+            format=args.format,
+            skeleton=args.skeleton,
+            capacity=args.capacity,
+            rcvbuf=args.rcvbuf,
+            sources=args.source,
+            multicast_interface=args.multicast_interface,
+            rotation_order=args.rotation_order,
+            idle_timeout=args.idle_timeout,
+            **({} if args.max_avatars is None else {"max_avatars": args.max_avatars}),
+        )
+    except ValueError as exc:  # an option the receiver refuses (a bad --rotation-order, ...)
+        raise UsageError(str(exc), "see 'mocapstream listen --help'") from None
     try:
         await rx.start()
     except OSError as exc:
         await rx.close()
         where = f"UDP {udp[0]}:{udp[1]}" if udp else f"TCP {tcp[0]}:{tcp[1]}"
-        return _fail(f"cannot listen on {where}: {exc.strerror or exc}")
+        from .contract import describe
+
+        raise Failure(f"cannot listen on {where}: {describe(exc)[1]}") from None
     rx.on_frame(lambda frames: None)  # delivery latency is measured at the callback
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
@@ -126,6 +130,7 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
 
 def run(args: argparse.Namespace) -> int:
     from ._common import AddressError, parse_host_port
+    from .contract import Failure, UsageError
 
     udp = tcp = None
     try:
@@ -134,9 +139,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             udp = parse_host_port(args.udp or DEFAULT_UDP, what="--udp address")
     except AddressError as exc:
-        return _fail(str(exc))
-    if args.interval <= 0:
-        return _fail("--interval must be positive")
+        raise UsageError(str(exc)) from None
     import socket
 
     from ..live import run as run_loop
@@ -144,6 +147,5 @@ def run(args: argparse.Namespace) -> int:
     try:
         return run_loop(_main(args, udp, tcp))
     except socket.gaierror as exc:
-        return _fail(f"cannot resolve {(udp or tcp)[0]!r}: {exc.strerror or exc}")
-    except KeyboardInterrupt:  # a signal before the handlers were installed
-        return 0
+        raise Failure(f"cannot resolve {(udp or tcp)[0]!r} ({exc.strerror or exc})",
+                      "check the host name or use an IP address") from None

@@ -12,12 +12,17 @@ from .record import add_source_arguments, install_stop_signals, receiver_kwargs,
 
 HELP = "Receive a stream (UDP or TCP) and publish every frame over ZeroMQ (msgpack envelopes)."
 
+LIVE = True  # runs until stopped: Ctrl-C is a normal end
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from .contract import positive_float, positive_int, zmq_url
+
     add_source_arguments(parser, zmq=False)
     parser.add_argument(
         "--bind",
         default="tcp://127.0.0.1:7020",
+        type=zmq_url(bind=True),
         metavar="URL",
         help="ZeroMQ endpoint to bind (default tcp://127.0.0.1:7020)",
     )
@@ -28,13 +33,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--hwm",
-        type=int,
+        type=positive_int,
         default=None,
         metavar="N",
         help="send high-water mark in messages per subscriber (default 20000)",
     )
-    parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    parser.add_argument("--frames", type=positive_int, metavar="N", help="stop after N frames")
+    parser.add_argument("--duration", type=positive_float, metavar="S",
+                        help="stop after S seconds")
     parser.add_argument(
         "--json", action="store_true", help="one JSON stats line a second (and a final one)"
     )
@@ -48,18 +54,27 @@ async def _main(args: argparse.Namespace) -> int:
     from mocapstream.capture.recorder import source_names
     from mocapstream.live.line_writer import write_bounded
     from mocapstream.zmq import DEFAULT_HWM, Publisher
+    from mocapstream.zmq.publisher import _is_loopback_url
 
     from ._common import live_view, report_output
+    from .contract import Failure, UsageError
 
+    if not args.bind_any and not _is_loopback_url(args.bind):
+        raise UsageError(
+            f"--bind {args.bind} is not a loopback address",
+            "add --bind-any to publish to other machines (no authentication: trusted networks "
+            "only)",
+        )
     try:
         pub = Publisher(
             args.bind,
             hwm=args.hwm or DEFAULT_HWM,
             allow_remote=args.bind_any,
         )
-    except (ValueError, OSError) as exc:
-        print(f"mocapstream publish: {exc}", file=sys.stderr)
-        return 2
+    except OSError as exc:  # the address is in use, not this machine's, ...
+        from .contract import describe
+
+        raise Failure(describe(exc)[1]) from None
     from mocapstream.capture.pose_records import FrameRecords
 
     records = FrameRecords(None, skeleton=args.skeleton, rotation_order=args.rotation_order)
@@ -71,7 +86,10 @@ async def _main(args: argparse.Namespace) -> int:
     errors: list[BaseException] = []
     view = None
     try:
-        rx = Receiver(**receiver_kwargs(args))
+        try:
+            rx = Receiver(**receiver_kwargs(args))
+        except ValueError as exc:  # an option the receiver refuses
+            raise UsageError(str(exc)) from None
         done = asyncio.Event()
 
         def on_frames(frames: Any) -> None:
@@ -96,6 +114,13 @@ async def _main(args: argparse.Namespace) -> int:
 
         # registered before the socket opens: the first frame is published too
         remove = rx.on_frame(on_frames)
+        try:
+            await rx.start()
+        except OSError as exc:  # the --udp port is busy, the --tcp host unknown, ...
+            await rx.close()
+            from .contract import describe
+
+            raise Failure(f"cannot receive from {source_label(args)}: {describe(exc)[1]}") from None
         async with rx:
             view = (
                 None
@@ -138,8 +163,7 @@ async def _main(args: argparse.Namespace) -> int:
     elif text:
         write_bounded(sys.stdout, text)
     if errors:
-        print(f"mocapstream publish: publishing failed: {errors[0]}", file=sys.stderr)
-        return 1
+        raise Failure(f"publishing failed: {errors[0]}")
     return 0
 
 

@@ -9,6 +9,8 @@ from typing import Any
 
 HELP = "Record a live stream to CSV (a file per avatar) or MCAP until Ctrl-C, --frames, --duration."
 
+LIVE = True  # Ctrl-C / SIGTERM end the recording cleanly (status 0)
+
 
 def host_port(text: str) -> tuple[str, int]:
     """``HOST:PORT`` (``[v6]:PORT``, ``:PORT`` or ``PORT`` for all interfaces) for argparse."""
@@ -24,7 +26,10 @@ def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
     )
     src.add_argument("--tcp", type=host_port, metavar="HOST:PORT", help="connect to a TCP server")
     if zmq:
-        src.add_argument("--zmq", metavar="URL", help="subscribe to a mocapstream publisher")
+        from .contract import zmq_url
+
+        src.add_argument("--zmq", metavar="URL", type=zmq_url(bind=False),
+                         help="subscribe to a mocapstream publisher (tcp://HOST:PORT)")
     parser.add_argument(
         "--format",
         default="calc",
@@ -71,8 +76,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", required=True, metavar="PATH", help="output file: .csv, .csv.gz or .mcap"
     )
-    parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    from .contract import positive_float, positive_int
+
+    parser.add_argument("--frames", type=positive_int, metavar="N", help="stop after N frames")
+    parser.add_argument("--duration", type=positive_float, metavar="S",
+                        help="stop after S seconds")
     parser.add_argument("--overwrite", action="store_true", help="replace existing output")
     parser.add_argument("--json", action="store_true", help="print the final summary as JSON")
     parser.add_argument(
@@ -141,19 +149,19 @@ async def _main(args: argparse.Namespace) -> int:
         source_summary,
     )
 
+    from .contract import UsageError
+
     try:
         kind = output_format(args.out)
-        # before the source opens: an output we cannot write is said first, naming it
-        check_output(args.out, overwrite=args.overwrite)
-    except (ValueError, FileExistsError, OutputError) as exc:
-        print(f"mocapstream record: {exc}", file=sys.stderr)
-        return 2
+    except ValueError as exc:
+        raise UsageError(f"--out {exc}") from None
+    # before the source opens: an output we cannot write is said first, naming it (an existing
+    # file is a usage error, FileExistsError; a directory that is not there a failure)
+    check_output(args.out, overwrite=args.overwrite)
     if args.compression != "none" and kind != "mcap":
-        print("mocapstream record: --compression applies to .mcap output", file=sys.stderr)
-        return 2
+        raise UsageError("--compression applies to .mcap output", "drop it or record to .mcap")
     if args.flush_interval <= 0 or args.flush_interval > 1.0:
-        print("mocapstream record: --flush-interval must be in (0, 1] s", file=sys.stderr)
-        return 2
+        raise UsageError(f"--flush-interval must be in (0, 1] s, got {args.flush_interval:g}")
     label = source_label(args)
     session = {
         "source": label,
@@ -215,7 +223,9 @@ async def _main(args: argparse.Namespace) -> int:
             try:
                 await rx.start()
             except OSError as exc:  # address in use, cannot resolve, ...: nothing was written
-                raise SourceError(f"cannot receive from {label}: {exc}") from exc
+                from .contract import describe
+
+                raise SourceError(f"cannot receive from {label}: {describe(exc)[1]}") from exc
             summary = await go(sub, rx.stats)
         finally:
             await rx.close()
@@ -281,20 +291,15 @@ def loss_words(s: dict) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mocapstream.capture.output_files import OutputError
-    from mocapstream.errors import MocapstreamError
     from mocapstream.live import run as run_loop
+
+    from .contract import Failure, describe
 
     try:
         return run_loop(_main(args))
-    except (SourceError, OutputError) as exc:  # nothing was recorded
-        print(f"mocapstream record: {exc}", file=sys.stderr)
-        return 2
-    except MocapstreamError as exc:  # the writer failed (disk full, ...)
-        print(f"mocapstream record: {exc}", file=sys.stderr)
-        return 1
+    except SourceError as exc:  # nothing was recorded
+        raise Failure(str(exc)) from None
     except OSError as exc:  # the ZeroMQ source, or anything else the OS refused
-        print(
-            f"mocapstream record: cannot receive from {source_label(args)}: {exc}", file=sys.stderr
-        )
-        return 2
+        if isinstance(exc, FileExistsError):
+            raise
+        raise Failure(f"cannot receive from {source_label(args)}: {describe(exc)[1]}") from None

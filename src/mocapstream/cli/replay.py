@@ -11,17 +11,21 @@ HELP = "Stream captures (CSV, MCAP, BVH) as Axis Studio would: UDP target or TCP
 
 DEFAULT_FIXTURE = "walk-60hz.csv.gz"
 
+LIVE = True  # Ctrl-C / SIGTERM stop the stream; the summary says what went out (status 0)
 
-def host_port(default_host: str):
-    """argparse type for ``HOST:PORT`` (``[v6]:PORT``; ``:PORT`` means ``default_host``)."""
+#: ReplayServer keywords -> this command's options (its messages name the options)
+OPTIONS = {"fps": "--fps", "speed": "--speed", "frames": "--frames", "duration": "--duration",
+           "restart_every": "--restart-every", "start": "--start", "loop_frames": "--loop-frames",
+           "wait_for_clients": "--wait-clients", "skip_damaged": "--skip-damaged",
+           "tcp_listen": "--tcp-listen"}
 
-    def parse(text: str) -> tuple[str, int]:
-        host, sep, port = text.rpartition(":")
-        if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
-            raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-        return host.strip("[]") or default_host, int(port)
 
-    return parse
+def host_port(default_host: str, *, destination: bool = False):
+    """argparse type for ``HOST:PORT`` (``[v6]:PORT``; ``:PORT`` means ``default_host``); a
+    ``destination`` cannot be port 0."""
+    from .contract import host_port as parse
+
+    return parse(default_host=default_host, destination=destination)
 
 
 def probability(text: str) -> float:
@@ -48,19 +52,23 @@ def positive(kind: type):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..codecs import FORMATS
+    from .contract import non_negative_int, positive_int
+
     parser.add_argument(
         "captures", nargs="*", metavar="CAPTURE",
         help="CSV / .csv.gz / MCAP / BVH files; several go out as one avatar each "
         f"(default: the bundled {DEFAULT_FIXTURE})",
     )
     to = parser.add_mutually_exclusive_group()
-    to.add_argument("--udp", type=host_port("127.0.0.1"), metavar="HOST:PORT",
+    to.add_argument("--udp", type=host_port("127.0.0.1", destination=True), metavar="HOST:PORT",
                     help="send UDP datagrams there (default 127.0.0.1:7012)")
     to.add_argument("--tcp-listen", type=host_port("0.0.0.0"), metavar="HOST:PORT",
                     help="serve TCP clients on this address (port 0: any free port)")
-    parser.add_argument("--format", default="calc",
+    parser.add_argument("--format", default="calc", choices=list(FORMATS),
                         help="calc (default), calc-legacy, bvh, bvh-legacy, bvh-string")
     parser.add_argument("--skeleton", default="axis-studio",
+                        choices=("axis-studio", "legacy"),
                         help="segment order for BVH from records: axis-studio or legacy")
     pace = parser.add_argument_group("pacing")
     pace.add_argument("--fps", type=positive(float), metavar="N",
@@ -73,11 +81,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pace.add_argument("--loop-frames", choices=("continue", "restart"), default="continue",
                       help="frame numbers on a loop: keep increasing (default) or restart as "
                       "a repeated playback does")
-    pace.add_argument("--start", type=int, metavar="FRAME", help="first frame number to send")
-    pace.add_argument("--frames", type=int, metavar="N", help="stop after N frames per avatar")
+    pace.add_argument("--start", type=non_negative_int, metavar="FRAME",
+                      help="first frame number to send")
+    pace.add_argument("--frames", type=positive_int, metavar="N",
+                      help="stop after N frames per avatar")
     pace.add_argument("--duration", type=positive(float), metavar="S",
                       help="stop after S seconds")
-    pace.add_argument("--wait-clients", type=int, default=0, metavar="N",
+    pace.add_argument("--wait-clients", type=non_negative_int, default=0, metavar="N",
                       help="with --tcp-listen: start once N clients are connected")
     faults = parser.add_argument_group("fault injection (per packet, seeded)")
     for name, what in (("drop", "drop"), ("duplicate", "send twice"),
@@ -167,14 +177,15 @@ async def _main(args: argparse.Namespace) -> int:
     from ..errors import MocapstreamError
     from ..replay import FaultConfig, ReplayServer
     from ..skeleton import get as get_skeleton
+    from .contract import Failure, UsageError, check_readable, cli_words
 
     captures = list(args.captures)
+    for capture in captures:
+        check_readable(capture)
     if not captures:
         from ..fixtures import path as fixture_path
 
         captures = [fixture_path(DEFAULT_FIXTURE)]
-        if not args.quiet:
-            _err(f"no capture given: replaying the bundled {DEFAULT_FIXTURE}")
     try:
         faults = FaultConfig(drop=args.drop, duplicate=args.duplicate, reorder=args.reorder,
                              truncate=args.truncate, corrupt=args.corrupt,
@@ -193,8 +204,9 @@ async def _main(args: argparse.Namespace) -> int:
             skip_damaged=args.skip_damaged, **kwargs,
         )
     except (ValueError, KeyError) as exc:
-        _err(str(exc).strip("'\""))
-        return 2
+        if isinstance(exc, MocapstreamError):
+            raise  # a capture that cannot be read: a failure, said by main
+        raise UsageError(cli_words(str(exc).strip("'\""), OPTIONS)) from None
 
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -206,9 +218,11 @@ async def _main(args: argparse.Namespace) -> int:
     error: BaseException | None = None
     try:
         async with server:
+            if not args.captures and not args.quiet:  # once it could open: one line if not
+                _err(f"no capture given: replaying the bundled {DEFAULT_FIXTURE}")
             for note in server.notes:
                 if not args.quiet:
-                    _err(note)
+                    _err(cli_words(note, OPTIONS))
             if not args.quiet:
                 _err(f"replaying {len(server.sources)} capture(s) as {args.format} to "
                      f"{_target(server)} at {server.rate_hz:g} Hz x {args.speed:g}"
@@ -234,9 +248,14 @@ async def _main(args: argparse.Namespace) -> int:
             else:
                 done.cancel()
     except (MocapstreamError, ValueError, OSError) as exc:
-        _err(_with_hint(exc))
-        return 1
+        raise Failure(cli_words(_with_hint(exc), OPTIONS)) from None
     summary = server.summary()
+    if summary["frames"] == 0 and error is None and not stop.is_set():  # nothing to report
+        if args.start is not None:
+            raise UsageError(f"--start {args.start} is past the end of the capture: nothing "
+                             "was sent", "give a frame number the capture holds (see "
+                             "'mocapstream info CAPTURE')")
+        raise Failure("the capture holds no frames: nothing was sent")
     if args.json:
         print(json.dumps(summary))
     else:
@@ -248,8 +267,7 @@ async def _main(args: argparse.Namespace) -> int:
         _err(f"skipped {damaged['chunks']} damaged chunk(s) ({at}; "
              f"{'an unknown number of' if lost is None else lost} frames lost)")
     if error is not None:
-        _err(_with_hint(error))
-        return 1
+        raise Failure(cli_words(_with_hint(error), OPTIONS))
     return 0
 
 

@@ -13,27 +13,34 @@ import time
 
 HELP = "Subscribe to a mocapstream ZeroMQ publisher and show rate, gaps and drops per avatar."
 
+LIVE = True  # runs until stopped: Ctrl-C is a normal end
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from .contract import non_negative_int, positive_float, positive_int, zmq_url
+
     parser.add_argument(
         "url",
         nargs="?",
+        type=zmq_url(bind=False),
         default="tcp://127.0.0.1:7020",
         help="publisher endpoint (default tcp://127.0.0.1:7020)",
     )
     parser.add_argument(
-        "--avatar", type=int, action="append", metavar="N", help="only this avatar (repeatable)"
+        "--avatar", type=non_negative_int, action="append", metavar="N",
+        help="only this avatar (repeatable)"
     )
-    parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    parser.add_argument("--frames", type=positive_int, metavar="N", help="stop after N frames")
+    parser.add_argument("--duration", type=positive_float, metavar="S",
+                        help="stop after S seconds")
     parser.add_argument("--json", action="store_true", help="one JSON stats line a second")
     parser.add_argument(
-        "--hwm", type=int, default=256, metavar="N",
+        "--hwm", type=positive_int, default=256, metavar="N",
         help="receive high-water mark in messages (default 256; with --max-message-bytes it "
         "bounds what libzmq queues: 256 x 2 MiB = 512 MiB)",
     )
     parser.add_argument(
-        "--max-message-bytes", type=int, default=2 << 20, metavar="B",
+        "--max-message-bytes", type=positive_int, default=2 << 20, metavar="B",
         help="largest message part libzmq reads (default 2 MiB); a larger one costs the "
         "connection, which is made again and counted as a reconnect",
     )
@@ -110,9 +117,10 @@ async def _main(args: argparse.Namespace) -> int:
             hwm=args.hwm,
             max_message_bytes=args.max_message_bytes,
         )
-    except ValueError as exc:
-        print(f"mocapstream subscribe: {exc}", file=sys.stderr)
-        return 2
+    except ValueError as exc:  # --hwm / --max-message-bytes out of range
+        from .contract import UsageError, cli_words
+
+        raise UsageError(cli_words(str(exc), ["hwm", "max_message_bytes"])) from None
     async with sub:
         try:
             while not stop.is_set():
@@ -129,9 +137,10 @@ async def _main(args: argparse.Namespace) -> int:
                 except TimeoutError:
                     continue
                 total += len(b)
-        except EnvelopeVersionError as exc:
-            print(f"mocapstream subscribe: {exc}", file=sys.stderr)
-            return 3
+        except EnvelopeVersionError as exc:  # a publisher of another mocapstream version
+            from .contract import Failure
+
+            raise Failure(str(exc), "run the same mocapstream version on both ends") from None
         last_stats = snapshot()
     view.final(last_stats)
     report_output("subscribe", view, what="stdout" if args.json else "stderr")
