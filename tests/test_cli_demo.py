@@ -30,7 +30,8 @@ def test_demo_json_summary_counts_every_frame():
 def test_demo_human_output_without_a_tty():
     r = _demo("--seconds", "1.5", "--interval", "0.5")
     assert r.returncode == 0, r.stdout + r.stderr
-    out = r.stdout
+    assert r.stdout == ""  # human text is on stderr
+    out = r.stderr
     assert "frames sent 90, received 90, gaps 0" in out
     assert "OK: every frame sent was received, no gaps" in out
     assert "Lost:" in out and "\x1b[" not in out  # plain lines on a pipe

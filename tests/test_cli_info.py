@@ -66,7 +66,7 @@ def test_rate_unknown_without_name_or_argument(tmp_path: Path) -> None:
 
 def test_info_human_output(walk: Path, capsys) -> None:
     assert main(["info", str(walk)]) == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "frames     100 (Frame-No 0 .. 104)" in out
     assert "rate       120 Hz (from the file name)" in out
     assert "duration   0.875 s" in out
@@ -125,6 +125,6 @@ def test_info_reports_a_torn_last_row(tmp_path: Path, capsys) -> None:
     write_csv(p, capture(20))
     p.write_bytes(p.read_bytes()[:-3000])
     assert main(["info", str(p)]) == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "frames     19 (Frame-No 0 .. 18)" in out and "cut short" in out
     assert csv_info(p)["torn_last_row"] is True

@@ -42,7 +42,7 @@ def test_info_says_a_cut_file_was_not_closed(tmp_path, capsys) -> None:
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])
     assert main(["info", str(cut)]) == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "not closed" in out
     rows = [line.split() for line in out.splitlines()]
     shown = int(next(r[1] for r in rows if r and r[0] == "frames"))

@@ -70,7 +70,8 @@ def test_ctrl_c_ends_cleanly_with_a_summary() -> None:
     finally:
         proc.kill()
     assert proc.returncode == 0, err
-    assert "avatar" in out and "rate Hz" in out and "Traceback" not in err
+    # the view is human text: on stderr; stdout stays for machine output (--json)
+    assert "avatar" in err and "rate Hz" in err and "Traceback" not in err and out == ""
 
 
 @pytest.mark.parametrize(

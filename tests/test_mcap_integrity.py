@@ -304,7 +304,7 @@ def test_info_reports_the_damage_and_exits_1(damaged, capsys) -> None:
     path, offset, _ = damaged
     assert main(["info", str(path)]) == 1
     captured = capsys.readouterr()
-    assert "DAMAGED" in captured.out and f"chunk at byte {offset}" in captured.out
+    assert "DAMAGED" in captured.err and f"chunk at byte {offset}" in captured.err
     assert "damaged" in captured.err
     assert main(["info", str(path), "--json"]) == 1
     info = json.loads(capsys.readouterr().out)
@@ -318,7 +318,7 @@ def test_info_on_a_whole_file_shows_its_crcs(tmp_path, capsys) -> None:
     path = tmp_path / "take.mcap"
     write_ours(path, frames(100), "lz4")
     assert main(["info", str(path)]) == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "2 chunks (lz4), 2 with CRC; data section CRC ok; summary CRC ok" in out
 
 

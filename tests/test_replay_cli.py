@@ -64,7 +64,7 @@ def test_no_capture_replays_the_bundled_fixture():
     r = _run("--udp", f"{host}:{port}", "--max", "--frames", "5")
     assert r.returncode == 0, r.stderr
     assert "bundled walk-60hz.csv.gz" in r.stderr
-    assert "frames 5 played" in r.stdout
+    assert "frames 5 played" in r.stderr and r.stdout == ""
     assert len(_drain(rx)) == 5
 
 

@@ -114,7 +114,7 @@ async def _main(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, stop.set)
-    view = None if args.json else LiveView(title="mocapstream demo")
+    view = None if args.json else LiveView(sys.stderr, title="mocapstream demo")
     from .contract import Failure
 
     rx = Receiver(udp=("127.0.0.1", 0), format=args.format, capacity=8192)
@@ -164,7 +164,7 @@ async def _main(args: argparse.Namespace) -> int:
         assert view is not None
         view.final(stats, then=format_result(result, where=f"UDP {host}:{port} (loopback)",
                                              capture=label) + "\n")
-        report_output("demo", view)
+        report_output("demo", view, what="stderr")
     return 0 if result["ok"] else 1
 
 

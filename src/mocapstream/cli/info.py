@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(info))
     else:
-        print(format_info(info))
+        print(format_info(info), file=sys.stderr)  # human text on stderr, JSON on stdout
     return 0
 
 
@@ -97,7 +97,7 @@ def _run_mcap(args: argparse.Namespace) -> int:
         if damaged["orphan_messages"]:
             lines.append(f"  {'':<10} {damaged['orphan_messages']} messages on channels whose "
                          "definition was lost")
-    print("\n".join(lines))
+    print("\n".join(lines), file=sys.stderr)
     if damaged:
         print(f"mocapstream info: {args.path}: the file is damaged (see above)", file=sys.stderr)
     return 1 if damaged else 0

@@ -57,6 +57,7 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
     import asyncio
     import contextlib
     import signal
+    import sys
 
     from ..live import Receiver
     from ..live.view import LiveView
@@ -97,7 +98,9 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
     if args.frames:
         waiters.append(asyncio.ensure_future(rx.wait_for_frames(args.frames)))
     # off the loop: a stdout nobody reads drops view lines, never frames; its reader gone: stop
-    view = LiveView(json_lines=args.json, title="mocapstream listen",
+    # human text on stderr, JSON lines (machine output) on stdout
+    out = sys.stdout if args.json else sys.stderr
+    view = LiveView(out, json_lines=args.json, title="mocapstream listen",
                     on_broken=lambda: loop.call_soon_threadsafe(stop.set))
     start = loop.time()
     try:
@@ -124,7 +127,7 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.remove_signal_handler(sig)
     view.final(stats)
-    report_output("listen", view)
+    report_output("listen", view, what="stdout" if args.json else "stderr")
     return 0
 
 

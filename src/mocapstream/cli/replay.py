@@ -259,7 +259,7 @@ async def _main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
-        print(format_summary(summary))
+        print(format_summary(summary), file=sys.stderr)  # human text on stderr
     damaged = summary.get("damaged")
     if damaged and damaged["parts"]:
         lost = damaged["messages_lost"]
