@@ -164,3 +164,141 @@ def test_ctrl_c_in_a_live_command_is_a_normal_end(command: str) -> None:
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     assert "Traceback" not in err
+
+
+# --- the --json schema: every command's lines, validated against cli/report.py --------------
+
+
+def _json_lines(text: str) -> list[dict]:
+    import json
+
+    lines = [json.loads(line) for line in text.splitlines() if line.strip()]
+    assert lines, "no JSON line on stdout"
+    return lines
+
+
+def _valid(lines: list[dict], command: str, last: str = "summary") -> None:
+    from mocapstream.cli.report import validate
+
+    for obj in lines:
+        assert validate(obj) == [], (obj, validate(obj))
+        assert obj["command"] == command
+    assert lines[-1]["type"] == last
+    assert all(obj["type"] == "progress" for obj in lines[:-1])
+
+
+def _send_until(proc: subprocess.Popen, port: int, n: int = 10, timeout: float = 30.0) -> None:
+    """Send numbered frames to ``port`` until ``proc`` exits (it stops at --frames)."""
+    import time
+
+    from .receiver_helpers import make_frames, packets
+
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    deadline, start = time.monotonic() + timeout, 0
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            for p in packets(make_frames(n, start=start)):
+                tx.sendto(p, ("127.0.0.1", port))
+            start += n
+            try:
+                proc.wait(timeout=0.05)  # the condition: the process is done
+            except subprocess.TimeoutExpired:
+                pass
+    finally:
+        tx.close()
+
+
+def _cli(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "mocapstream", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=ENV)
+
+
+def test_json_of_listen_record_publish_and_subscribe_follows_the_schema(tmp_path: Path) -> None:
+    from .cli_helpers import free_port, wait_udp_bound
+
+    port = free_port()
+    proc = _cli("listen", "--udp", f"127.0.0.1:{port}", "--json", "--frames", "30",
+                "--interval", "0.05")
+    wait_udp_bound(port, proc)
+    _send_until(proc, port)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    lines = _json_lines(out)
+    _valid(lines, "listen")
+    assert lines[-1]["frames"] >= 30 and lines[-1]["per_avatar"]["0"]["frames"] >= 30
+
+    port = free_port()
+    take = tmp_path / "take.mcap"
+    proc = _cli("record", "--udp", f"127.0.0.1:{port}", "--out", str(take), "--frames", "40",
+                "--json")
+    wait_udp_bound(port, proc)
+    _send_until(proc, port)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    (summary,) = _json_lines(out)
+    _valid([summary], "record")
+    assert summary["frames"] == 40 and summary["per_avatar"]["0"]["frames"] == 40
+
+    # info on what record wrote: MCAP metadata as numbers and objects, wall times readable
+    info = _run_json("info", str(take))
+    _valid(info, "info", last="info")
+    assert info[0]["per_avatar"] == {"0": {"frames": 40}}
+    assert isinstance(info[0]["session"]["created_at"], str)
+    assert isinstance(info[0]["summary"]["frames"], int)
+
+    udp, zport = free_port(), free_port(socket.SOCK_STREAM)
+    pub = _cli("publish", "--udp", f"127.0.0.1:{udp}", "--bind", f"tcp://127.0.0.1:{zport}",
+               "--json", "--duration", "60")
+    wait_udp_bound(udp, pub)
+    sub = _cli("subscribe", f"tcp://127.0.0.1:{zport}", "--json", "--frames", "20")
+    try:
+        _send_until(sub, udp)
+        out, err = sub.communicate(timeout=30)
+        assert sub.returncode == 0, err
+        lines = _json_lines(out)
+        _valid(lines, "subscribe")
+        assert lines[-1]["frames"] >= 20
+    finally:
+        pub.send_signal(signal.SIGINT)
+        pout, perr = pub.communicate(timeout=30)
+    assert pub.returncode == 0, perr
+    lines = _json_lines(pout)
+    _valid(lines, "publish")
+    assert lines[-1]["frames"] >= 20
+
+
+def _run_json(*args: str) -> list[dict]:
+    r = subprocess.run([sys.executable, "-m", "mocapstream", *args, "--json"],
+                       capture_output=True, text=True, env=ENV, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return _json_lines(r.stdout)
+
+
+def test_json_of_info_replay_demo_and_convert_follows_the_schema(tmp_path: Path) -> None:
+    info = _run_json("info", FIXTURE)
+    _valid(info, "info", last="info")
+    assert isinstance(info[0]["lost_pct"], float) and "Hips" in info[0]["lost_pct_by_segment"]
+    replay = _run_json("replay", FIXTURE, "--udp", "127.0.0.1:9", "--max", "--frames", "20")
+    _valid(replay, "replay")
+    assert replay[0]["frames"] == 20
+    demo = _run_json("demo", "--seconds", "0.5")
+    _valid(demo, "demo")
+    assert demo[0]["frames"] == demo[0]["frames_sent"] == 30
+    assert set(demo[0]["latency_ms"]) == {"p50", "p99"}
+    convert = _run_json("convert", FIXTURE, str(tmp_path / "walk.mcap"))
+    _valid(convert, "convert")
+    assert convert[0]["per_avatar"]["0"]["frames"] == convert[0]["frames"] == 360
+
+
+def test_the_same_quantity_has_the_same_key_in_every_command() -> None:
+    from mocapstream.cli.report import SHARED, validate
+
+    assert "lost_pct" in SHARED and "lost_percent" not in SHARED
+    bad = {"schema": "mocapstream.cli/1", "command": "info", "type": "info", "frames": "300",
+           "per_avatar": {"0": 300}, "summary": {"per_avatar": "{}"},
+           "created_wall_ns": 1797468650158669720}
+    problems = validate(bad)
+    assert any("frames is str" in p for p in problems)
+    assert any("per_avatar['0']" in p for p in problems)
+    assert any("JSON inside a string" in p for p in problems)
+    assert any("raw nanoseconds" in p for p in problems)

@@ -72,7 +72,7 @@ def test_mcap_to_csv_with_progress_ends_at_100_percent(tmp_path, capture_csv) ->
     final = last_bar(r.stderr)
     assert re.fullmatch(r"\[#{30}\] 100% 2,500 frames [\d,]+/s", final), repr(final)
     summary = json.loads(r.stdout)
-    assert summary["frames"] == N and summary["per_avatar"] == {"0": N}
+    assert summary["frames"] == N and summary["per_avatar"]["0"]["frames"] == N
     assert summary["files"] == {"0": str(out)}
     assert summary["input_closed"] is True
     assert_same_frames(concat(list(read_csv(out))), frames)

@@ -20,7 +20,7 @@ def test_demo_json_summary_counts_every_frame():
     assert s["ok"] is True
     assert s["rate_hz"] == 60.0 and s["format"] == "calc"
     assert s["frames_sent"] == s["frames_received"] == 60
-    assert s["gaps"] == s["duplicates"] == s["malformed"] == 0
+    assert s["gaps"] == s["duplicates"] == s["malformed_total"] == 0 and s["malformed"] == {}
     assert s["lost_pct"] is not None and 0 <= s["lost_pct"] < 100
     assert s["replay"]["faults"]["dropped"] == 0
     stream = s["receiver"]["streams"]["0"]

@@ -81,7 +81,7 @@ def test_info_json_and_rate(walk: Path, capsys) -> None:
     info = json.loads(capsys.readouterr().out)
     assert info["frames"] == 100 and info["rate_hz"] == 60.0 and info["rate_source"] == "argument"
     assert info["duration_s"] == pytest.approx(105 / 60)
-    assert len(info["lost_percent"]) == 59
+    assert len(info["lost_pct_by_segment"]) == 59
 
 
 def test_info_bad_file_one_line_exit_1(tmp_path: Path) -> None:

@@ -27,7 +27,7 @@ def test_info_json_counts_frames_per_avatar(tmp_path, capsys) -> None:
     assert main(["info", str(path), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["frames"] == 300
-    assert info["per_avatar"] == {"0": 100, "1": 100, "2": 100}
+    assert info["per_avatar"] == {"0": {"frames": 100}, "1": {"frames": 100}, "2": {"frames": 100}}
     assert info["closed"] is True
     assert abs(info["duration_s"] - 299 * 4_166_667 / 1e9) < 1e-9
 

@@ -135,7 +135,7 @@ def test_sigterm_flushes_and_closes_with_json_summary(tmp_path, pub: Publisher, 
     assert proc.returncode == 0, stderr
     summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["frames_written"] == 800 and summary["stop_reason"] == "stopped"
-    assert summary["gaps"] == 0 and summary["malformed"] == 0
+    assert summary["gaps"] == 0 and summary["malformed_total"] == 0 and summary["malformed"] == {}
     assert summary["per_avatar"]["0"]["frames"] == 500
     assert summary["per_avatar"]["1"] == {
         **summary["per_avatar"]["1"],

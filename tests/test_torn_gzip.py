@@ -199,7 +199,7 @@ def test_info_counts_the_whole_rows_of_a_cut_gzip(cut_file) -> None:
     assert info["frames"] == whole and info["last_frame"] == whole - 1
     assert info["torn_last_row"] is True and info["stream_cut"] is True
     rc, out, err = run("info", str(path))
-    assert rc == 0 and "cut short" in out
+    assert rc == 0 and "cut short" in err and out == ""  # human text: stderr
 
 
 def test_convert_a_cut_gzip_takes_every_whole_row_and_warns(cut_file, tmp_path) -> None:

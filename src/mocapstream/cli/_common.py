@@ -55,12 +55,21 @@ def host_port_type(default_host: str = "0.0.0.0") -> Any:
 
 
 def live_view(out: Any = None, *, json_lines: bool = False, title: str | None = None,
-              on_broken: Any = None) -> Any:
+              on_broken: Any = None, command: str | None = None) -> Any:
     """A ``mocapstream.live.view.LiveView``: ``.update(stats)`` once a second, ``.final(stats)``;
-    written by a thread, so a consumer that stops reading drops view lines, never frames."""
+    written by a thread, so a consumer that stops reading drops view lines, never frames. With
+    ``command``, its JSON lines follow the CLI's schema (``cli/report.py``)."""
     from ..live.view import LiveView
 
-    return LiveView(out, json_lines=json_lines, title=title, on_broken=on_broken)
+    return LiveView(out, json_lines=json_lines, title=title, on_broken=on_broken,
+                    json_format=None if command is None else json_format(command))
+
+
+def json_format(command: str) -> Any:
+    """(stats, kind) -> a schema line of ``command`` from ``Receiver.stats()``-shaped stats."""
+    from .report import json_line, live_stats
+
+    return lambda stats, kind: json_line(command, kind, live_stats(stats))
 
 
 def report_output(command: str, view: Any, *, what: str = "stdout") -> None:
@@ -74,4 +83,5 @@ def report_output(command: str, view: Any, *, what: str = "stdout") -> None:
         write_bounded(sys.stderr, f"mocapstream {command}: {note}\n")
 
 
-__all__ = ["AddressError", "host_port_type", "live_view", "parse_host_port", "report_output"]
+__all__ = ["AddressError", "host_port_type", "json_format", "live_view", "parse_host_port",
+           "report_output"]

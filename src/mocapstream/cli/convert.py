@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import sys
 import time
@@ -277,7 +276,11 @@ def run(args: argparse.Namespace) -> int:
     if damage:
         print(f"mocapstream convert: {damage}", file=sys.stderr)
     if args.json:
-        print(json.dumps(summary))
+        from .report import json_line
+
+        body = {**summary, "per_avatar": {a: {"frames": n, "file": summary["files"].get(a)}
+                                          for a, n in summary["per_avatar"].items()}}
+        print(json_line("convert", "summary", body), end="")
     else:
         files = ", ".join(sorted(set(summary["files"].values()))) or args.output
         print(f"converted {summary['frames']} frames: {args.input} -> {files}", file=sys.stderr)

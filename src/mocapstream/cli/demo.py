@@ -8,7 +8,6 @@ was sent with what arrived. Exit status 0 only when every frame sent arrived, wi
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
@@ -156,8 +155,15 @@ async def _main(args: argparse.Namespace) -> int:
         await rx.close()
     result = summarize(replay, stats, AXIS_STUDIO.names)
     if args.json:
-        write_bounded(sys.stdout, json.dumps({**result, "replay": replay, "receiver": stats},
-                                             default=str) + "\n")
+        from .report import json_line, live_stats
+
+        shared = live_stats(stats)
+        body = {**{k: shared[k] for k in ("frames", "gaps", "duplicates", "reordered", "restarts",
+                                          "malformed", "malformed_total", "per_avatar")},
+                **{k: v for k, v in result.items() if k not in ("malformed", "latency_us")},
+                "latency_ms": next((p["latency_ms"] for p in shared["per_avatar"].values()), None),
+                "duration_s": replay.get("duration_s"), "replay": replay, "receiver": stats}
+        write_bounded(sys.stdout, json_line("demo", "summary", body))
     else:
         from ._common import report_output
 

@@ -6,7 +6,6 @@ chunks and CRCs. A damaged MCAP file (a chunk or CRC that does not check) is rep
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
@@ -49,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
 
         raise Failure(f"{args.path}: {describe(exc)[1].removeprefix(f'{args.path}: ')}") from None
     if args.json:
-        print(json.dumps(info))
+        print(info_line(info), end="")
     else:
         print(format_info(info), file=sys.stderr)  # human text on stderr, JSON on stdout
     return 0
@@ -74,7 +73,7 @@ def _run_mcap(args: argparse.Namespace) -> int:
         raise Failure(f"{args.path}: {exc}") from None
     damaged = info["damaged"]
     if args.json:
-        print(json.dumps(info, default=str))
+        print(info_line(info), end="")
         return 1 if damaged else 0
     lines = [info["path"], f"  {'frames':<10} {info['frames']}"]
     for avatar, n in info["per_avatar"].items():
@@ -101,6 +100,26 @@ def _run_mcap(args: argparse.Namespace) -> int:
     if damaged:
         print(f"mocapstream info: {args.path}: the file is damaged (see above)", file=sys.stderr)
     return 1 if damaged else 0
+
+
+def info_line(info: dict[str, Any]) -> str:
+    """``info`` as the CLI's schema (``cli/report.py``): ``lost_pct`` as everywhere else, per
+    avatar data as objects, MCAP metadata (stored as text) as numbers and objects."""
+    from .report import json_line, normalize
+
+    body = dict(info)
+    if "lost_percent" in body:  # CSV: the shared key names
+        body["lost_pct"] = body.pop("lost_percent_all")
+        body["lost_pct_by_segment"] = body.pop("lost_percent")
+    if isinstance(body.get("per_avatar"), dict):  # MCAP: frames per avatar, as objects
+        body["per_avatar"] = {
+            a: v if isinstance(v, dict) else {"frames": int(v)}
+            for a, v in body["per_avatar"].items()
+        }
+    for key in ("session", "summary"):
+        if isinstance(body.get(key), dict):
+            body[key] = normalize(body[key], text=True)
+    return json_line("info", "info", body)
 
 
 def _integrity(i: dict[str, Any]) -> str:

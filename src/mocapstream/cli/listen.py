@@ -100,7 +100,10 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
     # off the loop: a stdout nobody reads drops view lines, never frames; its reader gone: stop
     # human text on stderr, JSON lines (machine output) on stdout
     out = sys.stdout if args.json else sys.stderr
+    from ._common import json_format
+
     view = LiveView(out, json_lines=args.json, title="mocapstream listen",
+                    json_format=json_format("listen"),
                     on_broken=lambda: loop.call_soon_threadsafe(stop.set))
     start = loop.time()
     try:

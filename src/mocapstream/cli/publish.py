@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from typing import Any
@@ -125,7 +124,8 @@ async def _main(args: argparse.Namespace) -> int:
             view = (
                 None
                 if args.quiet
-                else live_view(sys.stdout if args.json else sys.stderr, json_lines=args.json)
+                else live_view(sys.stdout if args.json else sys.stderr, json_lines=args.json,
+                               command="publish")
             )
             print(
                 f"mocapstream publish: {source_label(args)} -> {pub.endpoint} (SNDHWM {pub.hwm})",
@@ -156,7 +156,9 @@ async def _main(args: argparse.Namespace) -> int:
     finally:
         pub.close()
     # the stats go out through the view's thread; the final line waits, at most FINAL_TIMEOUT_S
-    text = json.dumps(final, default=str) + "\n" if args.json and not errors else ""
+    from .report import json_line, live_stats
+
+    text = json_line("publish", "summary", live_stats(final)) if args.json and not errors else ""
     if view is not None:
         view.close(text)
         report_output("publish", view, what="stdout" if args.json else "stderr")

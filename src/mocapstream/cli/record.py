@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
@@ -233,7 +232,13 @@ async def _main(args: argparse.Namespace) -> int:
     losses = ("gaps", "skipped_by_receiver", "dropped_by_zeromq")
     summary["complete"] = not any(summary.get(k) for k in losses)
     if args.json:
-        print(json.dumps(summary), flush=True)
+        from .report import json_line
+
+        body = {**summary, "frames": summary["frames_written"],
+                "malformed": summary.get("malformed_by_kind", {}),
+                "malformed_total": summary.get("malformed", 0)}
+        body.pop("malformed_by_kind", None)
+        print(json_line("record", "summary", body), end="", flush=True)
     else:
         print(_human(summary), file=sys.stderr)
     return 1 if summary.get("skipped_by_receiver") else 0

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
@@ -257,7 +256,9 @@ async def _main(args: argparse.Namespace) -> int:
                              "'mocapstream info CAPTURE')")
         raise Failure("the capture holds no frames: nothing was sent")
     if args.json:
-        print(json.dumps(summary))
+        from .report import json_line
+
+        print(json_line("replay", "summary", summary), end="")
     else:
         print(format_summary(summary), file=sys.stderr)  # human text on stderr
     damaged = summary.get("damaged")

@@ -90,6 +90,7 @@ async def _main(args: argparse.Namespace) -> int:
     loop = asyncio.get_running_loop()
     # written off the loop (a slow reader drops view lines, never frames); its reader gone: stop
     view = live_view(sys.stdout if args.json else sys.stderr, json_lines=args.json,
+                     command="subscribe",
                      on_broken=lambda: loop.call_soon_threadsafe(stop.set))
     total = 0
     last: dict[str, int] = {}

@@ -143,9 +143,12 @@ class LiveView:
         title: str | None = None,
         background: bool = True,
         on_broken: Callable[[], Any] | None = None,
+        json_format: Callable[[dict, str], str] | None = None,
     ) -> None:
         self.out = out or sys.stdout
         self.json_lines = json_lines
+        #: (stats, "progress" | "summary") -> one JSON line; the CLI's schema (cli/report.py)
+        self.json_format = json_format
         self.tty = self.out.isatty() if tty is None else tty
         self.title = title
         self.writer = LineWriter(self.out, on_broken=on_broken) if background else None
@@ -162,11 +165,13 @@ class LiveView:
         """The output went away (the reader of a pipe exited)."""
         return self.writer is not None and self.writer.broken
 
-    def _text(self, stats: dict, *, table: bool = False) -> tuple[str, int]:
+    def _text(self, stats: dict, *, table: bool = False, kind: str = "progress") -> tuple[str, int]:
         """What one update writes, and how many lines it draws on a TTY."""
         dropped = self.dropped
         if self.json_lines:
             stats = {**stats, "output_lines_dropped": dropped}
+            if self.json_format is not None:
+                return self.json_format(stats, kind), 0
             return json.dumps(stats, separators=(",", ":"), default=str) + "\n", 0
         if self.tty or table:
             lines = format_view(stats, title=self.title)
@@ -200,7 +205,7 @@ class LiveView:
     def final(self, stats: dict, *, then: str = "", timeout: float = FINAL_TIMEOUT_S) -> bool:
         """The last update; on a pipe, the whole table once (a readable end-of-run summary),
         followed by ``then``. Waits at most ``timeout`` s for it to be written; True if it was."""
-        text, _ = self._text(stats, table=not self.json_lines)
+        text, _ = self._text(stats, table=not self.json_lines, kind="summary")
         return self.close(text + then, timeout=timeout)
 
     def close(self, text: str = "", *, timeout: float = FINAL_TIMEOUT_S) -> bool:
