@@ -302,3 +302,66 @@ def test_the_same_quantity_has_the_same_key_in_every_command() -> None:
     assert any("per_avatar['0']" in p for p in problems)
     assert any("JSON inside a string" in p for p in problems)
     assert any("raw nanoseconds" in p for p in problems)
+
+
+# --- nothing succeeds silently ---------------------------------------------------------------
+
+
+def _stderr_until(proc: subprocess.Popen, needle: str, timeout: float = 30.0) -> str:
+    """Read the child's stderr line by line until one holds ``needle`` (or it exits)."""
+    import threading
+
+    found: list[str] = []
+    done = threading.Event()
+
+    def read() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            if needle in line:
+                found.append(line)
+                done.set()
+                return
+        done.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    done.wait(timeout)
+    return found[0] if found else ""
+
+
+@pytest.mark.parametrize("command", ["listen", "subscribe", "record"])
+def test_a_source_with_nothing_behind_it_is_said(command: str, tmp_path: Path) -> None:
+    from .cli_helpers import free_port
+
+    port = free_port(socket.SOCK_STREAM if command == "subscribe" else socket.SOCK_DGRAM)
+    args = {
+        "listen": ["--udp", f"127.0.0.1:{port}"],
+        "subscribe": [f"tcp://127.0.0.1:{port}"],
+        "record": ["--udp", f"127.0.0.1:{port}", "--out", str(tmp_path / "x.csv")],
+    }[command]
+    proc = _cli(command, *args, "--duration", "60")
+    try:
+        line = _stderr_until(proc, "nothing has arrived")
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)
+    assert f"127.0.0.1:{port}" in line, line
+    assert ("publisher" if command == "subscribe" else "sender") in line
+    assert proc.returncode == 0
+
+
+def test_packets_of_another_format_name_the_format_to_pass() -> None:
+    from .cli_helpers import free_port, wait_udp_bound
+
+    port = free_port()
+    proc = _cli("listen", "--udp", f"127.0.0.1:{port}", "--duration", "60", "--interval", "0.2")
+    try:
+        wait_udp_bound(port, proc)
+        r = subprocess.run([sys.executable, "-m", "mocapstream", "replay", FIXTURE, "--format",
+                            "bvh", "--udp", f"127.0.0.1:{port}", "--max", "--frames", "20",
+                            "--quiet"], capture_output=True, text=True, env=ENV, timeout=60)
+        assert r.returncode == 0, r.stderr
+        line = _stderr_until(proc, "pass --format")
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)
+    assert "start like bvh; pass --format bvh (or bvh-legacy)" in line, line

@@ -105,6 +105,10 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
     view = LiveView(out, json_lines=args.json, title="mocapstream listen",
                     json_format=json_format("listen"),
                     on_broken=lambda: loop.call_soon_threadsafe(stop.set))
+    from .notices import Notices
+
+    where = f"udp://{udp[0]}:{udp[1]}" if udp else f"tcp://{tcp[0]}:{tcp[1]}"
+    notices = Notices("listen", where, wire_format=args.format)
     start = loop.time()
     try:
         while not stop.is_set():
@@ -120,7 +124,9 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
             ):
                 break
             if not stop.is_set():
-                view.update(rx.stats())
+                stats = rx.stats()
+                notices.check(stats)
+                view.update(stats)
     finally:
         for w in waiters:
             w.cancel()

@@ -132,6 +132,9 @@ async def _main(args: argparse.Namespace) -> int:
                 file=sys.stderr,
                 flush=True,
             )
+            from .notices import Notices
+
+            notices = Notices("publish", source_label(args), wire_format=args.format)
             last_sent = 0
             while not stop.is_set() and not done.is_set():
                 now = time.monotonic()
@@ -144,6 +147,7 @@ async def _main(args: argparse.Namespace) -> int:
                 stop_task.cancel()
                 done_task.cancel()
                 stats = rx.stats()
+                notices.check(stats)
                 names.update(source_names(stats))
                 if view is not None:
                     sent = pub.frames_sent - last_sent

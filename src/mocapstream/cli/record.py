@@ -192,6 +192,15 @@ async def _main(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise OutputError(f"{args.out}: cannot write ({exc.strerror or exc})") from exc
         print(f"mocapstream record: {label} -> {args.out}", file=sys.stderr, flush=True)
+        from .notices import Notices, watch
+
+        watcher = watch(Notices("record", label, wire_format=args.format), stats)
+        try:
+            return await _record(source, sink, stats)
+        finally:
+            watcher.cancel()
+
+    async def _record(source: Any, sink: Any, stats: Any) -> dict:
         return await record(
             source,
             sink,

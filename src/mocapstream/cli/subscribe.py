@@ -92,6 +92,9 @@ async def _main(args: argparse.Namespace) -> int:
     view = live_view(sys.stdout if args.json else sys.stderr, json_lines=args.json,
                      command="subscribe",
                      on_broken=lambda: loop.call_soon_threadsafe(stop.set))
+    from .notices import Notices
+
+    notices = Notices("subscribe", args.url)
     total = 0
     last: dict[str, int] = {}
     last_t = started
@@ -106,6 +109,7 @@ async def _main(args: argparse.Namespace) -> int:
         rates = {a: (s["received"] - last.get(a, 0)) / dt for a, s in avatars.items()}
         last = {a: s["received"] for a, s in avatars.items()}
         last_t = now
+        notices.check({"received": stats.get("received", 0)})
         view.title = f"subscribe: zeromq dropped {stats.get('dropped', 0)}" + (
             f", reconnects {stats['reconnects']}" if stats.get("reconnects") else ""
         )

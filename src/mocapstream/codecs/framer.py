@@ -47,6 +47,17 @@ TEXT_DELIMITER = b"||"
 _COMPACT_AT = 1 << 16
 
 
+def formats_starting(head: bytes, *, besides: str = "") -> list[str]:
+    """Formats whose frames start the way ``head`` does, other than ``besides``: what a packet
+    refused for a bad start token probably is (a receiver set to the wrong format)."""
+    names = [n for n, t in START_TOKENS.items() if n != besides and head.startswith(t)]
+    if not names and head and besides != "bvh-string" and all(
+        32 <= b < 127 or b in (9, 10, 13) for b in head
+    ):
+        names = ["bvh-string"]  # printable text: Axis Studio's string BVH broadcast
+    return names
+
+
 def _frame_length_of(name: str):
     from . import FORMATS
 
@@ -294,4 +305,4 @@ class Framer:
             self._pos = 0
 
 
-__all__ = ["ADVANCED_TOKEN", "START_TOKENS", "Framer"]
+__all__ = ["ADVANCED_TOKEN", "START_TOKENS", "Framer", "formats_starting"]

@@ -192,6 +192,8 @@ class Receiver:
         self._callback_errors = 0
         self._frame_waiters: list[tuple[int, int | None, asyncio.Future]] = []
         self.malformed = MalformedCounter()
+        #: formats the first packet refused for its start token looks like (None: none yet)
+        self.looks_like: list[str] | None = None
         self.frames = 0
         self.internal_errors = 0
         self._started_mono = 0
@@ -403,7 +405,7 @@ class Receiver:
                     return
             self._generic(bytes(buf[:n]), recv_mono_ns, recv_wall_ns)
         except DecodeError as exc:
-            self.malformed.add(exc.kind, str(exc))
+            self._malformed(exc, buf[:n])
         except Exception as exc:  # a bug must not stop the receiver; count and log it once
             self._internal_error(exc)
 
@@ -459,11 +461,21 @@ class Receiver:
         batch.k = k
         return count, nbytes
 
+    def _malformed(self, exc: DecodeError, data: Any) -> None:
+        """Count a refused packet; the first refused for its start token says which other
+        format it looks like (``stats()["receiver"]["looks_like"]``): the usual cause is a
+        receiver set to the wrong format."""
+        if exc.kind == "bad-start-token" and self.looks_like is None:
+            from ..codecs.framer import formats_starting
+
+            self.looks_like = formats_starting(bytes(data[:16]), besides=self.format) or []
+        self.malformed.add(exc.kind, str(exc))
+
     def _on_generic(self, buf: Any, n: int, recv_mono_ns: int, recv_wall_ns: int) -> None:
         try:
             self._generic(bytes(buf[:n]), recv_mono_ns, recv_wall_ns)
         except DecodeError as exc:
-            self.malformed.add(exc.kind, str(exc))
+            self._malformed(exc, buf[:n])
         except Exception as exc:
             self._internal_error(exc)
 
@@ -566,7 +578,7 @@ class Receiver:
         try:
             self._generic(data, recv_mono_ns, recv_wall_ns)
         except DecodeError as exc:
-            self.malformed.add(exc.kind, str(exc))
+            self._malformed(exc, data)
 
     def _write_one(self, stream: Stream) -> None:
         """A batch of one staged frame (one datagram per wake-up: the usual case below ~20k
@@ -848,6 +860,7 @@ class Receiver:
             "frames": self.frames,
             "malformed": self.malformed.as_dict(),
             "malformed_total": self.malformed.total,
+            "looks_like": self.looks_like or [],
             "callback_errors": self._callback_errors,
             "internal_errors": self.internal_errors,
             "subscribers": len(self._subs),
