@@ -365,3 +365,41 @@ def test_packets_of_another_format_name_the_format_to_pass() -> None:
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=30)
     assert "start like bvh; pass --format bvh (or bvh-legacy)" in line, line
+
+
+def test_the_contract_is_documented_in_one_place() -> None:
+    from mocapstream.cli.report import PER_AVATAR, SHARED
+
+    root = Path(__file__).resolve().parents[1]
+    doc = (root / "docs" / "CLI.md").read_text()
+    readme = (root / "README.md").read_text()
+    for status in EXIT_STATUSES:
+        assert f"\n| {status} |" in doc and f"\n| {status} |" in readme, status
+    assert "docs/CLI.md" in readme
+    for key in (*SHARED, *PER_AVATAR):
+        assert f"| `{key}` |" in doc, key
+
+
+def test_messages_name_options_not_keywords(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    from mocapstream.capture.csv import write_csv
+    from mocapstream.cli.contract import cli_words
+
+    from .receiver_helpers import make_frames
+
+    assert cli_words("(set one with fps=)", {"fps": "--fps"}) == "(set one with --fps)"
+    assert cli_words("restart_every must be at least 2; frames", ["restart_every", "frames"]) == (
+        "--restart-every must be at least 2; frames")
+    assert main(["publish", "--bind", "tcp://10.1.2.3:7020"]) == EXIT_USAGE
+    err = capfd.readouterr().err
+    assert "--bind-any" in err and "allow_remote" not in err
+    # a capture that does not say its rate: the note names --fps, not fps=
+    path = tmp_path / "take.csv"  # no rate in the name
+    write_csv(path, make_frames(3))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx:
+        rx.bind(("127.0.0.1", 0))
+        assert main(["replay", str(path), "--udp", f"127.0.0.1:{rx.getsockname()[1]}",
+                     "--max"]) == 0
+    err = capfd.readouterr().err
+    assert "--fps" in err and "fps=" not in err, err
