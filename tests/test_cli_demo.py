@@ -20,7 +20,7 @@ def test_demo_json_summary_counts_every_frame():
     assert s["ok"] is True
     assert s["rate_hz"] == 60.0 and s["format"] == "calc"
     assert s["frames_sent"] == s["frames_received"] == 60
-    assert s["gaps"] == s["duplicates"] == s["malformed"] == 0
+    assert s["gaps"] == s["duplicates"] == s["malformed_total"] == 0 and s["malformed"] == {}
     assert s["lost_pct"] is not None and 0 <= s["lost_pct"] < 100
     assert s["replay"]["faults"]["dropped"] == 0
     stream = s["receiver"]["streams"]["0"]
@@ -30,7 +30,8 @@ def test_demo_json_summary_counts_every_frame():
 def test_demo_human_output_without_a_tty():
     r = _demo("--seconds", "1.5", "--interval", "0.5")
     assert r.returncode == 0, r.stdout + r.stderr
-    out = r.stdout
+    assert r.stdout == ""  # human text is on stderr
+    out = r.stderr
     assert "frames sent 90, received 90, gaps 0" in out
     assert "OK: every frame sent was received, no gaps" in out
     assert "Lost:" in out and "\x1b[" not in out  # plain lines on a pipe

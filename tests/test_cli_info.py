@@ -66,7 +66,7 @@ def test_rate_unknown_without_name_or_argument(tmp_path: Path) -> None:
 
 def test_info_human_output(walk: Path, capsys) -> None:
     assert main(["info", str(walk)]) == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "frames     100 (Frame-No 0 .. 104)" in out
     assert "rate       120 Hz (from the file name)" in out
     assert "duration   0.875 s" in out
@@ -81,7 +81,7 @@ def test_info_json_and_rate(walk: Path, capsys) -> None:
     info = json.loads(capsys.readouterr().out)
     assert info["frames"] == 100 and info["rate_hz"] == 60.0 and info["rate_source"] == "argument"
     assert info["duration_s"] == pytest.approx(105 / 60)
-    assert len(info["lost_percent"]) == 59
+    assert len(info["lost_pct_by_segment"]) == 59
 
 
 def test_info_bad_file_one_line_exit_1(tmp_path: Path) -> None:
@@ -125,7 +125,7 @@ def test_info_reports_a_torn_last_row(tmp_path: Path, capsys) -> None:
     write_csv(p, capture(20))
     p.write_bytes(p.read_bytes()[:-3000])
     assert main(["info", str(p)]) == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "frames     19 (Frame-No 0 .. 18)" in out and "cut short" in out
     assert csv_info(p)["torn_last_row"] is True
 

@@ -27,8 +27,9 @@ def test_info_json_counts_frames_per_avatar(tmp_path, capsys) -> None:
     assert main(["info", str(path), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["frames"] == 300
-    assert info["per_avatar"] == {"0": 100, "1": 100, "2": 100}
-    assert info["rate_hz"] == {"0": 80.0, "1": 80.0, "2": 80.0}  # each 3 x 4.17 ms
+    assert info["per_avatar"] == {
+        a: {"frames": 100, "rate_hz": 80.0} for a in ("0", "1", "2")  # each 3 x 4.17 ms
+    }
     assert info["closed"] is True
     assert abs(info["duration_s"] - 299 * 4_166_667 / 1e9) < 1e-9
 
@@ -43,7 +44,7 @@ def test_info_says_a_cut_file_was_not_closed(tmp_path, capsys) -> None:
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])
     assert main(["info", str(cut)]) == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "not closed" in out
     rows = [line.split() for line in out.splitlines()]
     shown = int(next(r[1] for r in rows if r and r[0] == "frames"))

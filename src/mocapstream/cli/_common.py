@@ -55,14 +55,23 @@ def host_port_type(default_host: str = "0.0.0.0") -> Any:
 
 
 def live_view(out: Any = None, *, json_lines: bool = False, title: str | None = None,
-              on_broken: Any = None) -> Any:
+              on_broken: Any = None, command: str | None = None) -> Any:
     """A ``mocapstream.live.view.LiveView``: ``.update(stats)`` once a second, ``.final(stats)``;
-    written by a thread, so a consumer that stops reading drops view lines, never frames."""
+    written by a thread, so a consumer that stops reading drops view lines, never frames. With
+    ``command``, its JSON lines follow the CLI's schema (``cli/report.py``)."""
     from ..live.view import LiveView
 
     return LiveView(
-        out, json_lines=json_lines, title=title, background=True, on_broken=on_broken
+        out, json_lines=json_lines, title=title, background=True, on_broken=on_broken,
+        json_format=None if command is None else json_format(command),
     )
+
+
+def json_format(command: str) -> Any:
+    """(stats, kind) -> a schema line of ``command`` from ``Receiver.stats()``-shaped stats."""
+    from .report import json_line, live_stats
+
+    return lambda stats, kind: json_line(command, kind, live_stats(stats))
 
 
 #: How long the notes about undelivered output may wait for stderr (after the summary's own
@@ -82,4 +91,5 @@ def report_output(command: str, view: Any, *, what: str = "stdout") -> None:
         write_bounded(sys.stderr, notes, timeout=NOTES_TIMEOUT_S)
 
 
-__all__ = ["AddressError", "host_port_type", "live_view", "parse_host_port", "report_output"]
+__all__ = ["AddressError", "host_port_type", "json_format", "live_view", "parse_host_port",
+           "report_output"]

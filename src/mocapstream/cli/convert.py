@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import sys
 from collections.abc import Iterator
@@ -22,6 +21,8 @@ import numpy as np
 from ..live.progress import Progress
 
 HELP = "Convert a capture between MCAP and CSV (.csv, .csv.gz), or a BVH file to either."
+
+LIVE = False  # finite work: Ctrl-C leaves no output and is status 130
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,10 +36,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="show the progress bar even when stderr is not a terminal",
     )
-    parser.add_argument("--avatar", type=int, metavar="N", help="avatar index for CSV input")
+    from .contract import non_negative_int, positive_float
+
+    parser.add_argument("--avatar", type=non_negative_int, metavar="N",
+                        help="avatar index for CSV input")
     parser.add_argument(
         "--rate",
-        type=float,
+        type=positive_float,
         default=60.0,
         metavar="HZ",
         help="MCAP log-time spacing for frames without receive times (default 60)",
@@ -253,6 +257,13 @@ def run(args: argparse.Namespace) -> int:
     from mocapstream.capture.mcap import McapNotClosedWarning
     from mocapstream.errors import MocapstreamError
 
+    from .contract import UsageError, check_readable
+
+    check_readable(args.input)  # a missing input is said as such, not by its extension
+    try:
+        _input_kind(args.input)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     enabled = args.progress or sys.stderr.isatty()
     bar = Progress(None, sys.stderr, enabled)
     previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM cleans up as Ctrl-C does
@@ -280,9 +291,15 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError, MocapstreamError) as exc:
         if bar.done:
             bar.close()
-        hint = "; --skip-damaged reads past it" if getattr(exc, "skippable", False) else ""
-        print(f"mocapstream convert: {exc}{hint}", file=sys.stderr)
-        return 2
+        from .contract import CliError, Failure, UsageError
+
+        if isinstance(exc, ValueError) and not isinstance(exc, MocapstreamError):
+            raise UsageError(str(exc)) from None  # an unknown extension, IN and OUT the same
+        if getattr(exc, "skippable", False):
+            raise Failure(str(exc), "--skip-damaged reads past it") from None
+        if isinstance(exc, (OSError, CliError)):
+            raise
+        raise Failure(str(exc)) from None
     finally:
         signal.signal(signal.SIGTERM, previous)
     bar.close()
@@ -292,7 +309,11 @@ def run(args: argparse.Namespace) -> int:
     if damage:
         print(f"mocapstream convert: {damage}", file=sys.stderr)
     if args.json:
-        print(json.dumps(summary))
+        from .report import json_line
+
+        body = {**summary, "per_avatar": {a: {"frames": n, "file": summary["files"].get(a)}
+                                          for a, n in summary["per_avatar"].items()}}
+        print(json_line("convert", "summary", body), end="")
     else:
         files = ", ".join(sorted(set(summary["files"].values()))) or args.output
         print(f"converted {summary['frames']} frames: {args.input} -> {files}", file=sys.stderr)

@@ -7,20 +7,23 @@ in full (which chunks, at which byte offsets, frames lost) and the exit status i
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
 HELP = "Summarise a capture (.csv, .csv.gz, .mcap, .bvh): frames, rate, duration, gaps, Lost"
+
+LIVE = False  # finite work: Ctrl-C is "interrupted" (130)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("path", metavar="PATH",
                         help="capture (.csv, .csv.gz, .mcap, or a BVH motion file .bvh/.bvh.gz)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    from .contract import positive_float
+
     parser.add_argument(
         "--rate",
-        type=float,
+        type=positive_float,
         metavar="HZ",
         default=None,
         help="frame rate of the capture (the CSV does not store one; default: a rate written "
@@ -36,27 +39,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..capture.csv_info import csv_info
-    from ..errors import CsvFormatError
+    from .contract import Failure
 
-    if args.rate is not None and not args.rate > 0:
-        print("mocapstream info: --rate must be > 0", file=sys.stderr)
-        return 2
     if _is_mcap(args.path):
         return _run_mcap(args)
     if _is_bvh(args.path):
         return _run_bvh(args)
     try:
         info = csv_info(args.path, rate_hz=args.rate, skeleton=args.skeleton)
-    except CsvFormatError as exc:
-        print(f"mocapstream info: {exc}", file=sys.stderr)
-        return 1
-    except OSError as exc:
-        print(f"mocapstream info: {args.path}: {exc.strerror or exc}", file=sys.stderr)
-        return 1
+    except OSError as exc:  # the contract's line, naming the file
+        from .contract import describe
+
+        raise Failure(f"{args.path}: {describe(exc)[1].removeprefix(f'{args.path}: ')}") from None
     if args.json:
-        print(json.dumps(info))
+        print(info_line(info), end="")
     else:
-        print(format_info(info))
+        print(format_info(info), file=sys.stderr)  # human text on stderr, JSON on stdout
     return 0
 
 
@@ -77,18 +75,18 @@ def _is_bvh(path: str) -> bool:
 
 def _run_bvh(args: argparse.Namespace) -> int:
     from ..capture.bvh_file import BvhFormatError, bvh_info
+    from .contract import Failure, UsageError
+    from .report import json_line
 
     if args.rate is not None or args.skeleton is not None:
-        print(f"mocapstream info: {args.path}: a BVH file states its rate and skeleton "
-              "(--rate and --skeleton are for CSV)", file=sys.stderr)
-        return 2
+        raise UsageError(f"{args.path}: a BVH file states its rate and skeleton",
+                         "--rate and --skeleton are for CSV input")
     try:
         info = bvh_info(args.path)
-    except BvhFormatError as exc:
-        print(f"mocapstream info: {exc}", file=sys.stderr)
-        return 1
+    except (BvhFormatError, OSError) as exc:
+        raise Failure(str(exc)) from None
     if args.json:
-        print(json.dumps(info))
+        print(json_line("info", "info", info), end="")
         return 0
     rows = [
         ("kind", "BVH motion file"),
@@ -103,21 +101,21 @@ def _run_bvh(args: argparse.Namespace) -> int:
          else "root only" if info["root_translation"] else "none"),
         ("positions", f"from {info['positions']}"),
     ]
-    print("\n".join([info["path"], *(f"  {k:<11} {v}" for k, v in rows)]))
+    print("\n".join([info["path"], *(f"  {k:<11} {v}" for k, v in rows)]), file=sys.stderr)
     return 0
 
 
 def _run_mcap(args: argparse.Namespace) -> int:
     from ..capture.mcap import McapFormatError, mcap_info
+    from .contract import Failure
 
     try:
         info = mcap_info(args.path)
     except (McapFormatError, OSError) as exc:
-        print(f"mocapstream info: {args.path}: {exc}", file=sys.stderr)
-        return 1
+        raise Failure(f"{args.path}: {exc}") from None
     damaged = info["damaged"]
     if args.json:
-        print(json.dumps(info, default=str))
+        print(info_line(info), end="")
         return 1 if damaged else 0
     lines = [info["path"], f"  {'frames':<10} {info['frames']}"]
     for avatar, n in info["per_avatar"].items():
@@ -144,7 +142,7 @@ def _run_mcap(args: argparse.Namespace) -> int:
         if damaged["orphan_messages"]:
             lines.append(f"  {'':<10} {damaged['orphan_messages']} messages on channels whose "
                          "definition was lost")
-    print("\n".join(lines))
+    print("\n".join(lines), file=sys.stderr)
     if damaged:
         print(f"mocapstream info: {args.path}: the file is damaged (see above)", file=sys.stderr)
     return 1 if damaged else 0
@@ -159,6 +157,29 @@ def _positions(info: dict[str, Any]) -> str | None:
         return ("joint_posi NaN for every joint but Hips (records from a BVH stream without "
                 "per-joint translation)")
     return f"joint_posi NaN throughout for {59 - n} of 59 segments"
+
+
+def info_line(info: dict[str, Any]) -> str:
+    """``info`` as the CLI's schema (``cli/report.py``): ``lost_pct`` as everywhere else, per
+    avatar data as objects, MCAP metadata (stored as text) as numbers and objects."""
+    from .report import json_line, normalize
+
+    body = dict(info)
+    if "lost_percent" in body:  # CSV: the shared key names
+        body["lost_pct"] = body.pop("lost_percent_all")
+        body["lost_pct_by_segment"] = body.pop("lost_percent")
+    if isinstance(body.get("per_avatar"), dict):  # MCAP: frames per avatar, as objects
+        body["per_avatar"] = {
+            a: v if isinstance(v, dict) else {"frames": int(v)}
+            for a, v in body["per_avatar"].items()
+        }
+        rates = body.pop("rate_hz", None) if isinstance(body.get("rate_hz"), dict) else None
+        for a, rate in (rates or {}).items():  # an MCAP's rate per avatar goes with its avatar
+            body["per_avatar"].setdefault(str(a), {})["rate_hz"] = rate
+    for key in ("session", "summary"):
+        if isinstance(body.get(key), dict):
+            body[key] = normalize(body[key], text=True)
+    return json_line("info", "info", body)
 
 
 def _integrity(i: dict[str, Any]) -> str:

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
 HELP = "Record a live stream to CSV (a file per avatar) or MCAP until Ctrl-C, --frames, --duration."
+
+LIVE = True  # Ctrl-C / SIGTERM end the recording cleanly (status 0)
 
 
 def host_port(text: str) -> tuple[str, int]:
@@ -37,7 +38,10 @@ def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
     )
     src.add_argument("--tcp", type=host_port, metavar="HOST:PORT", help="connect to a TCP server")
     if zmq:
-        src.add_argument("--zmq", metavar="URL", help="subscribe to a mocapstream publisher")
+        from .contract import zmq_url
+
+        src.add_argument("--zmq", metavar="URL", type=zmq_url(bind=False),
+                         help="subscribe to a mocapstream publisher (tcp://HOST:PORT)")
     parser.add_argument(
         "--format",
         default="calc",
@@ -107,8 +111,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="output file: .csv, .csv.gz or .mcap (default mocapstream-YYYYMMDD-HHMMSS.mcap "
         "in the current directory)",
     )
-    parser.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    from .contract import positive_float, positive_int
+
+    parser.add_argument("--frames", type=positive_int, metavar="N", help="stop after N frames")
+    parser.add_argument("--duration", type=positive_float, metavar="S",
+                        help="stop after S seconds")
     parser.add_argument("--overwrite", action="store_true", help="replace existing output")
     parser.add_argument("--json", action="store_true", help="print the final summary as JSON")
     parser.add_argument(
@@ -202,25 +209,25 @@ async def _main(args: argparse.Namespace) -> int:
     split = args.split_duration is not None or args.split_size is not None
     if args.out is None:
         args.out = str(default_name(".", ".mcap", split=split))
+    from .contract import UsageError
+
     try:
         kind = output_format(args.out)
-        # before the source opens: an output we cannot write is said first, naming it
-        if split:
-            check_output(part_path(args.out, 1), overwrite=args.overwrite)
-            taken = existing_parts(args.out)
-            if taken and not args.overwrite:
-                raise FileExistsError(f"{taken[0]} exists (pass --overwrite to replace it)")
-        else:
-            check_output(args.out, overwrite=args.overwrite)
-    except (ValueError, FileExistsError, OutputError) as exc:
-        print(f"mocapstream record: {exc}", file=sys.stderr)
-        return 2
+    except ValueError as exc:
+        raise UsageError(f"--out {exc}") from None
+    # before the source opens: an output we cannot write is said first, naming it (an existing
+    # file is a usage error, FileExistsError; a directory that is not there a failure)
+    if split:
+        check_output(part_path(args.out, 1), overwrite=args.overwrite)
+        taken = existing_parts(args.out)
+        if taken and not args.overwrite:
+            raise FileExistsError(f"{taken[0]} exists (pass --overwrite to replace it)")
+    else:
+        check_output(args.out, overwrite=args.overwrite)
     if args.compression != "none" and kind != "mcap":
-        print("mocapstream record: --compression applies to .mcap output", file=sys.stderr)
-        return 2
+        raise UsageError("--compression applies to .mcap output", "drop it or record to .mcap")
     if args.flush_interval <= 0 or args.flush_interval > 1.0:
-        print("mocapstream record: --flush-interval must be in (0, 1] s", file=sys.stderr)
-        return 2
+        raise UsageError(f"--flush-interval must be in (0, 1] s, got {args.flush_interval:g}")
     label = source_label(args)
     session = {
         "source": label,
@@ -255,6 +262,9 @@ async def _main(args: argparse.Namespace) -> int:
             raise OutputError(f"{args.out}: cannot write ({exc.strerror or exc})") from exc
         shown = f"{part_path(args.out, 1)}, ..." if split else args.out
         print(f"mocapstream record: {label} -> {shown}", file=sys.stderr, flush=True)
+        from .notices import Notices, watch
+
+        watcher = watch(Notices("record", label, wire_format=args.format), stats)
         progress = RecordProgress(sys.stderr, sink, stats, interval=args.progress_interval)
         try:
             return await record(
@@ -268,6 +278,7 @@ async def _main(args: argparse.Namespace) -> int:
                 on_progress=progress.update if progress.line.enabled else None,
             )
         finally:
+            watcher.cancel()
             progress.line.close()
 
     if getattr(args, "zmq", None):
@@ -290,7 +301,9 @@ async def _main(args: argparse.Namespace) -> int:
             try:
                 await rx.start()
             except OSError as exc:  # address in use, cannot resolve, ...: nothing was written
-                raise SourceError(f"cannot receive from {label}: {exc}") from exc
+                from .contract import describe
+
+                raise SourceError(f"cannot receive from {label}: {describe(exc)[1]}") from exc
             summary = await go(sub, rx.stats)
         finally:
             await rx.close()
@@ -298,7 +311,13 @@ async def _main(args: argparse.Namespace) -> int:
     losses = ("gaps", "kernel_drops", "skipped_by_receiver", "dropped_by_zeromq")
     summary["complete"] = not any(summary.get(k) for k in losses)
     if args.json:
-        print(json.dumps(summary), flush=True)
+        from .report import json_line
+
+        body = {**summary, "frames": summary["frames_written"],
+                "malformed": summary.get("malformed_by_kind", {}),
+                "malformed_total": summary.get("malformed", 0)}
+        body.pop("malformed_by_kind", None)
+        print(json_line("record", "summary", body), end="", flush=True)
     else:
         print(_human(summary), file=sys.stderr)
     return 1 if summary.get("skipped_by_receiver") else 0
@@ -402,20 +421,15 @@ def loss_words(s: dict) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mocapstream.capture.output_files import OutputError
-    from mocapstream.errors import MocapstreamError
     from mocapstream.live import run as run_loop
+
+    from .contract import Failure, describe
 
     try:
         return run_loop(_main(args))
-    except (SourceError, OutputError) as exc:  # nothing was recorded
-        print(f"mocapstream record: {exc}", file=sys.stderr)
-        return 2
-    except MocapstreamError as exc:  # the writer failed (disk full, ...)
-        print(f"mocapstream record: {exc}", file=sys.stderr)
-        return 1
+    except SourceError as exc:  # nothing was recorded
+        raise Failure(str(exc)) from None
     except OSError as exc:  # the ZeroMQ source, or anything else the OS refused
-        print(
-            f"mocapstream record: cannot receive from {source_label(args)}: {exc}", file=sys.stderr
-        )
-        return 2
+        if isinstance(exc, FileExistsError):
+            raise
+        raise Failure(f"cannot receive from {source_label(args)}: {describe(exc)[1]}") from None

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
@@ -11,17 +10,21 @@ HELP = "Stream captures (CSV, MCAP, BVH) as Axis Studio would: UDP target or TCP
 
 DEFAULT_FIXTURE = "walk-60hz.csv.gz"
 
+LIVE = True  # Ctrl-C / SIGTERM stop the stream; the summary says what went out (status 0)
 
-def host_port(default_host: str):
-    """argparse type for ``HOST:PORT`` (``[v6]:PORT``; ``:PORT`` means ``default_host``)."""
+#: ReplayServer keywords -> this command's options (its messages name the options)
+OPTIONS = {"fps": "--fps", "speed": "--speed", "frames": "--frames", "duration": "--duration",
+           "restart_every": "--restart-every", "start": "--start", "loop_frames": "--loop-frames",
+           "wait_for_clients": "--wait-clients", "skip_damaged": "--skip-damaged",
+           "tcp_listen": "--tcp-listen"}
 
-    def parse(text: str) -> tuple[str, int]:
-        host, sep, port = text.rpartition(":")
-        if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
-            raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-        return host.strip("[]") or default_host, int(port)
 
-    return parse
+def host_port(default_host: str, *, destination: bool = False):
+    """argparse type for ``HOST:PORT`` (``[v6]:PORT``; ``:PORT`` means ``default_host``); a
+    ``destination`` cannot be port 0."""
+    from .contract import host_port as parse
+
+    return parse(default_host=default_host, destination=destination)
 
 
 def probability(text: str) -> float:
@@ -34,41 +37,21 @@ def probability(text: str) -> float:
     return p
 
 
-def positive(kind: type):
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not v > 0:
-            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-        return v
-
-    return parse
-
-
-def not_negative(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v >= 0:
-        raise argparse.ArgumentTypeError(f"must not be negative, got {text}")
-    return v
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..codecs import FORMATS
+    from .contract import non_negative_float, non_negative_int, positive_float, positive_int
+
     parser.add_argument(
         "captures", nargs="*", metavar="CAPTURE",
         help="CSV / .csv.gz / MCAP / BVH files; several go out as one avatar each "
         f"(default: the bundled {DEFAULT_FIXTURE})",
     )
     to = parser.add_mutually_exclusive_group()
-    to.add_argument("--udp", type=host_port("127.0.0.1"), metavar="HOST:PORT",
+    to.add_argument("--udp", type=host_port("127.0.0.1", destination=True), metavar="HOST:PORT",
                     help="send UDP datagrams there (default 127.0.0.1:7012)")
     to.add_argument("--tcp-listen", type=host_port("0.0.0.0"), metavar="HOST:PORT",
                     help="serve TCP clients on this address (port 0: any free port)")
-    parser.add_argument("--format", default="calc",
+    parser.add_argument("--format", default="calc", choices=list(FORMATS),
                         help="calc (default), calc-legacy, bvh, bvh-legacy, bvh-string")
     parser.add_argument("--skeleton", default=None, choices=("axis-studio", "legacy"),
                         help="segment order that goes out (default: a BVH file's own, else the "
@@ -78,9 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Euler order of BVH from CSV/MCAP captures (default YXZ; a BVH file "
                         "goes out in its own, and a contradicting order is refused)")
     pace = parser.add_argument_group("pacing")
-    pace.add_argument("--fps", type=positive(float), metavar="N",
+    pace.add_argument("--fps", type=positive_float, metavar="N",
                       help="frames per second (default: the capture's rate, else 60)")
-    pace.add_argument("--speed", type=positive(float), default=1.0, metavar="X",
+    pace.add_argument("--speed", type=positive_float, default=1.0, metavar="X",
                       help="speed factor (default 1)")
     pace.add_argument("--max", action="store_true", dest="max_speed",
                       help="as fast as possible")
@@ -89,14 +72,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="frame numbers on a loop: keep increasing (default) or restart as "
                       "a repeated playback does")
     where = pace.add_mutually_exclusive_group()
-    where.add_argument("--start", type=int, metavar="FRAME", help="first frame number to send")
-    where.add_argument("--start-time", type=not_negative, metavar="S",
+    where.add_argument("--start", type=non_negative_int, metavar="FRAME",
+                       help="first frame number to send")
+    where.add_argument("--start-time", type=non_negative_float, metavar="S",
                        help="start at the first frame S seconds or more into each capture (by "
                        "its receive times, else by position at its rate)")
-    pace.add_argument("--frames", type=int, metavar="N", help="stop after N frames per avatar")
-    pace.add_argument("--duration", type=positive(float), metavar="S",
+    pace.add_argument("--frames", type=positive_int, metavar="N",
+                      help="stop after N frames per avatar")
+    pace.add_argument("--duration", type=positive_float, metavar="S",
                       help="stop after S seconds")
-    pace.add_argument("--wait-clients", type=int, default=0, metavar="N",
+    pace.add_argument("--wait-clients", type=non_negative_int, default=0, metavar="N",
                       help="with --tcp-listen: start once N clients are connected")
     faults = parser.add_argument_group("fault injection (per packet, seeded)")
     for name, what in (("drop", "drop"), ("duplicate", "send twice"),
@@ -104,13 +89,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        ("corrupt", "damage (start token overwritten)")):
         faults.add_argument(f"--{name}", type=probability, default=0.0, metavar="P",
                             help=f"fraction of packets to {what}")
-    faults.add_argument("--restart-every", type=positive(int), metavar="N",
+    faults.add_argument("--restart-every", type=positive_int, metavar="N",
                         help="restart the frame counter at 0 every N frames (N >= 2)")
     faults.add_argument("--seed", type=int, default=0, metavar="S", help="fault seed (default 0)")
     parser.add_argument("--json", action="store_true",
                         help="print the final summary as one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress line on stderr")
-    parser.add_argument("--progress-interval", type=positive(float), metavar="S",
+    parser.add_argument("--progress-interval", type=positive_float, metavar="S",
                         help="off a terminal too, a progress line on stderr every S seconds")
     parser.add_argument("--skip-damaged", action="store_true",
                         help="MCAP: skip damaged chunks (counted and reported) instead of stopping")
@@ -207,14 +192,15 @@ async def _main(args: argparse.Namespace) -> int:
     from ..replay import FaultConfig, ReplayServer
     from ..replay.server import StartTimeError
     from ..skeleton import get as get_skeleton
+    from .contract import Failure, UsageError, check_readable, cli_words
 
     captures = list(args.captures)
+    for capture in captures:
+        check_readable(capture)
     if not captures:
         from ..fixtures import path as fixture_path
 
         captures = [fixture_path(DEFAULT_FIXTURE)]
-        if not args.quiet:
-            _err(f"no capture given: replaying the bundled {DEFAULT_FIXTURE}")
     try:
         faults = FaultConfig(drop=args.drop, duplicate=args.duplicate, reorder=args.reorder,
                              truncate=args.truncate, corrupt=args.corrupt,
@@ -235,8 +221,9 @@ async def _main(args: argparse.Namespace) -> int:
             skip_damaged=args.skip_damaged, **kwargs,
         )
     except (ValueError, KeyError) as exc:
-        _err(str(exc).strip("'\""))
-        return 2
+        if isinstance(exc, MocapstreamError):
+            raise  # a capture that cannot be read: a failure, said by main
+        raise UsageError(cli_words(str(exc).strip("'\""), OPTIONS)) from None
 
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -248,9 +235,11 @@ async def _main(args: argparse.Namespace) -> int:
     error: BaseException | None = None
     try:
         async with server:
+            if not args.captures and not args.quiet:  # once it could open: one line if not
+                _err(f"no capture given: replaying the bundled {DEFAULT_FIXTURE}")
             for note in server.notes:
                 if not args.quiet:
-                    _err(note)
+                    _err(cli_words(note, OPTIONS))
             if not args.quiet:
                 _err(f"replaying {len(server.sources)} capture(s) as {args.format} to "
                      f"{_target(server)} at {server.rate_hz:g} Hz x {args.speed:g}"
@@ -283,13 +272,20 @@ async def _main(args: argparse.Namespace) -> int:
         _err(str(exc).replace("start time", "--start-time", 1))
         return 2
     except (MocapstreamError, ValueError, OSError) as exc:
-        _err(_with_hint(exc))
-        return 1
+        raise Failure(cli_words(_with_hint(exc), OPTIONS)) from None
     summary = server.summary()
+    if summary["frames"] == 0 and error is None and not stop.is_set():  # nothing to report
+        if args.start is not None:
+            raise UsageError(f"--start {args.start} is past the end of the capture: nothing "
+                             "was sent", "give a frame number the capture holds (see "
+                             "'mocapstream info CAPTURE')")
+        raise Failure("the capture holds no frames: nothing was sent")
     if args.json:
-        print(json.dumps(summary))
+        from .report import json_line
+
+        print(json_line("replay", "summary", summary), end="")
     else:
-        print(format_summary(summary))
+        print(format_summary(summary), file=sys.stderr)  # human text on stderr
     damaged = summary.get("damaged")
     if damaged and damaged["parts"]:
         lost = damaged["messages_lost"]
@@ -297,8 +293,7 @@ async def _main(args: argparse.Namespace) -> int:
         _err(f"skipped {damaged['chunks']} damaged chunk(s) ({at}; "
              f"{'an unknown number of' if lost is None else lost} frames lost)")
     if error is not None:
-        _err(_with_hint(error))
-        return 1
+        raise Failure(cli_words(_with_hint(error), OPTIONS))
     return 0
 
 
