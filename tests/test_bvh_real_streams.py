@@ -107,7 +107,7 @@ def matrix_fk(euler_zxy: np.ndarray, trans_cm: np.ndarray, skel: Skeleton) -> np
 def test_info_reads_a_bvh_file_by_name_or_content(tmp_path, capsys):
     path, _, _ = zxy_take(tmp_path)
     assert main(["info", str(path)]) == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err  # human text on stderr
     for want in ("BVH motion file", "frames      4", "rate        100 Hz",
                  "skeleton    axis-studio", "rotation    ZXY", "translation every joint"):
         assert want in out, out
@@ -127,7 +127,7 @@ def test_info_on_the_real_take(realdata_dir, capsys):
         2156, 125.0, "legacy", "YXZ")
     assert info["per_joint_translation"] is False and info["root_translation"] is True
     assert main(["info", str(realdata_dir / TAKE)]) == 0
-    assert "translation root only" in capsys.readouterr().out
+    assert "translation root only" in capsys.readouterr().err
 
 
 def test_convert_bvh_to_csv_and_mcap_gives_the_known_positions(tmp_path, capsys):
@@ -181,7 +181,7 @@ def test_unsupported_input_names_the_input(tmp_path, capsys):
     assert f"{odd}: unknown input format" in err and "x.csv" not in err
     broken = tmp_path / "broken.bvh"
     broken.write_text("HIERARCHY\nROOT Hips\n{\n OFFSET 0 0\n")
-    assert main(["convert", str(broken), str(tmp_path / "y.mcap")]) == 2
+    assert main(["convert", str(broken), str(tmp_path / "y.mcap")]) == 1  # bad data: 1
     assert f"{broken}, line 4: OFFSET needs 3 numbers, got 2" in capsys.readouterr().err
     assert not (tmp_path / "y.mcap").exists()
     assert main(["info", str(broken)]) == 1
@@ -332,7 +332,7 @@ async def test_nan_positions_of_a_stream_without_translation_are_said_once(tmp_p
         w.write(records)
     for name in ("rec.csv", "rec.mcap"):
         assert main(["info", str(tmp_path / name)]) == 0
-        assert "positions  joint_posi NaN for every joint but Hips" in capsys.readouterr().out
+        assert "positions  joint_posi NaN for every joint but Hips" in capsys.readouterr().err
         assert main(["info", str(tmp_path / name), "--json"]) == 0
         assert json.loads(capsys.readouterr().out)["joint_posi_segments"] == 1
 

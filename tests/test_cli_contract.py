@@ -94,7 +94,7 @@ CASES: list[tuple[str, int]] = [
     ("subscribe tcp://*:7020", U),
     ("subscribe --duration 0", U),
     ("subscribe --max-message-bytes 5", U),
-    ("record", U),
+    ("record --split-size 0", U),
     ("record --zmq garbage --out NEW", U),
     ("record --out DIR/x.txt", U),
     ("record --out EXISTS --udp 127.0.0.1:0", U),
@@ -242,7 +242,8 @@ def test_json_of_listen_record_publish_and_subscribe_follows_the_schema(tmp_path
     # info on what record wrote: MCAP metadata as numbers and objects, wall times readable
     info = _run_json("info", str(take))
     _valid(info, "info", last="info")
-    assert info[0]["per_avatar"] == {"0": {"frames": 40}}
+    assert {a: v["frames"] for a, v in info[0]["per_avatar"].items()} == {"0": 40}
+    assert isinstance(info[0]["per_avatar"]["0"]["rate_hz"], float)  # from its receive times
     assert isinstance(info[0]["session"]["created_at"], str)
     assert isinstance(info[0]["summary"]["frames"], int)
 

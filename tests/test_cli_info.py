@@ -154,6 +154,6 @@ def test_csv_info_counts_frame_numbers_by_the_receivers_rule(tmp_path: Path, cap
     assert info["restarts"] == 0 and info["out_of_order"] == 5
     assert info["gap_list"][:2] == [[9, 11], [19, 21]]
     assert main(["info", str(p)]) == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err  # human text on stderr
     assert "gaps       8 (5 frames missing): 9->11, 19->21" in out
     assert "order      4 late (reordered), 1 duplicated, 0 restarts" in out

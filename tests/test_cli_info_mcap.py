@@ -67,6 +67,6 @@ def test_info_gives_the_rate_of_a_recording_without_frame_numbers(tmp_path, caps
     with McapWriter(path) as w:
         w.write(f)
     assert main(["info", str(path), "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["rate_hz"] == {"0": 96.0}
+    assert json.loads(capsys.readouterr().out)["per_avatar"]["0"]["rate_hz"] == 96.0
     assert main(["info", str(path)]) == 0
-    assert "avatar 0   200 frames at 96 Hz (receive times)" in capsys.readouterr().out
+    assert "avatar 0   200 frames at 96 Hz (receive times)" in capsys.readouterr().err

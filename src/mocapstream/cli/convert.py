@@ -291,10 +291,14 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError, MocapstreamError) as exc:
         if bar.done:
             bar.close()
+        from mocapstream.capture.bvh_file import BvhSettingsError
+
         from .contract import CliError, Failure, UsageError
 
-        if isinstance(exc, ValueError) and not isinstance(exc, MocapstreamError):
-            raise UsageError(str(exc)) from None  # an unknown extension, IN and OUT the same
+        if isinstance(exc, BvhSettingsError) or (
+            isinstance(exc, ValueError) and not isinstance(exc, MocapstreamError)
+        ):  # an unknown extension, IN and OUT the same, an option the BVH file contradicts
+            raise UsageError(str(exc)) from None
         if getattr(exc, "skippable", False):
             raise Failure(str(exc), "--skip-damaged reads past it") from None
         if isinstance(exc, (OSError, CliError)):

@@ -6,6 +6,8 @@ import argparse
 import sys
 from typing import Any
 
+from .contract import non_negative_float, positive_float, positive_int
+
 HELP = "Record a live stream to CSV (a file per avatar) or MCAP until Ctrl-C, --frames, --duration."
 
 LIVE = True  # Ctrl-C / SIGTERM end the recording cleanly (status 0)
@@ -63,39 +65,12 @@ def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
     add_max_avatars_argument(parser)
 
 
-def _at_least_one(text: str) -> int:
-    n = int(text)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
-    return n
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-    return v
-
-
-def _not_negative_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v >= 0:
-        raise argparse.ArgumentTypeError(f"must not be negative, got {text}")
-    return v
-
-
 def add_max_avatars_argument(parser: argparse.ArgumentParser) -> None:
     """``--max-avatars N``: the receiver's cap on avatar streams (``Receiver(max_avatars=)``;
     None keeps the receiver's default, so building the parser imports nothing heavy)."""
     parser.add_argument(
         "--max-avatars",
-        type=_at_least_one,
+        type=positive_int,
         default=None,
         metavar="N",
         help="UDP/TCP: keep at most N avatar streams (default 16); frames of further avatar "
@@ -111,7 +86,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="output file: .csv, .csv.gz or .mcap (default mocapstream-YYYYMMDD-HHMMSS.mcap "
         "in the current directory)",
     )
-    from .contract import positive_float, positive_int
 
     parser.add_argument("--frames", type=positive_int, metavar="N", help="stop after N frames")
     parser.add_argument("--duration", type=positive_float, metavar="S",
@@ -127,19 +101,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--split-duration",
-        type=_positive_float,
+        type=positive_float,
         metavar="S",
         help="start a new file every S seconds of receive time (take_0001.mcap, take_0002...)",
     )
     parser.add_argument(
         "--split-size",
-        type=_positive_float,
+        type=positive_float,
         metavar="MB",
         help="start a new file once the current one holds MB megabytes (10^6 bytes)",
     )
     parser.add_argument(
         "--progress-interval",
-        type=_not_negative_float,
+        type=non_negative_float,
         default=5.0,
         metavar="S",
         help="off a terminal, a progress line on stderr every S seconds (default 5; 0: no "

@@ -221,8 +221,11 @@ async def _main(args: argparse.Namespace) -> int:
             skip_damaged=args.skip_damaged, **kwargs,
         )
     except (ValueError, KeyError) as exc:
-        if isinstance(exc, MocapstreamError):
+        from ..capture.bvh_file import BvhSettingsError
+
+        if isinstance(exc, MocapstreamError) and not isinstance(exc, BvhSettingsError):
             raise  # a capture that cannot be read: a failure, said by main
+        # an option the BVH file contradicts is the command line's mistake
         raise UsageError(cli_words(str(exc).strip("'\""), OPTIONS)) from None
 
     stop = asyncio.Event()
@@ -269,8 +272,7 @@ async def _main(args: argparse.Namespace) -> int:
             else:
                 done.cancel()
     except StartTimeError as exc:  # a usage error: nothing was sent
-        _err(str(exc).replace("start time", "--start-time", 1))
-        return 2
+        raise UsageError(str(exc).replace("start time", "--start-time", 1)) from None
     except (MocapstreamError, ValueError, OSError) as exc:
         raise Failure(cli_words(_with_hint(exc), OPTIONS)) from None
     summary = server.summary()
