@@ -60,6 +60,23 @@ class Collector:
         return self.datagrams
 
 
+async def replay_json(port: int, *args: str) -> dict:
+    """``mocapstream replay ... --json`` to ``port`` as a subprocess: its summary (status 0)."""
+    proc = await asyncio.create_subprocess_exec(
+        *replay_args(port, *args),
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    try:
+        out, err = await asyncio.wait_for(proc.communicate(), 60)
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    assert proc.returncode == 0, err.decode()
+    return json.loads(out)
+
+
 def test_frames_n_json_counts_what_a_plain_socket_received() -> None:
     rx = Collector()
     try:
@@ -87,19 +104,7 @@ def test_frames_n_json_counts_what_a_plain_socket_received() -> None:
 async def test_duration_json_counts_what_a_receiver_counted() -> None:
     async with Receiver(udp=("127.0.0.1", 0)) as rx:
         port = rx.bound_address[1]
-        proc = await asyncio.create_subprocess_exec(
-            *replay_args(port, "--duration", "0.5", "--fps", "240"),
-            stdout=asyncio.subprocess.PIPE,
-            stderr=asyncio.subprocess.PIPE,
-        )
-        try:
-            out, err = await asyncio.wait_for(proc.communicate(), 60)
-        finally:
-            if proc.returncode is None:
-                proc.kill()
-                await proc.wait()
-        assert proc.returncode == 0, err.decode()
-        summary = json.loads(out)
+        summary = await replay_json(port, "--duration", "0.5", "--fps", "240")
         sent = summary["frames_sent"]
         # paced replays stop on the schedule: 0.5 s at 240 frames/s is 120 frames
         assert summary["ended"] == "duration"
@@ -118,20 +123,8 @@ async def test_json_says_what_a_receiver_is_expected_to_count() -> None:
     """--restart-every 20 with drops: the summary's "expected" is the receiver's counts."""
     async with Receiver(udp=("127.0.0.1", 0)) as rx:
         port = rx.bound_address[1]
-        proc = await asyncio.create_subprocess_exec(
-            *replay_args(port, "--frames", "300", "--fps", "1000", "--restart-every", "20",
-                         "--drop", "0.05", "--seed", "3"),
-            stdout=asyncio.subprocess.PIPE,
-            stderr=asyncio.subprocess.PIPE,
-        )
-        try:
-            out, err = await asyncio.wait_for(proc.communicate(), 60)
-        finally:
-            if proc.returncode is None:
-                proc.kill()
-                await proc.wait()
-        assert proc.returncode == 0, err.decode()
-        summary = json.loads(out)
+        summary = await replay_json(port, "--frames", "300", "--fps", "1000",
+                                    "--restart-every", "20", "--drop", "0.05", "--seed", "3")
         await rx.wait_for_frames(summary["frames_sent"], timeout=30)
         stream = rx.stats()["streams"][0]
     f = summary["faults"]

@@ -32,29 +32,11 @@ from mocapstream.capture.mcap import (
     schema_data,
 )
 from mocapstream.cli import main
-from mocapstream.record import FRAME_DTYPE, concat, empty_frames
+from mocapstream.record import FRAME_DTYPE, concat
+
+from .test_mcap import frames, same_records
 
 PER_CHUNK = 50
-
-
-def frames(n: int, avatars: int = 1, seed: int = 0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    f = empty_frames(n)
-    f["frame"] = np.arange(n) // avatars
-    f["avatar"] = np.arange(n) % avatars
-    f["recv_mono_ns"] = 5_000 + np.arange(n)
-    f["recv_wall_ns"] = 1_760_000_000_000_000_000 + np.arange(n) * 4_166_667
-    f["lost"] = rng.integers(0, 2, (n, 59))
-    f["sensor_quat"] = rng.standard_normal((n, 59, 4))
-    f["joint_posi"] = rng.standard_normal((n, 59, 3))
-    f["bone_quat"][:, :3] = np.nan
-    return f
-
-
-def same_records(a: np.ndarray, b: np.ndarray) -> None:
-    assert a.dtype == b.dtype == FRAME_DTYPE and len(a) == len(b)
-    for name in FRAME_DTYPE.names:
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 
 def write_ours(path: Path, f: np.ndarray, compression: str = "none", per: int = PER_CHUNK) -> None:
