@@ -343,3 +343,12 @@ def test_kernel_drops_alone_are_said_too() -> None:
 
     words = loss_words({"gaps": 0, "kernel_drops": 12})
     assert len(words) == 1 and words[0].startswith("INCOMPLETE: the kernel dropped 12 datagrams")
+
+
+def test_convert_of_a_capture_without_frames_writes_nothing_and_says_so(tmp_path) -> None:
+    src = tmp_path / "empty.csv"
+    src.write_bytes(header_line())
+    for out in ("out.mcap", "out.csv"):
+        r = run("convert", str(src), str(tmp_path / out))
+        assert r.returncode == 1 and "holds no frames" in r.stderr, r.stderr
+        assert not (tmp_path / out).exists() and leftovers(tmp_path) == []

@@ -104,3 +104,24 @@ async def test_real_take_without_frame_indices_records_and_replays_exactly(
             np.testing.assert_array_equal(got["frame"], np.arange(N))
             # the motion, exactly (the root's position alone does not go out as Calc yet)
             np.testing.assert_array_equal(got["bone_quat"], rec["bone_quat"], err_msg=str(path))
+
+
+async def test_a_conversion_of_the_take_replays_as_bvh_at_its_rate(
+    realdata_dir: Path, tmp_path: Path
+) -> None:
+    """A BVH file converted to MCAP holds no positions but the root's and no receive times: it
+    replays as a BVH stream without displacement again, at the rate the file stated."""
+    from mocapstream.cli.convert import convert
+
+    take = realdata_dir / "axis-neuron-legacy-take.bvh.gz"
+    out = tmp_path / "take.mcap"
+    assert convert(str(take), str(out))["frames"] == N
+    async with Receiver(udp=LOCAL, format="bvh-legacy", capacity=4096) as rx:
+        async with ReplayServer(out, udp=rx.bound_address, format="bvh-legacy",
+                                max_speed=True) as srv:
+            sent = await srv.wait_done(60)
+        await rx.wait_for_frames(N, timeout=30)
+        stream = rx.stats()["streams"][0]
+    assert (sent["rate_hz"], sent["rate_origin"]) == (125.0, "recorded rate")
+    assert sent["frames_sent"] == stream["frames"] == N
+    assert stream["duplicates"] == stream["gaps"] == 0

@@ -17,6 +17,7 @@ import argparse
 import importlib
 import logging
 import sys
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -94,6 +95,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return EXIT_USAGE
     handler = _log_off_the_loop()
+    shown = warnings.showwarning
+
+    def one_line_warning(message: Any, category: Any, *_: Any, **__: Any) -> None:
+        # a library warning (a file not closed, a cut row) as one line, not Python's two
+        handler.writer.write(f"mocapstream {args._command}: warning: {message}\n")
+
+    warnings.showwarning = one_line_warning
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
@@ -109,6 +117,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         _error_line(f"mocapstream {args._command}: {message}")
         return status
     finally:
+        warnings.showwarning = shown
         logger = logging.getLogger("mocapstream")
         logger.removeHandler(handler)
         logger.propagate = handler.propagated

@@ -196,6 +196,18 @@ def non_negative_int(text: str) -> int:
     return n
 
 
+def rotation_order(text: str) -> str:
+    """A BVH Euler order (``--rotation-order``): one of the six, any case."""
+    from ..quat import ROTATION_ORDERS
+
+    order = text.strip().upper()
+    if order not in ROTATION_ORDERS:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a rotation order: use one of {', '.join(ROTATION_ORDERS)}"
+        )
+    return order
+
+
 def non_negative_float(text: str) -> float:
     """A time that may be 0 (``--start-time``)."""
     v = _number(float, text)
@@ -287,5 +299,6 @@ __all__ = [
     "one_line",
     "positive_float",
     "positive_int",
+    "rotation_order",
     "zmq_url",
 ]

@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="show the progress bar even when stderr is not a terminal",
     )
-    from .contract import non_negative_int, positive_float
+    from .contract import non_negative_int, positive_float, rotation_order
 
     parser.add_argument("--avatar", type=non_negative_int, metavar="N",
                         help="avatar index for CSV input")
@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "is refused)",
     )
     parser.add_argument(
-        "--rotation-order", default=None, metavar="ORDER",
+        "--rotation-order", default=None, metavar="ORDER", type=rotation_order,
         help="BVH input: the file's rotation order (default: its CHANNELS say; a "
         "contradiction is refused)",
     )
@@ -167,6 +167,14 @@ def convert(
     if bvh is not None:
         metadata.update(skeleton=bvh[1].name, rotation_order=bvh[2],
                         records_from=f"BVH poses by forward kinematics ({bvh[2]})")
+    known_rate = rate_hz if in_kind == "bvh" else None
+    if in_kind == "csv":
+        from mocapstream.capture.csv_info import rate_from_name
+
+        known_rate = rate_from_name(src)
+    if known_rate:  # the rate the input states (Frame Time, a rate in a CSV's name): it goes
+        metadata["rate_hz"] = f"{known_rate:g}"  # along, as replay and info read it
+        rate_hz = known_rate
     if cap is not None:
         # the source's session metadata travels along (first batch reads it)
         first = next(batches, None)
@@ -201,6 +209,10 @@ def convert(
                 per_avatar[int(a)] = per_avatar.get(int(a), 0) + int(c)
             if progress is not None:
                 progress.update(len(b))
+        if n == 0:  # an output with nothing in it would only hide that the input was empty
+            from mocapstream.errors import MocapstreamError
+
+            raise MocapstreamError(f"{src} holds no frames: {dst} not written")
         summary = {
             "input": src,
             "output": dst,

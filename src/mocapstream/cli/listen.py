@@ -13,7 +13,7 @@ LIVE = True  # runs until stopped: Ctrl-C is a normal end
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..codecs import FORMATS
-    from .contract import positive_float, positive_int
+    from .contract import positive_float, positive_int, rotation_order
 
     src = parser.add_mutually_exclusive_group()
     src.add_argument(
@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--skeleton", choices=["axis-studio", "legacy"], default=None,
                         help=SKELETON_HELP)
-    parser.add_argument("--rotation-order", default="YXZ",
+    parser.add_argument("--rotation-order", default="YXZ", type=rotation_order,
                         help="Euler order of a BVH broadcast (default YXZ)")
     parser.add_argument("--json", action="store_true",
                         help="print one JSON stats line per interval instead of the view")
@@ -150,6 +150,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.tcp:
             tcp = parse_host_port(args.tcp, default_host="127.0.0.1", what="--tcp address")
+            if tcp[1] == 0:
+                raise UsageError(f"--tcp {args.tcp}: port 0 is not a destination",
+                                 "give the server's port, e.g. 7012")
         else:
             udp = parse_host_port(args.udp or DEFAULT_UDP, what="--udp address")
     except AddressError as exc:

@@ -6,18 +6,17 @@ import argparse
 import sys
 from typing import Any
 
-from .contract import non_negative_float, positive_float, positive_int
+from .contract import (
+    host_port,
+    non_negative_float,
+    positive_float,
+    positive_int,
+    rotation_order,
+)
 
 HELP = "Record a live stream to CSV (a file per avatar) or MCAP until Ctrl-C, --frames, --duration."
 
 LIVE = True  # Ctrl-C / SIGTERM end the recording cleanly (status 0)
-
-
-def host_port(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` (``[v6]:PORT``, ``:PORT`` or ``PORT`` for all interfaces) for argparse."""
-    from ._common import host_port_type
-
-    return host_port_type()(text)
 
 
 SKELETON_HELP = (
@@ -36,9 +35,10 @@ def resolve_skeleton(args: argparse.Namespace) -> None:
 def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
     src = parser.add_mutually_exclusive_group()
     src.add_argument(
-        "--udp", type=host_port, metavar="HOST:PORT", help="listen for UDP (default 0.0.0.0:7012)"
+        "--udp", type=host_port(), metavar="HOST:PORT", help="listen for UDP (default 0.0.0.0:7012)"
     )
-    src.add_argument("--tcp", type=host_port, metavar="HOST:PORT", help="connect to a TCP server")
+    src.add_argument("--tcp", type=host_port(default_host="127.0.0.1", destination=True),
+                     metavar="HOST:PORT", help="connect to a TCP server")
     if zmq:
         from .contract import zmq_url
 
@@ -59,6 +59,7 @@ def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
     parser.add_argument(
         "--rotation-order",
         default="YXZ",
+        type=rotation_order,
         help="Euler order of a BVH broadcast (default YXZ); BVH poses become records by "
         "forward kinematics",
     )
@@ -94,7 +95,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the final summary as JSON")
     parser.add_argument(
         "--flush-interval",
-        type=float,
+        type=positive_float,
         default=0.5,
         metavar="S",
         help="flush to the OS at least every S seconds (default 0.5, at most 1)",

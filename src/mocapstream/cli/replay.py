@@ -19,14 +19,6 @@ OPTIONS = {"fps": "--fps", "speed": "--speed", "frames": "--frames", "duration":
            "tcp_listen": "--tcp-listen"}
 
 
-def host_port(default_host: str, *, destination: bool = False):
-    """argparse type for ``HOST:PORT`` (``[v6]:PORT``; ``:PORT`` means ``default_host``); a
-    ``destination`` cannot be port 0."""
-    from .contract import host_port as parse
-
-    return parse(default_host=default_host, destination=destination)
-
-
 def probability(text: str) -> float:
     try:
         p = float(text)
@@ -39,7 +31,14 @@ def probability(text: str) -> float:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..codecs import FORMATS
-    from .contract import non_negative_float, non_negative_int, positive_float, positive_int
+    from .contract import (
+        host_port,
+        non_negative_float,
+        non_negative_int,
+        positive_float,
+        positive_int,
+        rotation_order,
+    )
 
     parser.add_argument(
         "captures", nargs="*", metavar="CAPTURE",
@@ -47,9 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"(default: the bundled {DEFAULT_FIXTURE})",
     )
     to = parser.add_mutually_exclusive_group()
-    to.add_argument("--udp", type=host_port("127.0.0.1", destination=True), metavar="HOST:PORT",
-                    help="send UDP datagrams there (default 127.0.0.1:7012)")
-    to.add_argument("--tcp-listen", type=host_port("0.0.0.0"), metavar="HOST:PORT",
+    to.add_argument("--udp", type=host_port(default_host="127.0.0.1", destination=True),
+                    metavar="HOST:PORT", help="send UDP datagrams there (default 127.0.0.1:7012)")
+    to.add_argument("--tcp-listen", type=host_port(), metavar="HOST:PORT",
                     help="serve TCP clients on this address (port 0: any free port)")
     parser.add_argument("--format", default="calc", choices=list(FORMATS),
                         help="calc (default), calc-legacy, bvh, bvh-legacy, bvh-string")
@@ -57,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="segment order that goes out (default: a BVH file's own, else the "
                         "format's: legacy for bvh-legacy, bvh-string, calc-legacy, axis-studio "
                         "otherwise); one that contradicts a BVH file is refused")
-    parser.add_argument("--rotation-order", default=None, metavar="ORDER",
+    parser.add_argument("--rotation-order", default=None, metavar="ORDER", type=rotation_order,
                         help="Euler order of BVH from CSV/MCAP captures (default YXZ; a BVH file "
                         "goes out in its own, and a contradicting order is refused)")
     pace = parser.add_argument_group("pacing")
@@ -194,6 +193,8 @@ async def _main(args: argparse.Namespace) -> int:
     from ..skeleton import get as get_skeleton
     from .contract import Failure, UsageError, check_readable, cli_words
 
+    if args.wait_clients and not args.tcp_listen:
+        raise UsageError("--wait-clients waits for TCP clients", "add --tcp-listen HOST:PORT")
     captures = list(args.captures)
     for capture in captures:
         check_readable(capture)
@@ -226,7 +227,8 @@ async def _main(args: argparse.Namespace) -> int:
         if isinstance(exc, MocapstreamError) and not isinstance(exc, BvhSettingsError):
             raise  # a capture that cannot be read: a failure, said by main
         # an option the BVH file contradicts is the command line's mistake
-        raise UsageError(cli_words(str(exc).strip("'\""), OPTIONS)) from None
+        text = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
+        raise UsageError(cli_words(text, OPTIONS)) from None
 
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -276,6 +278,8 @@ async def _main(args: argparse.Namespace) -> int:
     except (MocapstreamError, ValueError, OSError) as exc:
         raise Failure(cli_words(_with_hint(exc), OPTIONS)) from None
     summary = server.summary()
+    if summary.get("notes"):  # the library's notes, in the command line's words
+        summary["notes"] = [cli_words(n, OPTIONS) for n in summary["notes"]]
     if summary["frames"] == 0 and error is None and not stop.is_set():  # nothing to report
         if args.start is not None:
             raise UsageError(f"--start {args.start} is past the end of the capture: nothing "

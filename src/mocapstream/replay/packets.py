@@ -59,8 +59,11 @@ class Packetizer:
             return [enc(frames[i], avatar_name=name) for i in range(len(frames))]
         from ..codecs.bvh_convert import frames_to_poses
 
+        # records of a BVH stream without per-joint translation hold no position but the
+        # root's: they go out as such a stream again (translation for the root only)
+        with_disp = bool(np.isfinite(frames["joint_posi"][:, 1:]).all())
         poses = frames_to_poses(frames, skeleton=self.skeleton,
-                                rotation_order=self.rotation_order)
+                                rotation_order=self.rotation_order, with_disp=with_disp)
         if self.avatar_name:
             for p in poses:
                 p.avatar_name = self.avatar_name

@@ -159,6 +159,24 @@ def _mcap_rate(path: Path, avatar: int | None = None) -> float | None:
     return infer_rate(sample)
 
 
+def _session_rate(path: Path) -> float | None:
+    """The ``rate_hz`` an MCAP's session metadata states (``convert`` writes the rate its input
+    stated there when the frames have no receive times), or None."""
+    from ..capture.mcap import open_mcap
+
+    cap = open_mcap(path)
+    batches = cap.batches(1)
+    try:
+        next(batches, None)  # the session record comes first
+    finally:
+        batches.close()
+    try:
+        rate = float(cap.session.get("rate_hz", ""))
+    except ValueError:
+        return None
+    return rate if rate > 0 else None
+
+
 def _kind_of(path: Path) -> str:
     name = path.name.lower()
     for suffix, kind in ((".csv", "csv"), (".csv.gz", "csv"), (".mcap", "mcap"),
@@ -353,6 +371,8 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
         from ..capture.csv_info import rate_from_name
 
         rate, origin = rate_from_name(path), "file name"
+    if rate is None and kind == "mcap":
+        rate, origin = _session_rate(path), "recorded rate"
     src = Source(str(path), "records", rate, origin if rate else None, opener,
                  first=first, rest=it, path=path)
     if kind == "mcap":  # the recorded avatar name goes out again (unless one is given)
