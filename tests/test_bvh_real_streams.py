@@ -353,3 +353,18 @@ def test_the_readme_fault_example_shows_the_faults_it_names(capsys):
     for name in named:
         assert summary["faults"][counted[name]] > 0, (name, summary["faults"])
     assert summary["expected"]["restarts"] == summary["faults"]["restarts"] > 0
+
+
+@pytest.mark.parametrize(("skeleton", "fmt"), [("axis-studio", "bvh-string"), ("legacy", "bvh")])
+async def test_records_go_out_with_the_skeleton_their_capture_states(tmp_path, skeleton, fmt):
+    """A CSV's header names its segments: BVH from its records goes through that skeleton's
+    tree, whatever the format's default is (bvh-string's is legacy, bvh's Axis Studio's)."""
+    from mocapstream.replay import ReplayServer
+    from mocapstream.synth import generate
+
+    path = tmp_path / "take.csv"
+    write_csv(path, generate(20, 60.0, seed=2), skeleton=skeleton)
+    async with ReplayServer(path, udp=("127.0.0.1", 9), format=fmt, max_speed=True) as srv:
+        await srv.wait_done(30)
+        (sent,) = srv.sent_as()
+    assert (sent["skeleton"], sent["skeleton_origin"]) == (skeleton, "the capture")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Any
 
 HELP = "Replay the bundled capture to a receiver on loopback and show it live, then a summary."
@@ -114,9 +115,13 @@ async def _main(args: argparse.Namespace) -> int:
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, stop.set)
     view = None if args.json else LiveView(sys.stderr, title="mocapstream demo", background=True)
+    from ..replay.sources import capture_skeleton
     from .contract import Failure
 
-    rx = Receiver(udp=("127.0.0.1", 0), format=args.format, capacity=8192)
+    # the receiver reads the skeleton the capture's records go out with (its own, where it says)
+    kind = "mcap" if str(capture).lower().endswith(".mcap") else "csv"
+    rx = Receiver(udp=("127.0.0.1", 0), format=args.format, capacity=8192,
+                  skeleton=capture_skeleton(Path(capture), kind))
     try:
         await rx.start()
     except OSError as exc:

@@ -445,6 +445,14 @@ class ReplayServer:
 
     # --- opening --------------------------------------------------------------------------
 
+    def _skeleton_of(self, src: Any) -> Skeleton:
+        """The skeleton records of ``src`` go out with: the option, else the one the capture
+        says its segments follow (a CSV's header, an MCAP's session), else the format's."""
+        if self._skeleton_asked is not None:
+            return self._skeleton_asked
+        own = src.info.get("skeleton") if src.kind == "records" else None
+        return get_skeleton(own) if own else self.skeleton
+
     def _open_sources(self) -> None:
         for capture in self._captures:
             self.sources.extend(open_sources(
@@ -476,7 +484,8 @@ class ReplayServer:
                     "(set one with fps=)"
                 )
         self._packetizers = [
-            Packetizer(self.format, skeleton=self.skeleton, rotation_order=self.rotation_order,
+            Packetizer(self.format, skeleton=self._skeleton_of(src),
+                       rotation_order=self.rotation_order,
                        avatar_name=self.avatar_names[k] if k < len(self.avatar_names)
                        else src.info.get("avatar_name", ""))
             for k, src in enumerate(self.sources)
@@ -906,8 +915,9 @@ class ReplayServer:
                 skel, order = src.info.get("skeleton"), src.info.get("rotation_order")
                 origin = order_origin = "the BVH file"
             elif self.format in BVH_FORMATS:  # computed from the records: our choice
-                skel, order = self.skeleton.name, self.rotation_order
-                origin = "option" if self._skeleton_asked is not None else "format default"
+                skel, order = self._skeleton_of(src).name, self.rotation_order
+                origin = ("option" if self._skeleton_asked is not None
+                          else "the capture" if src.info.get("skeleton") else "format default")
                 order_origin = "option" if self._order_asked is not None else "default"
             else:  # Calc: the records' own segment order, no Euler angles
                 skel = order = origin = order_origin = None

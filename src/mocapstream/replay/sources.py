@@ -159,9 +159,26 @@ def _mcap_rate(path: Path, avatar: int | None = None) -> float | None:
     return infer_rate(sample)
 
 
-def _session_rate(path: Path) -> float | None:
-    """The ``rate_hz`` an MCAP's session metadata states (``convert`` writes the rate its input
-    stated there when the frames have no receive times), or None."""
+def capture_skeleton(path: Path, kind: str) -> str | None:
+    """The skeleton a capture's records follow, where the capture says: a CSV's header (its
+    segment names), an MCAP's session metadata; None where it does not."""
+    try:
+        if kind == "csv":
+            from ..capture.csv import CsvReader
+
+            reader = CsvReader(path, allow_torn_tail=True)
+            try:
+                return reader.skeleton.name
+            finally:
+                reader.close()
+        if kind == "mcap":
+            return _session(path).get("skeleton") or None
+    except Exception:  # the replay's own read reports a bad file
+        return None
+    return None
+
+
+def _session(path: Path) -> dict:
     from ..capture.mcap import open_mcap
 
     cap = open_mcap(path)
@@ -170,8 +187,14 @@ def _session_rate(path: Path) -> float | None:
         next(batches, None)  # the session record comes first
     finally:
         batches.close()
+    return cap.session
+
+
+def _session_rate(path: Path) -> float | None:
+    """The ``rate_hz`` an MCAP's session metadata states (``convert`` writes the rate its input
+    stated there when the frames have no receive times), or None."""
     try:
-        rate = float(cap.session.get("rate_hz", ""))
+        rate = float(_session(path).get("rate_hz", ""))
     except ValueError:
         return None
     return rate if rate > 0 else None
@@ -263,7 +286,8 @@ def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int =
                           lambda a=a: _mcap_batches(path, batch_frames, a, damage),
                           first=first,
                           rest=it, path=path, avatar=a,
-                          info={"avatar_name": names.get(a, "")}))
+                          info={"avatar_name": names.get(a, ""),
+                                "skeleton": capture_skeleton(path, "mcap")}))
     return out
 
 
@@ -302,8 +326,10 @@ def _child_csv_source(path: Path, batch_frames: int) -> Source:
     rate, origin = infer_rate(first), "recv times"
     if rate is None:
         rate, origin = rate_from_name(path), "file name"
-    return Source(str(path), "records", rate, origin if rate else None, opener, first=first,
-                  rest=it, reader=child, closer=child.close, path=path)
+    src = Source(str(path), "records", rate, origin if rate else None, opener, first=first,
+                 rest=it, reader=child, closer=child.close, path=path)
+    src.info["skeleton"] = capture_skeleton(path, "csv")
+    return src
 
 
 def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES,
@@ -377,6 +403,7 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
                  first=first, rest=it, path=path)
     if kind == "mcap":  # the recorded avatar name goes out again (unless one is given)
         src.info["avatar_name"] = names.get(int(first["avatar"][0]), "")
+    src.info["skeleton"] = capture_skeleton(path, kind)
     return src
 
 
