@@ -34,6 +34,8 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
     garbage.write_text("this,is,not\na,capture,file\n")
     exists = tmp / "exists.csv"
     exists.write_text("keep me\n")
+    notes = tmp / "notes.md"  # not a capture by its name or its content
+    notes.write_text("# my notes\n")
     yield {
         "UDP": f"127.0.0.1:{udp.getsockname()[1]}",
         "TCP": f"127.0.0.1:{tcp.getsockname()[1]}",
@@ -45,6 +47,7 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
         "NEW": str(tmp / "new.csv"),
         "NODIR": str(tmp / "no-such-dir" / "out.csv"),
         "FIXTURE": FIXTURE,
+        "NOTES": str(notes),
     }
     udp.close()
     tcp.close()
@@ -62,6 +65,7 @@ CASES: list[tuple[str, int]] = [
     ("info MISSING", F),
     ("info DIR", F),
     ("info GARBAGE", F),
+    ("info NOTES", U),
     ("info FIXTURE --rate 0", U),
     ("listen --udp no-port", U),
     ("listen --udp 127.0.0.1:70000", U),
@@ -78,6 +82,7 @@ CASES: list[tuple[str, int]] = [
     ("replay MISSING --udp 127.0.0.1:9", F),
     ("replay DIR --udp 127.0.0.1:9", F),
     ("replay GARBAGE --udp 127.0.0.1:9", F),
+    ("replay NOTES --udp 127.0.0.1:9", U),
     ("replay --format nope", U),
     ("replay --drop 1.5", U),
     ("replay --format bvh --rotation-order QQQ --udp 127.0.0.1:9", U),

@@ -157,3 +157,25 @@ def test_csv_info_counts_frame_numbers_by_the_receivers_rule(tmp_path: Path, cap
     out = capsys.readouterr().err  # human text on stderr
     assert "gaps       8 (5 frames missing): 9->11, 19->21" in out
     assert "order      4 late (reordered), 1 duplicated, 0 restarts" in out
+
+
+def test_info_shows_wall_times_as_dates(tmp_path, capsys) -> None:
+    from mocapstream.capture.mcap import McapWriter
+    from mocapstream.cli import main
+    from mocapstream.record import empty_frames
+
+    path = tmp_path / "take.mcap"
+    with McapWriter(path) as w:
+        w.write(empty_frames(3))
+    assert main(["info", str(path)]) == 0
+    err = capsys.readouterr().err
+    line = next(x for x in err.splitlines() if "created_wall_ns" in x)
+    assert line.split()[-1].startswith("20") and line.split()[-1].endswith("Z"), line
+
+
+def test_info_sniffs_a_renamed_csv(tmp_path, capsys) -> None:
+    from mocapstream.cli import main
+
+    src = tmp_path / "take.txt"
+    src.write_bytes((Path(__file__).parents[1] / "fixtures" / "walk-60hz.csv.gz").read_bytes())
+    assert main(["info", str(src)]) == 0

@@ -263,6 +263,15 @@ def _interrupt(signum: int, frame: object) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import signal
+
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # first: SIGTERM cleans up as Ctrl-C
+    try:
+        return _run(args)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run(args: argparse.Namespace) -> int:
     import warnings
 
     from mocapstream.capture.csv import TornRowWarning
@@ -278,7 +287,6 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     enabled = args.progress or sys.stderr.isatty()
     bar = Progress(None, sys.stderr, enabled)
-    previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM cleans up as Ctrl-C does
     try:
         with warnings.catch_warnings(record=True) as seen:
             warnings.simplefilter("always", McapNotClosedWarning)
@@ -316,8 +324,6 @@ def run(args: argparse.Namespace) -> int:
         if isinstance(exc, (OSError, CliError)):
             raise
         raise Failure(str(exc)) from None
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     bar.close()
     for w in seen:
         print(f"mocapstream convert: warning: {w.message}", file=sys.stderr)

@@ -45,6 +45,11 @@ def run(args: argparse.Namespace) -> int:
         return _run_mcap(args)
     if _is_bvh(args.path):
         return _run_bvh(args)
+    if not _is_csv(args.path):
+        from .contract import UsageError
+
+        raise UsageError(f"{args.path}: not a capture (no CSV header, MCAP magic or BVH "
+                         "HIERARCHY)", "give a .csv, .csv.gz, .mcap or .bvh file")
     try:
         info = csv_info(args.path, rate_hz=args.rate, skeleton=args.skeleton)
     except OSError as exc:  # the contract's line, naming the file
@@ -65,6 +70,26 @@ def _is_mcap(path: str) -> bool:
             return f.read(5) == b"\x89MCAP"
     except OSError:
         return False
+
+
+def _is_csv(path: str) -> bool:
+    """A CSV capture by name, or by its first bytes (``Frame-No``, or the frame-count line that
+    may stand before it), gzip-compressed or not: a renamed take is still recognised."""
+    import gzip
+    import re
+
+    if path.lower().endswith((".csv", ".csv.gz")):
+        return True
+    try:
+        with open(path, "rb") as f:
+            head = f.read(2)
+            f.seek(0)
+            opened = gzip.open(f) if head == b"\x1f\x8b" else f
+            start = opened.read(64)
+    except (OSError, EOFError):
+        return True  # the reader says what is wrong with it
+    start = start.removeprefix(b"\xef\xbb\xbf")
+    return start.startswith(b"Frame-No") or re.match(rb"\d+\s*\r?\n", start) is not None
 
 
 def _is_bvh(path: str) -> bool:
@@ -127,7 +152,7 @@ def _run_mcap(args: argparse.Namespace) -> int:
     if _positions(info):
         lines.append(f"  {'positions':<10} {_positions(info)}")
     for key, value in sorted((info["session"] or {}).items()):
-        lines.append(f"  {key:<10} {value}")
+        lines.append(f"  {key:<10} {_readable(key, value)}")
     if not info["closed"]:
         lines.append(f"  {'note':<10} the file was not closed (recorder killed?): "
                      "every whole message is counted")
@@ -146,6 +171,19 @@ def _run_mcap(args: argparse.Namespace) -> int:
     if damaged:
         print(f"mocapstream info: {args.path}: the file is damaged (see above)", file=sys.stderr)
     return 1 if damaged else 0
+
+
+def _readable(key: str, value: Any) -> Any:
+    """A wall time in ns since the epoch (``*_wall_ns``) as a date and time, UTC."""
+    if key.endswith("_wall_ns"):
+        import datetime as dt
+
+        try:
+            t = dt.datetime.fromtimestamp(int(value) / 1e9, tz=dt.timezone.utc)
+        except (TypeError, ValueError, OverflowError, OSError):
+            return value
+        return t.isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return value
 
 
 def _positions(info: dict[str, Any]) -> str | None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Any
 
 HELP = "Stream captures (CSV, MCAP, BVH) as Axis Studio would: UDP target or TCP server."
@@ -190,6 +191,7 @@ async def _main(args: argparse.Namespace) -> int:
     from ..live.progress import ProgressLine
     from ..replay import FaultConfig, ReplayServer
     from ..replay.server import StartTimeError
+    from ..replay.sources import CaptureError, capture_kind
     from ..skeleton import get as get_skeleton
     from .contract import Failure, UsageError, check_readable, cli_words
 
@@ -198,6 +200,10 @@ async def _main(args: argparse.Namespace) -> int:
     captures = list(args.captures)
     for capture in captures:
         check_readable(capture)
+        try:
+            capture_kind(Path(capture))
+        except CaptureError as exc:  # an unknown kind of file: the command line's mistake
+            raise UsageError(str(exc)) from None
     if not captures:
         from ..fixtures import path as fixture_path
 

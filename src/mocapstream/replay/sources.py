@@ -200,7 +200,8 @@ def _session_rate(path: Path) -> float | None:
     return rate if rate > 0 else None
 
 
-def _kind_of(path: Path) -> str:
+def capture_kind(path: Path) -> str:
+    """``csv``, ``mcap`` or ``bvh`` by the file's name; ``CaptureError`` for anything else."""
     name = path.name.lower()
     for suffix, kind in ((".csv", "csv"), (".csv.gz", "csv"), (".mcap", "mcap"),
                          (".bvh", "bvh"), (".bvh.gz", "bvh")):
@@ -343,7 +344,7 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
         return _array_source(frames, batch_frames)
 
     path = Path(capture)
-    kind = _kind_of(path)
+    kind = capture_kind(path)
     if not path.is_file():
         raise CaptureError(f"{path}: no such file")
 
@@ -417,7 +418,7 @@ def count_frames(src: Source) -> int | None:
     if path is None:
         return None
     try:
-        if _kind_of(path) == "mcap":
+        if capture_kind(path) == "mcap":
             from mcap.reader import make_reader
 
             with open(path, "rb") as f:
