@@ -277,6 +277,7 @@ def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int =
         return [src]
     src.close()
     path = Path(capture)
+    skeleton = capture_skeleton(path, "mcap")  # the session's, once for every avatar
     out = []
     for a in avatars:
         names: dict[int, str] = {}
@@ -288,7 +289,7 @@ def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int =
                           first=first,
                           rest=it, path=path, avatar=a,
                           info={"avatar_name": names.get(a, ""),
-                                "skeleton": capture_skeleton(path, "mcap")}))
+                                "skeleton": skeleton}))
     return out
 
 
