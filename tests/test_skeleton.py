@@ -1,5 +1,5 @@
-"""The skeletons against the seed's Table 2 (parsed from the seed when it is there) and the
-legacy order documented in WIRE_FORMATS.md."""
+"""The skeletons against MocapApi's body table (docs/RECORD.md; also parsed from the original
+data description when a checkout has it beside the repository) and the legacy order."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from mocapstream import skeleton
 from mocapstream.skeleton import AXIS_STUDIO, LEGACY
 
-from .conftest import SHARED
+from .conftest import REPO, SHARED
 
 SEED = SHARED / "seed" / "000_da1591a1925596cb.txt"
 
@@ -97,3 +97,19 @@ def test_get_by_name() -> None:
     assert skeleton.get(AXIS_STUDIO) is AXIS_STUDIO
     with pytest.raises(ValueError, match="axis-studio, legacy"):
         skeleton.get("nope")
+
+
+def test_docs_record_table_is_the_skeletons() -> None:
+    """docs/RECORD.md restates the body table for users; it must say what the code does."""
+    text = (REPO / "docs" / "RECORD.md").read_text(encoding="utf-8")
+    rows = [line.split("|")[1:-1] for line in text.splitlines()
+            if line.startswith("| ") and line.split("|")[1].strip().isdigit()]
+    assert [int(r[0]) for r in rows] == list(range(59))
+    for i, (_, ident, label, parent, legacy, note) in enumerate(rows):
+        assert ident.strip() == AXIS_STUDIO.names[i]
+        assert label.strip() == AXIS_STUDIO.labels[i]
+        p = AXIS_STUDIO.parents[i]
+        assert parent.strip() == ("root" if p < 0 else f"{p} ({AXIS_STUDIO.names[p]})")
+        assert (legacy.strip() or ident.strip()) == LEGACY.names[i]
+        bp = AXIS_STUDIO.bvh_parents[i]
+        assert note.strip() == ("" if bp == p else f"Noitom's tree: {bp} ({AXIS_STUDIO.names[bp]})")

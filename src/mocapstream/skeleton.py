@@ -1,13 +1,12 @@
 """The 59-segment skeletons that Noitom's streams use.
 
-``AXIS_STUDIO`` follows Table 2 of the MocapApi data description (the seed) exactly, including its
-parents. ``LEGACY`` is the older Perception Neuron / PN Pro order that Axis Neuron and Axis
+``AXIS_STUDIO`` follows MocapApi's body table (docs/RECORD.md) exactly, including its parents. ``LEGACY`` is the older Perception Neuron / PN Pro order that Axis Neuron and Axis
 Studio's "legacy" skeleton setting broadcast (Spine3 instead of Neck1). Neither stream says which
 order it uses, so decoders take a skeleton argument.
 
-One documented difference: the seed's table parents both shoulders to Spine1 (index 8), while
+One documented difference: MocapApi's table parents both shoulders to Spine1 (index 8), while
 Noitom's library and its PNS.bvh template parent them (and the neck) to Spine2 (Spine3 in the
-legacy tree). ``Skeleton.parents`` is the seed's table; ``Skeleton.bvh_parents`` is Noitom's tree,
+legacy tree). ``Skeleton.parents`` is MocapApi's table; ``Skeleton.bvh_parents`` is Noitom's tree,
 which is what every BVH consumer applies, so BVH conversion uses it.
 """
 
@@ -20,7 +19,7 @@ import numpy as np
 
 N_SEGMENTS = 59
 
-# (identifier, human label, parent index) in index order: Table 2 of the seed.
+# (identifier, human label, parent index) in index order: MocapApi's table (docs/RECORD.md).
 _AXIS_STUDIO_TABLE: tuple[tuple[str, str, int], ...] = (
     ("Hips", "Hips", -1),
     ("RightUpLeg", "Right Upper Leg", 0),
@@ -127,7 +126,7 @@ class Skeleton:
         return self.labels[self._resolve(index_or_name)]
 
     def parent(self, index_or_name: int | str, *, bvh: bool = False) -> int:
-        """Parent index (-1 for the root), from the seed's table or, with ``bvh``, Noitom's tree."""
+        """Parent index (-1 for the root), from MocapApi's table or, with ``bvh``, Noitom's tree."""
         return (self.bvh_parents if bvh else self.parents)[self._resolve(index_or_name)]
 
     def children(self, index_or_name: int | str, *, bvh: bool = False) -> tuple[int, ...]:
@@ -179,7 +178,7 @@ AXIS_STUDIO = Skeleton(
 )
 
 # Legacy: index 10 Spine3, 11 Neck, 12 Head (no Neck1). The legacy tree's parents are Noitom's
-# (shoulders and neck from Spine3), as in Axis Neuron's BVH exports; there is no seed table for it.
+# (shoulders and neck from Spine3), as in Axis Neuron's BVH exports; MocapApi documents no table for it.
 _LEGACY_NAMES = (*_NAMES[:10], "Spine3", "Neck", "Head", *_NAMES[13:])
 _LEGACY_LABELS = (*_LABELS[:10], "Top Spine", "Neck", "Head", *_LABELS[13:])
 _LEGACY_PARENTS = _noitom_parents(_LEGACY_NAMES, _PARENTS, "Spine3")

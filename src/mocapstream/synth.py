@@ -1,15 +1,15 @@
 """Synthetic captures that obey the physics of the record, for tests and the demo without a suit.
 
-What ``generate`` models, and the choices it makes where the seed is silent:
+What ``generate`` models, and the choices it makes where MocapApi's data description (docs/RECORD.md) is silent:
 
 - **Skeleton.** An adult of about 1.78 m arm span in a T-pose facing +Z, Y up, right hand towards
   -X (Axis Studio's BVH convention, in metres here). Finger offsets follow Noitom's default hand.
-  Forward kinematics runs along ``skeleton.parents`` (the seed's table: the shoulders hang from
+  Forward kinematics runs along ``skeleton.parents`` (MocapApi's table: the shoulders hang from
   Spine1), so every bone length ``|joint_posi[i] - joint_posi[parent[i]]|`` is constant.
 - **Motion.** Walking on a circle (radius 3 to 5 m, so positions stay near the origin and float32
   keeps precision) with vertical bob, lateral sway, pelvis rotation, counter-rotating spine, a
   stabilised head, arm swing with elbow flexion, and fists that slowly close and open. Every angle
-  is an analytic, smooth function of time. The seed varies speed, cadence, phase, amplitudes,
+  is an analytic, smooth function of time. The random seed varies speed, cadence, phase, amplitudes,
   radius, direction and the finger rhythm.
 - **Time.** Frame ``k`` is at ``t = (start_frame + k) / rate_hz``, so the motion itself is a
   function of the absolute frame number (Lost bursts are drawn per call); phases are reduced so
