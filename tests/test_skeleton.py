@@ -69,7 +69,7 @@ def test_noitom_tree_differs_from_seed_only_at_the_shoulders() -> None:
     seed, bvh = np.array(AXIS_STUDIO.parents), np.array(AXIS_STUDIO.bvh_parents)
     differ = np.flatnonzero(seed != bvh).tolist()
     assert differ == [13, 36]
-    assert seed[13] == seed[36] == 8  # Spine1 in the seed
+    assert seed[13] == seed[36] == 8  # Spine1 in MocapApi's table
     assert bvh[13] == bvh[36] == 9  # Spine2 in Noitom's tree
 
 
