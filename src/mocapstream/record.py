@@ -1,7 +1,8 @@
 """The frame record: one numpy structured element per performer per frame.
 
-Field names are MocapApi's quantities (docs/RECORD.md) in snake case; each per-segment field has the 59 segments
-as its first axis, so ``frames["bone_quat"]`` of a batch is an (N, 59, 4) view, not a copy.
+Field names are MocapApi's quantities (docs/RECORD.md) in snake case; each per-segment field has
+the 59 segments as its first axis, so ``frames["bone_quat"]`` of a batch is an (N, 59, 4) view,
+not a copy.
 Quaternions are (x, y, z, w), as in a capture's CSV columns and on Axis Studio's wire.
 """
 
@@ -17,7 +18,8 @@ from .skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
 #: "measured"). 0 and 1 are MocapApi's values (docs/RECORD.md).
 LOST_UNKNOWN = 255
 
-#: Per-segment quantities in the CSV's column order (docs/RECORD.md): (field, CSV group, CSV quantity, components).
+#: Per-segment quantities in the CSV's column order (docs/RECORD.md):
+#: (field, CSV group, CSV quantity, components).
 QUANTITIES: tuple[tuple[str, str, str, str], ...] = (
     ("sensor_quat", "Sensor", "Quat", "xyzw"),
     ("sensor_gyro", "Sensor", "Gyro", "xyz"),

@@ -1,6 +1,7 @@
 """The 59-segment skeletons that Noitom's streams use.
 
-``AXIS_STUDIO`` follows MocapApi's body table (docs/RECORD.md) exactly, including its parents. ``LEGACY`` is the older Perception Neuron / PN Pro order that Axis Neuron and Axis
+``AXIS_STUDIO`` follows MocapApi's body table (docs/RECORD.md) exactly, including its parents.
+``LEGACY`` is the older Perception Neuron / PN Pro order that Axis Neuron and Axis
 Studio's "legacy" skeleton setting broadcast (Spine3 instead of Neck1). Neither stream says which
 order it uses, so decoders take a skeleton argument.
 
@@ -178,7 +179,7 @@ AXIS_STUDIO = Skeleton(
 )
 
 # Legacy: index 10 Spine3, 11 Neck, 12 Head (no Neck1). The legacy tree's parents are Noitom's
-# (shoulders and neck from Spine3), as in Axis Neuron's BVH exports; MocapApi documents no table for it.
+# (shoulders and neck from Spine3), as in Axis Neuron's BVH exports; MocapApi has no table for it.
 _LEGACY_NAMES = (*_NAMES[:10], "Spine3", "Neck", "Head", *_NAMES[13:])
 _LEGACY_LABELS = (*_LABELS[:10], "Top Spine", "Neck", "Head", *_LABELS[13:])
 _LEGACY_PARENTS = _noitom_parents(_LEGACY_NAMES, _PARENTS, "Spine3")

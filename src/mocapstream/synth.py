@@ -1,6 +1,7 @@
 """Synthetic captures that obey the physics of the record, for tests and the demo without a suit.
 
-What ``generate`` models, and the choices it makes where MocapApi's data description (docs/RECORD.md) is silent:
+What ``generate`` models, and the choices it makes where MocapApi's data description
+(docs/RECORD.md) is silent:
 
 - **Skeleton.** An adult of about 1.78 m arm span in a T-pose facing +Z, Y up, right hand towards
   -X (Axis Studio's BVH convention, in metres here). Finger offsets follow Noitom's default hand.
