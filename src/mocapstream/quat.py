@@ -1,10 +1,13 @@
 """Vectorised quaternion helpers, (x, y, z, w) order, Hamilton product, right-handed.
 
-Shared by the fixture generator, the record-to-BVH conversion and the tests so that one
-convention holds everywhere. Every function broadcasts over leading axes.
+Shared by the fixture generator, the record-to-BVH conversion, the BVH codecs and the tests so
+that one convention holds everywhere: all Euler / quaternion math of the package lives here.
+Every function broadcasts over leading axes.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -67,7 +70,7 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def from_euler(angles_deg: np.ndarray, order: str) -> np.ndarray:
     """q = q_a1(angle1) * q_a2(angle2) * q_a3(angle3) for order "a1a2a3" (BVH channel order)."""
-    order = _check_order(order)
+    order = check_order(order)
     angles = np.radians(np.asarray(angles_deg, dtype=np.float64))
     out = None
     for k, axis in enumerate(order):
@@ -78,7 +81,7 @@ def from_euler(angles_deg: np.ndarray, order: str) -> np.ndarray:
 
 def to_euler(q: np.ndarray, order: str) -> np.ndarray:
     """Inverse of ``from_euler``: angles in degrees, in channel order, via the rotation matrix."""
-    order = _check_order(order)
+    order = check_order(order)
     m = to_matrix(normalize(q))
     i, j, k = ("XYZ".index(a) for a in order)
     # R = R_i(a) R_j(b) R_k(c). sign = +1 for cyclic (XYZ, YZX, ZXY) orders.
@@ -140,9 +143,68 @@ def slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
     return normalize(w0 * q0 + w1 * q1)
 
 
-def _check_order(order: str) -> str:
-    order = order.upper()
-    if order not in ROTATION_ORDERS:
+def check_order(order: str) -> str:
+    """``order`` upper-cased when it is one of ``ROTATION_ORDERS``; ValueError otherwise."""
+    upper = order.upper()
+    if upper not in ROTATION_ORDERS:
         known = ", ".join(ROTATION_ORDERS)
         raise ValueError(f"rotation order must be one of {known}, not {order!r}")
-    return order
+    return upper
+
+
+_check_order = check_order  # the name this module used before
+
+
+# --- Euler angles to quaternions, fast (the BVH hot path) ---------------------------------
+
+_UNIT = {"X": 0, "Y": 1, "Z": 2}
+
+
+def _basis_product(axes: Sequence[int]) -> np.ndarray:
+    """The quaternion product of the imaginary units named by ``axes`` (x, y, z, w)."""
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    for a in axes:
+        u = np.zeros(4)
+        u[a] = 1.0
+        q = multiply(q, u)
+    return q
+
+
+def _euler_matrix(order: str) -> np.ndarray:
+    """(8, 4): q = sum over (i, j, k) in {c, s}^3 of h1_i h2_j h3_k times this row.
+
+    Each elemental rotation is c_k + s_k u_k (half angles); expanding the product of three gives
+    eight monomials, each a signed basis quaternion.
+    """
+    axes = [_UNIT[a] for a in order]
+    rows = []
+    for i in (0, 1):
+        for j in (0, 1):
+            for k in (0, 1):
+                picked = [a for a, on in zip(axes, (i, j, k), strict=True) if on]
+                rows.append(_basis_product(picked))
+    return np.array(rows)
+
+
+_EULER_MATRICES = {order: _euler_matrix(order) for order in ROTATION_ORDERS}
+_HALF_RADIANS = np.pi / 360.0
+_QUARTER_TURN = np.pi / 2.0
+
+
+def euler_to_quat(angles_deg: np.ndarray, order: str) -> np.ndarray:
+    """Same as ``from_euler`` (q_a1 * q_a2 * q_a3, float64), as one matrix product: several
+    times faster, which matters for BVH streams (59 joints a frame)."""
+    matrix = _EULER_MATRICES.get(order)
+    if matrix is None:
+        matrix = _EULER_MATRICES[check_order(order)]
+    angles = np.asarray(angles_deg)
+    lead = angles.shape[:-1]
+    flat = angles.reshape(-1, 3).T  # (3, n)
+    n = flat.shape[1]
+    cs = np.empty((2, 3, n))  # cos, sin of the half angles, float64
+    np.multiply(flat, _HALF_RADIANS, out=cs[1], dtype=np.float64)
+    np.add(cs[1], _QUARTER_TURN, out=cs[0])
+    np.sin(cs, out=cs)
+    pair = (cs[:, None, 0] * cs[None, :, 1]).reshape(4, 1, n)
+    mono = (pair * cs[None, :, 2]).reshape(8, n)
+    return (matrix.T @ mono).T.reshape(*lead, 4)

@@ -30,7 +30,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..quat import ROTATION_ORDERS
+from ..quat import _EULER_MATRICES, ROTATION_ORDERS, _basis_product, _euler_matrix, euler_to_quat  # noqa: F401 (old names)
+from ..quat import check_order as _check_order
 from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
 from ..skeleton import get as get_skeleton
 from .errors import (
@@ -205,6 +206,23 @@ class Pose:
     recv_wall_ns: int = 0
     _quat: np.ndarray | None = field(default=None, repr=False)
 
+    @classmethod
+    def from_row(cls, row: np.void | np.ndarray, *, avatar_name: str = "",
+                 rotation_order: str = "YXZ", skeleton: str = AXIS_STUDIO.name) -> Pose:
+        """A Pose view of one POSE_DTYPE element (the hot paths keep pose arrays; this is the
+        single-frame convenience). ``with_disp`` follows the translations' finiteness."""
+        row = np.asarray(row).reshape(-1)[0]
+        frame = int(row["frame"])
+        kind = int(row["timecode_kind"])
+        return cls(
+            int(row["avatar"]), avatar_name, None if frame < 0 else frame,
+            np.array(row["translation"]), np.array(row["euler"]), rotation_order,
+            int(row["timecode"]), {TIMECODE_SMPTE: "smpte", TIMECODE_WALL: "wall"}.get(kind),
+            bool(np.isfinite(row["translation"][1:]).all()), skeleton=skeleton,
+            recv_mono_ns=int(row["recv_mono_ns"]), recv_wall_ns=int(row["recv_wall_ns"]),
+            _quat=np.array(row["quat"]) if np.isfinite(row["quat"]).all() else None,
+        )
+
     @property
     def quat(self) -> np.ndarray:
         if self._quat is None:
@@ -370,15 +388,6 @@ def _trailer_end(buf, pos: int, flags: int, *, need_more):
 # --- decode ---------------------------------------------------------------------------------
 
 
-def _check_order(rotation_order: str) -> str:
-    order = rotation_order.upper()
-    if order not in ROTATION_ORDERS:
-        raise ValueError(
-            f"rotation order must be one of {', '.join(ROTATION_ORDERS)}, not {rotation_order!r}"
-        )
-    return order
-
-
 def _frames(data) -> list[tuple[int, BvhHeader, int]]:
     """(offset, header, end) of every frame in ``data``, which must hold whole frames only."""
     out = []
@@ -499,10 +508,18 @@ def decode_into(
     cost of a one-frame call, so ``with_quat=False`` leaves them NaN for consumers that use the
     Euler angles only.
     """
-    order = _check_order(rotation_order)
+    return len(_decode_poses(data, out, _check_order(rotation_order), with_quat)[1])
+
+
+def _decode_poses(data, out: np.ndarray | None, order: str, with_quat: bool,
+                  ) -> tuple[np.ndarray, list[BvhHeader]]:
+    """The one BVH binary decode: every frame of ``data`` into ``out`` (None: a new array of
+    the right length); returns the array and the frames' headers."""
     frames = _frames(data)
     n = len(frames)
-    if out.dtype != POSE_DTYPE:
+    if out is None:
+        out = np.zeros(n, POSE_DTYPE)
+    elif out.dtype != POSE_DTYPE:
         raise TypeError(f"out must be a POSE_DTYPE array, not {out.dtype}")
     if len(out) < n:
         raise ValueError(f"out holds {len(out)} poses, data has {n} frames")
@@ -515,7 +532,7 @@ def decode_into(
         rec["frame"] = -1 if h.frame_index is None else h.frame_index
         rec["translation"], rec["euler"] = translation, euler
         rec["quat"] = euler_to_quat(euler, order) if with_quat else np.nan
-        return 1
+        return out, [h]
     dest = out[:n]
     euler = np.stack([p[0][1] for p in parts])
     dest["euler"] = euler
@@ -525,6 +542,42 @@ def decode_into(
     dest["timecode"] = [h.timecode for _, h in parts]
     dest["timecode_kind"] = [_TIMECODE_KINDS[_timecode_kind(h)] for _, h in parts]
     dest["quat"] = euler_to_quat(euler, order) if with_quat else np.nan
+    return out, [h for _, h in parts]
+
+
+# --- the registry's uniform entry points (codecs.registry) ---------------------------------
+
+
+def decode_named(
+    data: bytes | bytearray | memoryview,
+    *,
+    skeleton: Skeleton | str = AXIS_STUDIO,
+    rotation_order: str = "YXZ",
+    allow_nonfinite: bool = False,
+) -> tuple[np.ndarray, dict[int, str]]:
+    """Every frame of ``data`` as a POSE_DTYPE array (receive times 0), and the avatar names
+    the headers carry. ``skeleton`` and ``allow_nonfinite`` are accepted for the registry's
+    uniform signature: a pose array does not name its skeleton, and BVH payload floats must
+    be finite (NonFiniteValue) whatever ``allow_nonfinite`` says."""
+    order = rotation_order if rotation_order in ROTATION_ORDERS else _check_order(rotation_order)
+    out, headers = _decode_poses(data, None, order, True)
+    return out, {h.avatar_index: h.avatar_name for h in headers}
+
+
+def decode_records_into(
+    data: bytes | bytearray | memoryview,
+    out: np.ndarray,
+    *,
+    recv_mono_ns: int = 0,
+    recv_wall_ns: int = 0,
+    skeleton: Skeleton | str = AXIS_STUDIO,
+    rotation_order: str = "YXZ",
+    allow_nonfinite: bool = False,
+) -> int:
+    """``decode_into`` with the registry's uniform keywords: receive times stamped."""
+    n = decode_into(data, out, rotation_order)
+    out["recv_mono_ns"][:n] = recv_mono_ns
+    out["recv_wall_ns"][:n] = recv_wall_ns
     return n
 
 
@@ -555,69 +608,6 @@ def poses_to_array(poses: Iterable[Pose]) -> np.ndarray:
     else:
         out["quat"] = np.stack([p.quat for p in poses])
     return out
-
-
-# --- Euler angles to quaternions, fast -------------------------------------------------------
-
-_UNIT = {"X": 0, "Y": 1, "Z": 2}
-
-
-def _basis_product(axes: Sequence[int]) -> np.ndarray:
-    """The quaternion product of the imaginary units named by ``axes`` (x, y, z, w)."""
-    q = np.array([0.0, 0.0, 0.0, 1.0])
-    for a in axes:
-        u = np.zeros(4)
-        u[a] = 1.0
-        x1, y1, z1, w1 = q
-        x2, y2, z2, w2 = u
-        q = np.array([
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        ])
-    return q
-
-
-def _euler_matrix(order: str) -> np.ndarray:
-    """(8, 4): q = sum over (i, j, k) in {c, s}^3 of h1_i h2_j h3_k times this row.
-
-    Each elemental rotation is c_k + s_k u_k (half angles); expanding the product of three gives
-    eight monomials, each a signed basis quaternion.
-    """
-    axes = [_UNIT[a] for a in order]
-    rows = []
-    for i in (0, 1):
-        for j in (0, 1):
-            for k in (0, 1):
-                picked = [a for a, on in zip(axes, (i, j, k), strict=True) if on]
-                rows.append(_basis_product(picked))
-    return np.array(rows)
-
-
-_EULER_MATRICES = {order: _euler_matrix(order) for order in ROTATION_ORDERS}
-
-
-def euler_to_quat(angles_deg: np.ndarray, order: str) -> np.ndarray:
-    """Same as ``quat.from_euler`` (q_a1 * q_a2 * q_a3), as one matrix product: fast for BVH."""
-    matrix = _EULER_MATRICES.get(order)
-    if matrix is None:
-        matrix = _EULER_MATRICES[_check_order(order)]
-    angles = np.asarray(angles_deg)
-    lead = angles.shape[:-1]
-    flat = angles.reshape(-1, 3).T  # (3, n)
-    n = flat.shape[1]
-    cs = np.empty((2, 3, n))  # cos, sin of the half angles, float64
-    np.multiply(flat, _HALF_RADIANS, out=cs[1], dtype=np.float64)
-    np.add(cs[1], _QUARTER_TURN, out=cs[0])
-    np.sin(cs, out=cs)
-    pair = (cs[:, None, 0] * cs[None, :, 1]).reshape(4, 1, n)
-    mono = (pair * cs[None, :, 2]).reshape(8, n)
-    return (matrix.T @ mono).T.reshape(*lead, 4)
-
-
-_HALF_RADIANS = np.pi / 360.0
-_QUARTER_TURN = np.pi / 2.0
 
 
 # --- encode ---------------------------------------------------------------------------------
@@ -743,6 +733,116 @@ def encode(
     return head + values.tobytes() + trailer
 
 
+# --- POSE_DTYPE batches to wire bytes (the replay path) --------------------------------------
+
+
+def infer_with_disp(poses: np.ndarray) -> bool:
+    """True when every pose of the batch carries every joint's translation (WithDisp = 1);
+    poses whose non-root translations are NaN go out with Hips's translation only."""
+    return bool(len(poses)) and bool(np.isfinite(poses["translation"][:, 1:]).all())
+
+
+def payload_array(poses: np.ndarray, *, with_disp: bool, with_reference: bool = False
+                  ) -> np.ndarray:
+    """(n, DataCount) float32: the payload of each POSE_DTYPE row in wire order (the reference
+    node, which a pose array does not hold, as six zeros). ValueError for a non-finite value."""
+    n = len(poses)
+    translation, euler = poses["translation"], poses["euler"]
+    if with_disp:
+        values = np.concatenate((translation, euler), axis=2).reshape(n, FLOATS_WITH_DISP)
+    else:
+        values = np.concatenate((translation[:, 0], euler.reshape(n, -1)), axis=1)
+    if with_reference:
+        values = np.concatenate((np.zeros((n, REFERENCE_FLOATS), np.float32), values), axis=1)
+    values = np.ascontiguousarray(values, dtype="<f4")
+    if not np.isfinite(values).all():
+        row = int(np.flatnonzero(~np.isfinite(values).all(axis=1))[0])
+        bad = int(np.flatnonzero(~np.isfinite(values[row]))[0])
+        raise ValueError(
+            f"pose {row}: value {bad} of the payload is {values[row, bad]}: BVH values must be "
+            "finite" + (" (translations of joints other than Hips are absent: encode with "
+                        "with_disp=False)" if with_disp and not infer_with_disp(poses) else "")
+        )
+    return values
+
+
+def encode_array(
+    poses: np.ndarray,
+    *,
+    header: str = "bvh",
+    with_disp: bool | None = None,
+    with_reference: bool = False,
+    version: Sequence[int] | None = None,
+    avatar_name: str = "",
+) -> list[bytes]:
+    """One frame per POSE_DTYPE row, byte for byte what ``encode`` writes for the same pose
+    (``Pose.from_row``), with the payloads built in one pass. ``with_disp`` None: from the
+    batch (``infer_with_disp``). Frame -1 (none) is written as 0; a wall-time time code needs
+    a 2.x ``version``; a 2.x frame carries no rigid bodies (a pose array has none)."""
+    poses = np.asarray(poses)
+    if poses.dtype != POSE_DTYPE:
+        raise TypeError(f"poses must be a POSE_DTYPE array, not {poses.dtype}")
+    poses = poses.reshape(-1)
+    if header not in HEADERS:
+        raise ValueError(f"header must be one of {', '.join(HEADERS)}, not {header!r}")
+    if version is None:
+        version = DEFAULT_LEGACY_VERSION if header == "bvh-legacy" else DEFAULT_VERSION
+    version = tuple(int(v) for v in version)
+    layout = _layout(version)
+    if (layout == "legacy") != (header == "bvh-legacy"):
+        raise ValueError(
+            f"version {'.'.join(map(str, version))} selects the {layout} layout, "
+            f"not header {header!r}"
+        )
+    if not len(poses):
+        return []
+    if with_disp is None:
+        with_disp = infer_with_disp(poses)
+    values = payload_array(poses, with_disp=with_disp, with_reference=with_reference)
+    name = _encode_name(avatar_name)
+    wire_version = _wire_version(version)
+    count = values.shape[1]
+    avatars = poses["avatar"].tolist()
+    payloads = [row.tobytes() for row in values]
+    if layout == "legacy":
+        pack = _LEGACY.pack
+        return [pack(START_TOKEN, *wire_version, count, int(with_disp), int(with_reference), a,
+                     name, 0, 0, END_TOKEN) + p for a, p in zip(avatars, payloads, strict=True)]
+    kinds = poses["timecode_kind"]
+    wall = kinds == TIMECODE_WALL
+    if wall.any() and layout != "2.x":
+        raise ValueError("a wall-time time code needs a 2.x version")
+    flags = np.where(wall, FLAG_WALL_TIME, 0).tolist()
+    trailer = _U32.pack(0) if layout == "2.x" else b""
+    frames = (np.maximum(poses["frame"], 0) & 0xFFFFFFFF).tolist()
+    timecodes = poses["timecode"].tolist()
+    pack = _STUDIO.pack
+    return [
+        pack(START_TOKEN, *wire_version, count, int(with_disp), int(with_reference), a, name,
+             f, 0, t, fl, END_TOKEN) + p + trailer
+        for a, f, t, fl, p in zip(avatars, frames, timecodes, flags, payloads, strict=True)
+    ]
+
+
+def encode_records(
+    records: np.ndarray,
+    *,
+    header: str = "bvh",
+    skeleton: Skeleton | str = AXIS_STUDIO,
+    rotation_order: str = "YXZ",
+    allow_nonfinite: bool = False,
+    avatar_name: str = "",
+    with_disp: bool | None = None,
+    with_reference: bool = False,
+    version: Sequence[int] | None = None,
+) -> list[bytes]:
+    """``encode_array`` with the registry's uniform keywords. ``skeleton`` and
+    ``rotation_order`` have no effect (a pose's Euler angles are already in wire order) and
+    BVH values must be finite whatever ``allow_nonfinite`` says."""
+    return encode_array(records, header=header, with_disp=with_disp,
+                        with_reference=with_reference, version=version, avatar_name=avatar_name)
+
+
 __all__ = [
     "DEFAULT_LEGACY_VERSION",
     "DEFAULT_TRAILER_VERSION",
@@ -762,14 +862,20 @@ __all__ = [
     "WallTime",
     "decode",
     "decode_into",
+    "decode_named",
+    "decode_records_into",
     "decode_smpte",
     "decode_wall_time",
     "encode",
+    "encode_array",
+    "encode_records",
     "encode_smpte",
     "encode_wall_time",
     "euler_to_quat",
     "frame_length",
+    "infer_with_disp",
     "parse_header",
+    "payload_array",
     "payload_floats",
     "poses_to_array",
 ]

@@ -18,14 +18,18 @@ import re
 
 import numpy as np
 
+from ..quat import euler_to_quat
 from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
 from ..skeleton import get as get_skeleton
 from .bvh import (
     FLOATS_WITH_DISP,
     FLOATS_WITHOUT_DISP,
+    POSE_DTYPE,
     REFERENCE_FLOATS,
     Pose,
     _check_order,
+    infer_with_disp,
+    payload_array,
     payload_values,
 )
 from .errors import BadText, NonFiniteValue, Oversized
@@ -72,7 +76,8 @@ def _frames_of(text: str | bytes | bytearray | memoryview) -> list[str]:
     return parts
 
 
-def _decode_one(frame: str, order: str, skeleton_name: str, with_disp: bool | None) -> Pose:
+def _parse_one(frame: str, with_disp: bool | None) -> tuple:
+    """(avatar index, name, translation, euler, with_disp, reference) of one text frame."""
     if len(frame) > MAX_TEXT:
         raise Oversized(f"BVH string frame of {len(frame)} characters exceeds {MAX_TEXT}")
     tokens = frame.split()
@@ -123,9 +128,14 @@ def _decode_one(frame: str, order: str, skeleton_name: str, with_disp: bool | No
         translation = np.full((N_SEGMENTS, 3), np.nan, dtype=np.float32)
         translation[0] = values[:3]
         euler = values[3:].reshape(N_SEGMENTS, 3)
+    return avatar_index, " ".join(name_tokens), translation, euler, disp, reference
+
+
+def _decode_one(frame: str, order: str, skeleton_name: str, with_disp: bool | None) -> Pose:
+    avatar_index, name, translation, euler, disp, reference = _parse_one(frame, with_disp)
     return Pose(
         avatar_index=avatar_index,
-        avatar_name=" ".join(name_tokens),
+        avatar_name=name,
         frame_index=None,
         translation=translation,
         euler=euler,
@@ -149,6 +159,88 @@ def decode(
     return [_decode_one(f, order, skeleton_name, with_disp) for f in _frames_of(text)]
 
 
+def decode_named(
+    text: str | bytes | bytearray | memoryview,
+    *,
+    skeleton: Skeleton | str = AXIS_STUDIO,
+    rotation_order: str = "YXZ",
+    allow_nonfinite: bool = False,
+) -> tuple[np.ndarray, dict[int, str]]:
+    """Every frame of ``text`` as a POSE_DTYPE array (frame -1: the text carries no number;
+    quaternions in ``rotation_order``), and the avatar names. ``skeleton`` and
+    ``allow_nonfinite`` are taken for the registry's uniform signature (values must be finite)."""
+    order = _check_order(rotation_order)
+    parsed = [_parse_one(f, None) for f in _frames_of(text)]
+    out = np.zeros(len(parsed), POSE_DTYPE)
+    out["frame"] = -1
+    out["avatar"] = [p[0] for p in parsed]
+    out["translation"] = np.stack([p[2] for p in parsed])
+    out["euler"] = np.stack([p[3] for p in parsed])
+    out["quat"] = euler_to_quat(out["euler"], order)
+    return out, {p[0]: p[1] for p in parsed}
+
+
+def decode_records_into(
+    text: str | bytes | bytearray | memoryview,
+    out: np.ndarray,
+    *,
+    recv_mono_ns: int = 0,
+    recv_wall_ns: int = 0,
+    skeleton: Skeleton | str = AXIS_STUDIO,
+    rotation_order: str = "YXZ",
+    allow_nonfinite: bool = False,
+) -> int:
+    """``decode_named`` into ``out[:k]`` (POSE_DTYPE), receive times stamped; returns k."""
+    poses, _ = decode_named(text, rotation_order=rotation_order)
+    k = len(poses)
+    if out.dtype != POSE_DTYPE:
+        raise TypeError(f"out must be a POSE_DTYPE array, not {out.dtype}")
+    if len(out) < k:
+        raise ValueError(f"out holds {len(out)} poses, data has {k} frames")
+    out[:k] = poses
+    out["recv_mono_ns"][:k] = recv_mono_ns
+    out["recv_wall_ns"][:k] = recv_wall_ns
+    return k
+
+
+def _check_name(name: str) -> None:
+    if "||" in name or "\n" in name or "\r" in name:
+        raise ValueError("a BVH string avatar name cannot hold '||' or line breaks")
+    size = len(utf8_name(name, "bvh-string"))
+    if size > MAX_NAME - 1:
+        raise ValueError(f"avatar name is {size} bytes in UTF-8; at most 31 fit")
+
+
+def encode_records(
+    records: np.ndarray,
+    *,
+    skeleton: Skeleton | str = AXIS_STUDIO,
+    rotation_order: str = "YXZ",
+    allow_nonfinite: bool = False,
+    avatar_name: str = "",
+    with_disp: bool | None = None,
+    with_reference: bool = False,
+    decimals: int | None = None,
+) -> list[bytes]:
+    """One text frame per POSE_DTYPE row, as ``encode`` writes it for the same pose;
+    ``with_disp`` None: from the batch (``bvh.infer_with_disp``). ``skeleton`` and
+    ``rotation_order`` have no effect, and values must be finite."""
+    records = np.asarray(records)
+    if records.dtype != POSE_DTYPE:
+        raise TypeError(f"records must be a POSE_DTYPE array, not {records.dtype}")
+    records = records.reshape(-1)
+    _check_name(avatar_name)
+    if with_disp is None:
+        with_disp = infer_with_disp(records)
+    values = payload_array(records, with_disp=with_disp, with_reference=with_reference)
+    name = avatar_name
+    out = []
+    for avatar, row in zip(records["avatar"].tolist(), values, strict=True):
+        head = f"{int(avatar)} {name} " if name.strip() else f"{int(avatar)} "
+        out.append((head + _format(row, decimals) + " ||").encode("utf-8"))
+    return out
+
+
 def _format(values: np.ndarray, decimals: int | None) -> str:
     if decimals is None:
         return " ".join(map(str, values))  # numpy's shortest text that reads back the same float32
@@ -165,14 +257,11 @@ def encode(
     """One text frame ending in ``" ||"``. ``decimals`` None writes each float32 exactly (its
     shortest round-tripping text); an int writes fixed decimals as Axis Neuron's exports do (6)."""
     name = pose.avatar_name
-    if "||" in name or "\n" in name or "\r" in name:
-        raise ValueError("a BVH string avatar name cannot hold '||' or line breaks")
-    size = len(utf8_name(name, "bvh-string"))
-    if size > MAX_NAME - 1:
-        raise ValueError(f"avatar name is {size} bytes in UTF-8; at most 31 fit")
+    _check_name(name)
     values = payload_values(pose, with_disp=with_disp, with_reference=with_reference)
     head = f"{int(pose.avatar_index)} {name} " if name.strip() else f"{int(pose.avatar_index)} "
     return (head + _format(values, decimals) + " ||").encode("utf-8")
 
 
-__all__ = ["DELIMITER", "MAX_NAME", "MAX_TEXT", "decode", "encode"]
+__all__ = ["DELIMITER", "MAX_NAME", "MAX_TEXT", "decode", "decode_named", "decode_records_into",
+           "encode", "encode_records"]

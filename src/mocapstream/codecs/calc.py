@@ -465,6 +465,20 @@ def _raise_nonfinite(plan: _Plan, wire_words: np.ndarray, skeleton: Skeleton, ex
 _FULL_PLAN = _plan(DEVICE_PNS, PNS_FULL_MASK, N_SEGMENTS, DEFAULT_VERSION)
 _FULL_LEN = HEADER_SIZE + N_SEGMENTS * _FULL_PLAN.block_size
 _FULL_KEY = (START_VALUE, END_VALUE, DEVICE_PNS, PNS_FULL_MASK, _FULL_LEN - HEADER_SIZE)
+_NDARRAY, _U32 = np.ndarray, np.dtype(np.uint32)
+_FLOATS_SHAPE = (1, _FLOAT_WORDS)
+_PAYLOAD_SHAPE = (1, (_FULL_LEN - HEADER_SIZE) // 4)
+_FRAME_TIMES = struct.Struct("<qqqI")  # frame, recv_mono_ns, recv_wall_ns, avatar
+_decode_rows = None
+
+
+def _load_rows():
+    """``calc_batch.decode_rows``, the one full-PNS decode (imported late: it imports us)."""
+    global _decode_rows
+    from .calc_batch import decode_rows
+
+    _decode_rows = decode_rows
+    return decode_rows
 
 
 def _lost_bytes(data: bytes, p0: int, plan: _Plan, skeleton: Skeleton) -> bytes:
@@ -519,6 +533,7 @@ def decode_into(
     recv_wall_ns: int = 0,
     skeleton: Skeleton = AXIS_STUDIO,
     allow_nonfinite: bool = False,
+    rotation_order: str = "YXZ",
 ) -> int:
     """Decode every frame in ``data`` into ``out[0:k]`` (FRAME_DTYPE); returns k.
 
@@ -526,15 +541,28 @@ def decode_into(
     non-finite float) raises after earlier frames were written, and the count is then not
     returned, so a ring must not advance. The receive times are stamped into every frame.
     Raises ``ValueError`` (not a DecodeError) when ``out`` has room for fewer frames.
+    ``rotation_order`` is taken for the registry's uniform signature (records hold
+    quaternions). A full PNS frame, the common datagram, goes through the receiver's batched
+    decode (``calc_batch.decode_rows``) as a batch of one.
     """
     if type(data) is not bytes:
         data = bytes(data)  # a few hundred ns for a frame; slicing bytes below is cheapest
     if len(data) == _FULL_LEN and out.dtype == FRAME_DTYPE and out.flags.c_contiguous and len(
         out
     ):
-        # One full PNS frame, the common datagram: same checks as _check, fewer calls.
         h = _HEADER.unpack_from(data, 0)
         if (h[0], h[13], h[9], h[10], h[5]) == _FULL_KEY and h[4] >= 2 and out.ndim == 1:
+            rows = _decode_rows or _load_rows()
+            # (1, n) views made by the ndarray constructor: half the cost of frombuffer+reshape
+            floats = _NDARRAY(_FLOATS_SHAPE, _U32, out, _FLOAT_BYTE0)
+            lost = out["lost"]  # (n, 59) u8: a field view is cheaper than a buffer view
+            if len(lost) != 1:
+                lost = lost[:1]
+            payload = _NDARRAY(_PAYLOAD_SHAPE, _U32, data, HEADER_SIZE)
+            if rows(payload, floats, lost, allow_nonfinite=allow_nonfinite) is None:
+                _FRAME_TIMES.pack_into(out, 0, h[8], recv_mono_ns, recv_wall_ns, h[6])
+                return 1
+            # a bad Lost word or float: the general path raises with its exact message
             _write(data, 0, h, _FULL_PLAN, out, 0, recv_mono_ns, recv_wall_ns, skeleton,
                    allow_nonfinite)
             return 1
@@ -571,6 +599,79 @@ def decode(
     for j, (off, h, plan) in enumerate(frames):
         _write(data, off, h, plan, out, j, 0, 0, skeleton, allow_nonfinite)
     return out
+
+
+#: The registry's uniform name for it (codecs.registry).
+decode_records_into = decode_into
+
+
+def avatar_names(data: Buffer) -> dict[int, str]:
+    """{avatar index: name} of the frames in ``data`` (whole frames back to back, as
+    ``decode`` took them): the names the headers carry, for a receiver's stream names."""
+    names: dict[int, str] = {}
+    off, total = 0, len(data)
+    while off + HEADER_SIZE <= total:
+        count, avatar = _COUNT_AVATAR.unpack_from(data, off + 6)
+        names[avatar] = bytes(data[off + 14:off + 46]).split(b"\0", 1)[0].decode(
+            "utf-8", errors="replace")
+        off += HEADER_SIZE + count
+    return names
+
+
+_COUNT_AVATAR = struct.Struct("<II")  # DataCount, AvatarIndex at offset 6
+
+
+def decode_named(
+    data: Buffer, *, skeleton: Skeleton = AXIS_STUDIO, rotation_order: str = "YXZ",
+    allow_nonfinite: bool = False,
+) -> tuple[np.ndarray, dict[int, str]]:
+    """``decode`` and the avatar names the headers carry (the registry's uniform entry point;
+    ``rotation_order`` has no effect: records hold quaternions)."""
+    if type(data) is not bytes:
+        data = bytes(data)
+    frames = decode(data, skeleton=skeleton, allow_nonfinite=allow_nonfinite)
+    return frames, avatar_names(data)
+
+
+def held_field_masks(frames: np.ndarray) -> np.ndarray:
+    """PNS field mask per record: every field the record holds, as Axis Studio sends them.
+
+    A field that is not finite in every segment (NaN: absent in the capture) is left out
+    rather than sent as NaN, and the Lost word only goes out when every segment's Lost is
+    known (0 or 1), since the wire has no "unknown". The unread tail word (bit 7) always goes.
+    """
+    frames = as_frames(frames)
+    mask = np.full(len(frames), 0x80, dtype=np.int64)
+    mask |= (frames["lost"] != LOST_UNKNOWN).all(axis=1).astype(np.int64)
+    for bit, name in enumerate(FLOAT_FIELDS, start=1):
+        mask |= np.isfinite(frames[name]).all(axis=(1, 2)).astype(np.int64) << bit
+    return mask
+
+
+def encode_records(
+    records: np.ndarray,
+    *,
+    skeleton: Skeleton = AXIS_STUDIO,
+    rotation_order: str = "YXZ",
+    allow_nonfinite: bool = False,
+    avatar_name: str = "",
+    device: str | int = "pns",
+    field_mask: int | np.ndarray | None = None,
+    version: tuple[int, int, int, int] | None = None,
+    lost_as: str = "u32",
+    n_segments: int = N_SEGMENTS,
+    unknown_lost: int | None = None,
+) -> list[bytes]:
+    """One Calc frame per record (the registry's uniform entry point): ``encode_batch``, with
+    ``field_mask`` None meaning, for PNS, each record's ``held_field_masks`` (what it holds goes
+    out: a capture's absent fields are not sent as NaN). ``skeleton`` and ``rotation_order``
+    have no effect."""
+    frames = as_frames(records)
+    if field_mask is None and _device_code(device) == DEVICE_PNS:
+        field_mask = held_field_masks(frames)
+    return encode_batch(frames, field_masks=field_mask, device=device, version=version,
+                        avatar_name=avatar_name, lost_as=lost_as, n_segments=n_segments,
+                        unknown_lost=unknown_lost, allow_nonfinite=allow_nonfinite)
 
 
 def decode_pnl(
@@ -871,19 +972,24 @@ __all__ = [
     "PNS_FULL_MASK",
     "START_TOKEN",
     "CalcHeader",
+    "avatar_names",
     "block_dtype",
     "block_layout",
     "block_size",
     "decode",
     "decode_into",
+    "decode_named",
     "decode_pnl",
+    "decode_records_into",
     "decode_timecode",
     "decode_walltime",
     "encode",
     "encode_batch",
+    "encode_records",
     "encode_timecode",
     "encode_walltime",
     "frame_length",
+    "held_field_masks",
     "parse_header",
     "unknown_mask_bits",
 ]

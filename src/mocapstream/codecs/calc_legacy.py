@@ -200,8 +200,10 @@ def decode_into(
     recv_wall_ns: int = 0,
     skeleton: Skeleton = LEGACY,
     allow_nonfinite: bool = False,
+    rotation_order: str = "YXZ",
 ) -> int:
-    """Decode every frame in ``data`` into ``out[0:k]``; returns k (contract as calc's)."""
+    """Decode every frame in ``data`` into ``out[0:k]``; returns k (contract as calc's;
+    ``rotation_order`` has no effect)."""
     if type(data) is not bytes:
         data = bytes(data)
     frames = _scan(data)
@@ -229,6 +231,45 @@ def decode(
     for j, (off, h, n) in enumerate(frames):
         _write(data, off, h, n, out, j, 0, 0, skeleton, allow_nonfinite)
     return out
+
+
+#: The registry's uniform name for it (codecs.registry).
+decode_records_into = decode_into
+
+
+def decode_named(
+    data: Buffer, *, skeleton: Skeleton = LEGACY, rotation_order: str = "YXZ",
+    allow_nonfinite: bool = False,
+) -> tuple[np.ndarray, dict[int, str]]:
+    """``decode`` and the avatar names the headers carry (the registry's uniform entry point;
+    ``rotation_order`` has no effect)."""
+    if type(data) is not bytes:
+        data = bytes(data)
+    frames = decode(data, skeleton=skeleton, allow_nonfinite=allow_nonfinite)
+    names: dict[int, str] = {}
+    off = 0
+    for _ in range(len(frames)):
+        h = _HEADER.unpack_from(data, off)
+        names[h[6]] = h[7].split(b"\0", 1)[0].decode("utf-8", errors="replace")
+        off += HEADER_SIZE + 4 * h[5]
+    return frames, names
+
+
+def encode_records(
+    records: np.ndarray,
+    *,
+    skeleton: Skeleton = LEGACY,
+    rotation_order: str = "YXZ",
+    allow_nonfinite: bool = False,
+    avatar_name: str = "",
+    version: tuple[int, int, int, int] | None = None,
+    n_segments: int = N_SEGMENTS,
+) -> list[bytes]:
+    """One frame per record (the registry's uniform entry point); ``skeleton`` and
+    ``rotation_order`` have no effect."""
+    frames = as_frames(records)
+    return [encode(frames[i], version=version, avatar_name=avatar_name, n_segments=n_segments,
+                   allow_nonfinite=allow_nonfinite) for i in range(len(frames))]
 
 
 def encode(
@@ -284,7 +325,10 @@ __all__ = [
     "LegacyCalcHeader",
     "decode",
     "decode_into",
+    "decode_named",
+    "decode_records_into",
     "encode",
+    "encode_records",
     "frame_length",
     "parse_header",
 ]

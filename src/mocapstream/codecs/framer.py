@@ -24,20 +24,16 @@ small frames per read cost O(n).
 
 from __future__ import annotations
 
-import importlib
 import re
 import struct
 from collections import Counter
 
 from .errors import DecodeError, Oversized, TooShort
+from .registry import FORMATS
+from .registry import get as _get_codec
 
-#: Start tokens of the binary formats (first 2 bytes of a frame).
-START_TOKENS: dict[str, bytes] = {
-    "calc": b"\xcf\xdc",
-    "calc-legacy": b"\xff\x88",
-    "bvh": b"\xff\xdd",
-    "bvh-legacy": b"\xff\xdd",
-}
+#: Start tokens of the binary formats (first 2 bytes of a frame), from the codec registry.
+START_TOKENS: dict[str, bytes] = {c.name: c.start_token for c in FORMATS.values() if not c.text}
 #: Axis Studio's "Advanced" BVH broadcast: b"CCCC", u32 little-endian payload length, gzip.
 ADVANCED_TOKEN = b"CCCC"
 ADVANCED_HEADER = 8
@@ -49,20 +45,13 @@ _COMPACT_AT = 1 << 16
 
 def formats_starting(head: bytes, *, besides: str = "") -> list[str]:
     """Formats whose frames start the way ``head`` does, other than ``besides``: what a packet
-    refused for a bad start token probably is (a receiver set to the wrong format)."""
-    names = [n for n, t in START_TOKENS.items() if n != besides and head.startswith(t)]
-    if not names and head and besides != "bvh-string" and all(
-        32 <= b < 127 or b in (9, 10, 13) for b in head
-    ):
-        names = ["bvh-string"]  # printable text: Axis Studio's string BVH broadcast
+    refused for a bad start token probably is (a receiver set to the wrong format). Printable
+    text is taken for the text formats (Axis Neuron's string BVH broadcast)."""
+    names = [c.name for c in FORMATS.values()
+             if c.name != besides and not c.text and head.startswith(c.start_token)]
+    if not names and head and all(32 <= b < 127 or b in (9, 10, 13) for b in head):
+        names = [c.name for c in FORMATS.values() if c.text and c.name != besides]
     return names
-
-
-def _frame_length_of(name: str):
-    from . import FORMATS
-
-    module = importlib.import_module(f"{__package__}.{FORMATS[name]}")
-    return module.frame_length
 
 
 class Framer:
@@ -75,17 +64,14 @@ class Framer:
     """
 
     def __init__(self, name: str, *, max_buffer: int = 1 << 20) -> None:
-        from . import FORMATS
-
-        if name not in FORMATS:
-            raise ValueError(f"unknown format {name!r}; known: {', '.join(FORMATS)}")
+        codec = _get_codec(name)
         if max_buffer < 1024:
             raise ValueError("max_buffer must be at least 1024 bytes")
         self.name = name
         self.max_buffer = max_buffer
-        self.text = name == "bvh-string"
-        self._start = START_TOKENS.get(name, b"")
-        self._frame_length = None if self.text else _frame_length_of(name)
+        self.text = codec.text
+        self._start = codec.start_token
+        self._frame_length = None if self.text else codec.frame_length
         self._buf = bytearray()
         self._pos = 0
         self._discard = 0  # bytes of an unsupported frame still to skip
