@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .codecs.registry import FORMATS as _CODECS  # imports nothing of ours at module level
+
 N_SEGMENTS = 59
 
 # (identifier, human label, parent index) in index order: Table 2 of the seed.
@@ -207,19 +209,21 @@ def get(skeleton: str | Skeleton) -> Skeleton:
         ) from None
 
 
-#: Axis Neuron's wire formats. Axis Neuron broadcasts the legacy skeleton (Spine3, no Neck1), so
-#: a stream in one of these formats is read as legacy unless a skeleton is given.
-LEGACY_FORMATS = ("bvh-legacy", "bvh-string", "calc-legacy")
+#: Axis Neuron's wire formats, read as legacy unless a skeleton is given (from the registry).
+LEGACY_FORMATS = tuple(c.name for c in _CODECS.values() if c.default_skeleton == "legacy")
 
 
 def for_format(format: str, skeleton: str | Skeleton | None = None) -> Skeleton:
     """The skeleton a stream of ``format`` is read (or sent) with: ``skeleton`` when given, else
-    the format's own: legacy for Axis Neuron's formats (``LEGACY_FORMATS``), Axis Studio for the
-    others. The one place this default is decided (Receiver, ReplayServer and the CLI use it);
-    reading a legacy stream as Axis Studio's puts the shoulders 10-12 cm off."""
+    the format's own (``Codec.default_skeleton`` in the codec registry): legacy for Axis
+    Neuron's formats (``LEGACY_FORMATS``: Axis Neuron broadcasts the legacy skeleton, Spine3 and
+    no Neck1), Axis Studio for the others. The one place this default is decided (Receiver,
+    ReplayServer and the CLI use it); reading a legacy stream as Axis Studio's puts the
+    shoulders 10-12 cm off."""
     if skeleton is not None:
         return get(skeleton)
-    return LEGACY if format in LEGACY_FORMATS else AXIS_STUDIO
+    codec = _CODECS.get(format)  # an unknown name is refused by the caller's own check
+    return get(codec.default_skeleton) if codec is not None else AXIS_STUDIO
 
 
 __all__ = ["AXIS_STUDIO", "LEGACY", "LEGACY_FORMATS", "N_SEGMENTS", "SKELETONS", "Skeleton",

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..codecs.bvh import Pose
+from ..codecs.bvh import POSE_DTYPE, Pose
 from ..errors import MocapstreamError
-from ..quat import ROTATION_ORDERS
+from ..quat import ROTATION_ORDERS, euler_to_quat
 from ..skeleton import AXIS_STUDIO, LEGACY, Skeleton
 from ..skeleton import get as get_skeleton
 
@@ -189,6 +189,44 @@ class BvhMotion:
                 f.readline()
             yield from _read_values(f, self, batch_size)
 
+    def pose_arrays(
+        self,
+        avatar_index: int = 0,
+        *,
+        skeleton: Skeleton | str | None = None,
+        batch_size: int = 1024,
+        rotation_order: str | None = None,
+        offsets: bool = False,
+        with_quat: bool = False,
+    ) -> Iterator[np.ndarray]:
+        """The motion as POSE_DTYPE batches (the replay path): ``frame`` = frame number in the
+        file (from 0), values reordered into the wire layout. A joint without position channels
+        has NaN translation (what a WithDisp = 0 stream carries), or its OFFSET with
+        ``offsets``; quaternions NaN unless ``with_quat``. ``skeleton`` / ``rotation_order``
+        None take the file's; one that contradicts the file raises ``BvhSettingsError``."""
+        yield from (arr for arr, _ in self._arrays(avatar_index, skeleton, batch_size,
+                                                   rotation_order, offsets, with_quat))
+
+    def _arrays(self, avatar_index, skeleton, batch_size, rotation_order, offsets, with_quat):
+        """(POSE_DTYPE batch, reference values or None) per batch of the file."""
+        skel, order = self.settings(skeleton, rotation_order)
+        rot_idx, pos_idx, base, ref_idx = self._gather(skel, order)
+        with_disp = bool((pos_idx[:] >= 0).all())
+        frame = 0
+        for batch in self.iter_batches(batch_size):
+            ext = np.concatenate((batch, np.zeros((len(batch), 1), np.float32)), axis=1)
+            out = np.zeros(len(batch), POSE_DTYPE)
+            out["avatar"] = avatar_index
+            out["frame"] = np.arange(frame, frame + len(batch))
+            out["euler"] = ext[:, rot_idx]  # (B, 59, 3); index -1 -> the zero column
+            trans = np.where(pos_idx >= 0, ext[:, pos_idx], base)
+            if not offsets and not with_disp:
+                trans[:, 1:] = np.nan  # only Hips's translation travels without displacement
+            out["translation"] = trans
+            out["quat"] = euler_to_quat(out["euler"], order) if with_quat else np.nan
+            frame += len(batch)
+            yield out, None if ref_idx is None else ext[:, ref_idx]
+
     def to_poses(
         self,
         avatar_index: int = 0,
@@ -199,30 +237,25 @@ class BvhMotion:
         rotation_order: str | None = None,
     ) -> Iterator[Pose]:
         """One Pose per frame (frame_index = frame number in the file, from 0), values reordered
-        into the wire layout. ``skeleton`` / ``rotation_order`` None take the file's; one that
-        contradicts the file raises ``BvhSettingsError`` (see ``settings``)."""
+        into the wire layout: single-frame views of ``pose_arrays`` (with each joint's OFFSET
+        where it has no position channels). ``skeleton`` / ``rotation_order`` None take the
+        file's; one that contradicts the file raises ``BvhSettingsError`` (see ``settings``)."""
         skel, order = self.settings(skeleton, rotation_order)
-        rot_idx, pos_idx, base, ref_idx = self._gather(skel, order)
+        _, pos_idx, _, _ = self._gather(skel, order)
         with_disp = bool((pos_idx[:] >= 0).all())
-        frame = 0
-        for batch in self.iter_batches(batch_size):
-            ext = np.concatenate((batch, np.zeros((len(batch), 1), np.float32)), axis=1)
-            euler = ext[:, rot_idx]  # (B, 59, 3); index -1 -> the zero column
-            trans = np.where(pos_idx >= 0, ext[:, pos_idx], base).astype(np.float32)
-            refs = None if ref_idx is None else ext[:, ref_idx]
-            for b in range(len(batch)):
+        for arr, refs in self._arrays(avatar_index, skel, batch_size, order, True, False):
+            for b in range(len(arr)):
                 yield Pose(
                     avatar_index=avatar_index,
                     avatar_name=avatar_name,
-                    frame_index=frame,
-                    translation=trans[b],
-                    euler=euler[b],
+                    frame_index=int(arr["frame"][b]),
+                    translation=arr["translation"][b],
+                    euler=arr["euler"][b],
                     rotation_order=order,
                     with_disp=with_disp,
                     reference=None if refs is None else refs[b],
                     skeleton=skel.name,
                 )
-                frame += 1
 
     def to_frames(
         self,
@@ -233,20 +266,15 @@ class BvhMotion:
         batch_size: int = 1024,
     ) -> Iterator[np.ndarray]:
         """FRAME_DTYPE batches by the forward kinematics a live BVH stream goes through
-        (``codecs.bvh_convert.poses_to_frames``): ``bone_quat`` and ``joint_posi`` (m; a joint
-        without position channels is placed by its OFFSET), ``frame`` = frame in the file,
+        (``codecs.bvh_convert.pose_array_to_frames``): ``bone_quat`` and ``joint_posi`` (m; a
+        joint without position channels is placed by its OFFSET), ``frame`` = frame in the file,
         ``avatar``; the sensor fields NaN and Lost unknown (a BVH file has none)."""
-        from ..codecs.bvh_convert import poses_to_frames
+        from ..codecs.bvh_convert import pose_array_to_frames
 
-        batch: list[Pose] = []
-        for pose in self.to_poses(avatar_index, skeleton=skeleton, batch_size=batch_size,
-                                  rotation_order=rotation_order):
-            batch.append(pose)
-            if len(batch) == batch_size:
-                yield poses_to_frames(batch)
-                batch = []
-        if batch:
-            yield poses_to_frames(batch)
+        skel, order = self.settings(skeleton, rotation_order)
+        for arr in self.pose_arrays(avatar_index, skeleton=skel, batch_size=batch_size,
+                                    rotation_order=order, offsets=True):
+            yield pose_array_to_frames(arr, skeleton=skel, rotation_order=order)
 
     def _gather(self, skel: Skeleton, order: str):
         """Column indices (-1: none) for each wire joint's three angles and x, y, z positions."""

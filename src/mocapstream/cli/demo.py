@@ -26,8 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=positive_float, default=5.0, metavar="S",
                         help="how long to stream (default 5; Ctrl-C stops earlier)")
     parser.add_argument("--format", default="calc", choices=list(FORMATS),
-                        help="wire format: calc (default), calc-legacy, bvh, bvh-legacy, "
-                        "bvh-string")
+                        help=f"wire format: {', '.join(FORMATS)} (default calc)")
     parser.add_argument("--capture", default=None, metavar="PATH",
                         help=f"stream this capture instead of the bundled {DEFAULT_FIXTURE}")
     parser.add_argument("--interval", type=positive_float, default=1.0, metavar="S",

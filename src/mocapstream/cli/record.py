@@ -25,6 +25,12 @@ SKELETON_HELP = (
 )
 
 
+def _formats() -> dict:
+    from ..codecs import FORMATS  # the codec registry: the formats and their facts
+
+    return FORMATS
+
+
 def resolve_skeleton(args: argparse.Namespace) -> None:
     """``args.skeleton`` None becomes the format's own (``skeleton.for_format``)."""
     from mocapstream.skeleton import for_format
@@ -47,7 +53,7 @@ def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
     parser.add_argument(
         "--format",
         default="calc",
-        choices=["calc", "calc-legacy", "bvh", "bvh-legacy", "bvh-string"],
+        choices=list(_formats()),
         help="wire format (default calc)",
     )
     parser.add_argument(
@@ -211,7 +217,7 @@ async def _main(args: argparse.Namespace) -> int:
         "software": f"mocapstream {__version__}",
         **(
             {"records_from": f"BVH poses by forward kinematics ({args.rotation_order})"}
-            if args.format.startswith("bvh") and not getattr(args, "zmq", None)
+            if _formats()[args.format].poses and not getattr(args, "zmq", None)
             else {}
         ),
         "command": " ".join(sys.argv[1:]) or "record",

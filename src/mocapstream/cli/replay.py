@@ -52,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     to.add_argument("--tcp-listen", type=host_port(), metavar="HOST:PORT",
                     help="serve TCP clients on this address (port 0: any free port)")
     parser.add_argument("--format", default="calc", choices=list(FORMATS),
-                        help="calc (default), calc-legacy, bvh, bvh-legacy, bvh-string")
+                        help=f"{', '.join(FORMATS)} (default calc)")
     parser.add_argument("--skeleton", default=None, choices=("axis-studio", "legacy"),
                         help="segment order that goes out (default: a BVH file's own, else the "
                         "format's: legacy for bvh-legacy, bvh-string, calc-legacy, axis-studio "
@@ -144,7 +144,9 @@ def format_summary(s: dict) -> str:
                      "for clients that lagged")
     if "udp" in s and s["udp"]["send_errors"]:
         lines.append(f"udp: {s['udp']['send_errors']} send errors")
-    if s["format"] in ("bvh", "bvh-legacy", "bvh-string"):
+    from ..codecs import FORMATS
+
+    if FORMATS[s["format"]].poses:
         for a in s.get("sent_as") or []:
             lines.append(f"sent as: {a['capture']}: rotation order {a['rotation_order']} "
                          f"({a['rotation_order_origin']}), skeleton {a['skeleton']} "

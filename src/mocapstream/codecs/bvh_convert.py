@@ -31,7 +31,46 @@ from .. import quat
 from ..record import as_frames, empty_frames
 from ..skeleton import AXIS_STUDIO, Skeleton
 from ..skeleton import get as get_skeleton
-from .bvh import Pose, _check_order, euler_to_quat
+from .bvh import POSE_DTYPE, Pose, _check_order, euler_to_quat
+
+
+def frames_to_pose_array(
+    frames: np.ndarray,
+    *,
+    skeleton: Skeleton | str = AXIS_STUDIO,
+    rotation_order: str = "YXZ",
+    with_disp: bool = True,
+    with_quat: bool = True,
+) -> np.ndarray:
+    """A POSE_DTYPE batch, one pose per record: local Euler angles (degrees, in
+    ``rotation_order``), their quaternions (NaN without ``with_quat``: an encoder does not read
+    them) and translations (cm) through Noitom's tree; without ``with_disp`` only Hips's
+    translation (the others NaN). ``frame``, ``avatar`` and the receive times are copied. NaN
+    inputs give NaN outputs (which the encoders refuse)."""
+    frames = as_frames(frames)
+    skel = get_skeleton(skeleton)
+    order = _check_order(rotation_order)
+    out = np.zeros(len(frames), POSE_DTYPE)
+    if len(frames) == 0:
+        return out
+    parents = skel.parent_array(bvh=True)
+    g = quat.normalize(frames["bone_quat"].astype(np.float64))  # (N, 59, 4)
+    p = frames["joint_posi"].astype(np.float64)  # (N, 59, 3) m
+    local = g.copy()
+    g_parent_conj = quat.conjugate(g[:, parents[1:]])
+    local[:, 1:] = quat.multiply(g_parent_conj, g[:, 1:])
+    out["euler"] = quat.to_euler(local, order)
+    # of the float32 angles, as a decoder computes them
+    out["quat"] = euler_to_quat(out["euler"], order) if with_quat else np.nan
+    translation = out["translation"]
+    translation[:, 0] = p[:, 0] * 100.0
+    if with_disp:
+        translation[:, 1:] = quat.rotate(g_parent_conj, p[:, 1:] - p[:, parents[1:]]) * 100.0
+    else:
+        translation[:, 1:] = np.nan
+    for name in ("frame", "avatar", "recv_mono_ns", "recv_wall_ns"):
+        out[name] = frames[name]
+    return out
 
 
 def frames_to_poses(
@@ -42,40 +81,28 @@ def frames_to_poses(
     with_disp: bool = True,
     avatar_name: str = "",
 ) -> list[Pose]:
-    """One Pose per record: local Euler angles (degrees, in ``rotation_order``) and translations
-    (cm) through Noitom's tree. NaN inputs give NaN outputs (which the encoders refuse)."""
-    frames = as_frames(frames)
+    """One Pose per record (``frames_to_pose_array`` as single-frame Poses, for callers that
+    want Pose objects; the replay path keeps the array)."""
     skel = get_skeleton(skeleton)
     order = _check_order(rotation_order)
-    if len(frames) == 0:
-        return []
-    parents = skel.parent_array(bvh=True)
-    g = quat.normalize(frames["bone_quat"].astype(np.float64))  # (N, 59, 4)
-    p = frames["joint_posi"].astype(np.float64)  # (N, 59, 3) m
-    local = g.copy()
-    g_parent_conj = quat.conjugate(g[:, parents[1:]])
-    local[:, 1:] = quat.multiply(g_parent_conj, g[:, 1:])
-    euler = quat.to_euler(local, order).astype(np.float32)
-    translation = np.empty(p.shape, dtype=np.float32)
-    translation[:, 0] = p[:, 0] * 100.0
-    translation[:, 1:] = quat.rotate(g_parent_conj, p[:, 1:] - p[:, parents[1:]]) * 100.0
-    if not with_disp:
-        translation[:, 1:] = np.nan
-    return [
-        Pose(
-            avatar_index=int(rec["avatar"]),
+    arr = frames_to_pose_array(frames, skeleton=skel, rotation_order=order, with_disp=with_disp,
+                               with_quat=False)  # a Pose computes its quaternions on use
+    poses = []
+    for i in range(len(arr)):
+        row = arr[i]
+        poses.append(Pose(
+            avatar_index=int(row["avatar"]),
             avatar_name=avatar_name,
-            frame_index=int(rec["frame"]),
-            translation=translation[i],
-            euler=euler[i],
+            frame_index=int(row["frame"]),
+            translation=row["translation"],
+            euler=row["euler"],
             rotation_order=order,
             with_disp=with_disp,
             skeleton=skel.name,
-            recv_mono_ns=int(rec["recv_mono_ns"]),
-            recv_wall_ns=int(rec["recv_wall_ns"]),
-        )
-        for i, rec in enumerate(frames)
-    ]
+            recv_mono_ns=int(row["recv_mono_ns"]),
+            recv_wall_ns=int(row["recv_wall_ns"]),
+        ))
+    return poses
 
 
 def forward_kinematics(
@@ -192,5 +219,6 @@ def offset_mismatch(
     )
 
 
-__all__ = ["OFFSET_TOLERANCE_CM", "forward_kinematics", "frames_to_poses", "offset_mismatch",
+__all__ = ["OFFSET_TOLERANCE_CM", "forward_kinematics", "frames_to_pose_array", "frames_to_poses",
+           "offset_mismatch",
            "pose_array_to_frames", "poses_to_frames"]

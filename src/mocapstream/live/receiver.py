@@ -67,7 +67,8 @@ def _name(raw: Any) -> str:
 
 
 class _Format:
-    """How one wire format decodes: its record dtype, a fast path (Calc) and a generic one."""
+    """How one wire format decodes, looked up in the codec registry (``codecs.FORMATS``): its
+    record dtype, whether the batched Calc path applies, and the generic decode."""
 
     def __init__(
         self,
@@ -78,43 +79,26 @@ class _Format:
     ) -> None:
         from .. import codecs
 
-        if name not in codecs.FORMATS:
+        codec = codecs.FORMATS.get(name)
+        if codec is None:
             raise ValueError(
                 f"unknown format {name!r}; choose one of {', '.join(codecs.FORMATS)}"
             )
         self.name = name
-        self.module = getattr(codecs, codecs.FORMATS[name])
-        self.fast = name == "calc"
+        self.codec = codec
+        self.module = codec.module
+        self.fast = codec.batched
         self.skeleton = skeleton
         self.rotation_order = rotation_order
         self.allow_nonfinite = allow_nonfinite
-        if name in ("calc", "calc-legacy"):
-            self.dtype = FRAME_DTYPE
-        else:
-            from ..codecs.bvh import POSE_DTYPE
-
-            self.dtype = POSE_DTYPE
+        self.dtype = codec.dtype
+        self._options = {"skeleton": skeleton, "rotation_order": rotation_order,
+                         "allow_nonfinite": allow_nonfinite}
 
     def decode(self, data: Any) -> tuple[np.ndarray, dict[int, str]]:
         """Generic path: every frame in ``data`` as ``self.dtype`` records (recv times 0), and
         the avatar names the frames carry."""
-        mod, name = self.module, self.name
-        if name in ("calc", "calc-legacy"):
-            if name == "calc":
-                frames = mod.decode(
-                    data, skeleton=self.skeleton, allow_nonfinite=self.allow_nonfinite
-                )
-            else:
-                frames = mod.decode(data, allow_nonfinite=self.allow_nonfinite)
-            names = {int(frames["avatar"][0]): _name(data[14:46])} if len(frames) else {}
-            return frames, names
-        if name in ("bvh", "bvh-legacy"):
-            poses = mod.decode(data, self.rotation_order, self.skeleton)
-        else:  # bvh-string
-            poses = mod.decode(data, rotation_order=self.rotation_order, skeleton=self.skeleton)
-        from ..codecs.bvh import poses_to_array
-
-        return poses_to_array(poses), {p.avatar_index: p.avatar_name for p in poses}
+        return self.codec.decode_named(data, **self._options)
 
     def framer(self) -> Any:
         from ..codecs import Framer

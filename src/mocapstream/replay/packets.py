@@ -1,27 +1,28 @@
-"""Records (or BVH poses) to wire bytes, through the codecs' own encoders, so every packet is
-byte-exact to the codecs' specification.
+"""Records (or BVH poses) to wire bytes, through the codec registry's encoders, so every packet
+is byte-exact to the codecs' specification.
 
-- ``calc``: Axis Studio's Calc frame, PNS device, all fields (Lost included).
-- ``calc-legacy``: Axis Neuron's older Calc frame (no Lost on that wire).
-- ``bvh`` / ``bvh-legacy``: BVH binary, Axis Studio's 1.1 header or Axis Neuron's old one; from
-  records through ``codecs.bvh_convert.frames_to_poses`` (Noitom's parents), from a BVH file as
-  the file's own values.
-- ``bvh-string``: Axis Neuron's text frame.
+What goes out is the format's ``Codec`` (``codecs.FORMATS``): Calc formats encode FRAME_DTYPE
+records (Calc with each record's held fields: ``calc.held_field_masks``); BVH formats encode
+``POSE_DTYPE`` batches: from records through ``codecs.bvh_convert.frames_to_pose_array``
+(Noitom's parents), from a BVH file as the file's own values (``BvhMotion.pose_arrays``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 from ..codecs import FORMATS
-from ..record import FLOAT_FIELDS, LOST_UNKNOWN
+from ..codecs.bvh import POSE_DTYPE, infer_with_disp, poses_to_array
+from ..codecs.calc import encode_batch, held_field_masks
 from ..skeleton import AXIS_STUDIO, Skeleton
 from .sources import CaptureError
 
-BVH_FORMATS = ("bvh", "bvh-legacy", "bvh-string")
+#: The formats that carry poses (BVH), from the codec registry.
+BVH_FORMATS = tuple(c.name for c in FORMATS.values() if c.poses)
 
 
 def check_format(name: str) -> str:
@@ -36,56 +37,56 @@ class Packetizer:
     def __init__(self, format: str = "calc", *, skeleton: Skeleton = AXIS_STUDIO,
                  avatar_name: str = "", rotation_order: str = "YXZ") -> None:
         self.format = check_format(format)
+        self.codec = FORMATS[format]
         self.skeleton = skeleton
         self.rotation_order = rotation_order  # of BVH from records
         self.avatar_name = avatar_name
-        if format == "calc":
-            from ..codecs import calc as mod
-        elif format == "calc-legacy":
-            from ..codecs import calc_legacy as mod
-        elif format == "bvh-string":
-            from ..codecs import bvh_string as mod
-        else:
-            from ..codecs import bvh as mod
-        self._mod = mod
 
     def records(self, frames: np.ndarray) -> list[bytes]:
         """One packet per record (FRAME_DTYPE batch)."""
-        if self.format == "calc":
-            return encode_calc_batch(frames, calc_masks(frames), self.avatar_name)
-        if self.format == "calc-legacy":
-            enc = self._mod.encode
-            name = self.avatar_name
-            return [enc(frames[i], avatar_name=name) for i in range(len(frames))]
-        from ..codecs.bvh_convert import frames_to_poses
+        if not self.codec.poses:
+            return self.codec.encode_batch(frames, avatar_name=self.avatar_name)
+        from ..codecs.bvh_convert import frames_to_pose_array
 
         # records of a BVH stream without per-joint translation hold no position but the
         # root's: they go out as such a stream again (translation for the root only)
         with_disp = bool(np.isfinite(frames["joint_posi"][:, 1:]).all())
-        poses = frames_to_poses(frames, skeleton=self.skeleton,
-                                rotation_order=self.rotation_order, with_disp=with_disp)
-        if self.avatar_name:
-            for p in poses:
-                p.avatar_name = self.avatar_name
+        poses = frames_to_pose_array(frames, skeleton=self.skeleton,
+                                     rotation_order=self.rotation_order, with_disp=with_disp,
+                                     with_quat=False)
         return self.poses(poses)
 
-    def poses(self, poses: Sequence) -> list[bytes]:
-        """One packet per BVH ``Pose``."""
-        if self.format not in BVH_FORMATS:
+    def poses(self, poses: np.ndarray | Sequence[Any]) -> list[bytes]:
+        """One packet per pose: a POSE_DTYPE batch (WithDisp when every pose carries every
+        joint's translation, ``bvh.infer_with_disp``), or a sequence of BVH ``Pose`` objects
+        (each with its own ``with_disp`` and name; the older form)."""
+        if not self.codec.poses:
             raise CaptureError(
                 f"a BVH motion file holds joint rotations only: it replays as "
                 f"{', '.join(BVH_FORMATS)}, not {self.format}"
             )
-        if self.format == "bvh-string":
-            return [self._mod.encode(p, with_disp=p.with_disp) for p in poses]
-        header = self.format
-        enc = self._mod.encode
-        return [enc(p, header=header, with_disp=p.with_disp) for p in poses]
+        if isinstance(poses, np.ndarray) and poses.dtype == POSE_DTYPE:
+            return self.codec.encode_batch(poses, avatar_name=self.avatar_name)
+        return self._pose_objects(list(poses))
+
+    def _pose_objects(self, poses: list) -> list[bytes]:
+        """Pose objects, grouped by what the array form does not hold (name, WithDisp)."""
+        out: list[bytes] = []
+        i = 0
+        while i < len(poses):
+            key = (poses[i].avatar_name, poses[i].with_disp)
+            j = i + 1
+            while j < len(poses) and (poses[j].avatar_name, poses[j].with_disp) == key:
+                j += 1
+            out += self.codec.encode_batch(poses_to_array(poses[i:j]), avatar_name=key[0],
+                                           with_disp=key[1])
+            i = j
+        return out
 
     def corrupt(self, packet: bytes) -> bytes:
         """The packet with its start damaged so that any decoder rejects it (see faults)."""
         b = bytearray(packet)
-        if self.format == "bvh-string":
+        if self.codec.text:
             b[0:1] = b"#"
         else:
             b[0:2] = b"\x00\x00"
@@ -93,33 +94,29 @@ class Packetizer:
 
 
 def calc_masks(frames: np.ndarray) -> np.ndarray:
-    """Calc field mask per record: every field the record holds, as Axis Studio sends them.
-
-    A field that is not finite in every segment (NaN: absent in the capture) is left out
-    rather than sent as NaN, and the Lost word only goes out when every segment's Lost is
-    known (0 or 1), since the wire has no "unknown". The unread tail word (bit 7) always goes.
-    """
-    mask = np.full(len(frames), 0x80, dtype=np.int64)
-    mask |= (frames["lost"] != LOST_UNKNOWN).all(axis=1).astype(np.int64)
-    for bit, name in enumerate(FLOAT_FIELDS, start=1):
-        mask |= np.isfinite(frames[name]).all(axis=(1, 2)).astype(np.int64) << bit
-    return mask
+    """Calc field mask per record: every field the record holds (``calc.held_field_masks``)."""
+    return held_field_masks(frames)
 
 
 def encode_calc_batch(frames: np.ndarray, masks: np.ndarray, avatar_name: str = ""
                       ) -> list[bytes]:
     """PNS Calc packets for a batch, one field mask per record (see ``calc_masks``), through the
     codec's batch encoder (one gather per mask: the server's highest send rate depends on it)."""
-    from ..codecs import calc
-
-    return calc.encode_batch(frames, field_masks=masks, avatar_name=avatar_name)
+    return encode_batch(frames, field_masks=masks, avatar_name=avatar_name)
 
 
-def renumber_poses(poses: Sequence, avatar: int, frames: Sequence[int]) -> list:
-    """Copies of ``poses`` with the stream's avatar index and frame numbers."""
+def renumber_poses(poses: np.ndarray | Sequence[Any], avatar: int, frames: Sequence[int]
+                   ) -> Any:
+    """``poses`` with the stream's avatar index and frame numbers: a renumbered copy of a
+    POSE_DTYPE batch, or copies of ``Pose`` objects (the older form)."""
+    if isinstance(poses, np.ndarray):
+        out = poses.copy()
+        out["avatar"] = avatar
+        out["frame"] = np.asarray(frames, dtype=np.int64)
+        return out
     return [dataclasses.replace(p, avatar_index=avatar, frame_index=int(f))
             for p, f in zip(poses, frames, strict=True)]
 
 
 __all__ = ["BVH_FORMATS", "Packetizer", "calc_masks", "check_format", "encode_calc_batch",
-           "renumber_poses"]
+           "infer_with_disp", "renumber_poses"]
