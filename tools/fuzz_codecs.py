@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mocapstream.codecs import Framer, calc, calc_legacy
+from mocapstream.codecs import FORMATS, Framer, calc, calc_legacy
 from mocapstream.errors import DecodeError
 from mocapstream.record import FLOAT_FIELDS, FRAME_DTYPE, empty_frames
 
@@ -238,10 +238,14 @@ def _decoders() -> list[tuple[str, Callable[[bytes], object]]]:
     bvh_string = _try_import("bvh_string")
     if bvh_string is not None:
         decs.append(("bvh_string.decode", bvh_string.decode))
+    # the registry's uniform entry points, every format
+    decs += [(f"FORMATS[{name!r}].decode_named", codec.decode_named)
+             for name, codec in FORMATS.items()]
     return decs
 
 
-FRAMER_FORMATS = ("calc", "calc-legacy", "bvh", "bvh-string")
+#: Every registered format gets a framer (bvh-legacy shares bvh's framing; it is cheap).
+FRAMER_FORMATS = tuple(FORMATS)
 
 
 @dataclass
