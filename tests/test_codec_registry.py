@@ -120,7 +120,7 @@ def test_bvh_array_encode_is_byte_exact_to_pose_encode():
     want = bvh.encode(bvh.Pose.from_row(arr[0]), version=(2, 1, 0, 4))
     assert got == [want]
     assert bvh.decode(got[0])[0].timecode_kind == "wall"
-    with pytest.raises(ValueError, match="2.x"):
+    with pytest.raises(ValueError, match=r"2\.x"):
         bvh.encode_array(arr)
 
 
@@ -158,7 +158,7 @@ def test_calc_decode_into_full_frame_goes_through_the_batched_decode():
     nan = frames.copy()
     nan["bone_quat"][0, 3, 1] = np.nan
     packet = calc.encode(nan[0], allow_nonfinite=True)
-    with pytest.raises(NonFiniteValue, match="segment 3 .*bone_quat"):
+    with pytest.raises(NonFiniteValue, match=r"segment 3 .*bone_quat"):
         calc.decode_into(packet, out)
     assert calc.decode_into(packet, out, allow_nonfinite=True) == 1
     assert np.isnan(out["bone_quat"][0, 3, 1])
