@@ -63,7 +63,7 @@ def test_shoulders_use_noitoms_parents_not_the_seed_table(skel, chest):
         np.testing.assert_allclose(pose.euler[skel.index(name)], 0.0, atol=1e-4)
     np.testing.assert_allclose(pose.euler[skel.index(chest)], [0.0, 0.0, math.degrees(0.7)],
                                atol=1e-4)
-    if skel is AXIS_STUDIO:  # the seed's table differs: there the shoulders hang from Spine1
+    if skel is AXIS_STUDIO:  # Skeleton.parents (MocapApi's table): shoulders hang from Spine1
         assert skel.parents[skel.index("RightShoulder")] == skel.index("Spine1")
 
 

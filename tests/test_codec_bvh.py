@@ -1,4 +1,4 @@
-"""BVH binary codec: golden bytes written by hand from WIRE_FORMATS.md, bad input, round trips."""
+"""BVH binary codec: golden bytes written by hand from docs/PROTOCOL.md, bad input, round trips."""
 
 from __future__ import annotations
 

@@ -9,11 +9,11 @@ WithDisp = 1, its translation in the parent's frame in cm (BVH's OFFSET, per fra
     translation_k = rotate(conj(G_parent), p_k - p_parent) * 100 (Hips: p_0 * 100)
 
 with the parents of Noitom's tree (``Skeleton.bvh_parents``: the shoulders hang from Spine2, or
-Spine3 in the legacy tree, not from Spine1 as the seed's table says), since that is the tree every
-BVH consumer applies. Axis Studio with WithDisp = 1 sends, for joints other than Hips, the
-skeleton's (near constant) bone offsets; ours are the same quantity measured from the record,
-so they vary a little when the record's bone lengths do. With WithDisp = 0 only Hips's
-translation travels.
+Spine3 in the legacy tree, not from Spine1 as the MocapApi data description's table,
+``Skeleton.parents``, says), since that is the tree every BVH consumer applies. Axis Studio
+with WithDisp = 1 sends, for joints other than Hips, the skeleton's (near constant) bone
+offsets; ours are the same quantity measured from the record, so they vary a little when the
+record's bone lengths do. With WithDisp = 0 only Hips's translation travels.
 
 ``poses_to_frames`` (Pose objects) and ``pose_array_to_frames`` (a ``POSE_DTYPE`` batch, as the
 BVH receiver yields) are the inverse (forward kinematics), for round trips: they fill ``bone_quat``,

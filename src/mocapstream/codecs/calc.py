@@ -1,4 +1,4 @@
-"""Axis Studio's Calc broadcast (0xDCCF ... 0xECCF): the seed's sensor record on the wire.
+"""Axis Studio's Calc broadcast (0xDCCF ... 0xECCF): the sensor record (FRAME_DTYPE) on the wire.
 
 A frame is a 64-byte header and 1 to 59 segment blocks whose layout follows the field mask
 (docs/PROTOCOL.md, section calc). Decoding is one ``np.frombuffer``-style gather per frame:
