@@ -53,3 +53,35 @@ def test_packetizer_formats():
         assert len(packets) == 2 and all(isinstance(p, bytes) for p in packets)
         bad = Packetizer(fmt).corrupt(packets[0])
         assert len(bad) == len(packets[0]) and bad != packets[0]
+
+
+def test_bvh_file_pose_arrays_go_out_as_its_poses(tmp_path):
+    # the replay path's POSE_DTYPE batches give the bytes the older Pose lists gave, for a file
+    # with every joint's positions (WithDisp 1) and one with Hips's only (WithDisp 0)
+    from mocapstream.capture.bvh_file import read_bvh
+    from mocapstream.codecs.bvh import POSE_DTYPE
+    from mocapstream.replay.packets import renumber_poses
+    from mocapstream.skeleton import AXIS_STUDIO
+
+    from .test_bvh_file import write_bvh, zxy_with_positions
+
+    def hips_only(name: str) -> list[str]:
+        rot = ["Zrotation", "Xrotation", "Yrotation"]
+        return ["Xposition", "Yposition", "Zposition", *rot] if name == "Hips" else rot
+
+    rng = np.random.default_rng(3)
+    for channels, width in ((zxy_with_positions, 59 * 6), (hips_only, 3 + 59 * 3)):
+        values = rng.uniform(-90, 90, (6, width)).round(3).astype(np.float32)
+        motion = read_bvh(write_bvh(tmp_path / f"m{width}.bvh", AXIS_STUDIO, channels, values))
+        arrays = list(motion.pose_arrays(batch_size=4))
+        assert [len(a) for a in arrays] == [4, 2] and arrays[0].dtype == POSE_DTYPE
+        poses = list(motion.to_poses())
+        for fmt in ("bvh", "bvh-legacy", "bvh-string"):
+            pk = Packetizer(fmt)
+            want = pk.poses(renumber_poses(poses, 3, range(10, 16)))
+            got = [p for i, a in enumerate(arrays)
+                   for p in pk.poses(renumber_poses(a, 3, range(10 + 4 * i, 10 + 4 * i + len(a))))]
+            assert got == want
+            # records (FK of the file) reach the same codec through frames_to_pose_array
+            frames = np.concatenate(list(motion.to_frames()))
+            assert len(pk.records(frames)) == 6
