@@ -30,6 +30,7 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from types import ModuleType
 from typing import Any
 
@@ -69,9 +70,9 @@ class Codec:
 
     # --- facts ---------------------------------------------------------------------------
 
-    @property
+    @cached_property
     def module(self) -> ModuleType:
-        """The codec module (imported on first use)."""
+        """The codec module (imported on first use, then remembered)."""
         return importlib.import_module(f"{__package__}.{self.module_name}")
 
     @property
