@@ -13,7 +13,9 @@ bodies and grounding records. The DataVersion alone selects the header layout:
 The wire says neither the skeleton order nor the rotation order, so ``decode`` takes both.
 Decoding is ``np.frombuffer`` on the payload; a Pose's quaternions are computed on first use
 (``Pose.quat``) so that building Poses stays cheap. ``decode_into`` fills a ``POSE_DTYPE`` array
-(quaternions included, vectorised over the frames) for the receiver's ring.
+(quaternions included, vectorised over the frames) for the receiver's ring. The pose model
+(``POSE_DTYPE``, ``Pose``, rigid bodies, grounding) lives in ``codecs.pose`` and is re-exported
+here; ``encode_array`` writes a ``POSE_DTYPE`` batch (the replay path).
 
 Our decisions (see docs/PROTOCOL.md, section bvh): payload floats must be finite (NonFiniteValue
 otherwise); rigid-body and grounding floats are passed through unchecked; trailer counts are capped
@@ -25,12 +27,18 @@ from __future__ import annotations
 
 import struct
 from collections import namedtuple
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 
 import numpy as np
 
-from ..quat import ROTATION_ORDERS
+from ..quat import (  # noqa: F401 (_EULER_MATRICES, _basis_product, _euler_matrix: old names)
+    _EULER_MATRICES,
+    ROTATION_ORDERS,
+    _basis_product,
+    _euler_matrix,
+    euler_to_quat,
+)
+from ..quat import check_order as _check_order
 from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
 from ..skeleton import get as get_skeleton
 from .errors import (
@@ -44,6 +52,21 @@ from .errors import (
     UnknownVersion,
 )
 from .names import utf8_name
+from .pose import (  # the pose model, re-exported under the names this module always had
+    _TIMECODE_KINDS,
+    GROUNDING_DTYPE,
+    GROUNDING_FLOATS,  # noqa: F401
+    POSE_DTYPE,
+    RIGID_BODY_DTYPE,
+    TIMECODE_NONE,
+    TIMECODE_SMPTE,
+    TIMECODE_WALL,
+    Grounding,
+    Pose,
+    RigidBody,
+    infer_with_disp,
+    poses_to_array,
+)
 from .timecode import (
     SmpteTime,
     WallTime,
@@ -66,7 +89,6 @@ REFERENCE_FLOATS = 6
 
 RIGID_BODY_SIZE = 44
 GROUNDING_RECORD_SIZE = 128
-GROUNDING_FLOATS = 30
 #: Our caps on the 2.x trailer counts (Noitom documents none; far above any real take).
 MAX_RIGID_BODIES = 256
 MAX_GROUNDING = 64
@@ -91,41 +113,8 @@ _U32 = struct.Struct("<I")
 _U32_PAIR = struct.Struct("<II")
 assert _LEGACY.size == _STUDIO.size == HEADER_SIZE
 
-RIGID_BODY_DTYPE = np.dtype(
-    [
-        ("id", "<i4"),
-        ("unknown1", "<u4"),
-        ("unknown2", "<u4"),
-        ("status", "<i4"),
-        ("position", "<f4", (3,)),
-        ("rotation", "<f4", (4,)),
-    ]
-)
-GROUNDING_DTYPE = np.dtype(
-    [("joint_tag", "<u4"), ("lowest_index", "<u4"), ("values", "<f4", (GROUNDING_FLOATS,))]
-)
 assert RIGID_BODY_DTYPE.itemsize == RIGID_BODY_SIZE
 assert GROUNDING_DTYPE.itemsize == GROUNDING_RECORD_SIZE
-
-#: ``POSE_DTYPE["timecode_kind"]``: what the raw ``timecode`` word means.
-TIMECODE_NONE, TIMECODE_SMPTE, TIMECODE_WALL = 0, 1, 2
-_TIMECODE_KINDS = {None: TIMECODE_NONE, "smpte": TIMECODE_SMPTE, "wall": TIMECODE_WALL}
-
-#: One pose per element, for the receiver's ring; frame -1 = the wire carries no frame index.
-POSE_DTYPE = np.dtype(
-    [
-        ("avatar", np.uint32),
-        ("frame", np.int64),
-        ("timecode", np.uint32),
-        ("timecode_kind", np.uint8),  # TIMECODE_NONE / _SMPTE / _WALL (2.x flag bit 31)
-        ("recv_mono_ns", np.int64),
-        ("recv_wall_ns", np.int64),
-        ("translation", np.float32, (N_SEGMENTS, 3)),
-        ("euler", np.float32, (N_SEGMENTS, 3)),
-        ("quat", np.float32, (N_SEGMENTS, 4)),
-    ],
-    align=True,
-)
 
 BvhHeader = namedtuple(
     "BvhHeader",
@@ -135,96 +124,6 @@ BvhHeader = namedtuple(
 BvhHeader.__doc__ = """A parsed header. version is (major, minor, revision, build); layout is
 "legacy", "1.1" or "2.x"; frame_index is None for the legacy layout; flags is 0 below 2.x."""
 
-
-
-@dataclass
-class RigidBody:
-    """One 44-byte rigid-body record of the 2.x trailer (two u32 fields are not understood)."""
-
-    id: int
-    unknown1: int
-    unknown2: int
-    status: int
-    position: np.ndarray  # (3,) f4
-    rotation: np.ndarray  # (4,) f4, x, y, z, w
-
-    def __eq__(self, other: object) -> bool:
-        if not isinstance(other, RigidBody):
-            return NotImplemented
-        return (self.id, self.unknown1, self.unknown2, self.status) == (
-            other.id, other.unknown1, other.unknown2, other.status
-        ) and _same_floats(self.position, other.position) and _same_floats(
-            self.rotation, other.rotation
-        )
-
-
-@dataclass
-class Grounding:
-    """The 2.x grounding block: M records of 128 bytes, then the K joint tags that are grounded."""
-
-    records: np.ndarray  # GROUNDING_DTYPE, (M,)
-    grounded: tuple[int, ...] = ()
-
-    def __eq__(self, other: object) -> bool:
-        if not isinstance(other, Grounding):
-            return NotImplemented
-        return tuple(self.grounded) == tuple(other.grounded) and (
-            self.records.tobytes() == np.asarray(other.records, GROUNDING_DTYPE).tobytes()
-        )
-
-
-def _same_floats(a: np.ndarray, b: np.ndarray) -> bool:
-    return np.asarray(a, "<f4").tobytes() == np.asarray(b, "<f4").tobytes()
-
-
-@dataclass(eq=False)
-class Pose:
-    """One performer's BVH frame: per-joint translation (cm) and rotation (degrees, wire order).
-
-    ``translation`` rows of joints the wire does not carry (WithDisp = 0: all but Hips) are NaN.
-    ``quat`` (x, y, z, w) is q_a1(angle1) * q_a2(angle2) * q_a3(angle3) for rotation order
-    a1a2a3, computed from ``euler`` on first access unless given. Decoded from ``bytes``, the
-    arrays are read-only views of those (immutable) bytes; from other buffers they are copies.
-    """
-
-    avatar_index: int
-    avatar_name: str
-    frame_index: int | None
-    translation: np.ndarray  # (59, 3) f4
-    euler: np.ndarray  # (59, 3) f4
-    rotation_order: str = "YXZ"
-    timecode: int = 0
-    timecode_kind: str | None = None  # "smpte", "wall" or None (absent)
-    with_disp: bool = True
-    reference: np.ndarray | None = None  # (6,) f4 when WithReference
-    rigid_bodies: list[RigidBody] = field(default_factory=list)
-    grounding: Grounding | None = None
-    version: tuple[int, int, int, int] | None = None
-    skeleton: str = AXIS_STUDIO.name
-    recv_mono_ns: int = 0
-    recv_wall_ns: int = 0
-    _quat: np.ndarray | None = field(default=None, repr=False)
-
-    @property
-    def quat(self) -> np.ndarray:
-        if self._quat is None:
-            self._quat = euler_to_quat(self.euler, self.rotation_order).astype(np.float32)
-        return self._quat
-
-    @quat.setter
-    def quat(self, value: np.ndarray) -> None:
-        self._quat = value
-
-    @property
-    def smpte(self) -> SmpteTime | None:
-        return decode_smpte(self.timecode) if self.timecode_kind == "smpte" else None
-
-    @property
-    def wall_time(self) -> WallTime | None:
-        return decode_wall_time(self.timecode) if self.timecode_kind == "wall" else None
-
-
-# --- time code ------------------------------------------------------------------------------
 
 
 # --- header and framing ---------------------------------------------------------------------
@@ -370,15 +269,6 @@ def _trailer_end(buf, pos: int, flags: int, *, need_more):
 # --- decode ---------------------------------------------------------------------------------
 
 
-def _check_order(rotation_order: str) -> str:
-    order = rotation_order.upper()
-    if order not in ROTATION_ORDERS:
-        raise ValueError(
-            f"rotation order must be one of {', '.join(ROTATION_ORDERS)}, not {rotation_order!r}"
-        )
-    return order
-
-
 def _frames(data) -> list[tuple[int, BvhHeader, int]]:
     """(offset, header, end) of every frame in ``data``, which must hold whole frames only."""
     out = []
@@ -499,10 +389,18 @@ def decode_into(
     cost of a one-frame call, so ``with_quat=False`` leaves them NaN for consumers that use the
     Euler angles only.
     """
-    order = _check_order(rotation_order)
+    return len(_decode_poses(data, out, _check_order(rotation_order), with_quat)[1])
+
+
+def _decode_poses(data, out: np.ndarray | None, order: str, with_quat: bool,
+                  ) -> tuple[np.ndarray, list[BvhHeader]]:
+    """The one BVH binary decode: every frame of ``data`` into ``out`` (None: a new array of
+    the right length); returns the array and the frames' headers."""
     frames = _frames(data)
     n = len(frames)
-    if out.dtype != POSE_DTYPE:
+    if out is None:
+        out = np.zeros(n, POSE_DTYPE)
+    elif out.dtype != POSE_DTYPE:
         raise TypeError(f"out must be a POSE_DTYPE array, not {out.dtype}")
     if len(out) < n:
         raise ValueError(f"out holds {len(out)} poses, data has {n} frames")
@@ -515,7 +413,7 @@ def decode_into(
         rec["frame"] = -1 if h.frame_index is None else h.frame_index
         rec["translation"], rec["euler"] = translation, euler
         rec["quat"] = euler_to_quat(euler, order) if with_quat else np.nan
-        return 1
+        return out, [h]
     dest = out[:n]
     euler = np.stack([p[0][1] for p in parts])
     dest["euler"] = euler
@@ -525,6 +423,42 @@ def decode_into(
     dest["timecode"] = [h.timecode for _, h in parts]
     dest["timecode_kind"] = [_TIMECODE_KINDS[_timecode_kind(h)] for _, h in parts]
     dest["quat"] = euler_to_quat(euler, order) if with_quat else np.nan
+    return out, [h for _, h in parts]
+
+
+# --- the registry's uniform entry points (codecs.registry) ---------------------------------
+
+
+def decode_named(
+    data: bytes | bytearray | memoryview,
+    *,
+    skeleton: Skeleton | str = AXIS_STUDIO,
+    rotation_order: str = "YXZ",
+    allow_nonfinite: bool = False,
+) -> tuple[np.ndarray, dict[int, str]]:
+    """Every frame of ``data`` as a POSE_DTYPE array (receive times 0), and the avatar names
+    the headers carry. ``skeleton`` and ``allow_nonfinite`` are accepted for the registry's
+    uniform signature: a pose array does not name its skeleton, and BVH payload floats must
+    be finite (NonFiniteValue) whatever ``allow_nonfinite`` says."""
+    order = rotation_order if rotation_order in ROTATION_ORDERS else _check_order(rotation_order)
+    out, headers = _decode_poses(data, None, order, True)
+    return out, {h.avatar_index: h.avatar_name for h in headers}
+
+
+def decode_records_into(
+    data: bytes | bytearray | memoryview,
+    out: np.ndarray,
+    *,
+    recv_mono_ns: int = 0,
+    recv_wall_ns: int = 0,
+    skeleton: Skeleton | str = AXIS_STUDIO,
+    rotation_order: str = "YXZ",
+    allow_nonfinite: bool = False,
+) -> int:
+    """``decode_into`` with the registry's uniform keywords: receive times stamped."""
+    n = decode_into(data, out, rotation_order)
+    out["recv_mono_ns"][:n] = recv_mono_ns
+    out["recv_wall_ns"][:n] = recv_wall_ns
     return n
 
 
@@ -532,92 +466,6 @@ def _timecode_kind(header: BvhHeader) -> str | None:
     if not header.timecode:
         return None
     return "wall" if header.flags & FLAG_WALL_TIME else "smpte"
-
-
-def poses_to_array(poses: Iterable[Pose]) -> np.ndarray:
-    """Poses as a POSE_DTYPE array (frame -1 where the pose has no frame index); quaternions
-    not yet computed are computed in one batch."""
-    poses = list(poses)
-    out = np.zeros(len(poses), dtype=POSE_DTYPE)
-    if not poses:
-        return out
-    out["avatar"] = [p.avatar_index for p in poses]
-    out["frame"] = [-1 if p.frame_index is None else p.frame_index for p in poses]
-    out["timecode"] = [p.timecode for p in poses]
-    out["timecode_kind"] = [_TIMECODE_KINDS[p.timecode_kind] for p in poses]
-    out["recv_mono_ns"] = [p.recv_mono_ns for p in poses]
-    out["recv_wall_ns"] = [p.recv_wall_ns for p in poses]
-    out["translation"] = np.stack([p.translation for p in poses])
-    out["euler"] = np.stack([p.euler for p in poses])
-    orders = {p.rotation_order for p in poses}
-    if len(orders) == 1 and all(p._quat is None for p in poses):
-        out["quat"] = euler_to_quat(out["euler"], orders.pop())
-    else:
-        out["quat"] = np.stack([p.quat for p in poses])
-    return out
-
-
-# --- Euler angles to quaternions, fast -------------------------------------------------------
-
-_UNIT = {"X": 0, "Y": 1, "Z": 2}
-
-
-def _basis_product(axes: Sequence[int]) -> np.ndarray:
-    """The quaternion product of the imaginary units named by ``axes`` (x, y, z, w)."""
-    q = np.array([0.0, 0.0, 0.0, 1.0])
-    for a in axes:
-        u = np.zeros(4)
-        u[a] = 1.0
-        x1, y1, z1, w1 = q
-        x2, y2, z2, w2 = u
-        q = np.array([
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        ])
-    return q
-
-
-def _euler_matrix(order: str) -> np.ndarray:
-    """(8, 4): q = sum over (i, j, k) in {c, s}^3 of h1_i h2_j h3_k times this row.
-
-    Each elemental rotation is c_k + s_k u_k (half angles); expanding the product of three gives
-    eight monomials, each a signed basis quaternion.
-    """
-    axes = [_UNIT[a] for a in order]
-    rows = []
-    for i in (0, 1):
-        for j in (0, 1):
-            for k in (0, 1):
-                picked = [a for a, on in zip(axes, (i, j, k), strict=True) if on]
-                rows.append(_basis_product(picked))
-    return np.array(rows)
-
-
-_EULER_MATRICES = {order: _euler_matrix(order) for order in ROTATION_ORDERS}
-
-
-def euler_to_quat(angles_deg: np.ndarray, order: str) -> np.ndarray:
-    """Same as ``quat.from_euler`` (q_a1 * q_a2 * q_a3), as one matrix product: fast for BVH."""
-    matrix = _EULER_MATRICES.get(order)
-    if matrix is None:
-        matrix = _EULER_MATRICES[_check_order(order)]
-    angles = np.asarray(angles_deg)
-    lead = angles.shape[:-1]
-    flat = angles.reshape(-1, 3).T  # (3, n)
-    n = flat.shape[1]
-    cs = np.empty((2, 3, n))  # cos, sin of the half angles, float64
-    np.multiply(flat, _HALF_RADIANS, out=cs[1], dtype=np.float64)
-    np.add(cs[1], _QUARTER_TURN, out=cs[0])
-    np.sin(cs, out=cs)
-    pair = (cs[:, None, 0] * cs[None, :, 1]).reshape(4, 1, n)
-    mono = (pair * cs[None, :, 2]).reshape(8, n)
-    return (matrix.T @ mono).T.reshape(*lead, 4)
-
-
-_HALF_RADIANS = np.pi / 360.0
-_QUARTER_TURN = np.pi / 2.0
 
 
 # --- encode ---------------------------------------------------------------------------------
@@ -743,6 +591,110 @@ def encode(
     return head + values.tobytes() + trailer
 
 
+# --- POSE_DTYPE batches to wire bytes (the replay path) --------------------------------------
+
+
+def payload_array(poses: np.ndarray, *, with_disp: bool, with_reference: bool = False
+                  ) -> np.ndarray:
+    """(n, DataCount) float32: the payload of each POSE_DTYPE row in wire order (the reference
+    node, which a pose array does not hold, as six zeros). ValueError for a non-finite value."""
+    n = len(poses)
+    translation, euler = poses["translation"], poses["euler"]
+    if with_disp:
+        values = np.concatenate((translation, euler), axis=2).reshape(n, FLOATS_WITH_DISP)
+    else:
+        values = np.concatenate((translation[:, 0], euler.reshape(n, -1)), axis=1)
+    if with_reference:
+        values = np.concatenate((np.zeros((n, REFERENCE_FLOATS), np.float32), values), axis=1)
+    values = np.ascontiguousarray(values, dtype="<f4")
+    if not np.isfinite(values).all():
+        row = int(np.flatnonzero(~np.isfinite(values).all(axis=1))[0])
+        bad = int(np.flatnonzero(~np.isfinite(values[row]))[0])
+        raise ValueError(
+            f"pose {row}: value {bad} of the payload is {values[row, bad]}: BVH values must be "
+            "finite" + (" (translations of joints other than Hips are absent: encode with "
+                        "with_disp=False)" if with_disp and not infer_with_disp(poses) else "")
+        )
+    return values
+
+
+def encode_array(
+    poses: np.ndarray,
+    *,
+    header: str = "bvh",
+    with_disp: bool | None = None,
+    with_reference: bool = False,
+    version: Sequence[int] | None = None,
+    avatar_name: str = "",
+) -> list[bytes]:
+    """One frame per POSE_DTYPE row, byte for byte what ``encode`` writes for the same pose
+    (``Pose.from_row``), with the payloads built in one pass. ``with_disp`` None: from the
+    batch (``infer_with_disp``). Frame -1 (none) is written as 0; a wall-time time code needs
+    a 2.x ``version``; a 2.x frame carries no rigid bodies (a pose array has none)."""
+    poses = np.asarray(poses)
+    if poses.dtype != POSE_DTYPE:
+        raise TypeError(f"poses must be a POSE_DTYPE array, not {poses.dtype}")
+    poses = poses.reshape(-1)
+    if header not in HEADERS:
+        raise ValueError(f"header must be one of {', '.join(HEADERS)}, not {header!r}")
+    if version is None:
+        version = DEFAULT_LEGACY_VERSION if header == "bvh-legacy" else DEFAULT_VERSION
+    version = tuple(int(v) for v in version)
+    layout = _layout(version)
+    if (layout == "legacy") != (header == "bvh-legacy"):
+        raise ValueError(
+            f"version {'.'.join(map(str, version))} selects the {layout} layout, "
+            f"not header {header!r}"
+        )
+    if not len(poses):
+        return []
+    if with_disp is None:
+        with_disp = infer_with_disp(poses)
+    values = payload_array(poses, with_disp=with_disp, with_reference=with_reference)
+    name = _encode_name(avatar_name)
+    wire_version = _wire_version(version)
+    count = values.shape[1]
+    avatars = poses["avatar"].tolist()
+    payloads = [row.tobytes() for row in values]
+    if layout == "legacy":
+        pack = _LEGACY.pack
+        return [pack(START_TOKEN, *wire_version, count, int(with_disp), int(with_reference), a,
+                     name, 0, 0, END_TOKEN) + p for a, p in zip(avatars, payloads, strict=True)]
+    kinds = poses["timecode_kind"]
+    wall = kinds == TIMECODE_WALL
+    if wall.any() and layout != "2.x":
+        raise ValueError("a wall-time time code needs a 2.x version")
+    flags = np.where(wall, FLAG_WALL_TIME, 0).tolist()
+    trailer = _U32.pack(0) if layout == "2.x" else b""
+    frames = (np.maximum(poses["frame"], 0) & 0xFFFFFFFF).tolist()
+    timecodes = poses["timecode"].tolist()
+    pack = _STUDIO.pack
+    return [
+        pack(START_TOKEN, *wire_version, count, int(with_disp), int(with_reference), a, name,
+             f, 0, t, fl, END_TOKEN) + p + trailer
+        for a, f, t, fl, p in zip(avatars, frames, timecodes, flags, payloads, strict=True)
+    ]
+
+
+def encode_records(
+    records: np.ndarray,
+    *,
+    header: str = "bvh",
+    skeleton: Skeleton | str = AXIS_STUDIO,
+    rotation_order: str = "YXZ",
+    allow_nonfinite: bool = False,
+    avatar_name: str = "",
+    with_disp: bool | None = None,
+    with_reference: bool = False,
+    version: Sequence[int] | None = None,
+) -> list[bytes]:
+    """``encode_array`` with the registry's uniform keywords. ``skeleton`` and
+    ``rotation_order`` have no effect (a pose's Euler angles are already in wire order) and
+    BVH values must be finite whatever ``allow_nonfinite`` says."""
+    return encode_array(records, header=header, with_disp=with_disp,
+                        with_reference=with_reference, version=version, avatar_name=avatar_name)
+
+
 __all__ = [
     "DEFAULT_LEGACY_VERSION",
     "DEFAULT_TRAILER_VERSION",
@@ -762,14 +714,20 @@ __all__ = [
     "WallTime",
     "decode",
     "decode_into",
+    "decode_named",
+    "decode_records_into",
     "decode_smpte",
     "decode_wall_time",
     "encode",
+    "encode_array",
+    "encode_records",
     "encode_smpte",
     "encode_wall_time",
     "euler_to_quat",
     "frame_length",
+    "infer_with_disp",
     "parse_header",
+    "payload_array",
     "payload_floats",
     "poses_to_array",
 ]
