@@ -161,20 +161,20 @@ def test_convert_that_fails_leaves_no_output_and_keeps_the_old_one(tmp_path) -> 
 #: a signal surely arrives mid-way.
 STALLING_CONVERT = """
 import sys
-import mocapstream.cli.convert as convert
+import mocapstream.capture.convert as convert
 
 real = convert._batches
 
 
 def stalling(*args, **kwargs):
-    batches, estimate, cap = real(*args, **kwargs)
+    batches, estimate = real(*args, **kwargs)
 
     def gen():
         yield next(batches)
         sys.stdin.read()
         yield from batches
 
-    return gen(), estimate, cap
+    return gen(), estimate
 
 
 convert._batches = stalling

@@ -17,6 +17,10 @@ __version__ = "0.1.0"
 
 # public name -> module that defines it
 _LAZY = {
+    "open_capture": "mocapstream.capture.open",
+    "create_capture": "mocapstream.capture.open",
+    "convert": "mocapstream.capture.convert",
+    "CaptureError": "mocapstream.capture.kinds",
     "read_csv": "mocapstream.capture.csv",
     "write_csv": "mocapstream.capture.csv",
     "CsvWriter": "mocapstream.capture.csv",
@@ -39,7 +43,7 @@ def __getattr__(name: str) -> Any:
     if module is None:
         raise AttributeError(f"module 'mocapstream' has no attribute {name!r}")
     mod = importlib.import_module(module)
-    value = mod if module.endswith("." + name) else getattr(mod, name)
+    value = mod if module == f"mocapstream.{name}" else getattr(mod, name)
     globals()[name] = value
     return value
 

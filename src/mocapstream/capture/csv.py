@@ -49,6 +49,7 @@ from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
 from ..skeleton import get as get_skeleton
 from .csv_columns import COLUMNS_PER_SEGMENT, FIELD_SLICES, ColumnMap, header_line, map_header
 from .csv_text import RowLayout, check_writable, format_rows, looks_fixed, parse_fixed
+from .kinds import is_compressed_name
 
 PathLike = str | os.PathLike
 
@@ -799,7 +800,7 @@ class CsvWriter:
         self._raw = open(self.path, "wb" if overwrite else "xb", buffering=0)
         self._broken: OSError | None = None  # a write to the file failed: nothing more goes
         self._gz: gzip.GzipFile | None = None
-        if self.path.name.lower().endswith(".gz"):
+        if is_compressed_name(self.path):  # the name asks for gzip (the kinds table says)
             # no name and mtime 0 in the gzip header: same frames, same bytes
             self._gz = gzip.GzipFile(
                 filename="", mode="wb", fileobj=_WriteAll(self), compresslevel=compresslevel,

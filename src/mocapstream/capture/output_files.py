@@ -27,22 +27,11 @@ import tempfile
 from pathlib import Path
 
 from ..errors import MocapstreamError
-
-#: Multi-part extensions kept whole, so that a staged file is written in the same format.
-_EXTENSIONS = (".csv.gz", ".csv", ".mcap")
+from .kinds import split_name
 
 
 class OutputError(MocapstreamError):
     """The output cannot be written; the message starts with the output path."""
-
-
-def split_name(path: Path) -> tuple[str, str]:
-    """``take.csv.gz`` -> (``take``, ``.csv.gz``); other names split at their last suffix."""
-    name = path.name
-    for ext in _EXTENSIONS:
-        if name.lower().endswith(ext) and len(name) > len(ext):
-            return name[: -len(ext)], name[-len(ext) :]
-    return path.stem, path.suffix
 
 
 def _why(exc: OSError) -> str:

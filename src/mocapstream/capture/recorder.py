@@ -11,12 +11,10 @@ The writer flushes whole rows / whole MCAP chunks (each flush closes the chunk i
 its CRC) at least every ``flush_interval`` s (0.5 s by default), so a SIGKILL loses at most that
 much, and never leaves a torn row or record.
 
-Sinks (one per output format):
-
-- ``McapSink``: one ``.mcap`` file, a channel per avatar (``capture.mcap``);
-- ``CsvSink``: the dataset CSV, one file per avatar. The first avatar seen writes ``--out``
-  exactly; any other avatar ``k`` writes ``<stem>.avatar<k><suffix>`` next to it (``take.csv.gz``
-  -> ``take.avatar1.csv.gz``). The summary lists the file of each avatar.
+Sinks are what ``create_capture`` makes for the output's kind (``capture.sinks``): one ``.mcap``
+file with a channel per avatar, or a dataset CSV per avatar (the first avatar seen writes
+``--out`` exactly, any other ``k`` writes ``<stem>.avatar<k><ext>`` next to it). The summary
+lists the file of each avatar.
 """
 
 from __future__ import annotations
@@ -24,19 +22,19 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import numbers
 import os
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
-from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
 from ..errors import MocapstreamError
-from ..framenumbers import OrderNumbers
-from .output_files import StagedOutputs, split_name
+from .kinds import capture_kind
+from .sinks import CsvSink, McapSink, avatar_path
 
 log = logging.getLogger("mocapstream.record")
 
@@ -53,154 +51,14 @@ class RecorderError(MocapstreamError):
 class Sink(Protocol):
     def write(self, frames: np.ndarray) -> None: ...
     def flush(self) -> None: ...
-    def close(self, summary: Mapping[str, Any]) -> None: ...
+    def close(self, summary: Mapping[str, Any] | None = None) -> None: ...
     def files(self) -> dict[int, str]: ...
 
 
 def output_format(path: str | os.PathLike[str]) -> str:
-    """``"csv"`` (``.csv``, ``.csv.gz``) or ``"mcap"`` from the file name."""
-    _, ext = split_name(Path(path))
-    if ext.lower() in (".csv", ".csv.gz"):
-        return "csv"
-    if ext.lower() == ".mcap":
-        return "mcap"
-    raise ValueError(f"{path}: unknown output format (use .csv, .csv.gz or .mcap)")
-
-
-def avatar_path(out: Path, avatar: int) -> Path:
-    """Where CSV recording puts an avatar other than the first one seen."""
-    stem, ext = split_name(out)
-    return out.with_name(f"{stem}.avatar{int(avatar)}{ext}")
-
-
-class McapSink:
-    def __init__(
-        self,
-        out: str | os.PathLike[str],
-        *,
-        metadata: Mapping[str, str] | None = None,
-        overwrite: bool = False,
-        names: Callable[[], Mapping[int, str]] | None = None,
-        compression: str = "none",
-    ) -> None:
-        from .mcap import McapWriter
-
-        self.path = Path(out)
-        self._w = McapWriter(
-            self.path, metadata=metadata, overwrite=overwrite, compression=compression
-        )
-        self._names = names
-        self._seen: set[int] = set()
-
-    def write(self, frames: np.ndarray) -> None:
-        if self._names is not None:
-            new = set(np.unique(frames["avatar"]).tolist()) - self._seen
-            if new:
-                names = self._names() or {}
-                for a in new:
-                    self._w.set_name(a, names.get(a, ""))
-                self._seen |= new
-        self._w.write(frames)
-
-    def flush(self) -> None:
-        self._w.flush()  # closes the MCAP chunk in progress: it is on disk whole, with its CRC
-
-    def close(self, summary: Mapping[str, Any]) -> None:
-        self._w.close(summary)
-
-    def files(self) -> dict[int, str]:
-        return {a: str(self.path) for a in self._w.per_avatar}
-
-    def outputs(self) -> list[dict]:
-        """Every file written, with its frame count."""
-        return [{"path": str(self.path), "frames": self._w.frames_written}]
-
-    def size(self) -> int:
-        return self._w.size_estimate
-
-
-class CsvSink:
-    """With ``staging``, each file is written under a working name and ``staging.commit()``
-    moves them into place (``convert``); without, files are written where they belong.
-    ``main_avatar`` is the avatar that writes ``out`` itself (default: the first one seen).
-
-    Frame-No must be a number: records without one (a negative ``frame``, e.g. an MCAP of a
-    stream without frame indices made before the receiver numbered them by arrival) are
-    numbered by their position in their avatar's stream (``framenumbers.OrderNumbers``)."""
-
-    def __init__(
-        self,
-        out: str | os.PathLike[str],
-        *,
-        overwrite: bool = False,
-        skeleton: Any = None,
-        staging: StagedOutputs | None = None,
-        main_avatar: int | None = None,
-    ) -> None:
-        self.out = Path(out)
-        self.main_avatar = main_avatar
-        self.overwrite = overwrite
-        self.skeleton = skeleton or "axis-studio"
-        self.staging = staging
-        if self.out.exists() and not overwrite:
-            raise FileExistsError(f"{self.out} exists (pass --overwrite to replace it)")
-        self._writers: dict[int, Any] = {}
-        self._paths: dict[int, Path] = {}
-        self._order = OrderNumbers()
-
-    def _writer(self, avatar: int) -> Any:
-        from .csv import CsvWriter
-
-        if self.main_avatar is None:
-            self.main_avatar = avatar
-        path = self.out if avatar == self.main_avatar else avatar_path(self.out, avatar)
-        target, overwrite = path, self.overwrite
-        if self.staging is not None:
-            target, overwrite = self.staging.stage(path), True  # a new empty working file
-        try:
-            # gzip level 1: 4x faster than the default 6 (5.9k against 1.4k frames/s here) for
-            # files about 25 % larger; a recorder must keep up in real time
-            w = CsvWriter(target, overwrite=overwrite, skeleton=self.skeleton, compresslevel=1)
-        except FileExistsError:
-            raise FileExistsError(f"{path} exists (pass --overwrite to replace it)") from None
-        self._paths[avatar] = path
-        self._writers[avatar] = w
-        log.info("recording avatar %d to %s", avatar, path)
-        return w
-
-    def write(self, frames: np.ndarray) -> None:
-        if not len(frames):
-            return
-        frames = self._order.fill(frames)
-        avatars = frames["avatar"]
-        first = int(avatars[0])
-        if not np.any(avatars != first):
-            (self._writers.get(first) or self._writer(first)).write(frames)
-            return
-        uniq, first_at = np.unique(avatars, return_index=True)
-        for a in uniq[np.argsort(first_at)].tolist():  # in order of appearance
-            (self._writers.get(a) or self._writer(a)).write(frames[avatars == a])
-
-    def flush(self) -> None:
-        for w in self._writers.values():
-            w.flush()
-
-    def close(self, summary: Mapping[str, Any]) -> None:
-        for w in self._writers.values():
-            w.close()
-
-    def files(self) -> dict[int, str]:
-        return {a: str(p) for a, p in self._paths.items()}
-
-    def outputs(self) -> list[dict]:
-        """Every file written (one per avatar, in order of appearance), with its frame count."""
-        return [
-            {"path": str(self._paths[a]), "frames": w.frames_written}
-            for a, w in self._writers.items()
-        ]
-
-    def size(self) -> int:
-        return sum(w.size_estimate for w in self._writers.values())
+    """``"csv"`` (``.csv``, ``.csv.gz``) or ``"mcap"`` from the file name (the kinds table's
+    word); ``ValueError`` (``CaptureError``) for a name of no writable kind."""
+    return capture_kind(path, writable=True, what="output format").name
 
 
 def open_sink(
@@ -214,21 +72,25 @@ def open_sink(
     split_duration: float | None = None,
     split_size: int | None = None,
 ) -> Sink:
-    """The sink for ``out`` by its extension; refuses an existing file unless ``overwrite``.
-    ``compression`` (``none``, ``zstd``, ``lz4``) is the MCAP chunk compression.
-    ``split_duration`` (s) / ``split_size`` (bytes): numbered parts, each complete on its own
-    (``capture.split``)."""
-    kind = output_format(out)
+    """The sink ``create_capture`` makes for ``out``; refuses an existing file unless
+    ``overwrite``. ``metadata``, ``names`` and ``compression`` (``none``, ``zstd``, ``lz4``)
+    are for MCAP output (``compression`` other than ``none`` for a CSV raises
+    ``CaptureError``). ``split_duration`` (s) / ``split_size`` (bytes): numbered parts, each
+    complete on its own (``capture.split``)."""
+    from .open import create_capture
+
+    kind = capture_kind(out, writable=True, what="output format")
+    mcap = "metadata" in kind.write_options  # a kind that keeps the session in the file
 
     def one(path: str | os.PathLike[str], main: int | None = None, part: int = 0) -> Sink:
-        if kind == "mcap":
+        if mcap:
             meta = dict(metadata or {})
             if part:
                 meta["split_part"] = str(part)
-            return McapSink(
-                path, metadata=meta, overwrite=overwrite, names=names, compression=compression
-            )
-        return CsvSink(path, overwrite=overwrite, skeleton=skeleton, main_avatar=main)
+            return create_capture(path, overwrite=overwrite, metadata=meta, names=names,
+                                  compression=compression)
+        return create_capture(path, overwrite=overwrite, skeleton=skeleton, main_avatar=main,
+                              compression=None if compression == "none" else compression)
 
     if split_duration is None and split_size is None:
         return one(out)
@@ -359,7 +221,6 @@ async def record(
     per_avatar: dict[int, int] = {}
     reason = "source closed"
     space = asyncio.Event()
-    overrun_types = _overrun_types()
     try:
         while True:
             if stop.is_set():
@@ -382,8 +243,12 @@ async def record(
                 if on_progress is not None:  # a stream that stalls shows it: the rate falls
                     on_progress({"frames": taken, "queued": writer.queued})
                 continue
-            except overrun_types as exc:
-                lost = int(getattr(exc, "lost", 0))
+            except MocapstreamError as exc:
+                # a source that had to skip frames says how many (``lost``: a ``block``
+                # subscription that fell behind its ring and spill); anything else is an error
+                if not isinstance(getattr(exc, "lost", None), numbers.Integral):
+                    raise
+                lost = int(exc.lost)
                 skipped += lost
                 log.error(
                     "RECORDING LOST %d FRAMES: the disk did not keep up and the receiver had to "
@@ -461,14 +326,6 @@ async def record(
     if skipped:
         log.error("recording is missing %d frames the receiver had to skip", skipped)
     return summary
-
-
-def _overrun_types() -> tuple[type[BaseException], ...]:
-    try:
-        from ..live.subscription import SubscriberOverrun
-    except ImportError:  # pragma: no cover - receiver not installed
-        return ()
-    return (SubscriberOverrun,)
 
 
 def source_summary(stats: Mapping[str, Any]) -> dict:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import Any
 
 HELP = "Replay the bundled capture to a receiver on loopback and show it live, then a summary."
@@ -115,13 +114,11 @@ async def _main(args: argparse.Namespace) -> int:
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, stop.set)
     view = None if args.json else LiveView(sys.stderr, title="mocapstream demo", background=True)
-    from ..replay.sources import capture_skeleton
     from .contract import Failure
 
     # the receiver reads the skeleton the capture's records go out with (its own, where it says)
-    kind = "mcap" if str(capture).lower().endswith(".mcap") else "csv"
     rx = Receiver(udp=("127.0.0.1", 0), format=args.format, capacity=8192,
-                  skeleton=capture_skeleton(Path(capture), kind))
+                  skeleton=_own_skeleton(capture))
     try:
         await rx.start()
     except OSError as exc:
@@ -183,3 +180,15 @@ def run(args: argparse.Namespace) -> int:
     import asyncio
 
     return asyncio.run(_main(args))
+
+
+def _own_skeleton(capture: Any) -> str | None:
+    """The skeleton a capture says its records follow (a CSV's header, an MCAP's session); None
+    where it does not say, or cannot be read (the replay then reports what is wrong)."""
+    from ..capture.open import open_capture
+
+    try:
+        with open_capture(capture) as cap:
+            return cap.metadata.get("skeleton")
+    except Exception:
+        return None

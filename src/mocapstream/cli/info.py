@@ -38,24 +38,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..capture.csv_info import csv_info
-    from .contract import Failure
+    from ..capture.kinds import CaptureError, capture_kind
+    from .contract import UsageError
 
-    if _is_mcap(args.path):
-        return _run_mcap(args)
-    if _is_bvh(args.path):
-        return _run_bvh(args)
-    if not _is_csv(args.path):
-        from .contract import UsageError
-
+    try:  # by content first, so that a renamed take is still recognised
+        kind = capture_kind(args.path, sniff=True)
+    except CaptureError:
         raise UsageError(f"{args.path}: not a capture (no CSV header, MCAP magic or BVH "
-                         "HIERARCHY)", "give a .csv, .csv.gz, .mcap or .bvh file")
+                         "HIERARCHY)", "give a .csv, .csv.gz, .mcap or .bvh file") from None
+    except OSError as exc:
+        raise _failure(args.path, exc) from None
+    if kind.name == "mcap":
+        return _run_mcap(args, kind)
+    if kind.name == "bvh":
+        return _run_bvh(args, kind)
     try:
-        info = csv_info(args.path, rate_hz=args.rate, skeleton=args.skeleton)
-    except OSError as exc:  # the contract's line, naming the file
-        from .contract import describe
-
-        raise Failure(f"{args.path}: {describe(exc)[1].removeprefix(f'{args.path}: ')}") from None
+        info = kind.summarise(args.path, rate_hz=args.rate, skeleton=args.skeleton)
+    except OSError as exc:
+        raise _failure(args.path, exc) from None
     if args.json:
         print(info_line(info), end="")
     else:
@@ -63,43 +63,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _is_mcap(path: str) -> bool:
-    """By magic bytes, so a renamed file is still recognised."""
-    try:
-        with open(path, "rb") as f:
-            return f.read(5) == b"\x89MCAP"
-    except OSError:
-        return False
+def _failure(path: str, exc: OSError) -> Exception:
+    """The contract's line for a file that cannot be read, naming it."""
+    from .contract import Failure, describe
+
+    return Failure(f"{path}: {describe(exc)[1].removeprefix(f'{path}: ')}")
 
 
-def _is_csv(path: str) -> bool:
-    """A CSV capture by name, or by its first bytes (``Frame-No``, or the frame-count line that
-    may stand before it), gzip-compressed or not: a renamed take is still recognised."""
-    import gzip
-    import re
-
-    if path.lower().endswith((".csv", ".csv.gz")):
-        return True
-    try:
-        with open(path, "rb") as f:
-            head = f.read(2)
-            f.seek(0)
-            opened = gzip.open(f) if head == b"\x1f\x8b" else f
-            start = opened.read(64)
-    except (OSError, EOFError):
-        return True  # the reader says what is wrong with it
-    start = start.removeprefix(b"\xef\xbb\xbf")
-    return start.startswith(b"Frame-No") or re.match(rb"\d+\s*\r?\n", start) is not None
-
-
-def _is_bvh(path: str) -> bool:
-    from ..capture.bvh_file import is_bvh
-
-    return path.lower().endswith((".bvh", ".bvh.gz")) or is_bvh(path)
-
-
-def _run_bvh(args: argparse.Namespace) -> int:
-    from ..capture.bvh_file import BvhFormatError, bvh_info
+def _run_bvh(args: argparse.Namespace, kind: Any) -> int:
+    from ..capture.bvh_file import BvhFormatError
     from .contract import Failure, UsageError
     from .report import json_line
 
@@ -107,7 +79,7 @@ def _run_bvh(args: argparse.Namespace) -> int:
         raise UsageError(f"{args.path}: a BVH file states its rate and skeleton",
                          "--rate and --skeleton are for CSV input")
     try:
-        info = bvh_info(args.path)
+        info = kind.summarise(args.path)
     except (BvhFormatError, OSError) as exc:
         raise Failure(str(exc)) from None
     if args.json:
@@ -130,12 +102,12 @@ def _run_bvh(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_mcap(args: argparse.Namespace) -> int:
-    from ..capture.mcap import McapFormatError, mcap_info
+def _run_mcap(args: argparse.Namespace, kind: Any) -> int:
+    from ..capture.mcap import McapFormatError
     from .contract import Failure
 
     try:
-        info = mcap_info(args.path)
+        info = kind.summarise(args.path)
     except (McapFormatError, OSError) as exc:
         raise Failure(f"{args.path}: {exc}") from None
     damaged = info["damaged"]

@@ -173,7 +173,6 @@ async def _main(args: argparse.Namespace) -> int:
     from mocapstream.capture.output_files import OutputError, check_output
     from mocapstream.capture.recorder import (
         open_sink,
-        output_format,
         record,
         source_names,
         source_summary,
@@ -184,11 +183,13 @@ async def _main(args: argparse.Namespace) -> int:
     split = args.split_duration is not None or args.split_size is not None
     if args.out is None:
         args.out = str(default_name(".", ".mcap", split=split))
+    from mocapstream.capture.kinds import CaptureError, capture_kind
+
     from .contract import UsageError
 
     try:
-        kind = output_format(args.out)
-    except ValueError as exc:
+        kind = capture_kind(args.out, writable=True, what="output format")
+    except CaptureError as exc:
         raise UsageError(f"--out {exc}") from None
     # before the source opens: an output we cannot write is said first, naming it (an existing
     # file is a usage error, FileExistsError; a directory that is not there a failure)
@@ -199,7 +200,7 @@ async def _main(args: argparse.Namespace) -> int:
             raise FileExistsError(f"{taken[0]} exists (pass --overwrite to replace it)")
     else:
         check_output(args.out, overwrite=args.overwrite)
-    if args.compression != "none" and kind != "mcap":
+    if args.compression != "none" and "compression" not in kind.write_options:
         raise UsageError("--compression applies to .mcap output", "drop it or record to .mcap")
     if args.flush_interval <= 0 or args.flush_interval > 1.0:
         raise UsageError(f"--flush-interval must be in (0, 1] s, got {args.flush_interval:g}")
@@ -282,7 +283,7 @@ async def _main(args: argparse.Namespace) -> int:
             summary = await go(sub, rx.stats)
         finally:
             await rx.close()
-    summary = {"out": args.out, "format": kind, "source": label, **summary}
+    summary = {"out": args.out, "format": kind.name, "source": label, **summary}
     losses = ("gaps", "kernel_drops", "skipped_by_receiver", "dropped_by_zeromq")
     summary["complete"] = not any(summary.get(k) for k in losses)
     if args.json:

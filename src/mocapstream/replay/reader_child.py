@@ -32,14 +32,11 @@ _HEAD = struct.Struct("<cI")
 
 
 def _batches(kind: str, path: str, batch: int) -> Iterator[np.ndarray]:
-    if kind == "csv":
-        from ..capture.csv import read_csv
+    """A pass over the capture, opened as the kinds table's ``kind`` (a recording cut by a
+    killed recorder replays up to its last whole row or chunk, with a warning)."""
+    from ..capture.open import open_capture
 
-        # a recording cut by a killed recorder replays up to its last whole row, with a warning
-        return read_csv(path, batch_size=batch, allow_torn_tail=True)
-    from ..capture.mcap import read_mcap
-
-    return read_mcap(path, batch_size=batch)
+    return open_capture(path, kind=kind).frames(batch)
 
 
 def _child(kind: str, path: str, batch: int) -> int:

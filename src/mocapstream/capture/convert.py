@@ -1,0 +1,216 @@
+"""``convert``: one capture to another (MCAP <-> CSV, MCAP -> MCAP, CSV -> CSV, BVH -> either).
+
+Reads through ``open_capture`` and writes through ``create_capture``, so every kind the table in
+``capture.kinds`` knows converts the same way. CSV output follows the CSV sink's rule: the first
+avatar writes ``dst`` exactly, any other avatar k writes ``<stem>.avatar<k><ext>`` next to it.
+A dataset CSV carries no avatar index; ``avatar`` sets it for its records.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import MocapstreamError
+from .kinds import CaptureError, capture_kind
+
+#: Records read at a time.
+BATCH = 1024
+#: Records read at a time from an MCAP (binary: larger batches cost nothing).
+MCAP_BATCH = 4096
+
+
+def _input_kind(src: str) -> str:
+    try:
+        return capture_kind(src, what="input format").name
+    except CaptureError as exc:
+        raise ValueError(str(exc)) from None
+
+
+def _output_kind(dst: str) -> Any:
+    try:
+        return capture_kind(dst, writable=True, what="output format")
+    except CaptureError as exc:
+        raise ValueError(str(exc)) from None
+
+
+def check_paths(src: str, dst: str, *, compression: str = "none") -> None:
+    """The mistakes a command line can make, before anything opens (``ValueError``): an
+    unknown kind of input or output, ``compression`` for an output that takes none."""
+    _input_kind(src)
+    out = _output_kind(dst)
+    if compression != "none" and "compression" not in out.write_options:
+        raise ValueError(f"{dst}: --compression applies to .mcap output only")
+
+
+def _batches(reader: Any, kind: str) -> tuple[Iterator[np.ndarray], int | None]:
+    """The input's batches and an estimate of its frame count (for a progress bar)."""
+    if kind == "mcap":
+        from ..record import FRAME_DTYPE
+
+        estimate = os.path.getsize(reader.path) // (FRAME_DTYPE.itemsize + 31)
+        return _numbered(reader.frames(MCAP_BATCH)), estimate
+    if kind == "bvh":
+        return reader.frames(BATCH), reader.count()
+    return reader.frames(BATCH), None
+
+
+def convert(
+    src: str | os.PathLike[str],
+    dst: str | os.PathLike[str],
+    *,
+    overwrite: bool = False,
+    avatar: int | None = None,
+    rate_hz: float = 60.0,
+    progress: Any = None,
+    skip_damaged: bool = False,
+    compression: str = "none",
+    skeleton: str | None = None,
+    rotation_order: str | None = None,
+) -> dict:
+    """Convert ``src`` to ``dst`` (their kinds from ``capture.kinds``); returns a summary dict
+    (``frames``, ``per_avatar``, ``files``: avatar -> file written, and for MCAP input
+    ``input_closed`` / ``damaged`` / ``damage_text``, for BVH input ``skeleton`` /
+    ``rotation_order`` / ``per_joint_translation``).
+
+    A BVH motion file becomes records by the forward kinematics of a live BVH stream, with the
+    skeleton and rotation order the file states; ``skeleton`` / ``rotation_order`` that
+    contradict it are refused (``BvhSettingsError``); they apply to BVH input only. The rate
+    the input states (a BVH file's Frame Time, a rate in a CSV's name) goes into an MCAP's
+    session metadata and spaces the log times of frames without receive times; ``rate_hz``
+    does when the input states none. Records without frame numbers (an MCAP of a stream that
+    had none) are numbered by their position in their avatar's stream.
+
+    The output appears only when complete (``output_files.StagedOutputs``): a failure or an
+    interruption leaves no output, and an existing ``dst`` stays as it was. A damaged MCAP
+    chunk stops the conversion (``McapFormatError``) unless ``skip_damaged``; then the
+    summary's ``damaged`` says what was skipped. ``progress``: an object whose ``total`` is
+    set to the estimated frame count and whose ``update(n)`` is called after each batch.
+    Warnings (a torn last row, an MCAP not closed) go through ``warnings``.
+    """
+    from .open import create_capture, open_capture
+    from .output_files import StagedOutputs, check_output
+
+    src, dst = str(src), str(dst)
+    if Path(src).resolve() == Path(dst).resolve():
+        raise ValueError("input and output are the same file")
+    check_paths(src, dst, compression=compression)
+    in_kind = _input_kind(src)
+    out_kind = _output_kind(dst).name
+    if in_kind != "bvh" and (skeleton is not None or rotation_order is not None):
+        raise ValueError(f"{src}: a skeleton or rotation order applies to BVH input only")
+    options: dict[str, Any] = {"avatar": avatar}
+    if in_kind == "bvh":
+        options.update(skeleton=skeleton, rotation_order=rotation_order)
+        reader = open_capture(src, kind=in_kind, **options)  # refuses a contradiction
+        check_output(dst, overwrite=overwrite)  # before reading frames: the error names dst
+    else:
+        check_output(dst, overwrite=overwrite)  # before anything is read: the error names dst
+        if in_kind == "mcap":
+            options.update(avatar=None, skip_damaged=skip_damaged)  # every avatar
+        reader = open_capture(src, kind=in_kind, **options)
+    with reader:
+        return _convert(reader, in_kind, src, dst, out_kind, overwrite=overwrite,
+                        rate_hz=rate_hz, progress=progress, compression=compression,
+                        staging=StagedOutputs(overwrite=overwrite),
+                        create_capture=create_capture)
+
+
+def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, overwrite: bool,
+             rate_hz: float, progress: Any, compression: str, staging: Any,
+             create_capture: Any) -> dict:
+    batches, estimate = _batches(reader, in_kind)
+    if progress is not None:
+        progress.total = estimate
+    per_avatar: dict[int, int] = {}
+    metadata: dict[str, str] = {"converted_from": os.path.basename(src)}
+    known_rate: float | None = None
+    if in_kind == "bvh":
+        meta = reader.metadata
+        metadata.update(skeleton=meta["skeleton"], rotation_order=meta["rotation_order"],
+                        records_from=f"BVH poses by forward kinematics "
+                                     f"({meta['rotation_order']})")
+        known_rate = reader.rate_hz
+    elif in_kind == "csv":
+        from .csv_info import rate_from_name
+
+        known_rate = rate_from_name(src)
+    if known_rate:  # the rate the input states (Frame Time, a rate in a CSV's name) goes
+        metadata["rate_hz"] = f"{known_rate:g}"  # along, as replay and info read it
+        rate_hz = known_rate
+    names: dict[int, str] = {}
+    if in_kind == "mcap":
+        # the source's session metadata and avatar names travel along
+        first = next(batches, None)
+        meta = reader.metadata
+        metadata.update({f"source.{k}": v for k, v in meta["session"].items()})
+        names = dict(meta["avatar_names"])
+        batches = _chain(first, batches)
+    sink: Any = None
+    n = 0
+    try:
+        if out_kind == "mcap":
+            # frames without receive times (a dataset CSV) get log times spaced at ``rate_hz``
+            sink = create_capture(dst, staging=staging, metadata=metadata, rate_hz=rate_hz,
+                                  compression=compression, names=names or None)
+        else:
+            sink = create_capture(dst, overwrite=overwrite, staging=staging,
+                                  skeleton=reader.metadata["skeleton"] if in_kind == "bvh"
+                                  else None)
+        for b in batches:
+            sink.write(b)
+            n += len(b)
+            for a, c in zip(*np.unique(b["avatar"], return_counts=True), strict=True):
+                per_avatar[int(a)] = per_avatar.get(int(a), 0) + int(c)
+            if progress is not None:
+                progress.update(len(b))
+        if n == 0:  # an output with nothing in it would only hide that the input was empty
+            raise MocapstreamError(f"{src} holds no frames: {dst} not written")
+        summary: dict[str, Any] = {
+            "input": src,
+            "output": dst,
+            "frames": n,
+            "per_avatar": {str(a): c for a, c in sorted(per_avatar.items())},
+        }
+        sink.close(summary)
+        staging.commit()
+    except BaseException:  # failed or interrupted (Ctrl-C, SIGTERM): leave no output
+        if sink is not None:
+            with contextlib.suppress(Exception):
+                sink.close({"frames": n, "stop_reason": "failed"})
+        staging.abort()
+        raise
+    summary["files"] = {str(a): p for a, p in sink.files().items()}
+    if in_kind == "bvh":
+        meta = reader.metadata
+        summary["skeleton"], summary["rotation_order"] = meta["skeleton"], meta["rotation_order"]
+        summary["per_joint_translation"] = meta["per_joint_translation"]
+    if in_kind == "mcap":
+        summary["input_closed"] = reader.closed
+        summary["damaged"] = reader.damage_summary()
+        summary["damage_text"] = reader.damage_text()
+    return summary
+
+
+def _numbered(batches: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
+    """Records without frame numbers (an MCAP made before the receiver numbered such streams by
+    arrival) numbered by their position in their avatar's stream, in every output format."""
+    from ..framenumbers import OrderNumbers
+
+    order = OrderNumbers()
+    for b in batches:
+        yield order.fill(b)
+
+
+def _chain(first: np.ndarray | None, rest: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
+    if first is not None:
+        yield first
+    yield from rest
+
+
+__all__ = ["check_paths", "convert"]
