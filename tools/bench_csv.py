@@ -7,7 +7,9 @@ Builds a capture of random but realistic values (unit quaternions, gyro in rad/s
 accelerations, positions in metres, a few Lost = 1), writes it with ``write_csv`` and with
 ``np.savetxt(fmt="%.7g")``, reads our file with ``read_csv`` and ``np.loadtxt(delimiter=",",
 skiprows=1)``, and prints rows/s and ratios. It also writes in 240-row batches through
-``CsvWriter`` (how a recorder writes) and says whether that sustains 10 performers x 240 Hz.
+``CsvWriter`` and through ``create_capture`` (how a recorder writes) and says whether that
+sustains 10 performers x 240 Hz, and reads through ``open_capture`` (how replay, convert and the
+library read) next to ``read_csv``.
 The machine is shared and noisy: compare the ratios, which are measured in the same run.
 """
 
@@ -24,6 +26,7 @@ import numpy as np
 
 from mocapstream.capture.csv import CsvWriter, read_csv, write_csv
 from mocapstream.capture.csv_columns import FIELD_SLICES, N_COLUMNS, column_names
+from mocapstream.capture.open import create_capture, open_capture
 from mocapstream.record import FRAME_DTYPE
 
 REALTIME_ROWS_PER_S = 10 * 240  # 10 performers at 240 Hz
@@ -109,13 +112,24 @@ def main(argv: list[str] | None = None) -> int:
                 for i in range(0, n, 240):
                     w.write(frames[i : i + 240])
 
+        def write_sink() -> None:
+            with create_capture(ours, overwrite=True) as sink:
+                for i in range(0, n, 240):
+                    sink.write(frames[i : i + 240])
+
         def read_ours(path: Path) -> int:
             return sum(len(b) for b in read_csv(path))
+
+        def read_api(path: Path) -> int:
+            with open_capture(path) as cap:
+                return sum(len(b) for b in cap.frames())
 
         t_w = timed(write_ours, args.repeat)
         t_s = timed(write_savetxt, args.repeat)
         t_wb = timed(write_batched, args.repeat)
+        t_ws = timed(write_sink, args.repeat)
         t_r = timed(lambda: read_ours(ours), args.repeat)
+        t_ra = timed(lambda: read_api(ours), args.repeat)
         t_l = timed(
             lambda: np.loadtxt(ours, delimiter=",", skiprows=1, dtype=np.float64), args.repeat
         )
@@ -174,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  np.savetxt(fmt='%.7g')             {rate(t_s):>10,.0f}      1.00x")
     print(f"  write_csv (one call)               {rate(t_w):>10,.0f}    {t_s / t_w:>6.2f}x")
     print(f"  CsvWriter, 240-row batches         {rate(t_wb):>10,.0f}    {t_s / t_wb:>6.2f}x")
+    print(f"  create_capture, 240-row batches    {rate(t_ws):>10,.0f}    {t_s / t_ws:>6.2f}x")
     if t_gz is not None:
         print(
             f"  CsvWriter .csv.gz, 240-row batches {rate(t_gz):>10,.0f}    {t_s / t_gz:>6.2f}x"
@@ -182,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     print("read                                     rows/s    vs loadtxt")
     print(f"  np.loadtxt (our file)              {rate(t_l):>10,.0f}      1.00x")
     print(f"  read_csv (our file)                {rate(t_r):>10,.0f}    {t_l / t_r:>6.2f}x")
+    print(f"  open_capture().frames() (our file) {rate(t_ra):>10,.0f}    {t_l / t_ra:>6.2f}x")
     print(f"  np.loadtxt (savetxt's file)        {rate(t_l2):>10,.0f}      1.00x")
     print(f"  read_csv (savetxt's file)          {rate(t_r2):>10,.0f}    {t_l2 / t_r2:>6.2f}x")
     for label, tw, tr in variants:
