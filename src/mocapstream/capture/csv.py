@@ -583,7 +583,7 @@ class CsvReader:
             if not ((f >= 0) & (f <= 2.0**53) & (np.floor(f) == f)).all():
                 return None
             out["frame"] = f
-        if cm.segment_base is not None:  # the seed's column order: views, no gathers
+        if cm.segment_base is not None:  # the dataset's column order: views, no gathers
             seg = vals[:, cm.segment_base :].reshape(n, N_SEGMENTS, COLUMNS_PER_SEGMENT)
             lost, fl = seg[:, :, 0], seg[:, :, 1:]
         else:

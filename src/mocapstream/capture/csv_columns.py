@@ -1,6 +1,6 @@
-"""The capture CSV's columns: names in the seed's order, and a header mapped onto the record.
+"""The capture CSV's columns: names in the dataset's order, and a header mapped onto the record.
 
-Column names follow the dataset (seed Table 3): ``Frame-No``, then for each segment in index
+Column names follow the dataset CSV layout: ``Frame-No``, then for each segment in index
 order ``<Id>-Sensor-Lost`` and its 20 float components, ``<Id>-<Group>-<Quantity>-<x|y|z|w>``.
 A file may hold them in any order; :func:`map_header` turns its header into index arrays that
 gather each record field from the file's columns in one numpy take.
@@ -32,7 +32,7 @@ FIELD_SLICES: tuple[tuple[str, int, int], ...] = tuple(
 
 
 def segment_columns(segment: str) -> list[str]:
-    """The 21 column names of one segment, in the seed's order (Lost first)."""
+    """The 21 column names of one segment, in the dataset's order (Lost first)."""
     cols = [f"{segment}-Sensor-Lost"]
     for _, group, quantity, comps in QUANTITIES:
         cols.extend(f"{segment}-{group}-{quantity}-{c}" for c in comps)
