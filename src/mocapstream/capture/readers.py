@@ -19,6 +19,7 @@ first use (an MCAP's session metadata and channels come with its first records).
 from __future__ import annotations
 
 import os
+import weakref
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -44,7 +45,8 @@ class CaptureReader:
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
-        self._passes: list[Any] = []
+        # passes in progress; weakly, so that a replay looping for hours keeps no finished ones
+        self._passes: weakref.WeakSet[Any] = weakref.WeakSet()
         self._probed = False
         self._rate: float | None = None
         self._rate_origin: str | None = None
@@ -103,12 +105,13 @@ class CaptureReader:
                            "poses: read it with frames()")
 
     def _track(self, it: Any) -> Any:
-        self._passes = [p for p in self._passes if p is not it] + [it]
+        self._passes.add(it)
         return it
 
     def close(self) -> None:
         """End every pass in progress (their files close)."""
-        passes, self._passes = self._passes, []
+        passes = list(self._passes)
+        self._passes.clear()
         for it in passes:
             close = getattr(it, "close", None)
             if close is not None:
