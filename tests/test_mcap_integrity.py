@@ -354,9 +354,9 @@ def test_unchunked_files_still_read_and_their_data_crc_is_checked(tmp_path) -> N
 def test_an_lz4_chunk_cannot_inflate_past_the_size_it_states() -> None:
     import lz4.frame
 
-    from mocapstream.capture.mcap import _Damaged, _decompress
+    from mocapstream.capture.mcap_records import RecordError, decompress
 
     data = lz4.frame.compress(b"\x00" * 1_000_000)
-    assert len(_decompress("lz4", data, 1_000_000)) == 1_000_000
-    with pytest.raises(_Damaged, match="more than the 4096 bytes"):
-        _decompress("lz4", data, 4096)
+    assert len(decompress("lz4", data, 1_000_000)) == 1_000_000
+    with pytest.raises(RecordError, match="more than the 4096 bytes"):
+        decompress("lz4", data, 4096)
