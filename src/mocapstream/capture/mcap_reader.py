@@ -36,6 +36,8 @@ from .mcap_layout import (
 )
 from .mcap_records import MAGIC, RECORD_HEAD, Op, RecordError
 
+#: What records are read from: the mapped file, or a chunk's records (in place when stored plain).
+Buffer = bytes | memoryview | mmap.mmap
 _MESSAGE_LENGTH = MESSAGE_RECORD_SIZE - RECORD_HEAD.size
 _U16 = struct.Struct("<H")
 #: What a corrupt record body makes our parsers raise.
@@ -237,7 +239,7 @@ class _Read:
         elif op == Op.HEADER:
             cap.library = rec.parse_header(body)[1]
 
-    def scan(self, buf: bytes | mmap.mmap, p: int, end: int, *, top: bool,
+    def scan(self, buf: Buffer, p: int, end: int, *, top: bool,
              limit: int | None = None) -> tuple[_Found, int]:
         """Walk the records of ``buf`` from ``p``: our messages are found, definitions and
         metadata go to ``on_record``. Inside a chunk (``top`` False) the walk covers all of
@@ -286,7 +288,7 @@ class _Read:
             p = e
         return found, p
 
-    def _run(self, buf: bytes | mmap.mmap, p: int, end: int, limit: int | None) -> int:
+    def _run(self, buf: Buffer, p: int, end: int, limit: int | None) -> int:
         """How many Message records follow each other from ``p``, each one frame long and on
         one of our channels."""
         m = (end - p) // MESSAGE_RECORD_SIZE
@@ -298,7 +300,7 @@ class _Read:
         del head
         return m if ok.all() else int(np.argmin(ok))
 
-    def take(self, buf: bytes | mmap.mmap, found: _Found) -> Iterator[np.ndarray]:
+    def take(self, buf: Buffer, found: _Found) -> Iterator[np.ndarray]:
         """The frames of the messages found, into the batch buffer; whole batches out."""
         cap = self.cap
         cap.skipped_messages += found.skipped
@@ -327,11 +329,13 @@ class _Read:
                 self._new_batch()
                 yield out
 
-    def chunk(self, mm: mmap.mmap, pos: int, start: int, end: int) -> tuple[bytes, _Found]:
+    def chunk(self, mm: mmap.mmap, start: int, end: int) -> tuple[Buffer, _Found]:
         """A Chunk record's records, checked against its size and CRC, and scanned whole before
         any frame is used (a chunk is taken whole or not at all)."""
         compression, usize, crc, p, size = rec.parse_chunk(mm, start, end)
-        data = rec.decompress(compression, mm[p : p + size], usize)
+        # an uncompressed chunk's records are read in place
+        stored = memoryview(mm)[p : p + size] if compression == "" else mm[p : p + size]
+        data = rec.decompress(compression, stored, usize)
         if len(data) != usize:
             raise RecordError(f"{len(data)} bytes uncompressed, the chunk says {usize}")
         if crc:
@@ -402,7 +406,7 @@ class _Read:
                     yield from self.take(mm, found)
                 elif op == Op.CHUNK:
                     try:
-                        data, found = self.chunk(mm, pos, start, end)
+                        data, found = self.chunk(mm, start, end)
                     except McapFormatError:
                         raise
                     except _PARSE_ERRORS as exc:

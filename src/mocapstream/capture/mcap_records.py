@@ -250,7 +250,7 @@ def iter_records(buf: bytes | memoryview, start: int, end: int) -> Iterable[tupl
 # ---- chunk compression ---------------------------------------------------------------------
 
 
-def compress(compression: str, data: bytes) -> bytes:
+def compress(compression: str, data: bytes | memoryview) -> bytes | memoryview:
     """``data`` as a chunk stores it (``compression`` is one of ``COMPRESSIONS``)."""
     if compression == "zstd":
         import zstandard
@@ -263,7 +263,7 @@ def compress(compression: str, data: bytes) -> bytes:
     return data
 
 
-def decompress(compression: str, data: bytes, size: int) -> bytes:
+def decompress(compression: str, data: bytes | memoryview, size: int) -> bytes | memoryview:
     """A chunk's records, inflated to at most ``size`` bytes (the size the chunk states), so a
     forged chunk cannot make the reader allocate past it. ``compression`` "" is none."""
     if compression == "":

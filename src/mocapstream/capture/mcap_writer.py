@@ -194,7 +194,7 @@ class McapWriter:
             return
         records = self._pending[0] if len(self._pending) == 1 else np.concatenate(self._pending)
         self._pending, self._pending_bytes = [], 0
-        data = records.tobytes()
+        data = memoryview(records).cast("B")  # the records' bytes, not a copy
         times = records["log_time"]
         t0, t1 = int(times.min()), int(times.max())
         self._times = (t0, t1) if self._times is None else (
