@@ -383,6 +383,26 @@ def mcap_ours(frames: np.ndarray, path: Path, compression: str = "none") -> floa
     return len(frames) / (time.perf_counter() - t0)
 
 
+def mcap_read(path: Path) -> float:
+    """``read_mcap`` of a whole capture into ``FRAME_DTYPE`` batches, frames/s."""
+    from mocapstream.capture.mcap import read_mcap
+
+    t0 = time.perf_counter()
+    n = sum(len(b) for b in read_mcap(path, batch_size=4096))
+    return n / (time.perf_counter() - t0)
+
+
+def mcap_package_read(path: Path) -> float:
+    """The mcap package's reader (CRCs validated), a message object per frame (baseline)."""
+    from mcap.reader import make_reader
+
+    t0 = time.perf_counter()
+    with open(path, "rb") as fh:
+        n = sum(1 for _ in make_reader(fh, validate_crcs=True).iter_messages(
+            log_time_order=False))
+    return n / (time.perf_counter() - t0)
+
+
 class _ListSource:
     def __init__(self, frames: np.ndarray, batch: int) -> None:
         self.frames, self.batch, self.pos = frames, batch, 0
@@ -472,6 +492,8 @@ def main() -> int:
     ap.add_argument("--record-frames", type=int, default=40_000)
     ap.add_argument("--live-seconds", type=float, default=5.0, help="live recording seconds")
     ap.add_argument("--quick", action="store_true", help="one rate, fewer frames")
+    ap.add_argument("--only", choices=("zmq", "recording", "live"),
+                    help="run one section (recording: MCAP/CSV writing and MCAP reading)")
     ap.add_argument("--_subscriber", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--_raw_subscriber", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--_sender", nargs=3, help=argparse.SUPPRESS)
@@ -499,100 +521,114 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="bench_fanout_") as d:
         tmp = Path(d)
         capture = capture_file(tmp)
-        print("== ZeroMQ: UDP sender -> receiver + publisher -> subscriber process ==")
-        base = zmq_raw_baseline(100_000)
-        print(
-            f"baseline raw pyzmq PUB->SUB, 4808-byte messages: {base['rate']:,.0f} msg/s "
-            f"({base['lost']} lost of 100000)"
-        )
-        best = 0.0
-        for rate in rates:
-            r = zmq_end_to_end(tmp, capture, rate, args.seconds)
-            ok = r["gaps"] == 0 and r["dropped"] == 0 and r["missing"] == 0
-            if ok:
-                best = max(best, r["rate"])
+        if args.only in (None, "zmq"):
+            print("== ZeroMQ: UDP sender -> receiver + publisher -> subscriber process ==")
+            base = zmq_raw_baseline(100_000)
             print(
-                f"paced {rate:>7,}/s (sent at {r['send_rate']:,.0f}/s): delivered "
-                f"{r['frames']:,} of {r['expected']:,} "
-                f"at {r['rate']:,.0f} frames/s; gaps {r['gaps']}, zmq dropped {r['dropped']}, "
-                f"missing {r['missing']} {'OK' if ok else 'LOSS'} (ratio to raw baseline "
-                f"{r['rate'] / base['rate']:.2f})"
+                f"baseline raw pyzmq PUB->SUB, 4808-byte messages: {base['rate']:,.0f} msg/s "
+                f"({base['lost']} lost of 100000)"
             )
-            print(
-                f"    CPU: receiver+publisher {r['cpu_publish_s']:.2f} s, "
-                f"subscriber {r['cpu_subscriber_s']:.2f} s for {r['frames']:,} frames "
-                f"({1e6 * r['cpu_publish_s'] / max(r['frames'], 1):.1f} + "
-                f"{1e6 * r['cpu_subscriber_s'] / max(r['frames'], 1):.1f} us/frame)"
-            )
-        print(f"highest zero-gap rate through ZeroMQ: {best:,.0f} frames/s (goal >= 50,000)")
+            best = 0.0
+            for rate in rates:
+                r = zmq_end_to_end(tmp, capture, rate, args.seconds)
+                ok = r["gaps"] == 0 and r["dropped"] == 0 and r["missing"] == 0
+                if ok:
+                    best = max(best, r["rate"])
+                print(
+                    f"paced {rate:>7,}/s (sent at {r['send_rate']:,.0f}/s): delivered "
+                    f"{r['frames']:,} of {r['expected']:,} "
+                    f"at {r['rate']:,.0f} frames/s; gaps {r['gaps']}, zmq dropped {r['dropped']}, "
+                    f"missing {r['missing']} {'OK' if ok else 'LOSS'} (ratio to raw baseline "
+                    f"{r['rate'] / base['rate']:.2f})"
+                )
+                print(
+                    f"    CPU: receiver+publisher {r['cpu_publish_s']:.2f} s, "
+                    f"subscriber {r['cpu_subscriber_s']:.2f} s for {r['frames']:,} frames "
+                    f"({1e6 * r['cpu_publish_s'] / max(r['frames'], 1):.1f} + "
+                    f"{1e6 * r['cpu_subscriber_s'] / max(r['frames'], 1):.1f} us/frame)"
+                )
+            print(f"highest zero-gap rate through ZeroMQ: {best:,.0f} frames/s (goal >= 50,000)")
 
-        print("== recording (to a temporary directory) ==")
-        n = args.record_frames
-        frames = generate(min(n, 4800), 240.0, seed=2)
-        reps = -(-n // len(frames))
-        frames = np.concatenate([frames] * reps)[:n]
-        frames["frame"] = np.arange(n)
-        frames["recv_wall_ns"] = time.time_ns() + np.arange(n) * 416_667
-        # alternate the writers three times; medians (the machine is noisy)
-        comps = ("none", "zstd", "lz4")
-        kinds = [
-            ("base", "mcap.Writer unchunked (baseline)", lambda p: mcap_baseline(frames, p)),
-            ("legacy", "old unchunked numpy writer (no CRCs)",
-             lambda p: mcap_unchunked_numpy(frames, p)),
-        ]
-        for c in comps:
-            kinds.append((f"pkg-{c}", f"mcap.Writer chunked+CRC, {c}",
-                          lambda p, c=c: mcap_baseline(frames, p, c)))
-            kinds.append((f"ours-{c}", f"McapWriter chunked+CRC, {c}",
-                          lambda p, c=c: mcap_ours(frames, p, c)))
-            kinds.append((f"rec-{c}", f"recorder -> MCAP (flush 0.5 s), {c}",
-                          lambda p, c=c: recorder_rate(frames, p, c)))
-        runs: dict[str, list[float]] = {k: [] for k, _, _ in kinds}
-        sizes: dict[str, int] = {}
-        for _ in range(3):
-            for key, _, fn in kinds:
-                path = tmp / f"{key}.mcap"
-                runs[key].append(fn(path))
-                sizes[key] = path.stat().st_size
+        if args.only in (None, "recording"):
+            print("== recording (to a temporary directory) ==")
+            n = args.record_frames
+            frames = generate(min(n, 4800), 240.0, seed=2)
+            reps = -(-n // len(frames))
+            frames = np.concatenate([frames] * reps)[:n]
+            frames["frame"] = np.arange(n)
+            frames["recv_wall_ns"] = time.time_ns() + np.arange(n) * 416_667
+            # alternate the writers three times; medians (the machine is noisy)
+            comps = ("none", "zstd", "lz4")
+            kinds = [
+                ("base", "mcap.Writer unchunked (baseline)", lambda p: mcap_baseline(frames, p)),
+                ("legacy", "old unchunked numpy writer (no CRCs)",
+                 lambda p: mcap_unchunked_numpy(frames, p)),
+            ]
+            for c in comps:
+                kinds.append((f"pkg-{c}", f"mcap.Writer chunked+CRC, {c}",
+                              lambda p, c=c: mcap_baseline(frames, p, c)))
+                kinds.append((f"ours-{c}", f"McapWriter chunked+CRC, {c}",
+                              lambda p, c=c: mcap_ours(frames, p, c)))
+                kinds.append((f"rec-{c}", f"recorder -> MCAP (flush 0.5 s), {c}",
+                              lambda p, c=c: recorder_rate(frames, p, c)))
+            runs: dict[str, list[float]] = {k: [] for k, _, _ in kinds}
+            sizes: dict[str, int] = {}
+            for _ in range(3):
+                for key, _, fn in kinds:
+                    path = tmp / f"{key}.mcap"
+                    runs[key].append(fn(path))
+                    sizes[key] = path.stat().st_size
+                    path.unlink()
+            print(f"{n:,} frames of 4808 bytes, a flush every 240 frames; median of 3; "
+                  f"machine load {os.getloadavg()[0]:.2f} (1 min)")
+            base_mcap = float(np.median(runs["base"]))
+            for key, label, _ in kinds:
+                rate = float(np.median(runs[key]))
+                print(
+                    f"{label:<40} {rate:>9,.0f} frames/s {sizes[key] / n:>7,.0f} B/frame  "
+                    f"{rate / base_mcap:5.2f} of baseline, {rate / 2400:5.1f}x real time "
+                    "(10 x 240 Hz; goal >= 5)"
+                )
+            print(f"reading {n:,} frames (read_mcap, batches of 4096); median of 3")
+            for c in comps:
+                path = tmp / f"read-{c}.mcap"
+                mcap_ours(frames, path, c)
+                reads = [mcap_read(path) for _ in range(3)]
+                line = f"read_mcap, {c:<5} {float(np.median(reads)):>9,.0f} frames/s"
+                if c == "none":
+                    pkg = float(np.median([mcap_package_read(path) for _ in range(3)]))
+                    line += f"  (mcap.reader iter_messages, CRCs checked: {pkg:,.0f} frames/s)"
+                print(line)
                 path.unlink()
-        print(f"{n:,} frames of 4808 bytes, a flush every 240 frames; median of 3; "
-              f"machine load {os.getloadavg()[0]:.2f} (1 min)")
-        base_mcap = float(np.median(runs["base"]))
-        for key, label, _ in kinds:
-            rate = float(np.median(runs[key]))
+            ncsv = min(n, 12_000)
+            csv_rate = recorder_rate(frames[:ncsv], tmp / "rec.csv")
             print(
-                f"{label:<40} {rate:>9,.0f} frames/s {sizes[key] / n:>7,.0f} B/frame  "
-                f"{rate / base_mcap:5.2f} of baseline, {rate / 2400:5.1f}x real time "
-                "(10 x 240 Hz; goal >= 5)"
+                f"recorder -> CSV:                            {csv_rate:,.0f} frames/s "
+                f"({csv_rate / 2400:.1f}x real time for 10 performers at 240 Hz; goal >= 1)"
             )
-        ncsv = min(n, 12_000)
-        csv_rate = recorder_rate(frames[:ncsv], tmp / "rec.csv")
-        print(
-            f"recorder -> CSV:                            {csv_rate:,.0f} frames/s "
-            f"({csv_rate / 2400:.1f}x real time for 10 performers at 240 Hz; goal >= 1)"
-        )
-        csvgz = recorder_rate(frames[: ncsv // 2], tmp / "rec.csv.gz")
-        print(
-            f"recorder -> CSV.gz:                         {csvgz:,.0f} frames/s "
-            f"({csvgz / 2400:.1f}x real time)"
-        )
-        print(
-            f"== live: replay 10 performers at 240 Hz -> receiver -> recorder, "
-            f"{args.live_seconds} s =="
-        )
-        live = [("live.csv", "none"), ("live.csv.gz", "none"), ("live.mcap", "none"),
-                ("live.mcap", "zstd"), ("live.mcap", "lz4")]
-        for name, comp in live:
-            r = live_recording(capture, tmp / name, 10, 240.0, args.live_seconds, comp)
-            if name.endswith(".mcap"):
-                name = f"{name} {comp}"
-            ok = r["frames_written"] == r["received"] and not r["skipped_by_receiver"]
+            csvgz = recorder_rate(frames[: ncsv // 2], tmp / "rec.csv.gz")
             print(
-                f"{name:<15} written {r['frames_written']:,} of {r['received']:,} received "
-                f"({r['expected']:,} sent; UDP gaps {r.get('gaps')}), skipped by the receiver "
-                f"{r['skipped_by_receiver']}, max queued {r['max_queued_frames']}: "
-                f"{'kept up in real time' if ok else 'DID NOT KEEP UP'}"
+                f"recorder -> CSV.gz:                         {csvgz:,.0f} frames/s "
+                f"({csvgz / 2400:.1f}x real time)"
             )
+        if args.only in (None, "live"):
+            print(
+                f"== live: replay 10 performers at 240 Hz -> receiver -> recorder, "
+                f"{args.live_seconds} s =="
+            )
+            live = [("live.csv", "none"), ("live.csv.gz", "none"), ("live.mcap", "none"),
+                    ("live.mcap", "zstd"), ("live.mcap", "lz4")]
+            for name, comp in live:
+                r = live_recording(capture, tmp / name, 10, 240.0, args.live_seconds, comp)
+                if name.endswith(".mcap"):
+                    name = f"{name} {comp}"
+                ok = r["frames_written"] == r["received"] and not r["skipped_by_receiver"]
+                print(
+                    f"{name:<15} written {r['frames_written']:,} of {r['received']:,} received "
+                    f"({r['expected']:,} sent; UDP gaps {r.get('gaps')}), skipped by the receiver "
+                    f"{r['skipped_by_receiver']}, max queued {r['max_queued_frames']}: "
+                    f"{'kept up in real time' if ok else 'DID NOT KEEP UP'}"
+                )
     print(f"(total {time.perf_counter() - started:.0f} s)")
     return 0
 
