@@ -256,3 +256,25 @@ def test_the_mcap_modules_use_no_part_of_the_mcap_package() -> None:
         text = path.read_text()
         assert not re.search(r"^\s*(from|import) mcap\b", text, re.M), path.name
         assert "_Writer__" not in text, path.name
+
+
+def test_frame_counts_come_from_the_summary_without_reading_the_frames(tmp_path) -> None:
+    from mocapstream.capture.mcap import mcap_frame_counts
+
+    f = frames(90, avatars=3)
+    f["avatar"] = np.array([0, 4, 4])[f["avatar"]]
+    ours = tmp_path / "ours.mcap"
+    with McapWriter(ours) as w:
+        w.write(f)
+    assert mcap_frame_counts(ours) == {0: 30, 4: 60}
+    pkg = tmp_path / "pkg.mcap"
+    package_file(pkg, f, CompressionType.NONE, per=25)
+    assert mcap_frame_counts(pkg) == {0: 30, 4: 60}
+    data = ours.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:-1])
+    assert mcap_frame_counts(cut) is None  # no footer: only reading can count
+    bad = bytearray(data)
+    bad[data.index(b"/avatar/4", len(data) - 2000) + 2] ^= 1  # in the summary: its CRC fails
+    cut.write_bytes(bytes(bad))
+    assert mcap_frame_counts(cut) is None

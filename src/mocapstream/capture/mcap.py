@@ -76,7 +76,14 @@ from .mcap_layout import (
     avatar_topic,
     schema_data,
 )
-from .mcap_reader import ChannelInfo, Damage, McapCapture, open_mcap, read_mcap
+from .mcap_reader import (
+    ChannelInfo,
+    Damage,
+    McapCapture,
+    mcap_frame_counts,
+    open_mcap,
+    read_mcap,
+)
 from .mcap_records import COMPRESSIONS, MAGIC
 from .mcap_writer import CHUNK_SIZE, DEFAULT_COMPRESSION, McapWriter
 
@@ -149,6 +156,7 @@ __all__ = [
     "McapNotClosedWarning",
     "McapWriter",
     "avatar_topic",
+    "mcap_frame_counts",
     "mcap_info",
     "open_mcap",
     "read_mcap",

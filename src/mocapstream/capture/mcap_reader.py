@@ -166,6 +166,49 @@ def read_mcap(
     yield from open_mcap(path).batches(batch_size, strict=strict, skip_damaged=skip_damaged)
 
 
+def mcap_frame_counts(path: str | os.PathLike[str]) -> dict[int, int] | None:
+    """Frames per avatar from a closed capture's summary statistics, without reading its data;
+    None when the file has no footer, summary or statistics, or its summary CRC fails (then
+    only reading the frames can count them)."""
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if size < len(MAGIC) + rec.FOOTER_TAIL:
+            return None
+        f.seek(size - rec.FOOTER_TAIL)
+        tail = f.read(rec.FOOTER_TAIL)
+        op, length = RECORD_HEAD.unpack_from(tail)
+        if tail[-len(MAGIC) :] != MAGIC or op != Op.FOOTER or length != rec.FOOTER_BODY.size:
+            return None
+        start, _offsets, crc = rec.FOOTER_BODY.unpack_from(tail, RECORD_HEAD.size)
+        at = size - rec.FOOTER_TAIL
+        if not len(MAGIC) <= start <= at:
+            return None
+        f.seek(start)
+        summary = f.read(at - start)
+    if crc and zlib.crc32(tail[: RECORD_HEAD.size + 16], zlib.crc32(summary)) != crc:
+        return None
+    avatars: dict[int, int | None] = {}
+    per: dict[int, int] | None = None
+    try:
+        for op, s, e in rec.iter_records(summary, 0, len(summary)):
+            if op == Op.CHANNEL:
+                id_, _schema, _topic, _enc, meta = rec.parse_channel(summary[s:e])
+                a = meta.get("avatar", "")
+                avatars[id_] = int(a) if a.isascii() and a.isdigit() else None
+            elif op == Op.STATISTICS:
+                per = rec.parse_statistics(summary[s:e])[1]
+    except _PARSE_ERRORS:
+        return None
+    if per is None:
+        return None
+    out: dict[int, int] = {}
+    for ch, n in per.items():
+        a = avatars.get(ch)
+        if a is not None:
+            out[a] = out.get(a, 0) + n
+    return out
+
+
 class _BadMessage(RecordError):
     """A Message record we cannot take; ``at`` is its offset in the buffer scanned."""
 
@@ -513,5 +556,5 @@ def _not_closed(cap: McapCapture, strict: bool) -> None:
     warnings.warn(McapNotClosedWarning(msg), stacklevel=4)
 
 
-__all__ = ["ChannelInfo", "Damage", "McapCapture", "open_mcap", "read_mcap"]
+__all__ = ["ChannelInfo", "Damage", "McapCapture", "mcap_frame_counts", "open_mcap", "read_mcap"]
 

@@ -211,6 +211,19 @@ def parse_metadata(body: bytes | memoryview) -> tuple[str, dict[str, str]]:
     return b.string(), b.string_map()
 
 
+def parse_statistics(body: bytes | memoryview) -> tuple[int, dict[int, int]]:
+    """(message count, messages per channel id)."""
+    b = Body(body)
+    messages = b.u64()
+    b.take(2 + 4 * 4 + 8 * 2)  # schema, channel, attachment, metadata, chunk counts; times
+    end = b.pos + b.u32()
+    per: dict[int, int] = {}
+    while b.pos < end:
+        ch = b.u16()
+        per[ch] = b.u64()
+    return messages, per
+
+
 def parse_chunk(buf: bytes | memoryview, start: int, end: int) -> tuple[str, int, int, int, int]:
     """The Chunk body at ``buf[start:end]``: (compression, uncompressed size, CRC, offset and
     length of its compressed records in ``buf``)."""
