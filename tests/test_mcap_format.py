@@ -278,3 +278,11 @@ def test_frame_counts_come_from_the_summary_without_reading_the_frames(tmp_path)
     bad[data.index(b"/avatar/4", len(data) - 2000) + 2] ^= 1  # in the summary: its CRC fails
     cut.write_bytes(bytes(bad))
     assert mcap_frame_counts(cut) is None
+
+
+def test_a_strided_batch_is_written_as_its_frames(tmp_path) -> None:
+    f = frames(60, avatars=2)
+    path = tmp_path / "take.mcap"
+    with McapWriter(path) as w:
+        assert w.write(f[::3]) == 20 and w.write(f[0]) == 1
+    same_records(concat(open_mcap(path).batches()), np.concatenate([f[::3], f[:1]]))
