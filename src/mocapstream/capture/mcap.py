@@ -46,8 +46,9 @@ keep this module's behaviour, nor its speed. Measured on a 100,000-frame capture
   summary CRC is never checked;
 - reading: ``make_reader().iter_messages()`` builds a Python object per message, 84,000
   frames/s against this reader's 207,000 (uncompressed, frames into ``FRAME_DTYPE`` batches);
-- writing: ``Writer.add_message`` per frame (chunked, CRCs) 93,000 frames/s; building each
-  batch's Message records with numpy, as ``McapWriter`` does, several times that.
+- writing: ``Writer.add_message`` per frame (chunked, CRCs) 61,000 frames/s; building each
+  batch's Message records with numpy, as ``McapWriter`` does, 135,000 in the same run (a chunk
+  per 240 frames, uncompressed; ``tools/bench_fanout.py --only recording``).
 
 So the writer and the reader are ours, in ``mcap_records`` (the container's bytes),
 ``mcap_layout`` (our schema and channels), ``mcap_writer`` and ``mcap_reader``; the ``mcap``
