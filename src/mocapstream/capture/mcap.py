@@ -92,9 +92,9 @@ from .mcap_writer import CHUNK_SIZE, DEFAULT_COMPRESSION, McapWriter
 def mcap_info(path: str | os.PathLike[str]) -> dict:
     """Frames per avatar, session metadata, closed state and integrity, from one pass over the
     file. Damaged chunks are skipped and listed under ``damaged`` (nothing raises for them).
-    ``rate_hz`` per avatar: what replay takes from the receive times (``replay.sources.
+    ``rate_hz`` per avatar: what replay takes from the receive times (``capture.rate.
     infer_rate`` over the avatar's first ``RATE_SAMPLE`` frames), None without them."""
-    from ..replay.sources import RATE_SAMPLE, infer_rate
+    from .rate import RATE_SAMPLE, infer_rate
 
     cap = open_mcap(path)
     frames: dict[int, int] = {}

@@ -301,21 +301,15 @@ class McapCaptureReader(CaptureReader):
     def count(self) -> int | None:
         """From the file's summary statistics (no frame is read); None without them (a file
         its writer did not close)."""
-        try:
-            from mcap.reader import make_reader
+        from .mcap import mcap_frame_counts
 
-            with open(self.path, "rb") as f:
-                summary = make_reader(f).get_summary()
-        except Exception:  # a file without a summary, or damaged: the count is unknown
+        try:
+            counts = mcap_frame_counts(self.path)
+        except (OSError, ValueError):  # unreadable or damaged: the count is unknown
             return None
-        if summary is None or summary.statistics is None:
+        if counts is None:
             return None
-        counts = summary.statistics.channel_message_counts
-        return sum(
-            n for cid, n in counts.items()
-            if self.avatar is None
-            or summary.channels[cid].metadata.get("avatar") == str(self.avatar)
-        )
+        return sum(n for a, n in counts.items() if self.avatar is None or a == self.avatar)
 
 
 class BvhCaptureReader(CaptureReader):
