@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -40,6 +42,24 @@ class Schedule:
     def offset_s(self, i: int) -> float:
         """Seconds from the start at which frame ``i`` is due."""
         return i * self.period_ns / 1e9
+
+
+def choose_rate(sources: Sequence[Any], fps: float | None,
+                default_hz: float) -> tuple[float, str, list[str]]:
+    """The rate every performer goes out at, whence (``rate_origin``), and notes for the user:
+    ``fps`` if given, else the first capture that states one (a note if others differ), else
+    ``default_hz`` (a note). ``sources``: objects with ``rate_hz`` and ``rate_origin``."""
+    if fps is not None:
+        return float(fps), "option", []
+    known = [s for s in sources if s.rate_hz]
+    if not known:
+        return float(default_hz), "default", [
+            f"the capture does not say its rate; sending at {default_hz:g} Hz (set one with fps=)"
+        ]
+    rate, origin = float(known[0].rate_hz), known[0].rate_origin
+    others = {round(s.rate_hz, 3) for s in known[1:]} - {round(rate, 3)}
+    notes = [f"captures have different rates; all go out at {rate:g} Hz"] if others else []
+    return rate, origin, notes
 
 
 def wait_until(deadline_ns: int, stop: threading.Event | None = None) -> int:
@@ -121,4 +141,4 @@ class JitterStats:
         }
 
 
-__all__ = ["HIST_US", "JitterStats", "Schedule", "wait_until"]
+__all__ = ["HIST_US", "JitterStats", "Schedule", "choose_rate", "wait_until"]
