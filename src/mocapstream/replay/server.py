@@ -2,10 +2,11 @@
 runs without a suit.
 
 A thin shell around the pure core (``ticks.ReplayTicks``: numbering, encoding, faults and their
-counts). One sending thread pulls the next tick from the core right after a send (reading a
-batch and encoding a chunk then has a whole frame period to itself), waits for that tick's
-deadline on an absolute schedule (``pacing``), and writes its packets to the UDP target
-(``net``) and to every TCP client (``tcp_fanout``, whose clients the event loop accepts).
+counts). One sending thread pulls the next tick from the core right after a send (encoding a
+chunk then has a whole frame period to itself), waits for that tick's deadline on an absolute
+schedule (``pacing``), and writes its packets to the UDP target (``net``) and to every TCP
+client (``tcp_fanout``, whose clients the event loop accepts). Files are read ahead by a
+thread each (``readahead``), so that the sender never waits on a read.
 ``summary()["expected"]`` is what a receiver counts under docs/RECEIVER.md's rule.
 """
 
@@ -29,10 +30,14 @@ from .faults import EXPECTED_KINDS, FAULT_KINDS, FaultConfig
 from .net import UdpTarget
 from .pacing import JitterStats, choose_rate, wait_until
 from .packets import BVH_FORMATS, Packetizer, check_format
+from .readahead import ReadAhead
 from .seek import StartRule, seek
 from .sources import BATCH_FRAMES, DEFAULT_RATE_HZ, CaptureError, Source, open_sources
 from .tcp_fanout import TCP_CLIENT_BUFFER, TcpFanout
 from .ticks import CHUNK_TICKS, MAX_SPEED_CHUNK, NUMBERED_FORMATS, Planned, ReplayTicks
+
+#: Longest wait for the readers to fill their queues before the first frame.
+PREFILL_S = 0.3
 
 _UNSET: Any = object()
 
@@ -157,6 +162,9 @@ class ReplayServer:
         self.rate_origin: str | None = None
         self.notes: list[str] = []
         self._packetizers: list[Packetizer] = []
+        self._from_file: list[bool] = []  # per source: read from a file (else an array)
+        self._readers: list[ReadAhead] = []
+        self._next_due_ns: int | None = None
         self._udp: UdpTarget | None = None
         self._tcp: TcpFanout | None = None
         self._core: ReplayTicks | None = None
@@ -183,8 +191,19 @@ class ReplayServer:
         except BaseException:
             self._close_all()
             raise
+        # files are read ahead by a thread each (a read can take ms); arrays are only sliced
+        feeds: list[Any] = []
+        for src, from_file in zip(self.sources, self._from_file, strict=True):
+            if from_file:
+                ra = ReadAhead(src, self._stop, passes=self.loop,
+                               next_due_ns=lambda: self._next_due_ns)
+                self._readers.append(ra)
+                self._threads.append(ra.thread)
+                feeds.append(ra)
+            else:
+                feeds.append(src)
         self._core = ReplayTicks(
-            self.sources, self._packetizers, rate_hz=float(self.rate_hz or DEFAULT_RATE_HZ),
+            feeds, self._packetizers, rate_hz=float(self.rate_hz or DEFAULT_RATE_HZ),
             speed=self.speed, loop=self.loop, loop_frames=self.loop_frames, start=self.start,
             frames=self.frames, duration=None if self.max_speed else self.duration,
             faults=self.faults, start_rules=self._start_rules or None,
@@ -263,10 +282,12 @@ class ReplayServer:
 
     def _open_sources(self) -> None:
         for capture in self._captures:
-            self.sources.extend(open_sources(
+            opened = open_sources(
                 capture, batch_frames=MAX_SPEED_CHUNK if self.max_speed else BATCH_FRAMES,
                 damage=self.damaged, bvh_skeleton=self._skeleton_asked,
-                bvh_rotation_order=self._order_asked))
+                bvh_rotation_order=self._order_asked)
+            self.sources.extend(opened)
+            self._from_file.extend([not isinstance(capture, np.ndarray)] * len(opened))
         kinds = {s.kind for s in self.sources}
         if "poses" in kinds and self.format not in BVH_FORMATS:
             bvh = next(s.name for s in self.sources if s.kind == "poses")
@@ -332,6 +353,15 @@ class ReplayServer:
                 return False
         return True
 
+    def _wait_prefill(self) -> bool:
+        """Let the readers fill their queues (at most ``PREFILL_S``) before the clock starts,
+        so that their start-up burst does not compete with the first sends."""
+        end = time.monotonic() + PREFILL_S
+        while not all(r.full for r in self._readers) and time.monotonic() < end:
+            if self._stop.wait(0.005):
+                return False
+        return True
+
     def _send(self) -> None:
         core = self._core
         assert core is not None
@@ -344,13 +374,14 @@ class ReplayServer:
         max_ns = None if paced or self.duration is None else self.duration * 1e9
         packets = nbytes = 0
         try:
-            p = self._next(planned) if self._wait_for_clients() else None
+            ready = self._wait_for_clients() and self._wait_prefill()
+            p = self._next(planned) if ready else None
             t0 = self._t_first = time.perf_counter_ns()
             while p is not None and not stop.is_set():
                 if tcp is not None:
                     tcp.take_new()
                 if paced:
-                    due = t0 + core.offset_ns(core.ticks)
+                    due = self._next_due_ns = t0 + core.offset_ns(core.ticks)
                     now = wait_until(due, stop)
                     if stop.is_set():
                         break

@@ -325,11 +325,11 @@ def _as_source(s: Source | np.ndarray) -> Source:
     return s
 
 
-def replay_ticks(frames: np.ndarray | Sequence[np.ndarray], format: str = "calc",
+def replay_ticks(captures: np.ndarray | Sequence[np.ndarray], format: str = "calc",
                  **options: Any) -> ReplayTicks:
     """``ReplayTicks`` of FRAME_DTYPE arrays (one performer each) in ``format``, for tests and
     scripts: ``list(replay_ticks(generate(10), rate_hz=60))``."""
-    arrays = [frames] if isinstance(frames, np.ndarray) else list(frames)
+    arrays = [captures] if isinstance(captures, np.ndarray) else list(captures)
     pks = [Packetizer(format, skeleton=for_format(format, None)) for _ in arrays]
     return ReplayTicks(arrays, pks, **options)
 
