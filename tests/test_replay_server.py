@@ -231,7 +231,7 @@ async def test_bad_captures_fail_before_sending(tmp_path, udp_sink):
 
 async def test_csv_streams_with_bounded_read_ahead(tmp_path, udp_sink):
     from mocapstream.capture.csv import write_csv
-    from mocapstream.replay.readahead import READ_AHEAD_BATCHES
+    from mocapstream.replay.planahead import PLAN_AHEAD_TICKS
     from mocapstream.replay.sources import BATCH_FRAMES
 
     n = 3000
@@ -240,9 +240,9 @@ async def test_csv_streams_with_bounded_read_ahead(tmp_path, udp_sink):
     async with ReplayServer(path, udp=udp_sink.address, fps=50) as srv:
         await udp_sink.wait(1)  # the first frame is out while most of the file is unread
         reader = srv.sources[0].reader
-        # what was read is bounded by the read-ahead queue (and the batches the core holds),
-        # not by the file's size
-        bound = (READ_AHEAD_BATCHES + 4) * BATCH_FRAMES + len(udp_sink.packets)
+        # what was read is bounded by the ticks planned ahead of the schedule (and the
+        # batch the core is in), not by the file's size
+        bound = PLAN_AHEAD_TICKS + 4 * BATCH_FRAMES + len(udp_sink.packets)
         assert reader.rows_read <= bound < n
     assert srv.summary()["ended"] == "stopped"
 

@@ -157,3 +157,12 @@ def test_every_frame_is_accounted_for_and_a_seed_is_reproducible(
             nums = [num for t in ticks for a, num in t.played if a == k]
             assert nums == list(range(per[k]))
     assert run()[2] == wire  # the same seed: the same bytes
+
+
+def test_the_readme_example_prints_what_it_says():
+    from mocapstream.replay import FaultConfig as Config
+    from mocapstream.replay import replay_ticks as from_package
+
+    core = from_package(generate(600, 60.0), rate_hz=60.0, faults=Config(drop=0.05, seed=1))
+    wire = [packet for tick in core for packet in tick.packets] + core.flush()
+    assert (len(wire), core.fault_counts()["dropped"], core.expected()["gaps"]) == (574, 26, 26)

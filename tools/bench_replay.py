@@ -7,7 +7,8 @@ sustained send rate, each next to a baseline measured in the same run.
 - ReplayServer at 240 Hz (1 performer), at 960 frames/s (4 performers at 240 Hz), and at 240 Hz
   from a CSV file (the streaming reader working in the same process).
 - Highest sustained rate: ReplayServer with ``max_speed`` (encode + faults + send per frame),
-  against a bare loop that only sends pre-encoded packets.
+  against a bare loop that only sends pre-encoded packets; and the pure core alone
+  (``ReplayTicks``: read, number, encode, fault; no socket, no clock).
 
 Packets go over loopback UDP to a socket nobody reads (the kernel drops what overflows), so the
 figures are the sender's own. The machine is shared and noisy: compare within one run.
@@ -31,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 from mocapstream.codecs import calc
 from mocapstream.replay import ReplayServer, sources
 from mocapstream.replay.pacing import JitterStats, Schedule, wait_until
+from mocapstream.replay.ticks import MAX_SPEED_CHUNK, replay_ticks
 from mocapstream.synth import generate
 
 
@@ -116,6 +118,19 @@ async def server(captures, fps: float, seconds: float, *, max_speed: bool = Fals
     return out
 
 
+def core_rate(frames: np.ndarray, seconds: float) -> float:
+    """Ticks per second of the pure core (a looping replay of ``frames``, nothing sent)."""
+    core = replay_ticks(frames, rate_hz=240.0, loop=True, chunk=MAX_SPEED_CHUNK)
+    end = time.perf_counter() + seconds
+    t0 = time.perf_counter()
+    n = 0
+    for _ in core:
+        n += 1
+        if not n % 256 and time.perf_counter() >= end:
+            break
+    return n / (time.perf_counter() - t0)
+
+
 def bare_send(seconds: float, target) -> float:
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     pkt = calc.encode(generate(1)[0])
@@ -194,6 +209,7 @@ def main() -> int:
     res["bare_send_per_s"] = round(bare_send(args.max_seconds, target))
     res["server_max"] = asyncio.run(server(one, 240, args.max_seconds, max_speed=True,
                                            target=target))
+    res["core_per_s"] = round(core_rate(one, args.max_seconds))
     big = big_csv(args.big_rows)
     res["first_packet_s"] = {
         "fixture": round(asyncio.run(first_packet_s(csv)), 3) if csv.is_file() else None,
@@ -219,6 +235,8 @@ def main() -> int:
     b, m = res["bare_send_per_s"], res["server_max"]["frames_per_s"]
     print(f"highest sustained send rate: ReplayServer --max {m:,.0f} frames/s (calc, encode + "
           f"send); bare sendto loop of one pre-encoded packet {b:,.0f}/s; ratio {m / b:.2f}")
+    print(f"the pure core alone (read, number, encode, fault; nothing sent): "
+          f"{res['core_per_s']:,.0f} ticks/s")
     n, s = res["naive_240"], res["server_240"]
     print(f"at 240 Hz: p99 server/baseline {s['p99_us'] / max(n['p99_us'], 1):.4f}; drift over "
           f"{args.seconds:g} s: server {s['drift_us']} us, baseline {n['drift_us']} us "

@@ -1,12 +1,13 @@
 """The replay server: streams captures as Axis Studio would broadcast them, so that everything
 runs without a suit.
 
-A thin shell around the pure core (``ticks.ReplayTicks``: numbering, encoding, faults and their
-counts). One sending thread pulls the next tick from the core right after a send (encoding a
-chunk then has a whole frame period to itself), waits for that tick's deadline on an absolute
-schedule (``pacing``), and writes its packets to the UDP target (``net``) and to every TCP
-client (``tcp_fanout``, whose clients the event loop accepts). Files are read ahead by a
-thread each (``readahead``), so that the sender never waits on a read.
+A thin shell around the pure core (``ticks.ReplayTicks``): the core plans ticks (reads,
+numbers, encodes), a thread runs that planning a bounded number of ticks ahead
+(``planahead``: a read never delays a send, and each step starts just after a send), and the
+sending thread waits for each tick's deadline on an absolute schedule (``pacing``), has the
+core fault and count it, and writes its packets to the UDP target (``net``) and to every TCP
+client (``tcp_fanout``, whose clients the event loop accepts). At max speed the sending thread
+plans itself (nothing waits for a deadline there).
 ``summary()["expected"]`` is what a receiver counts under docs/RECEIVER.md's rule.
 """
 
@@ -30,13 +31,13 @@ from .faults import EXPECTED_KINDS, FAULT_KINDS, FaultConfig
 from .net import UdpTarget
 from .pacing import JitterStats, choose_rate, wait_until
 from .packets import BVH_FORMATS, Packetizer, check_format
-from .readahead import ReadAhead
+from .planahead import PlanAhead
 from .seek import StartRule, seek
 from .sources import BATCH_FRAMES, DEFAULT_RATE_HZ, CaptureError, Source, open_sources
 from .tcp_fanout import TCP_CLIENT_BUFFER, TcpFanout
 from .ticks import CHUNK_TICKS, MAX_SPEED_CHUNK, NUMBERED_FORMATS, Planned, ReplayTicks
 
-#: Longest wait for the readers to fill their queues before the first frame.
+#: Longest wait for the planning thread to fill its queue before the first frame.
 PREFILL_S = 0.3
 
 _UNSET: Any = object()
@@ -162,8 +163,7 @@ class ReplayServer:
         self.rate_origin: str | None = None
         self.notes: list[str] = []
         self._packetizers: list[Packetizer] = []
-        self._from_file: list[bool] = []  # per source: read from a file (else an array)
-        self._readers: list[ReadAhead] = []
+        self._ahead: PlanAhead | None = None
         self._next_due_ns: int | None = None
         self._udp: UdpTarget | None = None
         self._tcp: TcpFanout | None = None
@@ -191,19 +191,8 @@ class ReplayServer:
         except BaseException:
             self._close_all()
             raise
-        # files are read ahead by a thread each (a read can take ms); arrays are only sliced
-        feeds: list[Any] = []
-        for src, from_file in zip(self.sources, self._from_file, strict=True):
-            if from_file:
-                ra = ReadAhead(src, self._stop, passes=self.loop,
-                               next_due_ns=lambda: self._next_due_ns)
-                self._readers.append(ra)
-                self._threads.append(ra.thread)
-                feeds.append(ra)
-            else:
-                feeds.append(src)
         self._core = ReplayTicks(
-            feeds, self._packetizers, rate_hz=float(self.rate_hz or DEFAULT_RATE_HZ),
+            self.sources, self._packetizers, rate_hz=float(self.rate_hz or DEFAULT_RATE_HZ),
             speed=self.speed, loop=self.loop, loop_frames=self.loop_frames, start=self.start,
             frames=self.frames, duration=None if self.max_speed else self.duration,
             faults=self.faults, start_rules=self._start_rules or None,
@@ -282,12 +271,10 @@ class ReplayServer:
 
     def _open_sources(self) -> None:
         for capture in self._captures:
-            opened = open_sources(
+            self.sources.extend(open_sources(
                 capture, batch_frames=MAX_SPEED_CHUNK if self.max_speed else BATCH_FRAMES,
                 damage=self.damaged, bvh_skeleton=self._skeleton_asked,
-                bvh_rotation_order=self._order_asked)
-            self.sources.extend(opened)
-            self._from_file.extend([not isinstance(capture, np.ndarray)] * len(opened))
+                bvh_rotation_order=self._order_asked))
         kinds = {s.kind for s in self.sources}
         if "poses" in kinds and self.format not in BVH_FORMATS:
             bvh = next(s.name for s in self.sources if s.kind == "poses")
@@ -354,10 +341,11 @@ class ReplayServer:
         return True
 
     def _wait_prefill(self) -> bool:
-        """Let the readers fill their queues (at most ``PREFILL_S``) before the clock starts,
-        so that their start-up burst does not compete with the first sends."""
+        """Let the planning thread fill its queue (at most ``PREFILL_S``) before the clock
+        starts, so that its start-up burst does not compete with the first sends."""
         end = time.monotonic() + PREFILL_S
-        while not all(r.full for r in self._readers) and time.monotonic() < end:
+        ahead = self._ahead
+        while ahead is not None and not ahead.full and time.monotonic() < end:
             if self._stop.wait(0.005):
                 return False
         return True
@@ -365,7 +353,11 @@ class ReplayServer:
     def _send(self) -> None:
         core = self._core
         assert core is not None
-        planned = core.plan()
+        planned: Any = core.plan()
+        if not self.max_speed:  # paced: plan ahead in a thread, so a read never delays a send
+            planned = self._ahead = PlanAhead(planned, self._stop,
+                                              next_due_ns=lambda: self._next_due_ns)
+            self._threads.append(planned.thread)  # close() joins it after this thread
         udp, tcp, stop, jitter = self._udp, self._tcp, self._stop, self._jitter
         sock = addr = None
         if udp is not None:
@@ -562,7 +554,7 @@ class ReplayServer:
             "sent_as": self.sent_as(),
         }
         if self.damaged is not None:
-            parts = list(self.damaged.items())  # the producer thread may add more
+            parts = list(self.damaged.items())  # a reader thread may add more
             lost = [d.messages for _, d in parts if d.what == "chunk"]
             out["damaged"] = {
                 "chunks": len(lost),

@@ -5,7 +5,8 @@ the bytes, frame numbers and counts a receiver would. A tick is one frame per pe
 playing, due ``offset_ns`` after the first (``i / (rate * speed)``); the shell
 (``server.ReplayServer``) waits for that time and writes the packets.
 
-Two stages, so that the shell can encode right after a send and fault right before the next:
+Two stages, so that the shell can plan ahead (in a thread) and fault and count only what it
+sends:
 
 - ``plan()`` reads each source's batches, numbers the frames and encodes them (chunks of
   ``chunk`` frames through the ``Packetizer``): ``Planned`` ticks;
