@@ -366,3 +366,28 @@ async def test_a_client_stalled_for_too_long_is_disconnected():
         c = srv.summary()["tcp"]["clients"][0]
         stalled.close()
     assert c["closed"] == "stalled: its buffer stayed full for 0.2 s" and c["dropped"] > 0
+
+
+def test_plan_ahead_gives_every_item_in_order_then_the_planners_error():
+    import threading
+
+    from mocapstream.replay.planahead import PlanAhead
+
+    def plan(n: int, fail: bool):
+        yield from range(n)
+        if fail:
+            raise ValueError("bad line 41")
+
+    stop = threading.Event()
+    assert list(PlanAhead(plan(100, False), stop, next_due_ns=lambda: None, step=16)) == \
+        list(range(100))
+    got = []
+    with pytest.raises(ValueError, match="bad line 41"):
+        for item in PlanAhead(plan(37, True), stop, next_due_ns=lambda: None, step=16):
+            got.append(item)
+    assert got == list(range(37))  # what was planned before the error, then the error
+    ahead = PlanAhead(plan(10**6, False), stop, next_due_ns=lambda: None, depth=64, step=16)
+    assert next(ahead) == 0
+    stop.set()  # a stop ends the thread however far the plan goes
+    ahead.thread.join(10)
+    assert not ahead.thread.is_alive()

@@ -18,6 +18,8 @@ from typing import Any
 
 from .pacing import wait_until
 
+#: Ticks per gated step (one queue item): an encoder chunk, so a step holds one encode at most.
+STEP_TICKS = 16
 #: Ticks planned ahead (about 2 s at 240 Hz): bounded memory, whatever the file size.
 PLAN_AHEAD_TICKS = 512
 #: A gated step starts this long after the send it waits for (the send is done by then).
@@ -37,16 +39,20 @@ _END = _End()
 
 
 class PlanAhead:
-    """Iterates ``it`` in a thread, up to ``depth`` items ahead; iterating this gives them in
-    order, then raises the thread's error, if any, after the items before it.
-    ``next_due_ns`` gives the next send's deadline (perf_counter ns; None: not started)."""
+    """Iterates ``it`` in a thread, up to ``depth`` items ahead, ``step`` items per gated step;
+    iterating this gives them in order, then raises the thread's error, if any, after the items
+    before it. ``next_due_ns`` gives the next send's deadline (perf_counter ns; None: not
+    started). One wake-up per step, not per item: fewer hand-offs of the GIL."""
 
     def __init__(self, it: Iterator[Any], stop: threading.Event, *,
-                 next_due_ns: Callable[[], int | None], depth: int = PLAN_AHEAD_TICKS) -> None:
+                 next_due_ns: Callable[[], int | None], depth: int = PLAN_AHEAD_TICKS,
+                 step: int = STEP_TICKS) -> None:
         self._it = it
         self._stop = stop
         self._due = next_due_ns
-        self._q: queue.Queue = queue.Queue(maxsize=depth)
+        self._step = max(1, int(step))
+        self._q: queue.Queue = queue.Queue(maxsize=max(1, depth // self._step))
+        self._items: Iterator[Any] = iter(())
         self.thread = threading.Thread(target=self._run, name="replay-plan", daemon=True)
         self.thread.start()
 
@@ -59,30 +65,47 @@ class PlanAhead:
         return self
 
     def __next__(self) -> Any:
-        while not self._stop.is_set():
+        item = next(self._items, _END)
+        while item is _END and not self._stop.is_set():
             try:
-                item = self._q.get(timeout=0.1)
+                got = self._q.get(timeout=0.1)
             except queue.Empty:
                 continue
-            if item is _END:
+            if got is _END:
                 raise StopIteration
-            if isinstance(item, _Failed):
-                raise item.error
-            return item
-        raise StopIteration
+            if isinstance(got, _Failed):
+                raise got.error
+            self._items = iter(got)
+            item = next(self._items, _END)
+        if item is _END:
+            raise StopIteration
+        return item
 
     def close(self) -> None:
         """Nothing to do here: the thread ends at the end or with ``stop`` (and closes ``it``
         itself, in its own thread)."""
 
     def _run(self) -> None:
+        items: list = []
         try:
             while not self._stop.is_set():
                 self._gate()
-                item = next(self._it, _END)
-                if not self._put(item) or item is _END:
+                end = False
+                for _ in range(self._step):
+                    item = next(self._it, _END)
+                    if item is _END:
+                        end = True
+                        break
+                    items.append(item)
+                step, items = items, []
+                if step and not self._put(step):
+                    return
+                if end:
+                    self._put(_END)
                     return
         except BaseException as exc:
+            if items:  # what was planned before the error still goes out
+                self._put(items)
             self._put(_Failed(exc))
         finally:
             close = getattr(self._it, "close", None)
