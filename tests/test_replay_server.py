@@ -231,7 +231,7 @@ async def test_bad_captures_fail_before_sending(tmp_path, udp_sink):
 
 async def test_csv_streams_with_bounded_read_ahead(tmp_path, udp_sink):
     from mocapstream.capture.csv import write_csv
-    from mocapstream.replay.server import CHUNK_TICKS, QUEUE_CHUNKS
+    from mocapstream.replay.planahead import PLAN_AHEAD_TICKS
     from mocapstream.replay.sources import BATCH_FRAMES
 
     n = 3000
@@ -240,8 +240,9 @@ async def test_csv_streams_with_bounded_read_ahead(tmp_path, udp_sink):
     async with ReplayServer(path, udp=udp_sink.address, fps=50) as srv:
         await udp_sink.wait(1)  # the first frame is out while most of the file is unread
         reader = srv.sources[0].reader
-        # what was read is bounded by the queue ahead of the schedule, not the file's size
-        bound = QUEUE_CHUNKS * CHUNK_TICKS + 4 * BATCH_FRAMES + len(udp_sink.packets)
+        # what was read is bounded by the ticks planned ahead of the schedule (and the
+        # batch the core is in), not by the file's size
+        bound = PLAN_AHEAD_TICKS + 4 * BATCH_FRAMES + len(udp_sink.packets)
         assert reader.rows_read <= bound < n
     assert srv.summary()["ended"] == "stopped"
 
@@ -365,3 +366,28 @@ async def test_a_client_stalled_for_too_long_is_disconnected():
         c = srv.summary()["tcp"]["clients"][0]
         stalled.close()
     assert c["closed"] == "stalled: its buffer stayed full for 0.2 s" and c["dropped"] > 0
+
+
+def test_plan_ahead_gives_every_item_in_order_then_the_planners_error():
+    import threading
+
+    from mocapstream.replay.planahead import PlanAhead
+
+    def plan(n: int, fail: bool):
+        yield from range(n)
+        if fail:
+            raise ValueError("bad line 41")
+
+    stop = threading.Event()
+    assert list(PlanAhead(plan(100, False), stop, next_due_ns=lambda: None, step=16)) == \
+        list(range(100))
+    got = []
+    with pytest.raises(ValueError, match="bad line 41"):
+        for item in PlanAhead(plan(37, True), stop, next_due_ns=lambda: None, step=16):
+            got.append(item)
+    assert got == list(range(37))  # what was planned before the error, then the error
+    ahead = PlanAhead(plan(10**6, False), stop, next_due_ns=lambda: None, depth=64, step=16)
+    assert next(ahead) == 0
+    stop.set()  # a stop ends the thread however far the plan goes
+    ahead.thread.join(10)
+    assert not ahead.thread.is_alive()
