@@ -14,6 +14,7 @@ from mocapstream import CaptureError, convert, create_capture, open_capture
 from mocapstream.capture.bvh_file import BvhSettingsError
 from mocapstream.capture.csv import TornRowWarning
 from mocapstream.capture.kinds import KINDS, capture_kind, split_name
+from mocapstream.codecs.pose import POSE_DTYPE
 from mocapstream.record import FRAME_DTYPE
 from mocapstream.skeleton import AXIS_STUDIO, LEGACY
 from mocapstream.synth import generate
@@ -133,9 +134,16 @@ def test_bvh_frames_are_what_convert_writes(tmp_path: Path) -> None:
             "axis-studio", "ZXY", 40)
         assert meta["per_joint_translation"] is True and cap.count() == 40
         frames = np.concatenate(list(cap.frames(batch_size=16)))
-        poses = [p for batch in cap.poses(batch_size=16) for p in batch]
-    assert len(poses) == 40 and [p.frame_index for p in poses] == list(range(40))
-    assert poses[0].rotation_order == "ZXY" and poses[0].skeleton == "axis-studio"
+        batches = list(cap.poses(batch_size=16))
+    assert [len(b) for b in batches] == [16, 16, 8] and batches[0].dtype == POSE_DTYPE
+    poses = np.concatenate(batches)
+    assert poses["frame"].tolist() == list(range(40)) and (poses["avatar"] == 0).all()
+    # the same values as the file's Pose objects (what the older API gave)
+    with open_capture(path) as cap:
+        objects = list(cap.motion.to_poses())
+    assert objects[0].rotation_order == "ZXY" and objects[0].skeleton == "axis-studio"
+    np.testing.assert_array_equal(poses["euler"], np.stack([p.euler for p in objects]))
+    np.testing.assert_array_equal(poses["translation"], np.stack([p.translation for p in objects]))
     summary = convert(path, tmp_path / "take.mcap")
     assert summary["frames"] == 40 and summary["rotation_order"] == "ZXY"
     same(read_all(tmp_path / "take.mcap"), frames)

@@ -99,8 +99,9 @@ class CaptureReader:
         ``batch_size`` records."""
         raise NotImplementedError
 
-    def poses(self, batch_size: int = 1024) -> Iterator[list]:
-        """A pass over a capture of poses (BVH): lists of at most ``batch_size`` ``Pose``."""
+    def poses(self, batch_size: int = 1024) -> Iterator[np.ndarray]:
+        """A pass over a capture of poses (BVH): POSE_DTYPE arrays of at most ``batch_size``
+        poses (``codecs.pose.Pose.from_row`` gives one as an object)."""
         raise CaptureError(f"{self.path}: a {self.kind.upper()} capture holds records, not "
                            "poses: read it with frames()")
 
@@ -351,20 +352,12 @@ class BvhCaptureReader(CaptureReader):
             self.avatar, skeleton=self.skeleton, rotation_order=self.rotation_order,
             batch_size=batch_size))
 
-    def poses(self, batch_size: int = 1024) -> Iterator[list]:
-        return self._track(self._pose_lists(batch_size))
-
-    def _pose_lists(self, size: int) -> Iterator[list]:
-        batch: list = []
-        for pose in self.motion.to_poses(self.avatar, self.avatar_name, batch_size=size,
-                                         skeleton=self.skeleton,
-                                         rotation_order=self.rotation_order):
-            batch.append(pose)
-            if len(batch) >= size:
-                yield batch
-                batch = []
-        if batch:
-            yield batch
+    def poses(self, batch_size: int = 1024) -> Iterator[np.ndarray]:
+        """POSE_DTYPE batches in the wire layout: the replay path (a joint without position
+        channels has NaN translation, as a WithDisp 0 stream carries it)."""
+        return self._track(self.motion.pose_arrays(
+            self.avatar, skeleton=self.skeleton, rotation_order=self.rotation_order,
+            batch_size=batch_size))
 
 
 __all__ = ["CSV_RATE_SAMPLE", "BvhCaptureReader", "CaptureReader", "CsvCaptureReader",

@@ -23,7 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from ..codecs.bvh import _check_order
+from ..codecs import FORMATS
+from ..quat import check_order
 from ..skeleton import Skeleton, for_format
 from ..skeleton import get as get_skeleton
 from .errors import ReplayError, StartTimeError
@@ -35,7 +36,7 @@ from .planahead import PlanAhead
 from .seek import StartRule, seek
 from .sources import BATCH_FRAMES, DEFAULT_RATE_HZ, CaptureError, Source, open_sources
 from .tcp_fanout import TCP_CLIENT_BUFFER, TcpFanout
-from .ticks import CHUNK_TICKS, MAX_SPEED_CHUNK, NUMBERED_FORMATS, Planned, ReplayTicks
+from .ticks import CHUNK_TICKS, MAX_SPEED_CHUNK, Planned, ReplayTicks
 
 #: Longest wait for the planning thread to fill its queue before the first frame.
 PREFILL_S = 0.3
@@ -148,7 +149,7 @@ class ReplayServer:
         #: as asked (None: a BVH file's own, else the format's: ``skeleton.for_format``)
         self._skeleton_asked = None if skeleton is None else get_skeleton(skeleton)
         self.skeleton = for_format(self.format, skeleton)
-        self._order_asked = None if rotation_order is None else _check_order(rotation_order)
+        self._order_asked = None if rotation_order is None else check_order(rotation_order)
         #: the Euler order BVH from records goes out in (BVH files: their own)
         self.rotation_order = self._order_asked or "YXZ"
         self.avatar_names = list(avatar_names or [])
@@ -276,7 +277,7 @@ class ReplayServer:
                 damage=self.damaged, bvh_skeleton=self._skeleton_asked,
                 bvh_rotation_order=self._order_asked))
         kinds = {s.kind for s in self.sources}
-        if "poses" in kinds and self.format not in BVH_FORMATS:
+        if "poses" in kinds and not FORMATS[self.format].poses:
             bvh = next(s.name for s in self.sources if s.kind == "poses")
             raise CaptureError(
                 f"{bvh}: a BVH motion file holds joint rotations only: it replays as "
@@ -453,7 +454,7 @@ class ReplayServer:
             if src.kind == "poses":
                 skel, order = src.info.get("skeleton"), src.info.get("rotation_order")
                 origin = order_origin = "the BVH file"
-            elif self.format in BVH_FORMATS:  # computed from the records: our choice
+            elif FORMATS[self.format].poses:  # computed from the records: our choice
                 skel, order = self._skeleton_of(src).name, self.rotation_order
                 origin = ("option" if self._skeleton_asked is not None
                           else "the capture" if src.info.get("skeleton") else "format default")
@@ -540,7 +541,7 @@ class ReplayServer:
             "faults": (dict.fromkeys(FAULT_KINDS, 0) if core is None
                        else core.fault_counts()),
             "expected": (dict.fromkeys(EXPECTED_KINDS, 0) if core is None else core.expected())
-            if self.format in NUMBERED_FORMATS else None,
+            if FORMATS[self.format].numbered else None,
             "seed": self.faults.seed,
             "duration_s": None if elapsed is None else round(elapsed, 6),
             "send_rate_hz": (round((ticks - 1) / elapsed, 3)

@@ -217,7 +217,7 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
         try:
             poses = reader.poses(batch_frames)
             first = next(poses, None)  # reads the first frames: a bad one fails here
-            if not first:
+            if first is None or not len(first):
                 raise CaptureError(f"{path}: the BVH file holds no frames")
         except BaseException:
             reader.close()
@@ -227,7 +227,7 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
                      lambda: reader.poses(batch_frames), first=first, rest=poses,
                      capture=reader)
         src.info.update(frames=meta["frames"], frame_time=meta["frame_time_s"],
-                        skeleton=first[0].skeleton, rotation_order=meta["rotation_order"])
+                        skeleton=meta["skeleton"], rotation_order=meta["rotation_order"])
         return src
 
     options = {"skip_damaged": damage is not None} if kind == "mcap" else {}

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from ..codecs import FORMATS
 from ..framenumbers import OrderNumbers
 from ..skeleton import for_format
 from .faults import FAULT_KINDS, FaultConfig, FaultInjector, FrameNumbering
@@ -41,8 +42,9 @@ from .sources import BATCH_FRAMES, Source, open_sources
 CHUNK_TICKS = 16
 #: At max speed nothing waits for a deadline: bigger batches amortise numpy's per-call cost.
 MAX_SPEED_CHUNK = 256
-#: Formats whose frames carry the frame number (the others: nothing for a receiver to count).
-NUMBERED_FORMATS = ("calc", "calc-legacy", "bvh")
+#: Formats whose frames carry the frame number (the others: nothing for a receiver to count);
+#: kept for callers, from the registry (``Codec.numbered``).
+NUMBERED_FORMATS = tuple(name for name, codec in FORMATS.items() if codec.numbered)
 
 #: Per-frame flags from planning to faulting.
 F_FAULTABLE, F_RESTART, F_LOOP = 1, 2, 4
@@ -286,21 +288,24 @@ class ReplayTicks:
                     batch["frame"] = nums
                     encode = pk.records
                 else:
+                    # POSE_DTYPE batch, numbered by its position in the file
                     pos0 = pose_pos
                     pose_pos += len(batch)
-                    begin = max(start or 0, first_position(rule))
-                    keep = [(p, pos0 + j) for j, p in enumerate(batch) if pos0 + j >= begin]
-                    if not keep:
+                    begin = max(start or 0, first_position(rule)) - pos0
+                    if begin >= len(batch):
                         continue
+                    batch = batch[max(begin, 0):]
+                    positions = range(pos0 + max(begin, 0), pos0 + max(begin, 0) + len(batch))
                     if first is None:
-                        first = keep[0][1]
-                    last = keep[-1][1]
+                        first = positions[0]
+                    last = positions[-1]
                     if limit is not None:
-                        keep = keep[: limit - emitted]
-                    nums, flags = self._number(k, [p for _, p in keep], offset,
+                        batch = batch[: limit - emitted]
+                        positions = positions[: limit - emitted]
+                    nums, flags = self._number(k, list(positions), offset,
                                                emitted == 0 or fresh, new_pass)
                     fresh = new_pass = False
-                    batch = renumber_poses([p for p, _ in keep], k, nums)
+                    batch = renumber_poses(batch, k, nums)
                     encode = pk.poses
                 for i in range(0, len(batch), chunk):
                     packets = encode(batch[i : i + chunk])
