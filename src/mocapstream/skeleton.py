@@ -18,8 +18,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .codecs.registry import FORMATS as _CODECS  # imports nothing of ours at module level
-
 N_SEGMENTS = 59
 
 # (identifier, human label, parent index) in index order: MocapApi's table (docs/RECORD.md).
@@ -209,22 +207,22 @@ def get(skeleton: str | Skeleton) -> Skeleton:
         ) from None
 
 
-#: Axis Neuron's wire formats, read as legacy unless a skeleton is given (from the registry).
-LEGACY_FORMATS = tuple(c.name for c in _CODECS.values() if c.default_skeleton == "legacy")
-
-
 def for_format(format: str, skeleton: str | Skeleton | None = None) -> Skeleton:
     """The skeleton a stream of ``format`` is read (or sent) with: ``skeleton`` when given, else
-    the format's own (``Codec.default_skeleton`` in the codec registry): legacy for Axis
-    Neuron's formats (``LEGACY_FORMATS``: Axis Neuron broadcasts the legacy skeleton, Spine3 and
-    no Neck1), Axis Studio for the others. The one place this default is decided (Receiver,
-    ReplayServer and the CLI use it); reading a legacy stream as Axis Studio's puts the
-    shoulders 10-12 cm off."""
-    if skeleton is not None:
-        return get(skeleton)
-    codec = _CODECS.get(format)  # an unknown name is refused by the caller's own check
-    return get(codec.default_skeleton) if codec is not None else AXIS_STUDIO
+    the format's own. Kept for callers: the codec registry decides
+    (``codecs.registry.skeleton_for``, ``Codec.default_skeleton``)."""
+    from .codecs.registry import skeleton_for
+
+    return skeleton_for(format, skeleton)
 
 
-__all__ = ["AXIS_STUDIO", "LEGACY", "LEGACY_FORMATS", "N_SEGMENTS", "SKELETONS", "Skeleton",
+def __getattr__(name: str) -> tuple[str, ...]:
+    if name == "LEGACY_FORMATS":  # Axis Neuron's wire formats, from the codec registry
+        from .codecs.registry import FORMATS
+
+        return tuple(c.name for c in FORMATS.values() if c.default_skeleton == LEGACY.name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = ["AXIS_STUDIO", "LEGACY", "N_SEGMENTS", "SKELETONS", "Skeleton",
            "for_format", "get"]

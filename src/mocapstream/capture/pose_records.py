@@ -23,7 +23,7 @@ class FrameRecords:
     ``FRAME_DTYPE``: pose batches of a BVH receiver are converted, records pass through.
 
     ``skeleton`` None (the default) is the receiver's own (a ``Receiver`` subscription's, which
-    follows its format: ``skeleton.for_format``), else Axis Studio's."""
+    follows its format: ``codecs.registry.skeleton_for``), else Axis Studio's."""
 
     def __init__(
         self,

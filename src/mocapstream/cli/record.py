@@ -32,10 +32,10 @@ def _formats() -> dict:
 
 
 def resolve_skeleton(args: argparse.Namespace) -> None:
-    """``args.skeleton`` None becomes the format's own (``skeleton.for_format``)."""
-    from mocapstream.skeleton import for_format
+    """``args.skeleton`` None becomes the format's own (``codecs.registry.skeleton_for``)."""
+    from mocapstream.codecs.registry import skeleton_for
 
-    args.skeleton = for_format(args.format, args.skeleton).name
+    args.skeleton = skeleton_for(args.format, args.skeleton).name
 
 
 def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:

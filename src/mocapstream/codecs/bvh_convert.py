@@ -185,7 +185,7 @@ def _differing_joints() -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Indices where the two skeletons' standard offsets (Noitom's tree) differ, and those
     offsets in cm per skeleton."""
     from ..skeleton import LEGACY, SKELETONS
-    from ..synth import bone_offsets
+    from ..tpose import bone_offsets
 
     std = {n: bone_offsets(s, bvh=True) * 100.0 for n, s in SKELETONS.items()}
     diff = np.linalg.norm(std[AXIS_STUDIO.name] - std[LEGACY.name], axis=1) > 1.0

@@ -1,6 +1,6 @@
 """The codec registry: one ``Codec`` per wire format, the only place format names are known.
 
-Why: the framer, the receiver, the replay packetiser, ``skeleton.for_format`` and the command
+Why: the framer, the receiver, the replay packetiser, ``skeleton_for`` and the command
 line's ``--format`` choices all need the same facts about a format (its start token, whether the
 wire numbers frames, the records it yields, its default skeleton, its encoder). They look them up
 here, so adding a format is one codec module and one ``register`` call below.
@@ -35,6 +35,9 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
+
+from ..skeleton import AXIS_STUDIO
+from ..skeleton import get as get_skeleton
 
 #: Keywords every codec's decode side takes.
 DECODE_OPTIONS = ("skeleton", "rotation_order", "allow_nonfinite")
@@ -173,6 +176,19 @@ def register(codec: Codec) -> Codec:
     return codec
 
 
+def skeleton_for(format: str, skeleton: Any = None) -> Any:
+    """The skeleton a stream of ``format`` is read (or sent) with: ``skeleton`` when given, else
+    the format's own (``Codec.default_skeleton``): legacy for Axis Neuron's formats (Axis
+    Neuron broadcasts the legacy skeleton, Spine3 and no Neck1), Axis Studio for the others.
+    The one place this default is decided (Receiver, ReplayServer and the CLI use it); reading a
+    legacy stream as Axis Studio's puts the shoulders 10-12 cm off. An unknown format name
+    gives Axis Studio's (the caller's own check refuses the name)."""
+    if skeleton is not None:
+        return get_skeleton(skeleton)
+    codec = FORMATS.get(format)
+    return codec.skeleton() if codec is not None else AXIS_STUDIO
+
+
 def get(name: str) -> Codec:
     """The codec of ``name``; ValueError naming the known formats otherwise."""
     try:
@@ -211,4 +227,5 @@ register(Codec(
 ))
 
 
-__all__ = ["DECODE_OPTIONS", "ENCODE_OPTIONS", "FORMATS", "Codec", "get", "register"]
+__all__ = ["DECODE_OPTIONS", "ENCODE_OPTIONS", "FORMATS", "Codec", "get", "register",
+           "skeleton_for"]

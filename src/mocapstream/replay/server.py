@@ -24,8 +24,9 @@ from typing import Any
 import numpy as np
 
 from ..codecs import FORMATS
+from ..codecs.registry import skeleton_for
 from ..quat import check_order
-from ..skeleton import Skeleton, for_format
+from ..skeleton import Skeleton
 from ..skeleton import get as get_skeleton
 from .errors import ReplayError, StartTimeError
 from .faults import EXPECTED_KINDS, FAULT_KINDS, FaultConfig
@@ -74,8 +75,8 @@ class ReplayServer:
     A damaged MCAP chunk stops the replay with ``McapFormatError`` unless ``skip_damaged``: then
     it is skipped and ``summary()["damaged"]`` counts it.
     ``skeleton``: the segment order BVH from records goes out in; None (default) is the format's
-    own (``skeleton.for_format``: legacy for bvh-legacy, bvh-string, calc-legacy). A BVH file
-    goes out with the skeleton its joint names say and the rotation order its CHANNELS say; a
+    own (``codecs.registry.skeleton_for``: legacy for bvh-legacy, bvh-string, calc-legacy). A BVH
+    file goes out with the skeleton its joint names say and the rotation order its CHANNELS say; a
     ``skeleton`` or ``rotation_order`` that contradicts them is refused (``BvhSettingsError``).
     ``rotation_order``: the Euler order of BVH from records (default YXZ).
     ``summary()["sent_as"]`` says, per capture, which skeleton and rotation order went out.
@@ -146,9 +147,9 @@ class ReplayServer:
         self.frames = frames
         self.duration = duration
         self.faults = faults or FaultConfig()
-        #: as asked (None: a BVH file's own, else the format's: ``skeleton.for_format``)
+        #: as asked (None: a BVH file's own, else the format's: ``codecs.registry.skeleton_for``)
         self._skeleton_asked = None if skeleton is None else get_skeleton(skeleton)
-        self.skeleton = for_format(self.format, skeleton)
+        self.skeleton = skeleton_for(self.format, skeleton)
         self._order_asked = None if rotation_order is None else check_order(rotation_order)
         #: the Euler order BVH from records goes out in (BVH files: their own)
         self.rotation_order = self._order_asked or "YXZ"

@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 
 from ..codecs import FORMATS
+from ..codecs.registry import skeleton_for
 from ..framenumbers import OrderNumbers
-from ..skeleton import for_format
 from .faults import FAULT_KINDS, FaultConfig, FaultInjector, FrameNumbering
 from .packets import Packetizer, renumber_poses
 from .seek import StartRule, at_start, first_position
@@ -336,7 +336,7 @@ def replay_ticks(captures: np.ndarray | Sequence[np.ndarray], format: str = "cal
     """``ReplayTicks`` of FRAME_DTYPE arrays (one performer each) in ``format``, for tests and
     scripts: ``list(replay_ticks(generate(10), rate_hz=60))``."""
     arrays = [captures] if isinstance(captures, np.ndarray) else list(captures)
-    pks = [Packetizer(format, skeleton=for_format(format, None)) for _ in arrays]
+    pks = [Packetizer(format, skeleton=skeleton_for(format)) for _ in arrays]
     return ReplayTicks(arrays, pks, **options)
 
 
