@@ -47,7 +47,7 @@ EXPECTED_KINDS = ("gaps", "duplicates", "reordered", "restarts")
 
 @dataclass(frozen=True)
 class FaultConfig:
-    """Probabilities per packet (each 0..1, together at most 1), a restart period, the random seed."""
+    """Probabilities per packet (each 0..1, together at most 1), a restart period, a seed."""
 
     drop: float = 0.0
     duplicate: float = 0.0
