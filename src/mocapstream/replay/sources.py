@@ -1,12 +1,12 @@
 """Captures to replay, read in batches so that sending starts at once and memory stays bounded.
 
-A source yields batches: FRAME_DTYPE arrays (CSV, MCAP, arrays) or lists of BVH ``Pose`` (BVH
+A source yields batches: FRAME_DTYPE arrays (CSV, MCAP, arrays) or POSE_DTYPE arrays (BVH
 motion files, which hold joint rotations only). Files are opened with ``open_capture`` (the
 kinds table decides what a file is; the reader says its rate, avatars and skeleton). Opening
 a source reads and checks its header and first batch, so a capture that does not parse fails
 before anything is sent, with the reader's own message; a bad line further on surfaces when
 the stream reaches it. CSV files are parsed in a child process (``reader_child``; text parsing
-is the one slow, GIL-holding step), the others in the server's producer thread.
+is the one slow, GIL-holding step), the others in the replay's planning thread (``planahead``).
 """
 
 from __future__ import annotations
