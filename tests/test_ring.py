@@ -161,11 +161,10 @@ def make_stream(capacity: int = 8) -> Stream:
 
 
 def write(stream: Stream, numbers) -> None:
-    for n in numbers:
-        ring = stream.ring
-        ring.buf[ring.next_index]["frame"] = n
-        stream.commit()
-        stream.numbers.note(n)
+    for n in numbers:  # one frame per batch, as a receive batch of one datagram
+        rec = np.zeros(1, FRAME_DTYPE)
+        rec["frame"] = n
+        stream.append(rec)
     stream.flush()
 
 

@@ -448,7 +448,7 @@ def appear(avatars: int, rounds: int) -> dict:
     for _ in range(rounds):
         r = Receiver(udp=("127.0.0.1", 0), preallocate=())  # never started: sink called directly
         keep.append(r)
-        sink, end_batch = r._sink, r._end_batch
+        sink, end_batch = r.feed, r.end_batch
 
         def feed(packets: list[bytes], sink=sink, end_batch=end_batch) -> int:
             t0 = clock()

@@ -1,10 +1,12 @@
 """The live receiver: transports in, one ring per avatar, subscriptions and callbacks out.
 
-Hot path for Calc over UDP, per datagram: one ``struct.unpack_from`` of the header words that
-say the frame's length, avatar and frame number; ``calc.decode_into`` straight into the scratch
-slot of that avatar's ring (receive stamps included); commit; the in-order frame-number test.
-Everything else (Lost tallies, callbacks, waking readers, ``wait_for_frames``) runs once per
-receive batch. Other formats decode into a scratch array and are copied into the rings.
+One receive path (docs/RECEIVER.md, "The one path"): a transport owns its socket loop, stamps
+each datagram as it reads it and hands it to ``Receiver.feed``; ``end_batch`` closes each
+wake-up. Full-body PNS Calc frames are staged where they were received and decoded together by
+``calc_batch.decode_rows`` (a batch of one included); every other packet decodes through the
+format's codec. Either way, runs of one avatar's decoded records reach their ``Stream`` through
+``Stream.append``, which alone writes the ring and accounts frame numbers. Everything else
+(Lost tallies, callbacks, waking readers, ``wait_for_frames``) runs once per receive batch.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 
 from ..codecs import calc_batch
 from ..codecs.calc import unknown_mask_bits
-from ..codecs.calc_batch import CalcBatch, decode_rows, is_full_pns
+from ..codecs.calc_batch import CalcBatch, decode_rows
 from ..codecs.errors import DecodeError
 from ..errors import MocapstreamError
 from ..framenumbers import REORDER_WINDOW, RESTART_JUMP
@@ -30,7 +32,7 @@ from ..skeleton import Skeleton, for_format
 from .stats import MalformedCounter, NoteCounter
 from .stream import Stream
 from .subscription import Subscription
-from .udp import DEFAULT_PORT, DEFAULT_RCVBUF, UdpTransport
+from .udp import DEFAULT_PORT, DEFAULT_RCVBUF, RECV_BUFFER, UdpTransport
 
 log = logging.getLogger("mocapstream.live")
 
@@ -43,18 +45,11 @@ _DEFAULT_UDP = ("0.0.0.0", DEFAULT_PORT)
 DEFAULT_MAX_AVATARS = 16
 _UNSET: Any = object()
 
-# Calc header words at offset 6: u32 DataCount, u32 AvatarIndex, char[32] name, u32 FrameIndex.
-_CALC_PEEK = struct.Struct("<II32xI")
 _PEEK = calc_batch.PEEK.unpack_from
 _FULL_BYTES = calc_batch.FRAME_BYTES
 _FULL_PAYLOAD = calc_batch.PAYLOAD_BYTES
 _START, _END = calc_batch.START, calc_batch.END
 _FULL_MASK = 0xFF
-_SRC = calc_batch.SRC
-# ufuncs called directly: ndarray.max() / .all() go through a Python wrapper (~0.3 us each)
-_MAX = np.maximum.reduce
-_ALL = np.logical_and.reduce
-_ISFINITE = np.isfinite
 #: FRAME_DTYPE's first fields: frame i8 @0, recv_mono_ns i8 @8, recv_wall_ns i8 @16, avatar u4 @24
 _FIXED = struct.Struct("<qqqI")
 assert [FRAME_DTYPE.fields[n][1] for n in ("frame", "recv_mono_ns", "recv_wall_ns", "avatar")] == [
@@ -233,43 +228,33 @@ class Receiver:
         self._itemsize = self.dtype.itemsize
         self._batch: CalcBatch | None = None
         if self._fmt.fast:
-            self._decode_into = self._fmt.module.decode_into
             # 64 staged frames (330 KiB) stay in cache; 256 measured 2-3x slower per frame
             self._batch = CalcBatch(
                 min(64, max_batch, max(1, self.capacity // 2)), allow_nonfinite=allow_nonfinite
             )
-            # per staging row, made once: its payload words as a (1, n) block and a row, and
-            # its Lost words (the 1-frame decode path)
-            words, w0, w1 = self._batch.words, calc_batch.HEADER // 4, _FULL_BYTES // 4
-            rows = range(self._batch.max_frames)
-            self._payload_blocks = [words[j : j + 1, w0:w1] for j in rows]
-            self._payload_rows = [block[0] for block in self._payload_blocks]
-            self._lost_words_rows = [
-                row[calc_batch.LOST_COL :: calc_batch.BLOCK_WORDS] for row in self._payload_rows
-            ]
-            self._finite_one = np.empty(calc_batch.N_FLOAT, dtype=bool)
+            self._rows = self._batch.rows
+            # the batch decodes into these records, whose runs are copied into the rings
+            self._scratch = np.zeros(self._batch.max_frames, FRAME_DTYPE)
+            f0 = calc_batch.FLOAT0
+            words = self._scratch.view(np.uint32).reshape(self._batch.max_frames, -1)
+            self._scratch_floats = words[:, f0 : f0 + calc_batch.N_FLOAT]
+            self._scratch_lost = self._scratch["lost"]
+            self._scratch_bytes = memoryview(self._scratch.view(np.uint8).reshape(-1))
+        else:
+            self._rows = [memoryview(bytearray(RECV_BUFFER))]
 
     # -- lifecycle ----------------------------------------------------------------------------
     async def start(self) -> Receiver:
         if self._running:
             return self
         loop = asyncio.get_running_loop()
-        # not kept on self: a bound method held by its own object is a reference cycle
-        sink = self._on_calc if self._batch is not None else self._on_generic
         for avatar in self._preallocate:
             if avatar not in self._streams:
                 self._new_stream(avatar).announced = False
         self._started_mono, self._started_wall = time.monotonic_ns(), time.time_ns()
         if self._udp_args is not None:
             host, port = self._udp_args
-            self._udp = UdpTransport(
-                host,
-                port,
-                sink,
-                self._end_batch,
-                drain_hook=None if self._batch is None else self._drain_calc,
-                **self._udp_opts,
-            )
+            self._udp = UdpTransport(host, port, self, **self._udp_opts)
             self._udp.open(loop)
             self.malformed.where = f"udp {host}:{self._udp.bound_address[1]}"
         if self._tcp_args is not None:
@@ -280,8 +265,7 @@ class Receiver:
                 host,
                 port,
                 self._fmt.framer,
-                sink,
-                self._end_batch,
+                self,
                 self.malformed.add,
                 **self._tcp_opts,
             )
@@ -347,85 +331,172 @@ class Receiver:
         stream.announced = True
         return stream
 
-    # -- hot path -----------------------------------------------------------------------------
+    # -- the one receive path -----------------------------------------------------------------
+    # A transport receives each datagram into ``receive_rows[row]`` (TCP: its Framer's frames,
+    # wherever they are), stamps it and calls ``feed``; after each wake-up it calls
+    # ``end_batch``. Full-body PNS Calc frames (nearly every live frame) are only staged by
+    # ``feed``; every other packet decodes at once through ``_Format`` (after the staged ones,
+    # so each stream keeps arrival order). Both decodes end in ``_deliver``: runs of one
+    # avatar's records go to ``Stream.append``, the only writer of a stream's ring and counts.
+    @property
+    def receive_rows(self) -> list[memoryview]:
+        """The buffers a transport receives datagrams into: ``feed`` returns the index of the
+        one the next datagram goes into (a staged Calc frame is decoded where it was read)."""
+        return self._rows
+
+    def feed(self, data: Any, nbytes: int, recv_mono_ns: int, recv_wall_ns: int) -> int:
+        """One datagram (or one framed TCP frame): ``data[:nbytes]``, stamped when it was read.
+
+        The transports' public way in (also for tools that feed packets without a socket).
+        Never raises: a bad packet is counted as malformed by kind (logged once per kind), a
+        bug as an internal error. Returns the receive row for the next datagram.
+        """
+        batch = self._batch
+        try:
+            if batch is not None:
+                if nbytes == _FULL_BYTES:
+                    h = _PEEK(data, 0)
+                    # calc_batch.is_full_pns, inlined: this runs once per datagram
+                    if (
+                        h[0] == _START
+                        and h[7] == _END
+                        and h[2] == _FULL_PAYLOAD
+                        and h[1] >= 2
+                        and h[5] == 1
+                        and h[6] == _FULL_MASK
+                    ):
+                        if batch.add(data, h[3], h[4], recv_mono_ns, recv_wall_ns):
+                            self._decode_staged()
+                        return batch.k
+                if batch.k:
+                    self._decode_staged()
+            self._decode_other(bytes(data[:nbytes]), recv_mono_ns, recv_wall_ns)
+        except Exception as exc:  # a bug must not stop the receiver; count and log it once
+            self._internal_error(exc)
+            if batch is not None:
+                batch.clear()
+        return 0 if batch is None else batch.k
+
+    def end_batch(self) -> None:
+        """A transport's wake-up is over: decode what is staged, flush every stream that got
+        frames (Lost tallies, callbacks, waking readers and ``wait_for_frames``)."""
+        try:
+            if self._batch is not None and self._batch.k:
+                self._decode_staged()
+            for stream in self._streams.values():
+                if stream.batch_start != stream.ring.end:
+                    self._flush(stream)
+        except Exception as exc:
+            self._internal_error(exc)
+
     def _new_stream(self, avatar: int) -> Stream:
         scratch = self._batch.max_frames if self._batch is not None else 1
         stream = Stream(avatar, self.dtype, self.capacity, scratch=scratch, **self._stream_opts)
-        if self._batch is not None:
-            f0 = calc_batch.FLOAT0
-            stream.float_words = stream.words[:, f0 : f0 + calc_batch.N_FLOAT]
-            stream.float_values = stream.float_words.view(np.float32)
         self._streams[avatar] = stream
         for sub in self._any_subs:
             sub._attach(stream)
         return stream
 
-    def _admit(self, avatar: int, name: str) -> Stream | None:
-        """The stream for a new avatar's decoded frame, or None (the frame counted as
-        ``avatar-limit``) when ``max_avatars`` streams exist: a flood of avatar indices must not
-        allocate a ring for each."""
+    def _stream_for(self, avatar: int, name: str, count: int) -> Stream | None:
+        """The stream of ``count`` decoded frames of ``avatar``; None (counted as malformed
+        ``avatar-limit``) for a new avatar while ``max_avatars`` streams exist: a flood of
+        avatar indices must not allocate a ring for each, and a stream exists only once one of
+        its frames decoded (a garbage datagram allocates nothing)."""
+        stream = self._streams.get(avatar)
+        if stream is not None:
+            return stream
         if len(self._streams) >= self.max_avatars:
             self.malformed.add(
                 "avatar-limit",
                 f"a frame of avatar {avatar} while {len(self._streams)} avatar streams exist "
                 f"(max_avatars={self.max_avatars}); its frames are not kept",
+                count,
             )
             return None
         stream = self._new_stream(avatar)
         stream.rename(name)
         return stream
 
-    def _on_calc(self, buf: Any, n: int, recv_mono_ns: int, recv_wall_ns: int) -> None:
-        """One Calc datagram (or one TCP frame) of ``n`` bytes at the start of ``buf``.
-
-        A full-body PNS frame (nearly every live frame) is only checked and staged here; the
-        batch decodes at the end of the receive batch. Anything else decodes now, after the
-        staged frames (so a stream's frames stay in arrival order).
-        """
+    def _decode_staged(self) -> None:
+        """The Calc decode: every staged frame at once (``calc_batch.decode_rows``, also for a
+        batch of one), into the scratch records, then runs of one avatar into their streams in
+        arrival order. A frame that fails the vectorised checks goes through the codec, which
+        says exactly why (``_decode_other``)."""
+        batch = self._batch
+        k = batch.k
         try:
-            if n == _FULL_BYTES:
-                h = _PEEK(buf, 0)
-                if is_full_pns(h, n):
-                    if self._batch.add(buf, h[3], h[4], recv_mono_ns, recv_wall_ns):
-                        self._decode_batch()
-                    return
-            if self._batch.k:
-                self._decode_batch()
-            if n >= 64 and (unknown := unknown_mask_bits(buf)):
-                self._generic(bytes(buf[:n]), recv_mono_ns, recv_wall_ns)
-                self._note_mask_bits(unknown, buf)  # decoded: a note, not a malformed frame
+            out = self._scratch
+            bad = decode_rows(
+                batch.payload(),
+                self._scratch_floats[:k],
+                self._scratch_lost[:k],
+                allow_nonfinite=self._allow_nonfinite,
+            )
+            avatars, numbers, mono, wall = batch.avatars, batch.frames, batch.mono, batch.wall
+            pack, raw, item = _FIXED.pack_into, self._scratch_bytes, self._itemsize
+            for j in range(k):  # frame, recv_mono_ns, recv_wall_ns, avatar: one C call each
+                pack(raw, j * item, numbers[j], mono[j], wall[j], avatars[j])
+            rows = batch.rows
+            if bad is None and avatars.count(avatars[0]) == k:  # one performer: one run
+                self._deliver_calc(avatars[0], out[:k], numbers, rows[k - 1])
                 return
-            if n >= 64:
-                count, avatar, number = _CALC_PEEK.unpack_from(buf, 6)
-                stream = self._streams.get(avatar)
-                # An unknown avatar takes the generic path, which decodes before it creates a
-                # stream: a garbage datagram must not allocate a ring for a phantom avatar.
-                if count + 64 == n and stream is not None:
-                    ring = stream.ring
-                    self._decode_into(
-                        buf[:n],
-                        ring.slots[ring.end % ring.size],
-                        recv_mono_ns=recv_mono_ns,
-                        recv_wall_ns=recv_wall_ns,
-                        skeleton=self.skeleton,
-                        allow_nonfinite=self._allow_nonfinite,
-                    )
-                    stream.commit()
-                    if buf[14:46] != stream.name_raw:
-                        self._rename(stream, buf)
-                    numbers = stream.numbers
-                    if number == numbers.last + 1:
-                        numbers.last = number
-                    else:
-                        numbers.irregular(number)
-                    if ring.end - stream.batch_start >= stream.flush_every:
-                        self._flush(stream)
-                    return
-            self._generic(bytes(buf[:n]), recv_mono_ns, recv_wall_ns)
+            flags = [False] * k if bad is None else bad.tolist()
+            j = 0
+            while j < k:
+                if flags[j]:
+                    self._decode_other(batch.frame_bytes(j), mono[j], wall[j])
+                    j += 1
+                    continue
+                a, e = avatars[j], j + 1
+                while e < k and avatars[e] == a and not flags[e]:
+                    e += 1
+                self._deliver_calc(a, out[j:e], numbers[j:e], rows[e - 1])
+                j = e
+        finally:
+            batch.clear()
+
+    def _deliver_calc(self, avatar: int, records: np.ndarray, numbers: list[int], last: Any
+                      ) -> None:
+        """A run of staged frames of one avatar; ``last`` the run's last datagram (its name)."""
+        name = last[14:46]
+        stream = self._stream_for(avatar, "", len(records))
+        if stream is None:
+            return
+        if name != stream.name_raw:  # the wire's name changed (or the stream is new)
+            raw = bytes(name)
+            stream.rename(_name(raw), raw)
+        if stream.append(records, numbers):
+            self._flush(stream)
+
+    def _decode_other(self, data: bytes, recv_mono_ns: int, recv_wall_ns: int) -> None:
+        """The decode of every other packet: the format's codec (``_Format.decode``)."""
+        try:
+            frames, names = self._fmt.decode(data)
         except DecodeError as exc:
-            self._malformed(exc, buf[:n])
-        except Exception as exc:  # a bug must not stop the receiver; count and log it once
-            self._internal_error(exc)
+            self._malformed(exc, data)
+            return
+        if not len(frames):
+            return
+        frames["recv_mono_ns"] = recv_mono_ns
+        frames["recv_wall_ns"] = recv_wall_ns
+        if self._batch is not None and (unknown := unknown_mask_bits(data)):
+            self._note_mask_bits(unknown, data)  # decoded: a note, not a malformed frame
+        avatars = frames["avatar"].tolist()
+        k, j = len(avatars), 0
+        while j < k:
+            a, e = avatars[j], j + 1
+            while e < k and avatars[e] == a:
+                e += 1
+            name = names.get(a) if names else None
+            stream = self._stream_for(a, name or "", e - j)
+            if stream is not None:
+                if name is not None and name != stream.name:
+                    stream.rename(name)
+                if self._poses and a not in self._checked:
+                    self._check_pose_stream(a, frames[j])
+                if stream.append(frames[j:e]):
+                    self._flush(stream)
+            j = e
 
     def _note_mask_bits(self, unknown: int, buf: Any) -> None:
         """Counted per decoded frame, said once (a frame whose DataCount does not fit the known
@@ -438,58 +509,6 @@ class Receiver:
             "library does)",
         )
 
-    def _drain_calc(self, sock: Any, max_batch: int) -> tuple[int, int]:
-        """The UDP hot loop for Calc, fused: receive each datagram straight into the next
-        staging row, stamp it, and stage it when its header says full-body PNS; anything else
-        goes through ``_on_calc``. Returns (datagrams, bytes)."""
-        batch = self._batch
-        rows, full = batch.rows, batch.max_frames
-        add_avatar, add_frame = batch.avatars.append, batch.frames.append
-        add_mono, add_wall = batch.mono.append, batch.wall.append
-        recv_into = sock.recv_into
-        mono, wall, peek = time.monotonic_ns, time.time_ns, _PEEK
-        k = batch.k
-        count = nbytes = 0
-        for _ in range(max_batch):
-            buf = rows[k]
-            try:
-                n = recv_into(buf)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError as exc:
-                self._udp._socket_error(exc)
-                break
-            tm = mono()
-            tw = wall()
-            count += 1
-            nbytes += n
-            if n == _FULL_BYTES:
-                h = peek(buf, 0)
-                # calc_batch.is_full_pns, inlined: this loop runs once per datagram
-                if (
-                    h[0] == _START
-                    and h[7] == _END
-                    and h[2] == _FULL_PAYLOAD
-                    and h[1] >= 2
-                    and h[5] == 1
-                    and h[6] == _FULL_MASK
-                ):
-                    add_avatar(h[3])
-                    add_frame(h[4])
-                    add_mono(tm)
-                    add_wall(tw)
-                    k += 1
-                    if k == full:
-                        batch.k = k
-                        self._decode_batch()
-                        k = 0
-                    continue
-            batch.k = k
-            self._on_calc(buf, n, tm, tw)
-            k = batch.k
-        batch.k = k
-        return count, nbytes
-
     def _malformed(self, exc: DecodeError, data: Any) -> None:
         """Count a refused packet; the first refused for its start token says which other
         format it looks like (``stats()["receiver"]["looks_like"]``): the usual cause is a
@@ -499,49 +518,6 @@ class Receiver:
 
             self.looks_like = formats_starting(bytes(data[:16]), besides=self.format) or []
         self.malformed.add(exc.kind, str(exc))
-
-    def _on_generic(self, buf: Any, n: int, recv_mono_ns: int, recv_wall_ns: int) -> None:
-        try:
-            self._generic(bytes(buf[:n]), recv_mono_ns, recv_wall_ns)
-        except DecodeError as exc:
-            self._malformed(exc, buf[:n])
-        except Exception as exc:
-            self._internal_error(exc)
-
-    @staticmethod
-    def _rename(stream: Stream, buf: Any) -> None:
-        """A Calc frame whose AvatarName field differs from the stream's last one."""
-        raw = bytes(buf[14:46])
-        stream.rename(_name(raw), raw)
-
-    def _generic(self, data: bytes, recv_mono_ns: int, recv_wall_ns: int) -> None:
-        frames, names = self._fmt.decode(data)
-        records = frames.view(np.dtype((np.void, frames.dtype.itemsize)))
-        for j, rec in enumerate(frames):
-            avatar = int(rec["avatar"])
-            name = names.get(avatar) if names else None
-            stream = self._streams.get(avatar)
-            if stream is None:
-                stream = self._admit(avatar, name or "")
-                if stream is None:
-                    continue
-            elif name is not None and name != stream.name:
-                stream.rename(name)
-            ring = stream.ring
-            i = ring.end % ring.size
-            ring.vbuf[i] = records[j]
-            stream.mono[i] = recv_mono_ns
-            stream.wall[i] = recv_wall_ns
-            number = int(rec["frame"])
-            if number < 0:  # no frame index on this wire: numbered by arrival
-                stream.frame_field[i] = ring.end
-                stream.by_arrival = True
-            stream.commit()
-            stream.numbers.note(number)
-            if self._poses and avatar not in self._checked:
-                self._check_pose_stream(avatar, rec)
-            if ring.end - stream.batch_start >= stream.flush_every:
-                self._flush(stream)
 
     def _check_pose_stream(self, avatar: int, rec: Any) -> None:
         """Once per BVH stream, on its first frame: say that records made from it have NaN
@@ -563,231 +539,12 @@ class Receiver:
         if message is not None:
             self.notes.add("bvh-bone-offsets", f"avatar {avatar}: {message}")
 
-    def _decode_batch(self) -> None:
-        """Decode the staged full PNS frames straight into their rings, per avatar in order."""
-        batch = self._batch
-        k = batch.k
-        try:
-            avatars = batch.avatars
-            first = avatars[0]
-            if k == 1:  # one datagram per wake-up: the usual case below ~20k frames/s
-                stream = self._streams.get(first)
-                if stream is None:
-                    self._write_mixed()
-                else:
-                    self._write_one(stream)
-            elif avatars.count(first) == k:
-                self._write_rows(first, None)
-            else:
-                self._write_mixed()
-            # the avatar names the batch's last frame of each avatar carries
-            rows, streams = batch.rows, self._streams
-            if avatars.count(first) == k:
-                last: Any = ((first, k - 1),)
-            else:
-                last = {a: j for j, a in enumerate(avatars)}.items()
-            for avatar, j in last:
-                stream = streams.get(avatar)
-                if stream is not None and rows[j][14:46] != stream.name_raw:
-                    self._rename(stream, rows[j])
-        except Exception as exc:
-            self._internal_error(exc)
-        finally:
-            batch.clear()
-
-    def _write_mixed(self) -> None:
-        """Several avatars in one batch (several performers), in arrival order: each row
-        straight into its avatar's ring when every avatar has a stream; else all rows at once
-        into the batch's own scratch, then copied (a new avatar's ring exists only once one of
-        its frames decoded)."""
-        batch = self._batch
-        k = batch.k
-        streams = self._streams
-        if all(a in streams for a in batch.avatars):
-            # every performer known (nearly always): each row straight into its ring, in
-            # arrival order, without the scratch copy
-            touched = set()
-            for j, avatar in enumerate(batch.avatars):
-                stream = streams[avatar]
-                if self._decode_one(stream, j):
-                    touched.add(stream)
-            for stream in touched:
-                if stream.ring.end - stream.batch_start >= stream.flush_every:
-                    self._flush(stream)
-            return
-        floats, lost = batch.floats[:k], batch.lost[:k]
-        bad = decode_rows(batch.payload(), floats, lost, allow_nonfinite=self._allow_nonfinite)
-        bad_rows = () if bad is None else set(np.flatnonzero(bad).tolist())
-        pack, item = _FIXED.pack_into, self._itemsize
-        touched = set()
-        for j in range(k):
-            if j in bad_rows:
-                self._reject(batch.frame_bytes(j), batch.mono[j], batch.wall[j])
-                continue
-            avatar = batch.avatars[j]
-            stream = self._streams.get(avatar)
-            if stream is None:
-                stream = self._admit(avatar, _name(batch.stage[j, 14:46]))
-                if stream is None:
-                    continue
-            ring = stream.ring
-            i = ring.end % ring.size
-            stream.float_words[i] = floats[j]
-            stream.lost_field[i] = lost[j]
-            f = batch.frames[j]
-            pack(stream.bytes, i * item, f, batch.mono[j], batch.wall[j], avatar)
-            stream.commit_many(1)
-            fn = stream.numbers
-            if f == fn.last + 1:
-                fn.last = f
-            else:
-                fn.irregular(f)
-            touched.add(stream)
-        for stream in touched:
-            if stream.ring.end - stream.batch_start >= stream.flush_every:
-                self._flush(stream)
-
-    def _reject(self, data: bytes, recv_mono_ns: int, recv_wall_ns: int) -> None:
-        """A staged frame failed a vectorised check: the codec says exactly why."""
-        try:
-            self._generic(data, recv_mono_ns, recv_wall_ns)
-        except DecodeError as exc:
-            self._malformed(exc, data)
-
-    def _write_one(self, stream: Stream) -> None:
-        """A batch of one staged frame (one datagram per wake-up: the usual case below ~20k
-        frames/s): ``_write_rows`` without the lists and the wrap handling."""
-        if self._decode_one(stream, 0):
-            if stream.ring.end - stream.batch_start >= stream.flush_every:
-                self._flush(stream)
-
-    def _decode_one(self, stream: Stream, j: int) -> bool:
-        """Decode staged row ``j`` straight into the scratch slot of its (existing) stream and
-        commit it; False when it was rejected (counted as malformed). A 1-frame scratch run
-        never wraps: the scratch slot is always below ``ring.size``."""
-        batch = self._batch
-        ring = stream.ring
-        i = ring.end % ring.size
-        tm, tw = batch.mono[j], batch.wall[j]
-        # The same gather and checks as ``decode_rows``, with fewer numpy calls; it only ever
-        # accepts a frame: anything it doubts (a Lost word above 1, a non-finite float) is
-        # decided by ``decode_rows`` itself, so verdicts and bytes stay exactly the codec's.
-        float_row = stream.float_words[i]
-        self._payload_rows[j].take(_SRC, out=float_row, mode="clip")
-        lost_words = self._lost_words_rows[j]
-        ok = _MAX(lost_words) <= 1
-        if ok:
-            stream.lost_field[i][...] = lost_words
-            if not self._allow_nonfinite:
-                ok = bool(_ALL(_ISFINITE(stream.float_values[i], out=self._finite_one)))
-        if not ok:
-            bad = decode_rows(
-                self._payload_blocks[j],
-                stream.float_words[i : i + 1],
-                stream.lost_field[i : i + 1],
-                allow_nonfinite=self._allow_nonfinite,
-            )
-            if bad is not None:
-                self._reject(batch.frame_bytes(j), tm, tw)
-                return False
-        f = batch.frames[j]
-        _FIXED.pack_into(stream.bytes, i * self._itemsize, f, tm, tw, stream.avatar)
-        stream.commit_many(1)
-        fn = stream.numbers
-        if f == fn.last + 1:
-            fn.last = f
-        else:
-            fn.irregular(f)
-        return True
-
-    def _write_rows(self, avatar: int, rows: list[int] | None) -> None:
-        """Decode staged rows of one avatar into the scratch slots of its ring and commit."""
-        batch = self._batch
-        stream = self._streams.get(avatar)
-        if stream is None:  # a new avatar: validate before its ring exists (see _write_mixed)
-            self._write_mixed()
-            return
-        payload = batch.payload()
-        if rows is None:
-            numbers, mono, wall = batch.frames, batch.mono, batch.wall
-        else:
-            payload = payload[rows]
-            numbers = [batch.frames[j] for j in rows]
-            mono = [batch.mono[j] for j in rows]
-            wall = [batch.wall[j] for j in rows]
-        ring = stream.ring
-        m = len(numbers)
-        i0 = ring.end % ring.size
-        i1 = i0 + m
-        if i1 <= ring.size:
-            bad = decode_rows(
-                payload,
-                stream.float_words[i0:i1],
-                stream.lost_field[i0:i1],
-                allow_nonfinite=self._allow_nonfinite,
-            )
-        else:  # the scratch run wraps around the end of the array
-            cut = ring.size - i0
-            bad0 = decode_rows(
-                payload[:cut],
-                stream.float_words[i0:],
-                stream.lost_field[i0:],
-                allow_nonfinite=self._allow_nonfinite,
-            )
-            bad1 = decode_rows(
-                payload[cut:],
-                stream.float_words[: m - cut],
-                stream.lost_field[: m - cut],
-                allow_nonfinite=self._allow_nonfinite,
-            )
-            if bad0 is not None or bad1 is not None:
-                bad = np.concatenate(
-                    [np.zeros(cut, bool) if bad0 is None else bad0,
-                     np.zeros(m - cut, bool) if bad1 is None else bad1]
-                )
-            else:
-                bad = None
-        if bad is not None:  # rare: let the codec name each bad frame, redo the good ones
-            index = list(range(batch.k)) if rows is None else rows
-            good = [j for j, b in zip(index, bad.tolist(), strict=True) if not b]
-            for j, b in zip(index, bad.tolist(), strict=True):
-                if b:
-                    self._reject(batch.frame_bytes(j), batch.mono[j], batch.wall[j])
-            if good:
-                self._write_rows(avatar, good)
-            return
-        # frame, recv_mono_ns, recv_wall_ns, avatar: one C call per frame, no numpy
-        pack, raw, item, size = _FIXED.pack_into, stream.bytes, self._itemsize, ring.size
-        i = i0
-        for f, tm, tw in zip(numbers, mono, wall, strict=True):
-            pack(raw, (i % size) * item, f, tm, tw, avatar)
-            i += 1
-        stream.commit_many(m)
-        fn = stream.numbers
-        for f in numbers:
-            if f == fn.last + 1:
-                fn.last = f
-            else:
-                fn.irregular(f)
-        if ring.end - stream.batch_start >= stream.flush_every:
-            self._flush(stream)
-
     def _internal_error(self, exc: Exception) -> None:
         self.internal_errors += 1
         if self.internal_errors == 1:
             log.exception("internal error while receiving (counted; receiving on): %s", exc)
 
     # -- once per batch -----------------------------------------------------------------------
-    def _end_batch(self) -> None:
-        if self._batch is not None and self._batch.k:
-            self._decode_batch()
-        try:
-            for stream in self._streams.values():
-                if stream.batch_start != stream.ring.end:
-                    self._flush(stream)
-        except Exception as exc:
-            self._internal_error(exc)
-
     def _flush(self, stream: Stream) -> None:
         start = max(stream.batch_start, stream.ring.start)
         new = stream.ring.end - stream.batch_start

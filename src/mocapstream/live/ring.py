@@ -171,6 +171,30 @@ class FrameRing:
         self.start = max(self.start, self.end - self.capacity)
         return old_start, self.start
 
+    def write(self, records: np.ndarray) -> tuple[int, int]:
+        """Copy ``records`` (at most ``scratch`` of them, this ring's dtype or ``void``) into the
+        slots after ``end`` and commit them: the only way a stream writes its ring.
+
+        Returns the range of sequence numbers evicted ``(first, stop)``, as ``advance``: the
+        new frames went into the scratch slots, so the evicted slots are intact until the next
+        write and a caller can spill them first.
+        """
+        m = len(records)
+        if m > self.scratch:
+            raise ValueError(f"{m} records but only {self.scratch} scratch slots")
+        if records.dtype != self.void:
+            records = records.view(self.void)
+        size = self.size
+        i = self.end % size
+        j = i + m
+        if j <= size:
+            self.vbuf[i:j] = records
+        else:  # the run wraps around the end of the array
+            cut = size - i
+            self.vbuf[i:] = records[:cut]
+            self.vbuf[: m - cut] = records[cut:]
+        return self.advance(m)
+
     def push(self, record: np.ndarray | np.void) -> int:
         """Copy one record in (spills, foreign decoders); a void record is copied as bytes."""
         if getattr(record, "dtype", None) == self.void:

@@ -20,7 +20,8 @@ log = logging.getLogger("mocapstream.live")
 
 
 class Stream:
-    """Frames of one avatar index. The receiver writes; cursors of subscriptions read."""
+    """Frames of one avatar index. The receiver hands it decoded batches (``append``); cursors
+    of subscriptions read. Only this class writes its ring and its frame-number accounting."""
 
     def __init__(
         self,
@@ -42,21 +43,12 @@ class Stream:
         self.announced = True  # False: preallocated, not seen or asked for yet (hidden in stats)
         self.ring = FrameRing(capacity, dtype, scratch=scratch)
         self.numbers = FrameNumbers(window=reorder_window, restart_jump=restart_jump)
-        # field views over the whole ring: per-frame timestamp writes are one item assignment
+        # read-only views: receive stamps (rate_hz) and frame numbers (arrival numbering)
         buf = self.ring.buf
         self.mono = buf["recv_mono_ns"]
-        self.wall = buf["recv_wall_ns"]
         self.frame_field = buf["frame"]
-        self.avatar_field = buf["avatar"]
         self.has_lost = "lost" in (dtype.names or ())
-        self.lost_field = buf["lost"] if self.has_lost else None
-        self.words = (
-            buf.view(np.uint32).reshape(self.ring.size, -1) if dtype.itemsize % 4 == 0 else None
-        )
-        self.bytes = memoryview(buf.view(np.uint8).reshape(-1))  # for struct.pack_into
         self.lost_mark = 0  # Lost tallied for frames before this sequence number
-        self.float_words: np.ndarray | None = None  # set by a receiver that decodes in place
-        self.float_values: np.ndarray | None = None  # float_words as float32 (same memory)
         self.lost_counts = np.zeros(N_SEGMENTS, dtype=np.int64)
         self.lost_known = np.zeros(N_SEGMENTS, dtype=np.int64)
         self.latency = LatencyWindow()
@@ -82,26 +74,45 @@ class Stream:
             log.info("avatar %d is now named %r (was %r)", self.avatar, name, self.name)
         self.name = name
 
-    def commit(self) -> None:
-        """The scratch slot holds a decoded frame: publish it, spill what block readers need."""
-        evicted = self.ring.commit()
-        if evicted >= 0 and self.block:
-            record = self.ring.vbuf[evicted % self.ring.size]
-            for cursor in self.block:
-                cursor.spill_one(evicted, record)
+    def append(self, records: np.ndarray, numbers: list[int] | None = None) -> bool:
+        """The one way frames enter a stream: a decoded batch of this avatar's frames.
 
-    def commit_many(self, m: int) -> None:
-        """Publish ``m`` frames already written into the scratch slots after ``end``; spill what
-        block readers still need from the frames that leave the ring (their slots are not the
-        scratch slots, so they are intact)."""
+        ``records`` are this stream's dtype (receive stamps set), in arrival order; ``numbers``
+        their frame numbers as a list when the caller has them already (else read from the
+        records). A negative number (a wire without frame indices) becomes the frame's position
+        in the stream. Writes the ring (spilling what ``block`` readers still need from frames
+        that leave it) and accounts the frame numbers. Returns True when so many frames wait
+        for ``flush`` that the receiver should flush now, before a burst overwrites frames the
+        flush has not accounted.
+        """
         ring = self.ring
-        first, stop = ring.advance(m)
+        m = len(records)
+        step = ring.scratch
+        if m > step:
+            for a in range(0, m, step):
+                part = None if numbers is None else numbers[a : a + step]
+                self.append(records[a : a + step], part)
+            return ring.end - self.batch_start >= self.flush_every
+        if m == 0:
+            return False
+        if numbers is None:
+            numbers = records["frame"].tolist()
+        seq = ring.end
+        first, stop = ring.write(records)
         if self.block and stop > first:
-            vbuf = ring.vbuf
-            for seq in range(first, stop):
-                record = vbuf[seq % ring.size]
+            vbuf, size = ring.vbuf, ring.size
+            for s in range(first, stop):
+                record = vbuf[s % size]
                 for cursor in self.block:
-                    cursor.spill_one(seq, record)
+                    cursor.spill_one(s, record)
+        if min(numbers) < 0:  # no frame index on this wire: numbered by arrival
+            self.by_arrival = True
+            field, size = self.frame_field, ring.size
+            for k, f in enumerate(numbers):
+                if f < 0:
+                    field[(seq + k) % size] = seq + k
+        self.numbers.note_many(numbers)
+        return ring.end - self.batch_start >= self.flush_every
 
     def count_lost(self) -> None:
         """Tally Lost of committed frames not yet counted (the codec path)."""

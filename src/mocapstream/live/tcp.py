@@ -10,7 +10,9 @@ as lost: the idle timeout is counted, the connection closed, and the client reco
 backoff (Axis Studio accepts connections before broadcasting is switched on, so reconnecting is
 the useful reaction; the counter and the state make it visible).
 
-Receive timestamps: every frame completed by one ``recv`` carries that ``recv``'s time.
+Receive timestamps: every frame completed by one ``recv`` carries that ``recv``'s time. Frames
+go to the receiver through the same ``udp.Intake`` interface as datagrams (``feed``, then
+``end_batch`` once per ``recv``).
 """
 
 from __future__ import annotations
@@ -20,11 +22,13 @@ import contextlib
 import logging
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .udp import Intake
 
 log = logging.getLogger("mocapstream.live")
 
-FrameSink = Callable[[Any, int, int, int], None]
 StateCallback = Callable[[str, str], None]
 
 READ_BUFFER = 256 * 1024
@@ -90,8 +94,7 @@ class TcpClient:
         host: str,
         port: int,
         framer_factory: Callable[[], Any],
-        sink: FrameSink,
-        end_batch: Callable[[], None],
+        intake: Intake,
         malformed: Callable[[str, str, int], None],
         *,
         idle_timeout: float | None = 5.0,
@@ -101,8 +104,7 @@ class TcpClient:
     ) -> None:
         self.host, self.port = host, int(port)
         self._framer_factory = framer_factory
-        self._sink = sink
-        self._end_batch = end_batch
+        self._intake: Intake | None = intake
         self._malformed = malformed
         self.idle_timeout = idle_timeout
         self.backoff_initial = backoff_initial
@@ -146,8 +148,9 @@ class TcpClient:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
         self._set_state("closed", "receiver closed")
-        # the callbacks are the receiver's bound methods: dropped, so no cycle outlives close
-        self._sink = self._end_batch = self._on_state = None  # type: ignore[assignment]
+        # the intake is the receiver, which holds this client: dropped, so no cycle outlives
+        # close (the on_state callback too)
+        self._intake = self._on_state = None
 
     def _set_state(self, state: str, reason: str = "") -> None:
         if state == self.state and reason == self.reason:
@@ -184,11 +187,14 @@ class TcpClient:
         self._stamps = (recv_mono_ns, recv_wall_ns)
         framer = self._framer
         frames = framer.feed(self._mv[:nbytes])
-        sink = self._sink
+        intake = self._intake
+        if intake is None:
+            return
+        feed = intake.feed
         for frame in frames:
-            sink(frame, len(frame), recv_mono_ns, recv_wall_ns)
+            feed(frame, len(frame), recv_mono_ns, recv_wall_ns)
         self._account_framer()
-        self._end_batch()
+        intake.end_batch()
 
     def _account_framer(self) -> None:
         framer = self._framer
@@ -241,10 +247,11 @@ class TcpClient:
             finish = getattr(self._framer, "finish", None)
             if finish is not None:  # a whole frame the framer waited on to tell: take it now
                 frames = finish()
-                for frame in frames:
-                    self._sink(frame, len(frame), *self._stamps)
-                if frames:
-                    self._end_batch()
+                intake = self._intake
+                if intake is not None and frames:
+                    for frame in frames:
+                        intake.feed(frame, len(frame), *self._stamps)
+                    intake.end_batch()
             held = int(getattr(self._framer, "buffered", 0) or 0)
             if held:
                 self.cut_mid_frame += 1

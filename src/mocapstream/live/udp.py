@@ -1,5 +1,10 @@
 """UDP transport: a non-blocking socket drained by ``loop.add_reader`` with ``recv_into``.
 
+The transport owns its socket loop and hands what it reads to an ``Intake`` (the receiver):
+each datagram goes straight into the buffer the intake names (``receive_rows[row]``), is
+stamped and passed to ``feed``, which says the row for the next one; ``end_batch`` closes the
+wake-up.
+
 Why not asyncio's datagram transport: the stock selector transport reads every datagram with a
 fresh 256 KiB ``recvfrom``, about 7x the cost of draining into one preallocated buffer
 (docs/RECEIVER.md, "Transports"). ``add_reader`` works the same on uvloop and on the stock
@@ -18,7 +23,8 @@ import socket
 import struct
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable, Sequence
+from typing import Any, Protocol
 
 log = logging.getLogger("mocapstream.live")
 
@@ -27,7 +33,23 @@ DEFAULT_RCVBUF = 8 << 20
 #: Larger than any UDP payload (65,507 IPv4 / 65,527 IPv6): the kernel never truncates into it.
 RECV_BUFFER = 65536
 
-DatagramSink = Callable[[memoryview, int, int, int], None]
+
+
+class Intake(Protocol):
+    """Where a transport delivers: the receiver's public way in."""
+
+    @property
+    def receive_rows(self) -> Sequence[memoryview]:
+        """Buffers to receive datagrams into (each larger than any datagram)."""
+        ...
+
+    def feed(self, data: Any, nbytes: int, recv_mono_ns: int, recv_wall_ns: int) -> int:
+        """``data[:nbytes]`` arrived at these times; returns the row for the next datagram."""
+        ...
+
+    def end_batch(self) -> None:
+        """One wake-up's datagrams are all fed."""
+        ...
 
 
 def is_multicast(host: str) -> bool:
@@ -158,36 +180,29 @@ def kernel_drops(sock: socket.socket) -> int | None:
 
 
 class UdpTransport:
-    """Owns the socket; calls ``sink(buffer, nbytes, recv_mono_ns, recv_wall_ns)`` per datagram
-    and ``end_batch()`` once per wake-up."""
+    """Owns the socket and its loop: per wake-up, up to ``max_batch`` datagrams are received
+    into ``intake.receive_rows``, stamped (``time.monotonic_ns()`` then ``time.time_ns()``)
+    as each is read and fed to ``intake.feed``; then ``intake.end_batch()``."""
 
     def __init__(
         self,
         host: str,
         port: int,
-        sink: DatagramSink,
-        end_batch: Callable[[], None],
+        intake: Intake,
         *,
         rcvbuf: int | None = DEFAULT_RCVBUF,
         sources: Iterable[str] | None = None,
         multicast_interface: str | int | None = None,
         reuse_port: bool = False,
         max_batch: int = 256,
-        drain_hook: Callable[[socket.socket, int], tuple[int, int]] | None = None,
     ) -> None:
         self.host, self.port = host, int(port)
-        # a receiver may run its own fused hot loop: drain_hook(sock, max_batch) reads up to
-        # max_batch datagrams (stamping each as it is read) and returns (datagrams, bytes)
-        self._drain_hook = drain_hook
-        self._sink = sink
-        self._end_batch = end_batch
+        self._intake: Intake | None = intake
         self._rcvbuf = rcvbuf
         self._sources = None if sources is None else self._normalise_sources(sources)
         self._multicast_interface = multicast_interface
         self._reuse_port = reuse_port
         self._max_batch = int(max_batch)
-        self._buf = bytearray(RECV_BUFFER)
-        self._mv = memoryview(self._buf)
         self._sock: socket.socket | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self.info: dict = {}
@@ -222,18 +237,14 @@ class UdpTransport:
             reuse_port=self._reuse_port,
         )
         self._loop = loop
-        if self._sources is not None:
-            drain = self._drain_filtered
-        elif self._drain_hook is not None:
-            drain = self._drain_hooked
-        else:
-            drain = self._drain
+        drain = self._drain if self._sources is None else self._drain_filtered
         loop.add_reader(self._sock.fileno(), drain)
 
     def close(self) -> None:
         sock, self._sock = self._sock, None
-        # the callbacks are the receiver's bound methods: dropped, so no cycle outlives close
-        self._sink = self._end_batch = self._drain_hook = None  # type: ignore[assignment]
+        # the intake is the receiver, which holds this transport: dropped, so no cycle
+        # outlives close
+        self._intake = None
         if sock is None:
             return
         if self._loop is not None and not self._loop.is_closed():
@@ -248,14 +259,14 @@ class UdpTransport:
             log.warning("UDP receive error (%s): %s; counted, receiving on", kind, exc)
 
     def _drain(self) -> None:
-        sock = self._sock
-        if sock is None:
+        sock, intake = self._sock, self._intake
+        if sock is None or intake is None:
             return
-        recv_into = sock.recv_into
-        buf, mv, sink = self._buf, self._mv, self._sink
+        recv_into, rows, feed = sock.recv_into, intake.receive_rows, intake.feed
         mono, wall = time.monotonic_ns, time.time_ns
-        count = nbytes = 0
+        row = count = nbytes = 0
         for _ in range(self._max_batch):
+            buf = rows[row]
             try:
                 n = recv_into(buf)
             except (BlockingIOError, InterruptedError):
@@ -263,33 +274,24 @@ class UdpTransport:
             except OSError as exc:  # e.g. ICMP port unreachable surfaced on some platforms
                 self._socket_error(exc)
                 break
-            sink(mv, n, mono(), wall())
             count += 1
             nbytes += n
+            row = feed(buf, n, mono(), wall())
         self.datagrams += count
         self.bytes += nbytes
         self.batches += 1
-        self._end_batch()
-
-    def _drain_hooked(self) -> None:
-        sock = self._sock
-        if sock is None:
-            return
-        count, nbytes = self._drain_hook(sock, self._max_batch)
-        self.datagrams += count
-        self.bytes += nbytes
-        self.batches += 1
-        self._end_batch()
+        intake.end_batch()
 
     def _drain_filtered(self) -> None:
-        sock = self._sock
-        if sock is None:
+        sock, intake = self._sock, self._intake
+        if sock is None or intake is None:
             return
-        recvfrom_into = sock.recvfrom_into
-        buf, mv, sink, sources = self._buf, self._mv, self._sink, self._sources
+        recvfrom_into, rows, feed = sock.recvfrom_into, intake.receive_rows, intake.feed
+        sources = self._sources
         mono, wall = time.monotonic_ns, time.time_ns
-        count = nbytes = 0
+        row = count = nbytes = 0
         for _ in range(self._max_batch):
+            buf = rows[row]
             try:
                 n, addr = recvfrom_into(buf)
             except (BlockingIOError, InterruptedError):
@@ -303,11 +305,11 @@ class UdpTransport:
             if addr[0] not in sources:
                 self.filtered += 1
                 continue
-            sink(mv, n, tm, tw)
+            row = feed(buf, n, tm, tw)
         self.datagrams += count
         self.bytes += nbytes
         self.batches += 1
-        self._end_batch()
+        intake.end_batch()
 
     def stats(self) -> dict:
         return {
@@ -324,6 +326,8 @@ class UdpTransport:
 __all__ = [
     "DEFAULT_PORT",
     "DEFAULT_RCVBUF",
+    "RECV_BUFFER",
+    "Intake",
     "UdpTransport",
     "is_multicast",
     "kernel_drops",
