@@ -131,6 +131,9 @@ class CalcBatch:
 
 
 _ZEROS = np.zeros(N_FLOAT, dtype=np.float32)
+_MAX = np.maximum.reduce
+_ALL = np.logical_and.reduce
+_ISFINITE = np.isfinite
 
 
 def decode_rows(
@@ -147,10 +150,12 @@ def decode_rows(
     failed (a non-finite float, a Lost word that is neither 0/1 nor 0.0/1.0): the slots then hold
     garbage for those rows and the caller redoes the good rows.
     """
+    if not len(payload):
+        return None
     payload.take(SRC, axis=1, out=float_words, mode="clip")
     words = payload[:, LOST_COL::BLOCK_WORDS]
     bad = None
-    if words.max(initial=0) <= 1:
+    if _MAX(words, axis=None) <= 1:  # the ufunc itself: ndarray.max is a Python wrapper
         lost[...] = words
     else:
         ok = (words <= 1) | (words == LOST_ONE_F32) | (words == LOST_NEG_ZERO_F32)
@@ -161,7 +166,7 @@ def decode_rows(
         values = float_words.view(np.float32)
         if len(values) < 8:  # small batches: cheaper than entering np.errstate
             nonfinite = None
-            if not np.isfinite(values).all():
+            if not _ALL(_ISFINITE(values), axis=None):
                 nonfinite = ~np.isfinite(values).all(axis=1)
         else:
             # one pass, no temporaries: a NaN or inf anywhere in a row makes its dot product NaN

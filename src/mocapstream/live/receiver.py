@@ -238,8 +238,18 @@ class Receiver:
             f0 = calc_batch.FLOAT0
             words = self._scratch.view(np.uint32).reshape(self._batch.max_frames, -1)
             self._scratch_floats = words[:, f0 : f0 + calc_batch.N_FLOAT]
-            self._scratch_lost = self._scratch["lost"]
             self._scratch_bytes = memoryview(self._scratch.view(np.uint8).reshape(-1))
+            # the same records as opaque bytes: a ring copies them with one memcpy
+            void = self._scratch.view(np.dtype((np.void, FRAME_DTYPE.itemsize)))
+            # the views a batch of k frames decodes through, made once for every k (slicing
+            # four arrays per batch was a measurable share of a 1-frame batch)
+            floats = self._scratch_floats
+            lost = self._scratch["lost"]
+            payload = self._batch.words[:, calc_batch.HEADER // 4 : calc_batch.FRAME_WORDS]
+            self._views = [
+                (payload[:k], floats[:k], lost[:k], void[:k])
+                for k in range(self._batch.max_frames + 1)
+            ]
         else:
             self._rows = [memoryview(bytearray(RECV_BUFFER))]
 
@@ -425,20 +435,15 @@ class Receiver:
         batch = self._batch
         k = batch.k
         try:
-            out = self._scratch
-            bad = decode_rows(
-                batch.payload(),
-                self._scratch_floats[:k],
-                self._scratch_lost[:k],
-                allow_nonfinite=self._allow_nonfinite,
-            )
+            payload, floats, lost, out = self._views[k]
+            bad = decode_rows(payload, floats, lost, allow_nonfinite=self._allow_nonfinite)
             avatars, numbers, mono, wall = batch.avatars, batch.frames, batch.mono, batch.wall
             pack, raw, item = _FIXED.pack_into, self._scratch_bytes, self._itemsize
             for j in range(k):  # frame, recv_mono_ns, recv_wall_ns, avatar: one C call each
                 pack(raw, j * item, numbers[j], mono[j], wall[j], avatars[j])
             rows = batch.rows
             if bad is None and avatars.count(avatars[0]) == k:  # one performer: one run
-                self._deliver_calc(avatars[0], out[:k], numbers, rows[k - 1])
+                self._deliver_calc(avatars[0], out, numbers, rows[k - 1])
                 return
             flags = [False] * k if bad is None else bad.tolist()
             j = 0

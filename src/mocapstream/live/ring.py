@@ -182,7 +182,7 @@ class FrameRing:
         m = len(records)
         if m > self.scratch:
             raise ValueError(f"{m} records but only {self.scratch} scratch slots")
-        if records.dtype != self.void:
+        if records.dtype.names is not None:  # structured: copied as opaque records (memcpy)
             records = records.view(self.void)
         size = self.size
         i = self.end % size

@@ -264,12 +264,14 @@ class Subscription:
             return self._empty
         if len(segments) == 1:  # one range of one stream (nearly every read at live rates)
             ring, start, stop, stream = segments[0]
+            if total == 1:  # one frame: a copy of its opaque record (one memcpy), viewed back
+                i = start % ring.size
+                out = ring.vbuf[i : i + 1].copy().view(self._dtype)
+                stream.latency.add_one(time.monotonic_ns() - out["recv_mono_ns"].item(0))
+                return out
             out = np.empty(total, dtype=self._dtype)
             ring.copy_into(start, stop, out)
-            if total == 1:
-                stream.latency.add_one(time.monotonic_ns() - int(out["recv_mono_ns"][0]))
-            else:
-                stream.latency.add(time.monotonic_ns() - out["recv_mono_ns"])
+            stream.latency.add(time.monotonic_ns() - out["recv_mono_ns"])
             return out
         out = np.empty(total, dtype=self._dtype)
         vout = out.view(segments[0][0].void)  # one view for all the ranges
