@@ -475,6 +475,107 @@ def appear(avatars: int, rounds: int) -> dict:
             "first_pass_us_per_frame": med(first_us), "later_pass_us_per_frame": med(later_us)}
 
 
+#: (key, label, how to read it from a target's results, +1 when higher is better)
+FIGURES = [
+    ("lossless_fps", "lossless fps", lambda r: r["ramp"]["lossless_fps"], +1),
+    ("cpu_us_per_frame", "CPU us/frame", lambda r: r["ramp"]["cpu_us_per_frame"], -1),
+    ("flood_fps", "flood fps", lambda r: r["flood"]["delivered_fps"], +1),
+    ("flood_kept_pct", "flood kept %", lambda r: 100 * r["flood"]["delivered_share"], +1),
+    ("p50_us", "p50 us", lambda r: r["960fps"]["p50_us"], -1),
+    ("p99_us", "p99 us", lambda r: r["960fps"]["p99_us"], -1),
+    ("cpu_pct", "CPU %", lambda r: r["960fps"]["cpu_pct"], -1),
+]
+BARE = "blocking recv_into"
+
+
+def _figure(runs: list[dict], name: str, read) -> tuple[float | None, float | None]:
+    """(min, median) of one figure of one receiver over the repeated runs."""
+    values = []
+    for run in runs:
+        if name in run:
+            try:
+                v = read(run[name])
+            except (KeyError, TypeError):
+                v = None
+            if v is not None:
+                values.append(float(v))
+    if not values:
+        return None, None
+    values.sort()
+    return values[0], values[len(values) // 2]
+
+
+def _fmt(v: float | None) -> str:
+    if v is None:
+        return "-"
+    return f"{v:.0f}" if abs(v) >= 1000 else f"{v:.3g}"
+
+
+def summarise(runs: list[dict]) -> dict:
+    """Per receiver and figure: min and median over the runs."""
+    names = list(dict.fromkeys(n for run in runs for n in run))
+    return {n: {key: _figure(runs, n, read) for key, _, read, _ in FIGURES} for n in names}
+
+
+def goals(summary: dict, ours: str) -> list[tuple[str, float | None, str, bool]]:
+    """The issue's goals as same-run ratios against the bare loop (medians):
+    (what, value, target, met)."""
+    me, bare = summary.get(ours, {}), summary.get(BARE, {})
+    out = []
+
+    def ratio(key: str) -> float | None:
+        a, b = me.get(key, (None, None))[1], bare.get(key, (None, None))[1]
+        return None if a is None or not b else a / b
+
+    r = ratio("lossless_fps")
+    out.append(("lossless rate / bare loop", r, ">= 0.8x", r is not None and r >= 0.8))
+    r = ratio("cpu_us_per_frame")
+    out.append(("CPU per frame / bare loop", r, "<= 2x", r is not None and r <= 2.0))
+    v = me.get("p99_us", (None, None))[1]
+    out.append(("p99 at 960 fps (us)", v, "< 300", v is not None and v < 300))
+    v = me.get("cpu_pct", (None, None))[1]
+    out.append(("CPU at 960 fps (% of a core)", v, "< 2", v is not None and v < 2.0))
+    return out
+
+
+def print_summary(summary: dict, title: str) -> None:
+    print(title)
+    print(f"{'receiver':<34}" + "".join(f"{label:>18}" for _, label, _, _ in FIGURES))
+    for name, figs in summary.items():
+        cells = [f"{_fmt(lo)} / {_fmt(med)}" for lo, med in figs.values()]
+        print(f"{name:<34}" + "".join(f"{c:>18}" for c in cells))
+
+
+def compare_commit(sha: str, passthrough: list[str]) -> dict | None:
+    """Run the bench of commit ``sha`` from a detached worktree (made under a temporary
+    directory, removed afterwards) with this Python, ``--json``; its per-run results."""
+    import subprocess
+    import tempfile
+
+    repo = Path(__file__).resolve().parents[1]
+    tmp = Path(tempfile.mkdtemp(prefix="bench-rx-"))
+    tree = tmp / "tree"
+    subprocess.run(["git", "-C", str(repo), "worktree", "add", "--detach", str(tree), sha],
+                   check=True, capture_output=True)
+    try:
+        proc = subprocess.run([sys.executable, str(tree / "tools" / "bench_receiver.py"),
+                               *passthrough, "--json"], capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(proc.stderr[-2000:], file=sys.stderr)
+            return None
+        lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+        if not lines:
+            return None
+        data = json.loads(lines[-1])
+        return data.get("runs", [data]) if isinstance(data, dict) else None
+    finally:
+        subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(tree)],
+                       capture_output=True)
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="a short smoke run (~20 s)")
@@ -488,6 +589,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="also print all figures as JSON")
     p.add_argument("--only", metavar="NAME", help="run only receivers whose name contains this")
     p.add_argument("--skip-ramp", action="store_true", help="only the flood and 960 fps runs")
+    p.add_argument("--repeat", type=int, default=1, metavar="N",
+                   help="run every receiver N times (interleaved) and report min / median")
+    p.add_argument("--compare-commit", metavar="SHA",
+                   help="also run commit SHA's bench (a detached worktree, this Python, the "
+                   "same options), alternating with this one --repeat times, and print both "
+                   "side by side with the change of each figure")
     p.add_argument("--appear", type=int, metavar="N", default=0,
                    help="instead: the cost of N performers appearing at once (new streams), "
                    "and of the new rings' first pass, without sockets (a few seconds)")
@@ -506,6 +613,18 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             print(json.dumps(res))
         return 0
+    passthrough = [a for a in (argv if argv is not None else sys.argv[1:])]
+    if args.compare_commit:  # the old bench gets the same options, one run per call
+        skip = {"--compare-commit", "--repeat", "--json"}
+        out, it = [], iter(passthrough)
+        for a in it:
+            key = a.split("=", 1)[0]
+            if key in skip:
+                if "=" not in a and key != "--json":
+                    next(it, None)
+                continue
+            out.append(a)
+        passthrough = out
     rates = [20_000, 50_000, 75_000, 100_000, 125_000, 150_000, 200_000, 250_000, 300_000]
     if args.quick:
         args.step, args.latency_s, args.flood = 0.25, 1.5, 30_000
@@ -524,63 +643,77 @@ def main(argv: list[str] | None = None) -> int:
     if args.only:
         targets = [t for t in targets if args.only in t.name] or targets[:1]
     slots = int(RATE_960 * args.latency_s + 10) * AVATARS_960
-    sender = Sender(slots)
-    results: dict[str, dict] = {}
+    runs: list[dict] = []
+    old_runs: list[dict] = []
     t0 = time.perf_counter()
-    try:
-        for target in targets:
-            res = {
-                "ramp": ramp(target, sender, [] if args.skip_ramp else rates, args.step,
-                             args.tries),
-                "flood": flood(target, sender, args.flood),
-                "960fps": at_960(target, sender, args.latency_s),
-            }
-            results[target.name] = res
-            print(f"... {target.name} done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
-    finally:
-        sender.close()
+    load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    for rep in range(max(1, args.repeat)):
+        if args.compare_commit:
+            got = compare_commit(args.compare_commit, passthrough)
+            if got:
+                old_runs.extend(got)
+            print(f"... {args.compare_commit} run {rep + 1} done "
+                  f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+        sender = Sender(slots)
+        results: dict[str, dict] = {}
+        try:
+            for target in targets:
+                res = {
+                    "ramp": ramp(target, sender, [] if args.skip_ramp else rates, args.step,
+                                 args.tries),
+                    "flood": flood(target, sender, args.flood),
+                    "960fps": at_960(target, sender, args.latency_s),
+                }
+                results[target.name] = res
+                print(f"... {target.name} done ({time.perf_counter() - t0:.0f} s)",
+                      file=sys.stderr)
+        finally:
+            sender.close()
+        runs.append(results)
+    load1 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
 
     print(f"bench_receiver: Calc PNS packets of {len(_template())} bytes over loopback UDP; "
-          f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs; "
-          f"run took {time.perf_counter() - t0:.0f} s")
-    print(f"{'receiver':<32} {'lossless fps':>12} {'CPU us/frame':>12} {'flood fps':>10} "
-          f"{'flood kept':>10} {'p50 us':>8} {'p99 us':>8} {'CPU %':>6}")
-    for name, r in results.items():
-        ramp_r, fl, lat = r["ramp"], r["flood"], r["960fps"]
-        limited = ""
-        if ramp_r["steps"] and ramp_r["steps"][-1].get("sender_limited"):
-            limited = " (sender-limited)"
-        print(f"{name:<32} {ramp_r['lossless_fps']:>12} {ramp_r['cpu_us_per_frame']!s:>12} "
-              f"{fl['delivered_fps']:>10} "
-              f"{100 * fl['delivered_share']:>9.1f}% {lat['p50_us']!s:>8} {lat['p99_us']!s:>8} "
-              f"{lat['cpu_pct']:>6}{limited}")
+          f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs; {len(runs)} run(s) took "
+          f"{time.perf_counter() - t0:.0f} s; load average {load0} at the start, {load1} at "
+          "the end")
+    summary = summarise(runs)
+    print_summary(summary, "figures, min / median over the runs:")
     print(f"(lossless fps: highest paced rate with zero loss, {args.step:g} s per step, a step "
           f"passes if one of {args.tries} tries loses nothing; CPU us/frame: receiving process "
           f"CPU time per frame delivered at {rates[0]:,} fps; p50 / p99 / CPU %: at 960 frames/s, "
           f"4 performers at 240 Hz, sender stamp to delivery)")
-    ours = results[targets[0].name]
-    base = results.get("blocking recv_into")
-    if base:
-        b = base["ramp"]["lossless_fps"] or 1
-        print(f"ratio {targets[0].name} / blocking recv_into: lossless rate "
-              f"{ours['ramp']['lossless_fps'] / b:.2f}x, flood "
-              f"{ours['flood']['delivered_fps'] / max(1, base['flood']['delivered_fps']):.2f}x")
-    codec = results.get("blocking recv_into + decode_into")
-    if codec:
-        b = codec["ramp"]["lossless_fps"] or 1
-        print(f"ratio {targets[0].name} / blocking + decode_into: lossless rate "
-              f"{ours['ramp']['lossless_fps'] / b:.2f}x")
-    proto = results.get(UvloopProtocolTarget.name)
-    if proto:
-        b = proto["ramp"]["lossless_fps"] or 1
-        print(f"ratio {targets[0].name} / uvloop DatagramProtocol: lossless rate "
-              f"{ours['ramp']['lossless_fps'] / b:.2f}x")
-    goal_rate = ours["ramp"]["lossless_fps"] >= 100_000
-    goal_p99 = (ours["960fps"]["p99_us"] or 1e9) < 1000
-    print(f"goals: zero loss >= 100,000 fps: {'met' if goal_rate else 'NOT met'}; "
-          f"p99 < 1 ms at 960 fps: {'met' if goal_p99 else 'NOT met'}")
+    ours = targets[0].name
+    if BARE in summary and ours in summary:
+        me, bare = summary[ours], summary[BARE]
+        parts = []
+        for key, label, _, _ in FIGURES:
+            a, b = me[key][1], bare[key][1]
+            if a is not None and b:
+                parts.append(f"{label} {a / b:.2f}x")
+        print(f"ratios {ours} / {BARE} (medians, same run): " + ", ".join(parts))
+        print("goals (issue 11, same-run ratios against the bare loop):")
+        for what, value, target, met in goals(summary, ours):
+            shown = "-" if value is None else f"{value:.3g}"
+            print(f"  {what}: {shown} (goal {target}): {'met' if met else 'NOT met'}")
+    if old_runs:
+        old = summarise(old_runs)
+        print_summary(old, f"commit {args.compare_commit}, the same options, alternating with "
+                      "this run, min / median:")
+        print(f"change against {args.compare_commit} (medians; + is better, a fall of more "
+              "than 10 % is marked):")
+        for name in summary:
+            if name not in old:
+                continue
+            parts = []
+            for key, label, _, sign in FIGURES:
+                a, b = summary[name][key][1], old[name][key][1]
+                if a is None or not b:
+                    continue
+                change = sign * (a - b) / b
+                parts.append(f"{label} {100 * change:+.0f}%{' FALLS' if change < -0.10 else ''}")
+            print(f"  {name}: " + ", ".join(parts))
     if args.json:
-        print(json.dumps(results, default=str))
+        print(json.dumps({"runs": runs, "old_runs": old_runs}, default=str))
     return 0
 
 

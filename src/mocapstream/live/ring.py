@@ -80,6 +80,7 @@ class FrameRing:
         "scratch",
         "size",
         "slots",
+        "stamps",
         "start",
         "vbuf",
         "void",
@@ -105,6 +106,9 @@ class FrameRing:
         # copies structured records field by field (measured 1.9 us vs 8.9 us for two records)
         self.void = np.dtype((np.void, self.buf.dtype.itemsize))
         self.vbuf = self.buf.view(self.void)
+        #: receive stamps (``recv_mono_ns``) of every slot, read-only for readers
+        names = self.buf.dtype.names or ()
+        self.stamps = self.buf["recv_mono_ns"] if "recv_mono_ns" in names else None
         self.start = 0  # oldest sequence number held
         self.end = 0  # next sequence number to be committed
 

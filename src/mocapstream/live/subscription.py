@@ -32,6 +32,10 @@ if TYPE_CHECKING:
 POLICIES = ("latest", "ring", "block")
 
 
+def _first(item: tuple) -> Any:
+    return item[0]
+
+
 class SubscriberOverrun(MocapstreamError):
     """A ``block`` subscriber fell further behind than ring plus spill and lost frames."""
 
@@ -272,6 +276,20 @@ class Subscription:
             out = np.empty(total, dtype=self._dtype)
             ring.copy_into(start, stop, out)
             stream.latency.add(time.monotonic_ns() - out["recv_mono_ns"])
+            return out
+        if total == len(segments):  # one frame from each of several streams (performers at
+            # live rates): order by receive stamp in Python, copy each opaque record once
+            order = sorted(
+                ((ring.stamps.item(start % ring.size), ring, start % ring.size, stream)
+                 for ring, start, _, stream in segments),
+                key=_first,
+            )
+            out = np.empty(total, dtype=self._dtype)
+            vout = out.view(segments[0][0].void)
+            now = time.monotonic_ns()
+            for pos, (stamp, ring, i, stream) in enumerate(order):
+                vout[pos : pos + 1] = ring.vbuf[i : i + 1]
+                stream.latency.add_one(now - stamp)
             return out
         out = np.empty(total, dtype=self._dtype)
         vout = out.view(segments[0][0].void)  # one view for all the ranges
