@@ -31,6 +31,22 @@ handler). The packets stay genuine Calc frames: nothing is hidden in the name or
 
 Run: ``python tools/bench_receiver.py`` (about a minute); ``--quick`` for a short smoke run;
 ``--appear 10`` instead measures ten performers appearing at once (stream creation on the loop).
+
+Every figure is printed as min / median over ``--repeat N`` runs, then the receiver's ratios
+to the bare ``recv_into`` loop of the same runs and the goals of issue 11 (lossless rate
+>= 0.8x the bare loop, CPU per frame <= 2x, p99 < 300 us and CPU < 2 % of a core at 960
+frames/s), each said met or NOT met. A shared machine moves single figures by 2x: compare the
+rows of one run, and the baselines' own change between runs tells the noise.
+
+Old code side by side: ``--compare-commit SHA`` checks SHA out into a temporary detached
+worktree, runs its ``tools/bench_receiver.py`` with this Python and the same options (once per
+repeat, alternating with this code) and prints its figures and the change of each (a fall of
+more than 10 % is marked). By hand, the same with two worktrees::
+
+    git worktree add --detach /tmp/old-rx SHA
+    python /tmp/old-rx/tools/bench_receiver.py --json   # its own src/ goes first on sys.path
+    python tools/bench_receiver.py --json
+    git worktree remove /tmp/old-rx
 """
 
 from __future__ import annotations
