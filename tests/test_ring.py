@@ -64,7 +64,7 @@ def test_ring_pages_fault_in_ahead_of_writes_and_keep_frames(monkeypatch, popula
     ring = FrameRing(600, FRAME_DTYPE, scratch=8)
     chunks = len(ring._faulted)
     assert ring._chunks_left == chunks > 1  # nothing faulted in when the ring is made
-    assert ring.buf["frame"].max() == 0 and ring.slots[599].base is not None
+    assert ring.buf["frame"].max() == 0
     # frames already held where a prefault lands (a reset moves the write position) survive it
     for i in range(300, 320):
         ring.buf[i]["frame"] = 1000 + i

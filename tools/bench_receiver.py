@@ -5,8 +5,8 @@ A sender in a separate process (multiprocessing, spawn) sends real Calc PNS pack
 bytes, full body, every field) over loopback UDP, paced at a given rate or as fast as it can.
 The receiving side, in this process, is one of:
 
-- ``mocapstream``: ``Receiver`` (decode_into the ring, stats, one ``ring`` subscriber reading
-  batches in a task), on uvloop and on the stock asyncio loop;
+- ``mocapstream``: ``Receiver`` (its one receive path into the rings, stats, one ``ring``
+  subscriber reading batches in a task), on uvloop and on the stock asyncio loop;
 - ``blocking recv_into``: a bare blocking ``sock.recv_into`` loop into one preallocated buffer,
   "decoding" each datagram as ``np.frombuffer`` views (no copy) - the practical single-thread
   Python limit;

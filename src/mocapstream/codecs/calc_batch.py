@@ -1,16 +1,16 @@
-"""Batched decoding of full-body Calc PNS frames: the receiver's hot path.
+"""Batched decoding of full-body Calc PNS frames: the receiver's one Calc decode.
 
-Why: ``calc.decode_into`` validates and gathers one frame per call, about 5-10 us of numpy call
-overhead per frame, which alone caps a receiver near 100k frames/s. Almost every live frame is
-the same shape (PNS, all 8 fields, 59 segments, 5,256 bytes), so the receiver checks the header
-with one ``struct.unpack_from``, copies the datagram into a staging block, and decodes the whole
-receive batch with one gather, one finiteness test and one Lost test for all staged frames.
+Why: decoding one frame per call costs about 5-10 us of numpy call overhead per frame, which
+alone caps a receiver near 100k frames/s. Almost every live frame is the same shape (PNS, all 8
+fields, 59 segments, 5,256 bytes), so the receiver checks the header with one
+``struct.unpack_from``, leaves the datagram in a staging row, and decodes the whole receive
+batch (one frame or 64) with one gather, one finiteness test and one Lost test.
 
 Anything else (other masks, PNL, partial bodies, several frames per datagram) and every frame that
-fails a vectorised check goes through ``calc.decode_into`` / ``calc.decode``, so errors keep the
-codec's exact kinds and messages. The word map is built from the codec's public
-``block_layout`` and ``FRAME_DTYPE``'s offsets; tests compare this path with ``calc.decode``.
-Sans-IO: bytes in, records out.
+fails a vectorised check goes through ``calc.decode``, so errors keep the codec's exact kinds
+and messages. The word map is built from the codec's public ``block_layout`` and
+``FRAME_DTYPE``'s offsets; tests compare this path with ``calc.decode``. Sans-IO: bytes in,
+records out.
 """
 
 from __future__ import annotations

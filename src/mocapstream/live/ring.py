@@ -3,15 +3,14 @@
 Sequence numbers count every frame a stream ever committed (0, 1, 2, ...), independent of the
 sender's frame numbers, so a reader's cursor is one integer and "how far behind" is a subtraction.
 The ring holds the last ``capacity`` committed frames plus ``scratch`` free slots (at least one):
-the decoder writes the next frames there before they are committed, so a packet that fails to
-decode half way never corrupts a frame a reader may still fetch, and a batch of up to ``scratch``
-frames can be decoded straight into place.
+``write`` copies the next frames there before they are committed, so the frames they evict are
+still intact to be spilled, and a batch of up to ``scratch`` frames is one copy.
 
 Memory: a 4096-frame ring of records is about 20 MB. Creating a stream happens on the event
 loop (a performer appears), so the ring costs nothing up front: the buffer is an anonymous
 mapping without transparent huge pages, its pages are faulted in ``PREFAULT_AHEAD`` slots
 ahead of the write position as frames are committed (one 256 KiB chunk, about 0.1 ms, per 54
-frames), and the 1-element slot views decoders write into are made on first use. Measured on
+frames). Measured on
 the 2-core VM: touching the whole ring at creation took 8-10 ms with 4 KiB pages and 23-50 ms
 when numpy's huge-page advice made the kernel compact memory on each fault, so ten avatars
 appearing at once stalled the loop for 250-600 ms and overflowed the UDP socket buffer.
@@ -51,21 +50,6 @@ def _anonymous_zeros(count: int, dtype: np.dtype) -> tuple[np.ndarray, mmap.mmap
     return np.frombuffer(mm, dtype=dtype, count=count), mm
 
 
-class _SlotViews(dict):
-    """``slots[i]``: the 1-element view of slot ``i``, made on first use (building all 4,000+
-    views when a stream appears took ~0.7 ms on the loop)."""
-
-    __slots__ = ("buf",)
-
-    def __init__(self, buf: np.ndarray) -> None:
-        super().__init__()
-        self.buf = buf
-
-    def __missing__(self, i: int) -> np.ndarray:
-        view = self[i] = self.buf[i : i + 1]
-        return view
-
-
 class FrameRing:
     """Frames ``[start, end)`` of a stream, at most ``capacity`` of them, in one numpy array."""
 
@@ -79,7 +63,6 @@ class FrameRing:
         "end",
         "scratch",
         "size",
-        "slots",
         "stamps",
         "start",
         "vbuf",
@@ -100,8 +83,6 @@ class FrameRing:
         self._faulted = bytearray(n_chunks)
         self._chunks_left = n_chunks
         self._touch_at = 0  # the next commit at or past this sequence number prefaults
-        # 1-element views decoders write into without allocating, made once per slot
-        self.slots = _SlotViews(self.buf)
         # the same memory as opaque records: copying void records is one memcpy, while numpy
         # copies structured records field by field (measured 1.9 us vs 8.9 us for two records)
         self.void = np.dtype((np.void, self.buf.dtype.itemsize))
