@@ -551,9 +551,8 @@ class Receiver:
 
     # -- once per batch -----------------------------------------------------------------------
     def _flush(self, stream: Stream) -> None:
-        start = max(stream.batch_start, stream.ring.start)
-        new = stream.ring.end - stream.batch_start
-        if not stream.flush():
+        new, start = stream.flush()
+        if not new:
             return
         self.frames += new
         if self._callbacks:

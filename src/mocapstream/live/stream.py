@@ -127,15 +127,18 @@ class Stream:
                 self.lost_known += (lost != LOST_UNKNOWN).sum(axis=0)
         self.lost_mark = end
 
-    def flush(self) -> bool:
-        """End of a receive batch: per-segment Lost tallies. True if frames arrived since last."""
+    def flush(self) -> tuple[int, int]:
+        """End of a receive batch: per-segment Lost tallies. Returns how many frames arrived
+        since the last flush and the sequence number of the first of them still held."""
         end = self.ring.end
-        if end == self.batch_start:
-            return False
+        new = end - self.batch_start
+        if not new:
+            return 0, end
+        start = max(self.batch_start, self.ring.start)
         if end - self.lost_mark >= self.flush_every:  # tally Lost in large, cheap chunks
             self.count_lost()
         self.batch_start = end
-        return True
+        return new, start
 
     def lost_rates(self) -> list[float | None] | None:
         known = self.lost_known
