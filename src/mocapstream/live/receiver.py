@@ -464,7 +464,7 @@ class Receiver:
                       ) -> None:
         """A run of staged frames of one avatar; ``last`` the run's last datagram (its name)."""
         name = last[14:46]
-        stream = self._stream_for(avatar, "", len(records))
+        stream = self._streams.get(avatar) or self._stream_for(avatar, "", len(records))
         if stream is None:
             return
         if name != stream.name_raw:  # the wire's name changed (or the stream is new)

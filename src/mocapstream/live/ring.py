@@ -142,27 +142,13 @@ class FrameRing:
             return self.start - 1
         return -1
 
-    def advance(self, m: int) -> tuple[int, int]:
-        """Commit ``m`` frames written (by the caller) into the next ``m`` slots at once.
-
-        Returns the range of sequence numbers evicted ``(first, stop)``; their slots are still
-        intact until the caller writes the new frames, so spill them first. ``m`` must not
-        exceed ``scratch``.
-        """
-        old_start = self.start
-        self.end += m
-        if self.end >= self._touch_at:
-            self.prefault()
-        self.start = max(self.start, self.end - self.capacity)
-        return old_start, self.start
-
     def write(self, records: np.ndarray) -> tuple[int, int]:
         """Copy ``records`` (at most ``scratch`` of them, this ring's dtype or ``void``) into the
         slots after ``end`` and commit them: the only way a stream writes its ring.
 
-        Returns the range of sequence numbers evicted ``(first, stop)``, as ``advance``: the
-        new frames went into the scratch slots, so the evicted slots are intact until the next
-        write and a caller can spill them first.
+        Returns the range of sequence numbers evicted ``(first, stop)``: the new frames went
+        into the scratch slots, so the evicted slots are intact until the next write and a
+        caller can spill them first.
         """
         m = len(records)
         if m > self.scratch:
@@ -178,7 +164,13 @@ class FrameRing:
             cut = size - i
             self.vbuf[i:] = records[:cut]
             self.vbuf[: m - cut] = records[cut:]
-        return self.advance(m)
+        old_start = self.start
+        end = self.end = self.end + m
+        if end >= self._touch_at:
+            self.prefault()
+        if end - old_start > self.capacity:
+            self.start = end - self.capacity
+        return old_start, self.start
 
     def push(self, record: np.ndarray | np.void) -> int:
         """Copy one record in (spills, foreign decoders); a void record is copied as bytes."""
