@@ -135,3 +135,22 @@ async def test_udp_transport_owns_the_loop_and_hands_stamped_datagrams_over() ->
     stats = transport.stats()
     assert (stats["datagrams"], stats["bytes"]) == (3, 11)
     assert stats["batches"] == intake.batches >= 1
+
+
+@pytest.mark.parametrize("capacity", [4096, 20])  # 20: batches of 10, reserved slots may wrap
+async def test_large_one_performer_batches_decode_in_place_and_refuse_bad_frames(capacity):
+    sent = make_frames(100)
+    sent["sensor_acce"][37, 3, 0] = np.inf
+    datagrams = [calc.encode(f, allow_nonfinite=True) for f in sent]
+    rx = Receiver(udp=LOCAL, capacity=capacity, preallocate=(0,))
+    rx.stream(0)
+    sub = rx.subscribe("block", avatar=0, spill=200)
+    _feed(rx, datagrams, per_batch=64)
+    got = sub.read_nowait(200)
+    keep = [i for i in range(100) if i != 37]
+    assert_frames_equal(got, sent[keep])
+    assert got["recv_mono_ns"].tolist() == [1000 + i for i in keep]
+    stats = rx.stats()
+    assert stats["receiver"]["malformed"] == {"non-finite": 1}
+    assert stats["streams"][0]["gaps"] == 1
+    await rx.close()

@@ -50,6 +50,9 @@ _FULL_BYTES = calc_batch.FRAME_BYTES
 _FULL_PAYLOAD = calc_batch.PAYLOAD_BYTES
 _START, _END = calc_batch.START, calc_batch.END
 _FULL_MASK = 0xFF
+#: Batches of at least this many frames of one known performer decode in place (below, the
+#: views of the reserved slots cost more than the copy they save)
+_IN_PLACE = 8
 #: FRAME_DTYPE's first fields: frame i8 @0, recv_mono_ns i8 @8, recv_wall_ns i8 @16, avatar u4 @24
 _FIXED = struct.Struct("<qqqI")
 assert [FRAME_DTYPE.fields[n][1] for n in ("frame", "recv_mono_ns", "recv_wall_ns", "avatar")] == [
@@ -430,15 +433,19 @@ class Receiver:
     def _decode_staged(self) -> None:
         """The Calc decode: every staged frame at once (``calc_batch.decode_rows``, also for a
         batch of one), into the scratch records, then runs of one avatar into their streams in
-        arrival order. A frame that fails the vectorised checks goes through the codec, which
+        arrival order (a large batch of one known performer: into its reserved ring slots, see
+        ``_in_place``). A frame that fails the vectorised checks goes through the codec, which
         says exactly why (``_decode_other``)."""
         batch = self._batch
         k = batch.k
         try:
             payload, floats, lost, out = self._views[k]
-            bad = decode_rows(payload, floats, lost, allow_nonfinite=self._allow_nonfinite)
             avatars, numbers, mono, wall = batch.avatars, batch.frames, batch.mono, batch.wall
-            pack, raw, item = _FIXED.pack_into, self._scratch_bytes, self._itemsize
+            pack, item = _FIXED.pack_into, self._itemsize
+            if k >= _IN_PLACE and self._in_place(k):  # one known performer, a large batch
+                return
+            bad = decode_rows(payload, floats, lost, allow_nonfinite=self._allow_nonfinite)
+            raw = self._scratch_bytes
             for j in range(k):  # frame, recv_mono_ns, recv_wall_ns, avatar: one C call each
                 pack(raw, j * item, numbers[j], mono[j], wall[j], avatars[j])
             rows = batch.rows
@@ -459,6 +466,39 @@ class Receiver:
                 j = e
         finally:
             batch.clear()
+
+    def _in_place(self, k: int) -> bool:
+        """A batch of one known performer decodes straight into its stream's reserved scratch
+        slots (no copy of 4808-byte records through the scratch records: at flood rates that
+        copy cost about a tenth of the throughput). False, with nothing committed, when the
+        batch has several performers, a new one, slots that wrap, or a frame the vectorised
+        checks refuse (then the general path decodes it again and lets the codec say why)."""
+        batch = self._batch
+        avatars = batch.avatars
+        first = avatars[0]
+        stream = self._streams.get(first)
+        if stream is None or avatars.count(first) != k:
+            return False
+        slots = stream.reserve(k)
+        if slots is None:
+            return False
+        words = slots.view(np.uint32).reshape(k, -1)
+        f0 = calc_batch.FLOAT0
+        bad = decode_rows(
+            self._views[k][0],
+            words[:, f0 : f0 + calc_batch.N_FLOAT],
+            slots.view(FRAME_DTYPE)["lost"],
+            allow_nonfinite=self._allow_nonfinite,
+        )
+        if bad is not None:
+            return False
+        raw = memoryview(slots.view(np.uint8))
+        pack, item = _FIXED.pack_into, self._itemsize
+        numbers, mono, wall = batch.frames, batch.mono, batch.wall
+        for j in range(k):
+            pack(raw, j * item, numbers[j], mono[j], wall[j], first)
+        self._deliver_calc(first, slots, numbers, batch.rows[k - 1])
+        return True
 
     def _deliver_calc(self, avatar: int, records: np.ndarray, numbers: list[int], last: Any
                       ) -> None:

@@ -57,6 +57,7 @@ class FrameRing:
         "_chunks_left",
         "_faulted",
         "_map",
+        "_reserved",
         "_touch_at",
         "buf",
         "capacity",
@@ -92,6 +93,7 @@ class FrameRing:
         self.stamps = self.buf["recv_mono_ns"] if "recv_mono_ns" in names else None
         self.start = 0  # oldest sequence number held
         self.end = 0  # next sequence number to be committed
+        self._reserved: np.ndarray | None = None  # scratch slots lent to a decoder
 
     def __len__(self) -> int:
         return self.end - self.start
@@ -142,6 +144,17 @@ class FrameRing:
             return self.start - 1
         return -1
 
+    def reserve(self, m: int) -> np.ndarray | None:
+        """The next ``m`` scratch slots as one contiguous array of opaque records, for a decoder
+        to fill in place; passing this array to ``write`` then commits it without a copy. None
+        when the slots wrap around the end of the array (decode elsewhere; ``write`` copies).
+        A reservation not written is simply dropped: the slots are scratch."""
+        i = self.end % self.size
+        if m > self.scratch or i + m > self.size:
+            return None
+        view = self._reserved = self.vbuf[i : i + m]
+        return view
+
     def write(self, records: np.ndarray) -> tuple[int, int]:
         """Copy ``records`` (at most ``scratch`` of them, this ring's dtype or ``void``) into the
         slots after ``end`` and commit them: the only way a stream writes its ring.
@@ -151,19 +164,22 @@ class FrameRing:
         caller can spill them first.
         """
         m = len(records)
-        if m > self.scratch:
-            raise ValueError(f"{m} records but only {self.scratch} scratch slots")
-        if records.dtype.names is not None:  # structured: copied as opaque records (memcpy)
-            records = records.view(self.void)
-        size = self.size
-        i = self.end % size
-        j = i + m
-        if j <= size:
-            self.vbuf[i:j] = records
-        else:  # the run wraps around the end of the array
-            cut = size - i
-            self.vbuf[i:] = records[:cut]
-            self.vbuf[: m - cut] = records[cut:]
+        if records is self._reserved:  # decoded in place into the reserved scratch slots
+            self._reserved = None
+        else:
+            if m > self.scratch:
+                raise ValueError(f"{m} records but only {self.scratch} scratch slots")
+            if records.dtype.names is not None:  # structured: copied as opaque records
+                records = records.view(self.void)
+            size = self.size
+            i = self.end % size
+            j = i + m
+            if j <= size:
+                self.vbuf[i:j] = records
+            else:  # the run wraps around the end of the array
+                cut = size - i
+                self.vbuf[i:] = records[:cut]
+                self.vbuf[: m - cut] = records[cut:]
         old_start = self.start
         end = self.end = self.end + m
         if end >= self._touch_at:

@@ -74,16 +74,22 @@ class Stream:
             log.info("avatar %d is now named %r (was %r)", self.avatar, name, self.name)
         self.name = name
 
+    def reserve(self, m: int) -> np.ndarray | None:
+        """Scratch slots for ``m`` frames to be decoded in place and then passed to ``append``
+        (no copy); None when they are not contiguous (see ``FrameRing.reserve``)."""
+        return self.ring.reserve(m)
+
     def append(self, records: np.ndarray, numbers: list[int] | None = None) -> bool:
         """The one way frames enter a stream: a decoded batch of this avatar's frames.
 
-        ``records`` are this stream's dtype (receive stamps set), in arrival order; ``numbers``
-        their frame numbers as a list when the caller has them already (else read from the
-        records). A negative number (a wire without frame indices) becomes the frame's position
-        in the stream. Writes the ring (spilling what ``block`` readers still need from frames
-        that leave it) and accounts the frame numbers. Returns True when so many frames wait
-        for ``flush`` that the receiver should flush now, before a burst overwrites frames the
-        flush has not accounted.
+        ``records`` are this stream's dtype or its opaque records (receive stamps set; the
+        array ``reserve`` lent, decoded in place, is committed without a copy), in arrival
+        order; ``numbers`` their frame numbers as a list when the caller has them already
+        (else read from the records). A negative number (a wire without frame indices)
+        becomes the frame's position in the stream. Writes the ring (spilling what ``block``
+        readers still need from frames that leave it) and accounts the frame numbers. Returns
+        True when so many frames wait for ``flush`` that the receiver should flush now, before
+        a burst overwrites frames the flush has not accounted.
         """
         ring = self.ring
         m = len(records)
