@@ -378,7 +378,16 @@ class Receiver:
                         and h[5] == 1
                         and h[6] == _FULL_MASK
                     ):
-                        if batch.add(data, h[3], h[4], recv_mono_ns, recv_wall_ns):
+                        k = batch.k
+                        if data is not batch.rows[k]:  # TCP: copy the frame into its row
+                            batch.add(data, h[3], h[4], recv_mono_ns, recv_wall_ns)
+                        else:  # received into its row: stage it (CalcBatch.add, inlined)
+                            batch.avatars.append(h[3])
+                            batch.frames.append(h[4])
+                            batch.mono.append(recv_mono_ns)
+                            batch.wall.append(recv_wall_ns)
+                            batch.k = k + 1
+                        if batch.k == batch.max_frames:
                             self._decode_staged()
                         return batch.k
                 if batch.k:
