@@ -1,16 +1,16 @@
-"""Batched decoding of full-body Calc PNS frames: the receiver's hot path.
+"""Batched decoding of full-body Calc PNS frames: the receiver's one Calc decode.
 
-Why: ``calc.decode_into`` validates and gathers one frame per call, about 5-10 us of numpy call
-overhead per frame, which alone caps a receiver near 100k frames/s. Almost every live frame is
-the same shape (PNS, all 8 fields, 59 segments, 5,256 bytes), so the receiver checks the header
-with one ``struct.unpack_from``, copies the datagram into a staging block, and decodes the whole
-receive batch with one gather, one finiteness test and one Lost test for all staged frames.
+Why: decoding one frame per call costs about 5-10 us of numpy call overhead per frame, which
+alone caps a receiver near 100k frames/s. Almost every live frame is the same shape (PNS, all 8
+fields, 59 segments, 5,256 bytes), so the receiver checks the header with one
+``struct.unpack_from``, leaves the datagram in a staging row, and decodes the whole receive
+batch (one frame or 64) with one gather, one finiteness test and one Lost test.
 
 Anything else (other masks, PNL, partial bodies, several frames per datagram) and every frame that
-fails a vectorised check goes through ``calc.decode_into`` / ``calc.decode``, so errors keep the
-codec's exact kinds and messages. The word map is built from the codec's public
-``block_layout`` and ``FRAME_DTYPE``'s offsets; tests compare this path with ``calc.decode``.
-Sans-IO: bytes in, records out.
+fails a vectorised check goes through ``calc.decode``, so errors keep the codec's exact kinds
+and messages. The word map is built from the codec's public ``block_layout`` and
+``FRAME_DTYPE``'s offsets; tests compare this path with ``calc.decode``. Sans-IO: bytes in,
+records out.
 """
 
 from __future__ import annotations
@@ -131,6 +131,9 @@ class CalcBatch:
 
 
 _ZEROS = np.zeros(N_FLOAT, dtype=np.float32)
+_MAX = np.maximum.reduce
+_ALL = np.logical_and.reduce
+_ISFINITE = np.isfinite
 
 
 def decode_rows(
@@ -147,10 +150,12 @@ def decode_rows(
     failed (a non-finite float, a Lost word that is neither 0/1 nor 0.0/1.0): the slots then hold
     garbage for those rows and the caller redoes the good rows.
     """
+    if not len(payload):
+        return None
     payload.take(SRC, axis=1, out=float_words, mode="clip")
     words = payload[:, LOST_COL::BLOCK_WORDS]
     bad = None
-    if words.max(initial=0) <= 1:
+    if _MAX(words, axis=None) <= 1:  # the ufunc itself: ndarray.max is a Python wrapper
         lost[...] = words
     else:
         ok = (words <= 1) | (words == LOST_ONE_F32) | (words == LOST_NEG_ZERO_F32)
@@ -161,7 +166,7 @@ def decode_rows(
         values = float_words.view(np.float32)
         if len(values) < 8:  # small batches: cheaper than entering np.errstate
             nonfinite = None
-            if not np.isfinite(values).all():
+            if not _ALL(_ISFINITE(values), axis=None):
                 nonfinite = ~np.isfinite(values).all(axis=1)
         else:
             # one pass, no temporaries: a NaN or inf anywhere in a row makes its dot product NaN

@@ -3,15 +3,14 @@
 Sequence numbers count every frame a stream ever committed (0, 1, 2, ...), independent of the
 sender's frame numbers, so a reader's cursor is one integer and "how far behind" is a subtraction.
 The ring holds the last ``capacity`` committed frames plus ``scratch`` free slots (at least one):
-the decoder writes the next frames there before they are committed, so a packet that fails to
-decode half way never corrupts a frame a reader may still fetch, and a batch of up to ``scratch``
-frames can be decoded straight into place.
+``write`` copies the next frames there before they are committed, so the frames they evict are
+still intact to be spilled, and a batch of up to ``scratch`` frames is one copy.
 
 Memory: a 4096-frame ring of records is about 20 MB. Creating a stream happens on the event
 loop (a performer appears), so the ring costs nothing up front: the buffer is an anonymous
 mapping without transparent huge pages, its pages are faulted in ``PREFAULT_AHEAD`` slots
 ahead of the write position as frames are committed (one 256 KiB chunk, about 0.1 ms, per 54
-frames), and the 1-element slot views decoders write into are made on first use. Measured on
+frames). Measured on
 the 2-core VM: touching the whole ring at creation took 8-10 ms with 4 KiB pages and 23-50 ms
 when numpy's huge-page advice made the kernel compact memory on each fault, so ten avatars
 appearing at once stalled the loop for 250-600 ms and overflowed the UDP socket buffer.
@@ -51,21 +50,6 @@ def _anonymous_zeros(count: int, dtype: np.dtype) -> tuple[np.ndarray, mmap.mmap
     return np.frombuffer(mm, dtype=dtype, count=count), mm
 
 
-class _SlotViews(dict):
-    """``slots[i]``: the 1-element view of slot ``i``, made on first use (building all 4,000+
-    views when a stream appears took ~0.7 ms on the loop)."""
-
-    __slots__ = ("buf",)
-
-    def __init__(self, buf: np.ndarray) -> None:
-        super().__init__()
-        self.buf = buf
-
-    def __missing__(self, i: int) -> np.ndarray:
-        view = self[i] = self.buf[i : i + 1]
-        return view
-
-
 class FrameRing:
     """Frames ``[start, end)`` of a stream, at most ``capacity`` of them, in one numpy array."""
 
@@ -73,13 +57,14 @@ class FrameRing:
         "_chunks_left",
         "_faulted",
         "_map",
+        "_reserved",
         "_touch_at",
         "buf",
         "capacity",
         "end",
         "scratch",
         "size",
-        "slots",
+        "stamps",
         "start",
         "vbuf",
         "void",
@@ -99,14 +84,16 @@ class FrameRing:
         self._faulted = bytearray(n_chunks)
         self._chunks_left = n_chunks
         self._touch_at = 0  # the next commit at or past this sequence number prefaults
-        # 1-element views decoders write into without allocating, made once per slot
-        self.slots = _SlotViews(self.buf)
         # the same memory as opaque records: copying void records is one memcpy, while numpy
         # copies structured records field by field (measured 1.9 us vs 8.9 us for two records)
         self.void = np.dtype((np.void, self.buf.dtype.itemsize))
         self.vbuf = self.buf.view(self.void)
+        #: receive stamps (``recv_mono_ns``) of every slot, read-only for readers
+        names = self.buf.dtype.names or ()
+        self.stamps = self.buf["recv_mono_ns"] if "recv_mono_ns" in names else None
         self.start = 0  # oldest sequence number held
         self.end = 0  # next sequence number to be committed
+        self._reserved: np.ndarray | None = None  # scratch slots lent to a decoder
 
     def __len__(self) -> int:
         return self.end - self.start
@@ -157,18 +144,48 @@ class FrameRing:
             return self.start - 1
         return -1
 
-    def advance(self, m: int) -> tuple[int, int]:
-        """Commit ``m`` frames written (by the caller) into the next ``m`` slots at once.
+    def reserve(self, m: int) -> np.ndarray | None:
+        """The next ``m`` scratch slots as one contiguous array of opaque records, for a decoder
+        to fill in place; passing this array to ``write`` then commits it without a copy. None
+        when the slots wrap around the end of the array (decode elsewhere; ``write`` copies).
+        A reservation not written is simply dropped: the slots are scratch."""
+        i = self.end % self.size
+        if m > self.scratch or i + m > self.size:
+            return None
+        view = self._reserved = self.vbuf[i : i + m]
+        return view
 
-        Returns the range of sequence numbers evicted ``(first, stop)``; their slots are still
-        intact until the caller writes the new frames, so spill them first. ``m`` must not
-        exceed ``scratch``.
+    def write(self, records: np.ndarray) -> tuple[int, int]:
+        """Copy ``records`` (at most ``scratch`` of them, this ring's dtype or ``void``) into the
+        slots after ``end`` and commit them: the only way a stream writes its ring.
+
+        Returns the range of sequence numbers evicted ``(first, stop)``: the new frames went
+        into the scratch slots, so the evicted slots are intact until the next write and a
+        caller can spill them first.
         """
+        m = len(records)
+        if records is self._reserved:  # decoded in place into the reserved scratch slots
+            self._reserved = None
+        else:
+            if m > self.scratch:
+                raise ValueError(f"{m} records but only {self.scratch} scratch slots")
+            if records.dtype.names is not None:  # structured: copied as opaque records
+                records = records.view(self.void)
+            size = self.size
+            i = self.end % size
+            j = i + m
+            if j <= size:
+                self.vbuf[i:j] = records
+            else:  # the run wraps around the end of the array
+                cut = size - i
+                self.vbuf[i:] = records[:cut]
+                self.vbuf[: m - cut] = records[cut:]
         old_start = self.start
-        self.end += m
-        if self.end >= self._touch_at:
+        end = self.end = self.end + m
+        if end >= self._touch_at:
             self.prefault()
-        self.start = max(self.start, self.end - self.capacity)
+        if end - old_start > self.capacity:
+            self.start = end - self.capacity
         return old_start, self.start
 
     def push(self, record: np.ndarray | np.void) -> int:

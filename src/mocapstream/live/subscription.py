@@ -32,6 +32,10 @@ if TYPE_CHECKING:
 POLICIES = ("latest", "ring", "block")
 
 
+def _first(item: tuple) -> Any:
+    return item[0]
+
+
 class SubscriberOverrun(MocapstreamError):
     """A ``block`` subscriber fell further behind than ring plus spill and lost frames."""
 
@@ -264,12 +268,28 @@ class Subscription:
             return self._empty
         if len(segments) == 1:  # one range of one stream (nearly every read at live rates)
             ring, start, stop, stream = segments[0]
+            if total == 1:  # one frame: a copy of its opaque record (one memcpy), viewed back
+                i = start % ring.size
+                out = ring.vbuf[i : i + 1].copy().view(self._dtype)
+                stream.latency.add_one(time.monotonic_ns() - out["recv_mono_ns"].item(0))
+                return out
             out = np.empty(total, dtype=self._dtype)
             ring.copy_into(start, stop, out)
-            if total == 1:
-                stream.latency.add_one(time.monotonic_ns() - int(out["recv_mono_ns"][0]))
-            else:
-                stream.latency.add(time.monotonic_ns() - out["recv_mono_ns"])
+            stream.latency.add(time.monotonic_ns() - out["recv_mono_ns"])
+            return out
+        if total == len(segments):  # one frame from each of several streams (performers at
+            # live rates): order by receive stamp in Python, copy each opaque record once
+            order = sorted(
+                ((ring.stamps.item(start % ring.size), ring, start % ring.size, stream)
+                 for ring, start, _, stream in segments),
+                key=_first,
+            )
+            out = np.empty(total, dtype=self._dtype)
+            vout = out.view(segments[0][0].void)
+            now = time.monotonic_ns()
+            for pos, (stamp, ring, i, stream) in enumerate(order):
+                vout[pos : pos + 1] = ring.vbuf[i : i + 1]
+                stream.latency.add_one(now - stamp)
             return out
         out = np.empty(total, dtype=self._dtype)
         vout = out.view(segments[0][0].void)  # one view for all the ranges
