@@ -25,10 +25,11 @@ from ..codecs import calc_batch
 from ..codecs.calc import unknown_mask_bits
 from ..codecs.calc_batch import CalcBatch, decode_rows
 from ..codecs.errors import DecodeError
+from ..codecs.registry import skeleton_for
 from ..errors import MocapstreamError
 from ..framenumbers import REORDER_WINDOW, RESTART_JUMP
 from ..record import FRAME_DTYPE
-from ..skeleton import Skeleton, for_format
+from ..skeleton import Skeleton
 from .stats import MalformedCounter, NoteCounter
 from .stream import Stream
 from .subscription import Subscription
@@ -116,11 +117,11 @@ class Receiver:
     asked for SO_RCVBUF (granted size in stats); ``sources`` accept UDP datagrams only from these
     hosts; ``multicast_interface`` for joining a group; ``allow_nonfinite`` keeps frames with
     NaN / inf (default: dropped and counted as malformed ``non-finite``); ``skeleton`` the
-    sender's segment order, None (default) for the format's own (``skeleton.for_format``: legacy
-    for Axis Neuron's bvh-legacy, bvh-string and calc-legacy); ``idle_timeout``,
-    ``backoff_initial``, ``backoff_max``, ``on_state`` for TCP; ``reorder_window`` and
-    ``restart_jump`` for frame-number accounting (see ``stats.FrameNumbers``); ``preallocate``
-    avatar indices whose streams exist from the start (default: avatar 0); other avatars get
+    sender's segment order, None (default) for the format's own
+    (``codecs.registry.skeleton_for``: legacy for Axis Neuron's bvh-legacy, bvh-string and
+    calc-legacy); ``idle_timeout``, ``backoff_initial``, ``backoff_max``, ``on_state`` for TCP;
+    ``reorder_window`` and ``restart_jump`` for frame-number accounting (see
+    ``framenumbers.FrameNumbers``); ``preallocate`` avatar indices whose streams exist from the start (default: avatar 0); other avatars get
     theirs on their first frame, while fewer than ``max_avatars`` streams exist (default
     ``DEFAULT_MAX_AVATARS`` = 16, the preallocated and asked-for ones included): frames of
     further avatars are counted as malformed ``avatar-limit`` and nothing is allocated for them.
@@ -161,12 +162,12 @@ class Receiver:
         if max_avatars < 1:
             raise ValueError(f"max_avatars must be at least 1, got {max_avatars}")
         self.max_avatars = int(max_avatars)
-        self.skeleton = for_format(format, skeleton)  # None: the format's own (legacy for
+        self.skeleton = skeleton_for(format, skeleton)  # None: the format's own (legacy for
         # Axis Neuron's bvh-legacy, bvh-string, calc-legacy; Axis Studio otherwise)
         self._fmt = _Format(format, self.skeleton, rotation_order, allow_nonfinite)
         self.format = format
         self.dtype: np.dtype = self._fmt.dtype
-        self._poses = self.dtype != FRAME_DTYPE  # a BVH format: poses, not records
+        self._poses = self._fmt.codec.poses  # a BVH format: poses, not records
         self.capacity = int(capacity)
         self.spill = int(capacity if spill is None else spill)
         self._stream_opts = {"reorder_window": reorder_window, "restart_jump": restart_jump}
