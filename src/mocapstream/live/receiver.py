@@ -113,21 +113,21 @@ class Receiver:
     Studio's broadcast uses in Noitom's demos).
 
     Options: ``capacity`` frames per avatar ring (default 4096, 17 s at 240 Hz); ``spill`` frames
-    each ``block`` subscriber may keep beyond the ring (default = capacity); ``rcvbuf`` bytes
-    asked for SO_RCVBUF (granted size in stats); ``sources`` accept UDP datagrams only from these
-    hosts; ``multicast_interface`` for joining a group; ``allow_nonfinite`` keeps frames with
-    NaN / inf (default: dropped and counted as malformed ``non-finite``); ``skeleton`` the
-    sender's segment order, None (default) for the format's own
-    (``codecs.registry.skeleton_for``: legacy for Axis Neuron's bvh-legacy, bvh-string and
-    calc-legacy); ``idle_timeout``, ``backoff_initial``, ``backoff_max``, ``on_state`` for TCP;
-    ``reorder_window`` and ``restart_jump`` for frame-number accounting (see
-    ``framenumbers.FrameNumbers``); ``preallocate`` avatar indices whose streams exist from the start (default: avatar 0); other avatars get
-    theirs on their first frame, while fewer than ``max_avatars`` streams exist (default
-    ``DEFAULT_MAX_AVATARS`` = 16, the preallocated and asked-for ones included): frames of
-    further avatars are counted as malformed ``avatar-limit`` and nothing is allocated for them.
-    A new stream costs about 0.4 ms on the loop: its ring's pages are faulted in a little ahead
-    of the writes as it fills (see ``ring``), not all at once. ``close()`` closes the readers
-    and drops every reference back to the receiver, so its rings are freed once it is dropped.
+    each ``block`` subscriber may keep beyond the ring (default = capacity); ``rcvbuf`` bytes asked
+    for SO_RCVBUF (granted size in stats); ``sources`` accept UDP datagrams only from these hosts;
+    ``multicast_interface`` for joining a group; ``allow_nonfinite`` keeps frames with NaN / inf
+    (default: dropped and counted as malformed ``non-finite``); ``skeleton`` the sender's segment
+    order, None (default) for the format's own (``codecs.registry.skeleton_for``: legacy for Axis
+    Neuron's bvh-legacy, bvh-string and calc-legacy); ``idle_timeout``, ``backoff_initial``,
+    ``backoff_max``, ``on_state`` for TCP; ``reorder_window`` and ``restart_jump`` for frame-number
+    accounting (see ``framenumbers.FrameNumbers``); ``preallocate`` avatar indices whose streams
+    exist from the start (default: avatar 0); other avatars get theirs on their first frame, while
+    fewer than ``max_avatars`` streams exist (default ``DEFAULT_MAX_AVATARS`` = 16, the preallocated
+    and asked-for ones included): frames of further avatars are counted as malformed
+    ``avatar-limit`` and nothing is allocated for them. A new stream costs about 0.4 ms on the loop:
+    its ring's pages are faulted in a little ahead of the writes as it fills (see ``ring``), not all
+    at once. ``close()`` closes the readers and drops every reference back to the receiver, so its
+    rings are freed once it is dropped.
     """
 
     def __init__(
