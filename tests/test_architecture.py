@@ -11,12 +11,12 @@ import ast
 import re
 from pathlib import Path
 
-import mocapstream
 from mocapstream.codecs import FORMATS
 
 from .conftest import REPO
 
-SRC = Path(mocapstream.__file__).parent
+#: The source tree, not the installed package (an install adds the fixtures as package data).
+SRC = REPO / "src" / "mocapstream"
 
 #: Layer of each top-level module or package of mocapstream; a module may import its own
 #: package and lower layers only. live, capture and zmq are siblings: none imports another.

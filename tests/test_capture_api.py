@@ -19,6 +19,7 @@ from mocapstream.record import FRAME_DTYPE
 from mocapstream.skeleton import AXIS_STUDIO, LEGACY
 from mocapstream.synth import generate
 
+from .conftest import REPO
 from .test_bvh_file import write_bvh, zxy_with_positions
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "walk-60hz.csv.gz"
@@ -218,7 +219,7 @@ _EXTENSION_TEST = re.compile(
 
 
 def test_nothing_outside_the_kinds_table_tests_a_file_extension() -> None:
-    root = Path(mocapstream.__file__).parent
+    root = REPO / "src" / "mocapstream"  # the source tree (an install adds fixtures/)
     offenders = []
     for path in sorted(root.rglob("*.py")):
         if path.relative_to(root).as_posix() == "capture/kinds.py":
