@@ -67,6 +67,9 @@ SRC, LOST_COL = _word_map()
 N_FLOAT = len(SRC)
 
 
+_DEVICE_PNS, _FULL_MASK = calc.DEVICE_PNS, calc.PNS_FULL_MASK
+
+
 def is_full_pns(h: tuple, n: int) -> bool:
     """``h`` = ``PEEK.unpack_from(buf)``: a full-body PNS frame of exactly ``n`` bytes."""
     return (
@@ -75,17 +78,21 @@ def is_full_pns(h: tuple, n: int) -> bool:
         and h[7] == END
         and h[2] == PAYLOAD_BYTES
         and h[1] >= 2
-        and h[5] == calc.DEVICE_PNS
-        and h[6] == calc.PNS_FULL_MASK
+        and h[5] == _DEVICE_PNS
+        and h[6] == _FULL_MASK
     )
 
 
 class CalcBatch:
-    """Staged full PNS frames of one receive batch, decoded together by ``decode()``."""
+    """Staged full PNS frames of one receive batch, decoded together by ``decode_rows``.
 
-    def __init__(self, max_frames: int = 256, *, allow_nonfinite: bool = False) -> None:
+    A transport receives each datagram straight into ``rows[k]``; ``stage`` then tests its
+    header and keeps it (the one full-PNS test on the hot path), ``add`` copies a frame that
+    was read elsewhere (TCP).
+    """
+
+    def __init__(self, max_frames: int = 256) -> None:
         self.max_frames = max(1, int(max_frames))
-        self.allow_nonfinite = allow_nonfinite
         # One row per staged datagram, wide enough for any datagram, so the transport can
         # receive straight into the next row (no copy); only a frame's first 5 KiB are touched.
         self.stage = np.zeros((self.max_frames, ROW_BYTES), dtype=np.uint8)
@@ -94,13 +101,32 @@ class CalcBatch:
         self.rows = [self.stage_mv[j * ROW_BYTES : (j + 1) * ROW_BYTES] for j in
                      range(self.max_frames)]
         self.words = self.stage.view(np.uint32)  # (max, ROW_BYTES // 4)
-        self.floats = np.empty((self.max_frames, N_FLOAT), dtype=np.uint32)
-        self.lost = np.empty((self.max_frames, N_SEGMENTS), dtype=np.uint8)
         self.k = 0
         self.avatars: list[int] = []
         self.frames: list[int] = []
         self.mono: list[int] = []
         self.wall: list[int] = []
+
+    def stage_received(self, h: tuple, recv_mono_ns: int, recv_wall_ns: int) -> bool:
+        """The datagram just received into ``rows[k]``, whose header ``h`` is
+        ``PEEK.unpack_from`` of it and whose length is ``FRAME_BYTES``: staged (True) when it
+        is a full-body PNS frame, else False (nothing changes). ``is_full_pns`` in one call
+        with the staging: this runs once per datagram."""
+        if (
+            h[0] == START
+            and h[7] == END
+            and h[2] == PAYLOAD_BYTES
+            and h[1] >= 2
+            and h[5] == _DEVICE_PNS
+            and h[6] == _FULL_MASK
+        ):
+            self.avatars.append(h[3])
+            self.frames.append(h[4])
+            self.mono.append(recv_mono_ns)
+            self.wall.append(recv_wall_ns)
+            self.k += 1
+            return True
+        return False
 
     def add(self, buf, avatar: int, frame: int, recv_mono_ns: int, recv_wall_ns: int) -> bool:
         """Stage one frame (``buf[:FRAME_BYTES]``, copied unless ``buf`` is the next row);

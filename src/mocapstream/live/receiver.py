@@ -23,7 +23,7 @@ import numpy as np
 
 from ..codecs import calc_batch
 from ..codecs.calc import unknown_mask_bits
-from ..codecs.calc_batch import CalcBatch, decode_rows
+from ..codecs.calc_batch import CalcBatch, decode_rows, is_full_pns
 from ..codecs.errors import DecodeError
 from ..codecs.registry import skeleton_for
 from ..errors import MocapstreamError
@@ -48,9 +48,6 @@ _UNSET: Any = object()
 
 _PEEK = calc_batch.PEEK.unpack_from
 _FULL_BYTES = calc_batch.FRAME_BYTES
-_FULL_PAYLOAD = calc_batch.PAYLOAD_BYTES
-_START, _END = calc_batch.START, calc_batch.END
-_FULL_MASK = 0xFF
 #: Batches of at least this many frames of one known performer decode in place (below, the
 #: views of the reserved slots cost more than the copy they save)
 _IN_PLACE = 8
@@ -217,9 +214,7 @@ class Receiver:
         self._batch: CalcBatch | None = None
         if self._fmt.fast:
             # 64 staged frames (330 KiB) stay in cache; 256 measured 2-3x slower per frame
-            self._batch = CalcBatch(
-                min(64, max_batch, max(1, self.capacity // 2)), allow_nonfinite=allow_nonfinite
-            )
+            self._batch = CalcBatch(min(64, max_batch, max(1, self.capacity // 2)))
             self._rows = self._batch.rows
             # the batch decodes into these records, whose runs are copied into the rings
             self._scratch = np.zeros(self._batch.max_frames, FRAME_DTYPE)
@@ -354,24 +349,14 @@ class Receiver:
             if batch is not None:
                 if nbytes == _FULL_BYTES:
                     h = _PEEK(data, 0)
-                    # calc_batch.is_full_pns, inlined: this runs once per datagram
-                    if (
-                        h[0] == _START
-                        and h[7] == _END
-                        and h[2] == _FULL_PAYLOAD
-                        and h[1] >= 2
-                        and h[5] == 1
-                        and h[6] == _FULL_MASK
-                    ):
-                        k = batch.k
-                        if data is not batch.rows[k]:  # TCP: copy the frame into its row
-                            batch.add(data, h[3], h[4], recv_mono_ns, recv_wall_ns)
-                        else:  # received into its row: stage it (CalcBatch.add, inlined)
-                            batch.avatars.append(h[3])
-                            batch.frames.append(h[4])
-                            batch.mono.append(recv_mono_ns)
-                            batch.wall.append(recv_wall_ns)
-                            batch.k = k + 1
+                    if data is batch.rows[batch.k]:  # received into its staging row (UDP)
+                        staged = batch.stage_received(h, recv_mono_ns, recv_wall_ns)
+                    elif is_full_pns(h, nbytes):  # TCP: copied into its row
+                        batch.add(data, h[3], h[4], recv_mono_ns, recv_wall_ns)
+                        staged = True
+                    else:
+                        staged = False
+                    if staged:
                         if batch.k == batch.max_frames:
                             self._decode_staged()
                         return batch.k
