@@ -41,20 +41,30 @@ def _modules() -> list[tuple[Path, ast.Module]]:
     return [(p, ast.parse(p.read_text(encoding="utf-8"))) for p in sorted(SRC.rglob("*.py"))]
 
 
-def _imported(path: Path, node: ast.ImportFrom) -> str | None:
-    """The top-level mocapstream module or package an ``import from`` names, else None."""
+def _targets(path: Path, node: ast.AST) -> list[str]:
+    """The top-level mocapstream modules or packages an import statement (either form, every
+    name) or an ``importlib.import_module("mocapstream....")`` call reaches."""
     rel = path.relative_to(SRC)
+    if isinstance(node, ast.Import):
+        return [a.name.split(".")[1] for a in node.names
+                if a.name.startswith("mocapstream.")]
+    if isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "import_module":
+        return [c.split(".")[1] for c in _strings(node.args[0]) if c.startswith("mocapstream.")]
+    if not isinstance(node, ast.ImportFrom):
+        return []
     if node.level:
         package = list(rel.parent.parts)
         base = package[: len(package) - (node.level - 1)]
-        target = base + (node.module.split(".") if node.module else [])
-        if not target:  # ``from . import x`` at the top: x itself
-            target = [node.names[0].name]
     elif node.module and node.module.split(".")[0] == "mocapstream":
-        target = node.module.split(".")[1:] or [node.names[0].name]
+        base = []
+        node = ast.ImportFrom(module=".".join(node.module.split(".")[1:]) or None,
+                              names=node.names, level=1)
     else:
-        return None
-    return target[0]
+        return []
+    if node.module:
+        return [(base + node.module.split("."))[0]]
+    # ``from . import a, b``: in a subpackage the package itself, at the top each name
+    return [base[0]] if base else [a.name for a in node.names]
 
 
 def test_imports_point_down_the_layers() -> None:
@@ -66,16 +76,12 @@ def test_imports_point_down_the_layers() -> None:
         me = rel.parts[0] if len(rel.parts) > 1 else rel.stem
         assert me in LAYERS, f"{rel}: a new top-level module needs its layer in LAYERS"
         for node in ast.walk(tree):
-            if not isinstance(node, ast.ImportFrom):
-                continue
-            target = _imported(path, node)
-            if target is None or target == me or target in ("__version__", "fixtures"):
-                continue
-            if target not in LAYERS:  # a name of the package root (mocapstream.Receiver)
-                continue
-            ok = LAYERS[target] < LAYERS[me] or (rel.as_posix(), target) in ALLOWED_UP
-            if not ok:
-                wrong.append(f"{rel}:{node.lineno} imports {target}")
+            for target in _targets(path, node):
+                if target == me or target not in LAYERS:  # not ours, or a name of the root
+                    continue
+                ok = LAYERS[target] < LAYERS[me] or (rel.as_posix(), target) in ALLOWED_UP
+                if not ok:
+                    wrong.append(f"{rel}:{node.lineno} imports {target}")
     assert wrong == []
 
 
@@ -97,8 +103,14 @@ def test_only_the_codecs_compare_format_names() -> None:
         if rel.parts[0] == "codecs":
             continue
         for node in ast.walk(tree):
+            found: set[str] = set()
             if isinstance(node, ast.Compare):
                 found = {s for side in (node.left, *node.comparators) for s in _strings(side)}
+            elif isinstance(node, ast.Call) and getattr(node.func, "attr", "") in (
+                    "startswith", "endswith"):  # fmt.startswith("bvh"): a family of formats
+                found = {s for arg in node.args for s in _strings(arg)}
+                found = {n for n in names for f in found if f and n.startswith(f)}
+            if found:
                 found &= names
                 # capture kinds share one word with the formats: a kind named "bvh" is a file
                 if found and not (found == {"bvh"} and _compares_kind(node)):

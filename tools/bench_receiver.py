@@ -33,7 +33,7 @@ Run: ``python tools/bench_receiver.py`` (about a minute); ``--quick`` for a shor
 ``--appear 10`` instead measures ten performers appearing at once (stream creation on the loop).
 
 Every figure is printed as min / median over ``--repeat N`` runs, then the receiver's ratios
-to the bare ``recv_into`` loop of the same runs and the goals of issue 11 (lossless rate
+to the bare ``recv_into`` loop of the same runs and the receiver's goals (lossless rate
 >= 0.8x the bare loop, CPU per frame <= 2x, p99 < 300 us and CPU < 2 % of a core at 960
 frames/s), each said met or NOT met. A shared machine moves single figures by 2x: compare the
 rows of one run, and the baselines' own change between runs tells the noise.
@@ -534,7 +534,7 @@ def summarise(runs: list[dict]) -> dict:
 
 
 def goals(summary: dict, ours: str) -> list[tuple[str, float | None, str, bool]]:
-    """The issue's goals as same-run ratios against the bare loop (medians):
+    """The receiver's goals as same-run ratios against the bare loop (medians):
     (what, value, target, met)."""
     me, bare = summary.get(ours, {}), summary.get(BARE, {})
     out = []
@@ -707,7 +707,7 @@ def main(argv: list[str] | None = None) -> int:
             if a is not None and b:
                 parts.append(f"{label} {a / b:.2f}x")
         print(f"ratios {ours} / {BARE} (medians, same run): " + ", ".join(parts))
-        print("goals (issue 11, same-run ratios against the bare loop):")
+        print("goals (same-run ratios against the bare loop):")
         for what, value, target, met in goals(summary, ours):
             shown = "-" if value is None else f"{value:.3g}"
             print(f"  {what}: {shown} (goal {target}): {'met' if met else 'NOT met'}")

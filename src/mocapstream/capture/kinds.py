@@ -145,7 +145,8 @@ KINDS: dict[str, CaptureKind] = {
 
 
 def _expected(writable: bool) -> str:
-    exts = [e for k in KINDS.values() if k.writer is not None or not writable
+    order = sorted(KINDS.values(), key=lambda k: (k.holds != "records", k.name))  # csv, mcap, bvh
+    exts = [e for k in order if k.writer is not None or not writable
             for e in sorted(k.extensions, key=len)]
     return ", ".join(exts[:-1]) + " or " + exts[-1]
 

@@ -45,7 +45,7 @@ def open_capture(path: str | os.PathLike[str], *, kind: str | None = None,
     ``.bvh.gz``), by its name, else its content (``kind`` forces one).
 
     The reader has ``frames(batch_size=1024)`` (an iterator of FRAME_DTYPE arrays, a new pass
-    each call), ``poses(batch_size=...)`` for BVH (lists of ``Pose``, as a BVH stream sends
+    each call), ``poses(batch_size=...)`` for BVH (POSE_DTYPE arrays, as a BVH stream sends
     them), ``rate_hz`` / ``rate_origin``, ``avatars``, ``metadata`` (``format``, ``skeleton``,
     and what the file states), ``count()``, ``close()``; it is a context manager.
 

@@ -6,7 +6,7 @@ new pass from the start, in batches so that memory stays bounded whatever the fi
 
 - ``frames(batch_size)``: FRAME_DTYPE record arrays (a BVH file's by forward kinematics, the
   same as ``convert`` writes);
-- ``poses(batch_size)``: lists of ``Pose``, for the kinds that hold poses (BVH);
+- ``poses(batch_size)``: POSE_DTYPE arrays, for the kinds that hold poses (BVH);
 - ``rate_hz`` / ``rate_origin``: the rate the capture states or its receive times give (None when
   it says nothing), ``avatars``, ``metadata`` (``format``, ``skeleton``, and what the file
   says: an MCAP's session, a BVH file's rotation order), ``count()``;

@@ -18,7 +18,7 @@ import numpy as np
 from ..codecs import FORMATS
 from ..codecs.bvh import POSE_DTYPE, infer_with_disp, poses_to_array
 from ..codecs.calc import encode_batch, held_field_masks
-from ..skeleton import AXIS_STUDIO, Skeleton
+from ..skeleton import Skeleton
 from .sources import CaptureError
 
 #: The formats that carry poses (BVH), from the codec registry.
@@ -34,11 +34,11 @@ def check_format(name: str) -> str:
 class Packetizer:
     """Encodes batches for one wire format. ``avatar`` and frame numbers are set by the caller."""
 
-    def __init__(self, format: str = "calc", *, skeleton: Skeleton = AXIS_STUDIO,
+    def __init__(self, format: str = "calc", *, skeleton: Skeleton | str | None = None,
                  avatar_name: str = "", rotation_order: str = "YXZ") -> None:
         self.format = check_format(format)
         self.codec = FORMATS[format]
-        self.skeleton = skeleton
+        self.skeleton = self.codec.skeleton(skeleton)  # None: the format's own
         self.rotation_order = rotation_order  # of BVH from records
         self.avatar_name = avatar_name
 

@@ -38,7 +38,7 @@ class _NoChild(Exception):
     pass
 
 
-Batch = Any  # np.ndarray of FRAME_DTYPE, or list[Pose]
+Batch = Any  # np.ndarray of FRAME_DTYPE or of POSE_DTYPE
 
 
 @dataclass

@@ -42,10 +42,6 @@ from .sources import BATCH_FRAMES, Source, open_sources
 CHUNK_TICKS = 16
 #: At max speed nothing waits for a deadline: bigger batches amortise numpy's per-call cost.
 MAX_SPEED_CHUNK = 256
-#: Formats whose frames carry the frame number (the others: nothing for a receiver to count);
-#: kept for callers, from the registry (``Codec.numbered``).
-NUMBERED_FORMATS = tuple(name for name, codec in FORMATS.items() if codec.numbered)
-
 #: Per-frame flags from planning to faulting.
 F_FAULTABLE, F_RESTART, F_LOOP = 1, 2, 4
 
@@ -341,4 +337,4 @@ def replay_ticks(captures: np.ndarray | Sequence[np.ndarray], format: str = "cal
 
 
 __all__ = ["CHUNK_TICKS", "F_FAULTABLE", "F_LOOP", "F_RESTART", "MAX_SPEED_CHUNK",
-           "NUMBERED_FORMATS", "Planned", "ReplayTicks", "Tick", "replay_ticks"]
+           "Planned", "ReplayTicks", "Tick", "replay_ticks"]
