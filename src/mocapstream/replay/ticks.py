@@ -30,7 +30,6 @@ from typing import Any
 
 import numpy as np
 
-from ..codecs import FORMATS
 from ..codecs.registry import skeleton_for
 from ..framenumbers import OrderNumbers
 from .faults import FAULT_KINDS, FaultConfig, FaultInjector, FrameNumbering
