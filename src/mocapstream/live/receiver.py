@@ -386,7 +386,7 @@ class Receiver:
         stream = Stream(avatar, self.dtype, self.capacity, scratch=scratch, **self._stream_opts)
         self._streams[avatar] = stream
         for sub in self._any_subs:
-            sub._attach(stream)
+            sub.attach(stream)
         return stream
 
     def _stream_for(self, avatar: int, name: str, count: int) -> Stream | None:
@@ -590,9 +590,9 @@ class Receiver:
                 for view in views:
                     stream.latency.add(now - view["recv_mono_ns"])
         for sub in stream.waiters:
-            sub._wake()
+            sub.wake()
         for sub in self._any_subs:
-            sub._wake()
+            sub.wake()
         if self._frame_waiters:
             self._check_frame_waiters()
 
@@ -631,9 +631,9 @@ class Receiver:
         if avatar is None:
             self._any_subs.add(sub)
             for stream in self._streams.values():
-                sub._attach(stream)
+                sub.attach(stream)
         else:
-            sub._attach(self.stream(int(avatar)))
+            sub.attach(self.stream(int(avatar)))
         return sub
 
     def _detach(self, sub: Subscription) -> None:

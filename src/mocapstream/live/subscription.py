@@ -209,7 +209,9 @@ class Subscription:
         self._next = 0  # round-robin start among streams
 
     # -- wiring (called by the receiver) -------------------------------------------------------
-    def _attach(self, stream: Stream, *, from_start: bool = False) -> None:
+    def attach(self, stream: Stream, *, from_start: bool = False) -> None:
+        """Read ``stream`` too (the receiver calls this for a new avatar), from now on or from
+        the oldest frame it holds."""
         start = stream.ring.start if from_start else stream.ring.end
         cursor = Cursor(stream, self.policy, self._spill, start=start)
         self._cursors.append(cursor)
@@ -219,7 +221,9 @@ class Subscription:
         if self.avatar is not None:
             stream.waiters.add(self)
 
-    def _wake(self) -> None:
+    def wake(self) -> None:
+        """New frames arrived (the receiver calls this once per flush): a waiting ``read``
+        returns."""
         waiter = self._waiter
         if waiter is not None and not waiter.done():
             waiter.set_result(None)
@@ -369,7 +373,7 @@ class Subscription:
                 stream.block.remove(cursor)
             stream.waiters.discard(self)
         self._rx._detach(self)
-        self._wake()
+        self.wake()
 
     async def __aenter__(self) -> Subscription:
         return self
