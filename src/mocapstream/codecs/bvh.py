@@ -479,13 +479,8 @@ def _wire_version(version: Sequence[int]) -> tuple[int, int, int, int]:
     return build, revision, minor, major
 
 
-def _choose_version(pose: Pose, header: str, version) -> tuple[int, int, int, int]:
-    if header not in HEADERS:
-        raise ValueError(f"header must be one of {', '.join(HEADERS)}, not {header!r}")
-    if version is None:
-        version = pose.version
-        if version is None or (_layout(tuple(version)) == "legacy") != (header == "bvh-legacy"):
-            version = DEFAULT_LEGACY_VERSION if header == "bvh-legacy" else DEFAULT_VERSION
+def _checked_version(version: Sequence[int], header: str) -> tuple[int, ...]:
+    """``version`` as ints, refused when its layout is not the one ``header`` names."""
     version = tuple(int(v) for v in version)
     layout = _layout(version)
     if (layout == "legacy") != (header == "bvh-legacy"):
@@ -494,6 +489,16 @@ def _choose_version(pose: Pose, header: str, version) -> tuple[int, int, int, in
             f"not header {header!r}"
         )
     return version
+
+
+def _choose_version(pose: Pose, header: str, version) -> tuple[int, int, int, int]:
+    if header not in HEADERS:
+        raise ValueError(f"header must be one of {', '.join(HEADERS)}, not {header!r}")
+    if version is None:
+        version = pose.version
+        if version is None or (_layout(tuple(version)) == "legacy") != (header == "bvh-legacy"):
+            version = DEFAULT_LEGACY_VERSION if header == "bvh-legacy" else DEFAULT_VERSION
+    return _checked_version(version, header)
 
 
 def _encode_name(name: str) -> bytes:
@@ -639,13 +644,8 @@ def encode_array(
         raise ValueError(f"header must be one of {', '.join(HEADERS)}, not {header!r}")
     if version is None:
         version = DEFAULT_LEGACY_VERSION if header == "bvh-legacy" else DEFAULT_VERSION
-    version = tuple(int(v) for v in version)
+    version = _checked_version(version, header)
     layout = _layout(version)
-    if (layout == "legacy") != (header == "bvh-legacy"):
-        raise ValueError(
-            f"version {'.'.join(map(str, version))} selects the {layout} layout, "
-            f"not header {header!r}"
-        )
     if not len(poses):
         return []
     if with_disp is None:
