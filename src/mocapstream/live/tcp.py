@@ -18,7 +18,6 @@ go to the receiver through the same ``udp.Intake`` interface as datagrams (``fee
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import time
 from collections.abc import Callable
@@ -145,8 +144,14 @@ class TcpClient:
             self._transport.abort()
         if self._task is not None:
             self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
+            try:
                 await self._task
+            except asyncio.CancelledError as exc:
+                # the task keeps this exception, whose traceback holds this frame and so the
+                # caller's (the receiver's close): without it the receiver outlives its close
+                # until a garbage collection (Python 3.13)
+                exc.__traceback__ = None
+            self._task = None
         self._set_state("closed", "receiver closed")
         # the intake is the receiver, which holds this client: dropped, so no cycle outlives
         # close (the on_state callback too)
