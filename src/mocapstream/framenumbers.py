@@ -87,7 +87,7 @@ class FrameNumbers:
         self._newest = _FIRST  # the newest number while ``last`` is _PENDING
 
     def note(self, f: int) -> None:
-        """Account one frame number (the receiver inlines the in-order test before calling)."""
+        """Account one frame number (a batch of them: ``note_many``)."""
         if f == self.last + 1:
             self.last = f
         else:

@@ -148,9 +148,6 @@ class FaultInjector:
         if fn is None:
             fn = self._expected[avatar] = FrameNumbers()
         number %= FRAME_NUMBER_MODULUS
-        if times == 1 and number == fn.last + 1:  # in order: what note() does, without a call
-            fn.last = number
-            return
         for _ in range(times):
             fn.note(number)
 
