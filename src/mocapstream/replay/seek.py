@@ -57,7 +57,7 @@ def seek(src: Source, start_time: float, rate_hz: float) -> tuple[StartRule, int
             hit = pos + n > rule.at
             last = (pos + n - 1) / rule.t0
         if hit:
-            src.first, src.rest, src.skipped = batch, batches, pos
+            src.resume_at(batch, batches, pos)
             if rule.kind == "time":
                 return rule, pos + int(np.argmax(batch[rule.field] >= rule.at))
             return rule, rule.at

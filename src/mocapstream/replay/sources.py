@@ -61,6 +61,11 @@ class Source:
     avatar: int | None = None  # the avatar read from a multi-avatar recording
     capture: Any = None  # the reader ``open_capture`` gave (None for an array)
 
+    def resume_at(self, batch: Batch, rest: Iterator[Batch], skipped: int) -> None:
+        """The next pass starts with ``batch`` then ``rest`` (a start time was sought there);
+        ``skipped`` frames were passed over before it."""
+        self.first, self.rest, self.skipped = batch, rest, skipped
+
     def take_skipped(self) -> int:
         """Frames the pass about to start has already passed over (only its first pass)."""
         n, self.skipped = self.skipped, 0
