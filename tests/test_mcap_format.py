@@ -27,21 +27,18 @@ from mcap.records import (
     SummaryOffset,
 )
 from mcap.stream_reader import StreamReader, get_chunk_data_stream
-from mcap.writer import CompressionType, Writer
 
 from mocapstream.capture.mcap import (
-    MESSAGE_ENCODING,
-    SCHEMA_ENCODING,
     SCHEMA_NAME,
     McapNotClosedWarning,
     McapWriter,
     avatar_topic,
     open_mcap,
-    schema_data,
 )
 from mocapstream.record import FRAME_DTYPE, concat
 
 from .test_mcap import frames, same_records
+from .test_mcap_integrity import write_package
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "mocapstream" / "capture"
 
@@ -207,27 +204,16 @@ def test_zero_receive_times_and_odd_avatar_numbers(tmp_path) -> None:
     same_records(concat(open_mcap(path).batches()), f)
 
 
-def package_file(path: Path, f: np.ndarray, compression: CompressionType, per: int) -> list[int]:
-    """A capture the package's Writer writes (schema and channels inside the first chunk);
-    returns the end offset of each chunk's record."""
-    with open(path, "wb") as fh:
-        w = Writer(fh, compression=compression, chunk_size=1 << 30)
-        w.start()
-        s = w.register_schema(SCHEMA_NAME, SCHEMA_ENCODING, schema_data())
-        chans = {a: w.register_channel(avatar_topic(a), MESSAGE_ENCODING, s, {"avatar": str(a)})
-                 for a in np.unique(f["avatar"]).tolist()}
-        for i in range(len(f)):
-            t = int(f["recv_wall_ns"][i])
-            w.add_message(chans[int(f["avatar"][i])], t, f[i : i + 1].tobytes(), t, i)
-            if i % per == per - 1:
-                w.flush()
-        w.finish()
+def package_file(path: Path, f: np.ndarray, compression: str, per: int) -> list[int]:
+    """A capture the package's Writer writes (``test_mcap_integrity.write_package``: schema
+    and channels inside the first chunk); returns the end offset of each chunk's record."""
+    write_package(path, f, compression, per)
     with open(path, "rb") as fh:
         idx = make_reader(fh).get_summary().chunk_indexes
     return sorted(c.chunk_start_offset + c.chunk_length for c in idx)
 
 
-@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.NONE])
+@pytest.mark.parametrize("compression", ["zstd", "none"])
 def test_a_package_written_file_cut_anywhere_reads_every_whole_chunk(tmp_path,
                                                                     compression) -> None:
     f = frames(120, avatars=2)
@@ -268,7 +254,7 @@ def test_frame_counts_come_from_the_summary_without_reading_the_frames(tmp_path)
         w.write(f)
     assert mcap_frame_counts(ours) == {0: 30, 4: 60}
     pkg = tmp_path / "pkg.mcap"
-    package_file(pkg, f, CompressionType.NONE, per=25)
+    package_file(pkg, f, "none", per=25)
     assert mcap_frame_counts(pkg) == {0: 30, 4: 60}
     data = ours.read_bytes()
     cut = tmp_path / "cut.mcap"
