@@ -25,10 +25,11 @@ LAYERS: dict[str, int] = {
     "record": 1, "tpose": 1,
     "synth": 2,
     "codecs": 3,
-    "live": 4, "capture": 4, "zmq": 4,
-    "replay": 5,
-    "cli": 6,
-    "__main__": 7,
+    "scene": 4,
+    "live": 5, "capture": 5, "zmq": 5,
+    "replay": 6, "plot": 6,
+    "cli": 7,
+    "__main__": 8,
 }
 #: Imports against the layers, each with its reason.
 ALLOWED_UP = {
