@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import types
+
 
 class MocapstreamError(Exception):
     """Base of every error this library raises on purpose."""
@@ -42,3 +44,29 @@ class CsvFormatError(MocapstreamError, ValueError):
         )
         super().__init__(f"{where}: {message}" if where else message)
         self.message = message
+
+
+class MissingExtra(MocapstreamError, ImportError):
+    """A feature whose optional dependency is not installed; the message is the one-line hint
+    that installs it (the CLI prints it and exits 1)."""
+
+    def __init__(self, feature: str, extra: str, module: str) -> None:
+        super().__init__(
+            f"{feature} needs {module}: python3 -m pip install 'mocapstream[{extra}]'"
+        )
+        self.feature = feature
+        self.extra = extra
+        self.module = module
+
+
+def require_extra(module: str, extra: str, feature: str) -> types.ModuleType:
+    """Import an optional dependency where the feature that needs it starts, so that the core
+    install never imports it and a missing one is a one-line hint, not a traceback."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        if exc.name is not None and exc.name.split(".")[0] != module.split(".")[0]:
+            raise  # the extra is installed but broken: show the real error
+        raise MissingExtra(feature, extra, module.split(".")[0]) from None
