@@ -1,0 +1,181 @@
+"""Protobuf's wire format for messages whose shape never changes, encoded a batch at a time.
+
+A Foxglove message of one skeleton always has the same fields in the same order; only its
+doubles and its timestamp change. So a message is laid out once as a byte template with slots
+(``compile``), and a batch of N messages is the template tiled N times with the doubles and the
+timestamps written into their slots by numpy indexing: no per-field Python work per frame.
+
+Every double is written as a fixed64 field even when it is 0 (proto3 would omit it); every
+decoder reads that as the same message. The timestamp is the one varint that varies per frame,
+so a template is compiled per encoded timestamp length (a handful over any capture).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+WIRE_VARINT, WIRE_FIXED64, WIRE_LEN = 0, 1, 2
+_MAX_VARINT = 10
+
+
+def varint(value: int) -> bytes:
+    """One unsigned varint (negative int64 values as protobuf writes them: 10 bytes)."""
+    value &= (1 << 64) - 1
+    out = bytearray()
+    while True:
+        byte = value & 0x7F
+        value >>= 7
+        if value:
+            out.append(byte | 0x80)
+        else:
+            out.append(byte)
+            return bytes(out)
+
+
+def tag(field: int, wire_type: int) -> bytes:
+    return varint(field << 3 | wire_type)
+
+
+def varints(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Varints of a batch of unsigned values: (N, 10) uint8 bytes (left-aligned) and lengths."""
+    v = np.asarray(values).astype(np.uint64)
+    out = np.zeros((len(v), _MAX_VARINT), dtype=np.uint8)
+    lengths = np.ones(len(v), dtype=np.int64)
+    rest = v.copy()
+    for i in range(_MAX_VARINT):
+        more = rest >= 0x80
+        out[:, i] = (rest & np.uint64(0x7F)).astype(np.uint8) | np.where(more, 0x80, 0).astype(
+            np.uint8
+        )
+        rest >>= np.uint64(7)
+        lengths += more
+        if not more.any():
+            break
+    return out, lengths
+
+
+@dataclass(frozen=True)
+class Doubles:
+    """A run of ``count`` double fields numbered ``first``, ``first + 1``, ...; their values are
+    value slots ``index`` .. ``index + count - 1`` of the message's value vector."""
+
+    first: int
+    count: int
+    index: int
+
+
+@dataclass(frozen=True)
+class Stamp:
+    """Where the timestamp's encoded body (a google.protobuf.Timestamp) goes, ``size`` bytes."""
+
+    size: int
+
+
+Part = bytes | Doubles | Stamp
+
+
+def _size(parts: Sequence[Part]) -> int:
+    total = 0
+    for p in parts:
+        if isinstance(p, bytes):
+            total += len(p)
+        elif isinstance(p, Doubles):
+            total += sum(len(tag(p.first + j, WIRE_FIXED64)) + 8 for j in range(p.count))
+        else:
+            total += p.size
+    return total
+
+
+def submessage(field: int, parts: Sequence[Part]) -> list[Part]:
+    """A length-delimited field holding ``parts``."""
+    return [tag(field, WIRE_LEN) + varint(_size(parts)), *parts]
+
+
+def string(field: int, text: str) -> bytes:
+    data = text.encode()
+    return tag(field, WIRE_LEN) + varint(len(data)) + data
+
+
+def const_doubles(values: Sequence[float], first: int = 1) -> bytes:
+    return b"".join(
+        tag(first + i, WIRE_FIXED64) + np.float64(v).tobytes() for i, v in enumerate(values)
+    )
+
+
+@dataclass(frozen=True)
+class Template:
+    """A compiled message: its bytes with zeros in the slots, where each value's 8 bytes go
+    (``value_at``: (K, 8) offsets, in value-slot order) and where the stamp's bytes go
+    (``stamp_at``: (M, size) offsets)."""
+
+    data: np.ndarray
+    value_at: np.ndarray
+    stamp_at: np.ndarray
+
+    def fill(self, values: np.ndarray, stamps: np.ndarray) -> np.ndarray:
+        """(N, len) bytes of N messages from (N, K) doubles and (N, size) stamp bodies."""
+        n = len(values)
+        out = np.tile(self.data, (n, 1))
+        v = np.ascontiguousarray(values, dtype="<f8").view(np.uint8).reshape(n, -1, 8)
+        out[:, self.value_at] = v
+        if self.stamp_at.size:
+            out[:, self.stamp_at] = stamps[:, None, :]
+        return out
+
+
+def compile_parts(parts: Sequence[Part], n_values: int) -> Template:
+    data = bytearray()
+    value_at = np.full((n_values, 8), -1, dtype=np.intp)
+    stamp_at: list[list[int]] = []
+    for p in parts:
+        if isinstance(p, bytes):
+            data += p
+        elif isinstance(p, Doubles):
+            for j in range(p.count):
+                data += tag(p.first + j, WIRE_FIXED64)
+                value_at[p.index + j] = np.arange(len(data), len(data) + 8)
+                data += bytes(8)
+        else:
+            stamp_at.append(list(range(len(data), len(data) + p.size)))
+            data += bytes(p.size)
+    if (value_at < 0).any():
+        raise ValueError("a value slot has no place in the message")
+    return Template(
+        data=np.frombuffer(bytes(data), dtype=np.uint8),
+        value_at=value_at,
+        stamp_at=np.array(stamp_at, dtype=np.intp).reshape(len(stamp_at), -1),
+    )
+
+
+def stamp_bodies(times_ns: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """google.protobuf.Timestamp bodies (seconds = 1, nanos = 2, both always written) of a batch,
+    grouped by encoded length: [(frame indices, (n, size) bytes), ...]."""
+    t = np.asarray(times_ns, dtype=np.int64)
+    if len(t) and t.min() < 0:
+        raise ValueError("a timestamp before 1970 has no Foxglove encoding here")
+    sec, nsec = np.divmod(t, 1_000_000_000)
+    sb, sl = varints(sec)
+    nb, nl = varints(nsec)
+    size = 2 + sl + nl
+    groups = []
+    for s in np.unique(size):
+        idx = np.flatnonzero(size == s)
+        body = np.zeros((len(idx), int(s)), dtype=np.uint8)
+        body[:, 0] = 0x08
+        ls = int(sl[idx[0]])
+        if not (sl[idx] == ls).all():  # same total, different split: rows one by one
+            for row, i in enumerate(idx):
+                body[row] = _stamp_row(sb[i], int(sl[i]), nb[i], int(nl[i]))
+        else:
+            body[:, 1 : 1 + ls] = sb[idx, :ls]
+            body[:, 1 + ls] = 0x10
+            body[:, 2 + ls :] = nb[idx, : int(s) - 2 - ls]
+        groups.append((idx, body))
+    return groups
+
+
+def _stamp_row(sb: np.ndarray, sl: int, nb: np.ndarray, nl: int) -> np.ndarray:
+    return np.concatenate(([0x08], sb[:sl], [0x10], nb[:nl])).astype(np.uint8)
