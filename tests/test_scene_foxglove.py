@@ -11,7 +11,6 @@ from hypothesis import strategies as st
 
 from mocapstream.codecs.bvh_convert import frames_to_pose_array
 from mocapstream.record import LOST_UNKNOWN
-from mocapstream.scene import wire
 from mocapstream.scene.foxglove import (
     COLOR_LOST,
     COLOR_MEASURED,
@@ -251,10 +250,3 @@ def test_timestamps_round_trip_through_the_schema(times):
         for stamp in (TF.FromString(data).transforms[7].timestamp,
                       SCENE.FromString(sk).entities[0].timestamp):
             assert stamp.seconds * 10**9 + stamp.nanos == t
-
-
-@settings(max_examples=200, deadline=None)
-@given(st.integers(0, 2**64 - 1))
-def test_varints_match_the_scalar_encoder(value):
-    b, n = wire.varints(np.array([value], dtype=np.uint64))
-    assert bytes(b[0, : n[0]]) == wire.varint(value)

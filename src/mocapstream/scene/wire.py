@@ -18,7 +18,6 @@ from dataclasses import dataclass
 import numpy as np
 
 WIRE_VARINT, WIRE_FIXED64, WIRE_LEN = 0, 1, 2
-_MAX_VARINT = 10
 
 
 def varint(value: int) -> bytes:
@@ -37,24 +36,6 @@ def varint(value: int) -> bytes:
 
 def tag(field: int, wire_type: int) -> bytes:
     return varint(field << 3 | wire_type)
-
-
-def varints(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Varints of a batch of unsigned values: (N, 10) uint8 bytes (left-aligned) and lengths."""
-    v = np.asarray(values).astype(np.uint64)
-    out = np.zeros((len(v), _MAX_VARINT), dtype=np.uint8)
-    lengths = np.ones(len(v), dtype=np.int64)
-    rest = v.copy()
-    for i in range(_MAX_VARINT):
-        more = rest >= 0x80
-        out[:, i] = (rest & np.uint64(0x7F)).astype(np.uint8) | np.where(more, 0x80, 0).astype(
-            np.uint8
-        )
-        rest >>= np.uint64(7)
-        lengths += more
-        if not more.any():
-            break
-    return out, lengths
 
 
 @dataclass(frozen=True)
@@ -152,30 +133,19 @@ def compile_parts(parts: Sequence[Part], n_values: int) -> Template:
 
 def stamp_bodies(times_ns: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """google.protobuf.Timestamp bodies (seconds = 1, nanos = 2, both always written) of a batch,
-    grouped by encoded length: [(frame indices, (n, size) bytes), ...]."""
-    t = np.asarray(times_ns, dtype=np.int64)
-    if len(t) and t.min() < 0:
-        raise ValueError("a timestamp before 1970 has no Foxglove encoding here")
-    sec, nsec = np.divmod(t, 1_000_000_000)
-    sb, sl = varints(sec)
-    nb, nl = varints(nsec)
-    size = 2 + sl + nl
-    groups = []
-    for s in np.unique(size):
-        idx = np.flatnonzero(size == s)
-        body = np.zeros((len(idx), int(s)), dtype=np.uint8)
-        body[:, 0] = 0x08
-        ls = int(sl[idx[0]])
-        if not (sl[idx] == ls).all():  # same total, different split: rows one by one
-            for row, i in enumerate(idx):
-                body[row] = _stamp_row(sb[i], int(sl[i]), nb[i], int(nl[i]))
-        else:
-            body[:, 1 : 1 + ls] = sb[idx, :ls]
-            body[:, 1 + ls] = 0x10
-            body[:, 2 + ls :] = nb[idx, : int(s) - 2 - ls]
-        groups.append((idx, body))
-    return groups
-
-
-def _stamp_row(sb: np.ndarray, sl: int, nb: np.ndarray, nl: int) -> np.ndarray:
-    return np.concatenate(([0x08], sb[:sl], [0x10], nb[:nl])).astype(np.uint8)
+    grouped by encoded length: [(frame indices, (n, size) bytes), ...]. One small bytes object
+    per frame (two varints), not per value."""
+    groups: dict[int, tuple[list[int], list[bytes]]] = {}
+    for i, t in enumerate(np.asarray(times_ns, dtype=np.int64).tolist()):
+        if t < 0:
+            raise ValueError("a timestamp before 1970 has no Foxglove encoding here")
+        sec, nsec = divmod(t, 1_000_000_000)
+        body = b"\x08" + varint(sec) + b"\x10" + varint(nsec)
+        rows, bodies = groups.setdefault(len(body), ([], []))
+        rows.append(i)
+        bodies.append(body)
+    return [
+        (np.array(rows, dtype=np.intp),
+         np.frombuffer(b"".join(bodies), dtype=np.uint8).reshape(len(rows), size))
+        for size, (rows, bodies) in groups.items()
+    ]
