@@ -250,3 +250,19 @@ def test_timestamps_round_trip_through_the_schema(times):
         for stamp in (TF.FromString(data).transforms[7].timestamp,
                       SCENE.FromString(sk).entities[0].timestamp):
             assert stamp.seconds * 10**9 + stamp.nanos == t
+
+
+def test_the_docs_picture_script_draws_the_decoded_channel(tmp_path):
+    """tools/render_foxglove_scene.py (the README's picture) still runs against the encoder."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("matplotlib")
+    script = Path(__file__).resolve().parents[1] / "tools" / "render_foxglove_scene.py"
+    out = tmp_path / "scene.png"
+    run = subprocess.run([sys.executable, str(script), "--out", str(out)],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert "frame 300, 5 Lost segments" in run.stdout
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
