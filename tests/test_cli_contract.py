@@ -123,6 +123,19 @@ CASES: list[tuple[str, int]] = [
     ("convert FIXTURE EXISTS", U),
     ("convert FIXTURE /sys/out.csv", F),
     ("convert FIXTURE NEW --rate -5", U),
+    ("plot", U),
+    ("plot FIXTURE", U),
+    ("plot FIXTURE --out DIR/p.txt", U),
+    ("plot FIXTURE --out DIR/p.png --panels nope", U),
+    ("plot FIXTURE --out DIR/p.png --joints Nope", U),
+    ("plot FIXTURE --out DIR/p.png --at 1000", U),
+    ("plot FIXTURE --out DIR/p.png --avatar 5", U),
+    ("plot FIXTURE --out DIR/p.png --rate 0", U),
+    ("plot MISSING --out DIR/p.png", F),
+    ("plot DIR --out DIR/p.png", F),
+    ("plot GARBAGE --out DIR/p.png", F),
+    ("plot NOTES --out DIR/p.png", U),
+    ("plot FIXTURE --out DIR/no-such-dir/p.png", F),
 ]
 
 
