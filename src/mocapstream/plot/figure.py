@@ -75,7 +75,7 @@ def draw(red: Reductions, *, panels: Sequence[str] | None, title: str, skeleton:
     fig.mocapstream_notes = tuple(notes)
     fig.suptitle(title + "".join(f"\n{n}" for n in notes), fontsize=10)
     grid = fig.add_gridspec(len(panels), 1, height_ratios=[HEIGHTS[p] for p in panels])
-    unit = "s" if rate else "frame position"
+    unit = "s from the first frame" if rate else "frame position (no rate)"
     for panel, spec in zip(panels, grid, strict=True):
         if panel == "lost":
             _lost(fig, spec, red, skeleton, rate, unit)
