@@ -145,3 +145,14 @@ def test_without_matplotlib_plot_says_what_to_install_and_the_rest_works(tmp_pat
                   f"try:\n    capture({FIXTURE!r})\nexcept MissingExtra as e:\n    print(e)")
     assert run.returncode == 0, run.stderr
     assert "pip install 'mocapstream[plot]'" in run.stdout
+
+
+def test_the_docs_picture_is_small_and_its_script_draws_it() -> None:
+    image = REPO / "docs" / "images" / "plot-walk.png"
+    assert image.read_bytes().startswith(MAGIC["png"]) and image.stat().st_size < 200_000
+    assert "images/plot-walk.png" in (REPO / "docs" / "PLOT.md").read_text()
+    run = subprocess.run([sys.executable, str(REPO / "tools" / "make_doc_images.py"), "--check"],
+                         capture_output=True, text=True, env=ENV, timeout=120)
+    assert run.returncode == 0, run.stderr
+    size = int(run.stdout.split(": ")[1].split()[0])
+    assert 0 < size < 200_000

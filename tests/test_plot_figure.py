@@ -267,3 +267,17 @@ def test_no_pyplot_state_and_the_figure_saves_itself(tmp_path: Path) -> None:
         capture(path, out=out)
     capture(path, out=out, overwrite=True, panels="lost")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["take-60hz.csv", "x.png"]
+
+
+def test_a_frame_without_positions_and_a_rate_that_cannot_be(tmp_path: Path) -> None:
+    f = generate(20, 60.0)
+    f["joint_posi"][10] = np.nan  # a frame that says no position: its snapshot is empty
+    path = write_csv(tmp_path, f)
+    fig = capture(path, panels="skeleton", at=[10 / 60, 5 / 60])
+    drawn = [pts for pts, _ in bones(fig, "skeleton-0").values()]
+    assert sum(len(p) for p in drawn) == 58 * 3 and all(np.isnan(p).all() for p in drawn)
+    assert not np.isnan(bones(fig, "skeleton-1")["ok"][0]).all()
+    for rate in (0.0, -60.0, float("nan")):
+        with pytest.raises(PlotError, match="positive") as err:
+            capture(path, rate=rate)
+        assert err.value.option == "rate"

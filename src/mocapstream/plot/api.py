@@ -179,6 +179,8 @@ def _reduce(source: Any, *, joints: Any, at: Any, avatar: int | None, rate: floa
         held = ", ".join(map(str, avatars))
         raise PlotError(f"{avatar}: the capture holds avatar{'s' * (len(avatars) > 1)} {held} "
                         "only", "avatar")
+    if rate is not None and not 0 < rate < float("inf"):
+        raise PlotError(f"{rate}: a rate must be a positive number of frames per second", "rate")
     hz = rate if rate else source.rate_hz
     targets = _time_positions(at, hz)
 
@@ -198,7 +200,7 @@ def _reduce(source: Any, *, joints: Any, at: Any, avatar: int | None, rate: floa
             raise PlotError(f"{t:g} {unit} is past the end of the capture (its last frame is at "
                             f"{last:.6g} {unit}); give a time from 0 to {last:.6g}", "at")
     name = meta.get("avatar_names", {}).get(avatar)
-    rate_words = (f"{hz:g} Hz ({'--rate' if rate else source.rate_origin})" if hz
+    rate_words = (f"{hz:g} Hz ({'as given' if rate else source.rate_origin})" if hz
                   else "rate unknown")
     title = (f"{path.name}: avatar {avatar}{f' ({name})' if name else ''}, {red.frames} frames, "
              f"{rate_words}")

@@ -196,6 +196,8 @@ def _skeleton(fig: Any, spec: Any, poses: Sequence[Pose], skeleton: Any, rate: f
                                   label=words[key])
                 line.set_gid(key)
         p = pose.joint_posi[np.isfinite(pose.joint_posi).all(axis=1)].astype(np.float64)
+        if not len(p):  # this frame has no positions (another one has)
+            p = np.zeros((1, 3))
         lo, hi = p.min(axis=0), p.max(axis=0)
         half = max(float((hi - lo).max()) / 2, 0.1)
         mid = (lo + hi) / 2
