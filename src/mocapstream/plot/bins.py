@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..framenumbers import FrameNumbers
-from ..record import FRAME_DTYPE, LOST_UNKNOWN, as_frames
+from ..record import LOST_UNKNOWN, as_frames
 from ..skeleton import N_SEGMENTS
 
 #: Columns (time bins) a reduction keeps at most: finer than a figure's pixels, a few MB at
@@ -379,6 +379,6 @@ def reduce_frames(batches: Iterable[np.ndarray], *, joints: Sequence[int] = (0,)
     return red
 
 
-__all__ = ["FRAME_DTYPE", "MAX_BINS", "TIMING_BINS", "TIMING_MIN_WIDTH_NS", "LostMap",
+__all__ = ["MAX_BINS", "TIMING_BINS", "TIMING_MIN_WIDTH_NS", "LostMap",
            "Pose", "PositionBins", "Reductions", "Snapshot", "Timing", "Trajectories",
            "reduce_frames"]

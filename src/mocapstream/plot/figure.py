@@ -82,7 +82,7 @@ def draw(red: Reductions, *, panels: Sequence[str] | None, title: str, skeleton:
         elif panel == "trajectories":
             _trajectories(fig, spec, red, joint_names, rate, unit, why[panel])
         elif panel == "skeleton":
-            _skeleton(fig, spec, poses, skeleton, rate, unit, why[panel])
+            _skeleton(fig, spec, poses, skeleton, rate, why[panel])
         else:
             _timing(fig, spec, red, why[panel])
     return fig
@@ -177,7 +177,7 @@ def bone_lines(pose: Pose, parents: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def _skeleton(fig: Any, spec: Any, poses: Sequence[Pose], skeleton: Any, rate: float | None,
-              unit: str, why: str | None) -> None:
+              why: str | None) -> None:
     from matplotlib.ticker import MaxNLocator
 
     if why is not None:
