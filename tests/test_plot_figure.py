@@ -127,7 +127,7 @@ def test_the_snapshot_draws_the_bones_at_the_chosen_times(tmp_path: Path) -> Non
         lost = f["lost"][frame]
         p = f["joint_posi"][frame].astype(np.float64)
         for key, colour, mask in (("ok", OK_COLOUR, lost == 0), ("lost", LOST_COLOUR, lost == 1)):
-            children = [c for c in range(1, 59) if mask[c]]
+            children = [c for c in range(1, 59) if mask[parents[c]]]  # the parent's bone
             if not children:
                 assert key not in drawn
                 continue
@@ -136,6 +136,10 @@ def test_the_snapshot_draws_the_bones_at_the_chosen_times(tmp_path: Path) -> Non
             assert np.array_equal(pts, want.reshape(-1, 3), equal_nan=True), (gid, key)
             assert got_colour == colour
         assert "unknown" not in drawn
+        for key, colour, mask in (("ok", OK_COLOUR, lost == 0), ("lost", LOST_COLOUR, lost == 1)):
+            if mask.any():  # each joint in its own segment's Lost colour
+                pts, got_colour = drawn[f"joints-{key}"]
+                assert np.array_equal(pts, p[mask]) and got_colour == colour, (gid, key)
         title = by_gid(fig, gid).get_title()
         assert f"(frame {frame})" in title and f"{frame / 60:.3f} s" in title
     assert "lost" in bones(fig, "skeleton-0")
@@ -199,7 +203,7 @@ def test_bvh_input_has_lost_unknown_everywhere(tmp_path: Path) -> None:
     assert np.array_equal(head.get_xdata(), np.arange(50) / 100.0)
     assert np.array_equal(head.get_ydata(), f["joint_posi"][:, 12, 2].astype(np.float64))
     drawn = bones(fig, "skeleton-0")
-    assert set(drawn) == {"unknown"} and drawn["unknown"][1] == UNKNOWN_COLOUR
+    assert set(drawn) == {"unknown", "joints-unknown"} and drawn["unknown"][1] == UNKNOWN_COLOUR
     assert "100 Hz (BVH Frame Time)" in fig._suptitle.get_text()
 
 
@@ -274,8 +278,10 @@ def test_a_frame_without_positions_and_a_rate_that_cannot_be(tmp_path: Path) -> 
     f["joint_posi"][10] = np.nan  # a frame that says no position: its snapshot is empty
     path = write_csv(tmp_path, f)
     fig = capture(path, panels="skeleton", at=[10 / 60, 5 / 60])
-    drawn = [pts for pts, _ in bones(fig, "skeleton-0").values()]
-    assert sum(len(p) for p in drawn) == 58 * 3 and all(np.isnan(p).all() for p in drawn)
+    drawn = bones(fig, "skeleton-0")
+    lines = [pts for key, (pts, _) in drawn.items() if not key.startswith("joints")]
+    assert sum(len(p) for p in lines) == 58 * 3
+    assert all(np.isnan(pts).all() for pts, _ in drawn.values())
     assert not np.isnan(bones(fig, "skeleton-1")["ok"][0]).all()
     for rate in (0.0, -60.0, float("nan")):
         with pytest.raises(PlotError, match="positive") as err:

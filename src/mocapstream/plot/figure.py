@@ -18,12 +18,13 @@ import numpy as np
 
 from ..errors import require_extra
 from ..record import LOST_UNKNOWN
+from ..scene.palette import COLOR_LOST, COLOR_MEASURED, COLOR_UNKNOWN
 from .bins import Pose, Reductions
 
-#: Colours: a bone or a Lost cell whose Lost is unknown, a bone with Lost = 1, a measured one.
-UNKNOWN_COLOUR = "#4a90d9"
-LOST_COLOUR = "#d62728"
-OK_COLOUR = "#333333"
+#: Colours of Lost unknown, Lost = 1 and measured: the same as Foxglove's figure (scene.palette).
+UNKNOWN_COLOUR = COLOR_UNKNOWN
+LOST_COLOUR = COLOR_LOST
+OK_COLOUR = COLOR_MEASURED
 #: Height (inches) of each panel; the figure is ``WIDTH`` inches wide.
 WIDTH = 11.0
 HEIGHTS = {"lost": 7.5, "trajectories": 4.5, "skeleton": 4.0, "timing": 2.4}
@@ -161,19 +162,24 @@ def _trajectories(fig: Any, spec: Any, red: Reductions, names: Sequence[str], ra
 
 
 def bone_lines(pose: Pose, parents: np.ndarray) -> dict[str, np.ndarray]:
-    """(points, 3) world positions of the bones by Lost of the child segment (``ok``,
-    ``lost``, ``unknown``): parent, child, NaN (a break) for each bone."""
+    """(points, 3) world positions of the bones by the Lost of the segment each belongs to
+    (``ok``, ``lost``, ``unknown``): parent joint, child joint, NaN (a break) for each. The line
+    from a segment's parent joint to its joint is the parent segment's bone (RightArm's joint
+    to RightForeArm's: shoulder to elbow, the upper arm), as in Foxglove's figure."""
     out = {}
     child = np.arange(len(parents))[parents >= 0]
-    lost = pose.lost[child]
-    for key, mask in (("ok", (lost != 1) & (lost != LOST_UNKNOWN)), ("lost", lost == 1),
-                      ("unknown", lost == LOST_UNKNOWN)):
+    for key, mask in _by_lost(pose.lost[parents[child]]).items():
         c = child[mask]
         pts = np.full((len(c), 3, 3), np.nan)
         pts[:, 0] = pose.joint_posi[parents[c]]
         pts[:, 1] = pose.joint_posi[c]
         out[key] = pts.reshape(-1, 3)
     return out
+
+
+def _by_lost(lost: np.ndarray) -> dict[str, np.ndarray]:
+    return {"ok": (lost != 1) & (lost != LOST_UNKNOWN), "lost": lost == 1,
+            "unknown": lost == LOST_UNKNOWN}
 
 
 def _skeleton(fig: Any, spec: Any, poses: Sequence[Pose], skeleton: Any, rate: float | None,
@@ -195,6 +201,12 @@ def _skeleton(fig: Any, spec: Any, poses: Sequence[Pose], skeleton: Any, rate: f
                 (line,) = ax.plot(pts[:, 2], pts[:, 0], pts[:, 1], color=colours[key], lw=1.5,
                                   label=words[key])
                 line.set_gid(key)
+        j = pose.joint_posi.astype(np.float64)
+        for key, mask in _by_lost(pose.lost).items():  # every joint by its own segment's Lost
+            if mask.any():
+                (dots,) = ax.plot(j[mask, 2], j[mask, 0], j[mask, 1], linestyle="", marker="o",
+                                  markersize=2.5, color=colours[key])
+                dots.set_gid(f"joints-{key}")
         p = pose.joint_posi[np.isfinite(pose.joint_posi).all(axis=1)].astype(np.float64)
         if not len(p):  # this frame has no positions (another one has)
             p = np.zeros((1, 3))

@@ -17,6 +17,7 @@ from ..record import FRAME_DTYPE
 from ..skeleton import AXIS_STUDIO, Skeleton
 from ..skeleton import get as get_skeleton
 from . import kinematics, wire
+from .palette import COLOR_LOST, COLOR_MEASURED, COLOR_UNKNOWN, lost_colors
 from .wire import Doubles, Stamp, const_doubles, string, submessage
 
 #: Foxglove's convention for the display frame: Z up, metres.
@@ -27,10 +28,6 @@ TF_SCHEMA = "foxglove.FrameTransforms"
 SCENE_SCHEMA = "foxglove.SceneUpdate"
 MESSAGE_ENCODING = "protobuf"
 
-#: RGBA of a joint and a bone: measured (Lost 0), derived (Lost 1), and Lost unknown (BVH).
-COLOR_MEASURED = (0.15, 0.75, 1.0, 1.0)
-COLOR_LOST = (1.0, 0.2, 0.1, 1.0)
-COLOR_UNKNOWN = (0.75, 0.75, 0.75, 1.0)
 #: Sphere diameter of a joint and line thickness of a bone, metres.
 JOINT_DIAMETER = 0.04
 BONE_THICKNESS = 0.01
@@ -136,7 +133,7 @@ class SceneEncoder:
             return SceneMessages(np.asarray(avatars, np.uint32), times, tf, scene)
         tf_values = np.concatenate(
             (body.translation, body.rotation), axis=-1).reshape(n, -1)
-        colors = _colors(body.lost)  # (N, 59, 4)
+        colors = lost_colors(body.lost)  # (N, 59, 4)
         parents = self._parents[self._bones]
         line_points = np.stack((body.position[:, parents], body.position[:, self._bones]), axis=2)
         line_colors = np.repeat(colors[:, parents], 2, axis=1)
@@ -218,15 +215,6 @@ class SceneEncoder:
             line += submessage(7, [Doubles(1, 4, first_color + 4 * j)])
         entity += submessage(11, line)
         return submessage(2, entity), first_color + 4 * n_points
-
-
-_PALETTE = np.array([COLOR_MEASURED, COLOR_LOST, COLOR_UNKNOWN], dtype=np.float64)
-
-
-def _colors(lost: np.ndarray) -> np.ndarray:
-    lost = np.asarray(lost)
-    which = np.where(lost == 0, 0, np.where(lost == 1, 1, 2))
-    return _PALETTE[which]
 
 
 __all__ = [
