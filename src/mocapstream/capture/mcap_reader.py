@@ -5,6 +5,8 @@ damaged chunks named by byte offset and skippable, a file cut anywhere read up t
 Messages are found the same way inside a chunk and outside one (``_scan``): a run of Message
 records that each hold one frame on one of our channels is recognised with numpy over the
 record headers, and its frames are a strided view of the buffer, copied once into the batch.
+Messages on other channels (any schema: e.g. the Foxglove scene ``record --foxglove`` adds) are
+passed over and counted per channel; they never change the frames read.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from .mcap_layout import (
     MESSAGE_RECORD,
     MESSAGE_RECORD_SIZE,
     RAW,
+    SCHEMA_ENCODING,
+    SCHEMA_NAME,
     SESSION_METADATA,
     McapFormatError,
     McapNotClosed,
@@ -46,6 +50,9 @@ _PARSE_ERRORS = (RecordError, struct.error)
 
 @dataclass
 class ChannelInfo:
+    """A channel of the file; ``avatar`` is set for our channels only (``ours``), ``messages``
+    counts what the read passed (ours read, others skipped)."""
+
     id: int
     topic: str
     avatar: int | None
@@ -188,13 +195,19 @@ def mcap_frame_counts(path: str | os.PathLike[str]) -> dict[int, int] | None:
     if crc and zlib.crc32(tail[: RECORD_HEAD.size + 16], zlib.crc32(summary)) != crc:
         return None
     avatars: dict[int, int | None] = {}
+    ours: set[int] = set()  # schema ids: only our channels hold frames
     per: dict[int, int] | None = None
     try:
         for op, s, e in rec.iter_records(summary, 0, len(summary)):
-            if op == Op.CHANNEL:
-                id_, _schema, _topic, _enc, meta = rec.parse_channel(summary[s:e])
+            if op == Op.SCHEMA:
+                id_, name, encoding, _data = rec.parse_schema(summary[s:e])
+                if (name, encoding) == (SCHEMA_NAME, SCHEMA_ENCODING):
+                    ours.add(id_)
+            elif op == Op.CHANNEL:
+                id_, schema, _topic, _enc, meta = rec.parse_channel(summary[s:e])
                 a = meta.get("avatar", "")
-                avatars[id_] = int(a) if a.isascii() and a.isdigit() else None
+                ok = schema in ours and a.isascii() and a.isdigit()
+                avatars[id_] = int(a) if ok else None
             elif op == Op.STATISTICS:
                 per = rec.parse_statistics(summary[s:e])[1]
     except _PARSE_ERRORS:
@@ -224,6 +237,7 @@ class _Found:
     starts: list[int] = field(default_factory=list)
     chans: list[int] = field(default_factory=list)
     skipped: int = 0  # on foreign channels
+    foreign: dict[int, int] = field(default_factory=dict)  # their messages per channel id
     orphans: int = 0  # on channels never defined
 
 
@@ -272,7 +286,8 @@ class _Read:
             cap.channels[id_] = ChannelInfo(
                 id=id_,
                 topic=topic,
-                avatar=int(avatar) if avatar and avatar.isascii() and avatar.isdigit() else None,
+                avatar=int(avatar) if mine and avatar and avatar.isascii() and avatar.isdigit()
+                else None,
                 name=meta.get("name", ""),
                 ours=mine,
             )
@@ -324,6 +339,7 @@ class _Read:
                     found.orphans += 1
                 else:
                     found.skipped += 1
+                    found.foreign[ch] = found.foreign.get(ch, 0) + 1
             elif op in (Op.SCHEMA, Op.CHANNEL, Op.METADATA, Op.HEADER):
                 self.on_record(op, buf[s:e])
             elif top:
@@ -348,6 +364,8 @@ class _Read:
         cap = self.cap
         cap.skipped_messages += found.skipped
         cap.orphan_messages += found.orphans
+        for ch, c in found.foreign.items():
+            cap.channels[ch].messages += c
         starts = found.starts
         if not starts:
             return
