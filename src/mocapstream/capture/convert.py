@@ -39,13 +39,17 @@ def _output_kind(dst: str) -> Any:
         raise ValueError(str(exc)) from None
 
 
-def check_paths(src: str, dst: str, *, compression: str = "none") -> None:
+def check_paths(src: str, dst: str, *, compression: str = "none",
+                foxglove: bool = False) -> None:
     """The mistakes a command line can make, before anything opens (``ValueError``): an
-    unknown kind of input or output, ``compression`` for an output that takes none."""
+    unknown kind of input or output, ``compression`` or ``foxglove`` for an output that takes
+    none."""
     _input_kind(src)
     out = _output_kind(dst)
     if compression != "none" and "compression" not in out.write_options:
         raise ValueError(f"{dst}: --compression applies to .mcap output only")
+    if foxglove and "foxglove" not in out.write_options:
+        raise ValueError(f"{dst}: --foxglove applies to .mcap output only")
 
 
 def _batches(reader: Any, kind: str) -> tuple[Iterator[np.ndarray], int | None]:
@@ -72,6 +76,7 @@ def convert(
     compression: str = "none",
     skeleton: str | None = None,
     rotation_order: str | None = None,
+    foxglove: bool = False,
 ) -> dict:
     """Convert ``src`` to ``dst`` (their kinds from ``capture.kinds``); returns a summary dict
     (``frames``, ``per_avatar``, ``files``: avatar -> file written, and for MCAP input
@@ -92,6 +97,11 @@ def convert(
     summary's ``damaged`` says what was skipped. ``progress``: an object whose ``total`` is
     set to the estimated frame count and whose ``update(n)`` is called after each batch.
     Warnings (a torn last row, an MCAP not closed) go through ``warnings``.
+
+    ``foxglove`` (MCAP output): each avatar's Foxglove transforms and figure too
+    (``capture.mcap_scene``), for the input's skeleton, with the frames' log times: receive
+    times where known, else frame numbers at the rate. Needs the ``foxglove`` extra: without it
+    ``MissingExtra`` is raised before anything is opened.
     """
     from .open import create_capture, open_capture
     from .output_files import StagedOutputs, check_output
@@ -99,7 +109,11 @@ def convert(
     src, dst = str(src), str(dst)
     if Path(src).resolve() == Path(dst).resolve():
         raise ValueError("input and output are the same file")
-    check_paths(src, dst, compression=compression)
+    check_paths(src, dst, compression=compression, foxglove=foxglove)
+    if foxglove:
+        from .mcap_scene import scene_schemas
+
+        scene_schemas("convert --foxglove")  # the extra, before anything is opened
     in_kind = _input_kind(src)
     out_kind = _output_kind(dst).name
     if in_kind != "bvh" and (skeleton is not None or rotation_order is not None):
@@ -118,12 +132,12 @@ def convert(
         return _convert(reader, in_kind, src, dst, out_kind, overwrite=overwrite,
                         rate_hz=rate_hz, progress=progress, compression=compression,
                         staging=StagedOutputs(overwrite=overwrite),
-                        create_capture=create_capture)
+                        create_capture=create_capture, foxglove=foxglove)
 
 
 def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, overwrite: bool,
              rate_hz: float, progress: Any, compression: str, staging: Any,
-             create_capture: Any) -> dict:
+             create_capture: Any, foxglove: bool = False) -> dict:
     batches, estimate = _batches(reader, in_kind)
     if progress is not None:
         progress.total = estimate
@@ -156,8 +170,10 @@ def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, ov
     try:
         if out_kind == "mcap":
             # frames without receive times (a dataset CSV) get log times spaced at ``rate_hz``
+            scene = {"foxglove": True, "skeleton": reader.metadata.get("skeleton")} if foxglove \
+                else {}
             sink = create_capture(dst, staging=staging, metadata=metadata, rate_hz=rate_hz,
-                                  compression=compression, names=names or None)
+                                  compression=compression, names=names or None, **scene)
         else:
             sink = create_capture(dst, overwrite=overwrite, staging=staging,
                                   skeleton=reader.metadata["skeleton"] if in_kind == "bvh"

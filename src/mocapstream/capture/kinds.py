@@ -127,7 +127,7 @@ KINDS: dict[str, CaptureKind] = {
                     "mocapstream.capture.sinks:McapSink",
                     frozenset({"avatar", "skip_damaged", "strict"}),
                     frozenset({"metadata", "overwrite", "names", "compression", "rate_hz",
-                               "skeleton", "staging"}),
+                               "skeleton", "staging", "foxglove"}),
                     summary="mocapstream.capture.mcap:mcap_info"),
         CaptureKind("bvh", (".bvh", ".bvh.gz"), _looks_bvh,
                     "mocapstream.capture.readers:BvhCaptureReader", None,

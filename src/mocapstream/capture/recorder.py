@@ -71,12 +71,14 @@ def open_sink(
     compression: str = "none",
     split_duration: float | None = None,
     split_size: int | None = None,
+    foxglove: bool = False,
 ) -> Sink:
     """The sink ``create_capture`` makes for ``out``; refuses an existing file unless
     ``overwrite``. ``metadata``, ``names`` and ``compression`` (``none``, ``zstd``, ``lz4``)
     are for MCAP output (``compression`` other than ``none`` for a CSV raises
     ``CaptureError``). ``split_duration`` (s) / ``split_size`` (bytes): numbered parts, each
-    complete on its own (``capture.split``)."""
+    complete on its own (``capture.split``). ``foxglove``: MCAP output also carries each
+    avatar's Foxglove channels (``capture.mcap_scene``), in every part."""
     from .open import create_capture
 
     kind = capture_kind(out, writable=True, what="output format")
@@ -88,7 +90,7 @@ def open_sink(
             if part:
                 meta["split_part"] = str(part)
             return create_capture(path, overwrite=overwrite, metadata=meta, names=names,
-                                  compression=compression)
+                                  compression=compression, foxglove=foxglove or None)
         return create_capture(path, overwrite=overwrite, skeleton=skeleton, main_avatar=main,
                               compression=None if compression == "none" else compression)
 

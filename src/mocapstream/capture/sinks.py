@@ -5,7 +5,8 @@ whole MCAP chunk (with its CRC) to the OS, ``close(summary=None)`` ends the file
 ``summary`` in it); ``files()`` is the file of each avatar, ``outputs()`` every file with its
 frame count, ``size()`` the bytes so far. A sink is a context manager.
 
-- ``McapSink``: one ``.mcap`` file, a channel per avatar (``capture.mcap``);
+- ``McapSink``: one ``.mcap`` file, a channel per avatar (``capture.mcap``); with
+  ``foxglove=True`` also each avatar's Foxglove channels (``capture.mcap_scene``);
 - ``CsvSink``: the dataset CSV, one file per avatar (the layout has no avatar column). The first
   avatar seen (or ``main_avatar``) writes the path exactly; any other avatar ``k`` writes
   ``<stem>.avatar<k><ext>`` next to it (``take.csv.gz`` -> ``take.avatar1.csv.gz``).
@@ -56,7 +57,11 @@ class McapSink(_Sink):
     says one). ``names``: avatar index -> name, or a callable giving them, asked when an avatar
     first appears (channel metadata is written once). ``compression``: ``none``, ``zstd`` or
     ``lz4`` per chunk. ``rate_hz``: log-time spacing for frames without receive times (a CSV's,
-    a BVH file's). An existing file is refused unless ``overwrite``."""
+    a BVH file's). An existing file is refused unless ``overwrite``.
+
+    ``foxglove``: also write each avatar's Foxglove transforms and figure (``capture.mcap_scene``;
+    the ``foxglove`` extra, asked for before the file is created) for ``skeleton`` (else the
+    one ``metadata`` names, else Axis Studio's), with the frames' log times."""
 
     def __init__(
         self,
@@ -69,9 +74,15 @@ class McapSink(_Sink):
         rate_hz: float | None = None,
         skeleton: Any = None,
         staging: StagedOutputs | None = None,
+        foxglove: bool = False,
     ) -> None:
         from .mcap import McapWriter
 
+        schemas = None
+        if foxglove:  # a missing extra is said before anything is written
+            from .mcap_scene import scene_schemas
+
+            schemas = scene_schemas()
         self.path = Path(out)
         meta = dict(metadata or {})
         if skeleton is not None:
@@ -81,6 +92,12 @@ class McapSink(_Sink):
             target, overwrite = staging.stage(self.path), True  # a new empty working file
         self._w = McapWriter(target, metadata=meta, overwrite=overwrite,
                              compression=compression, fallback_rate_hz=rate_hz)
+        self._scene: Any = None
+        if foxglove:
+            from .mcap_scene import SceneChannels
+
+            self._scene = SceneChannels(self._w, skeleton=skeleton or meta.get("skeleton"),
+                                        rate_hz=rate_hz, schemas=schemas)
         self._names = names
         self._seen: set[int] = set()
 
@@ -92,7 +109,10 @@ class McapSink(_Sink):
                 for a in new:
                     self._w.set_name(a, names.get(a, ""))
                 self._seen |= new
-        self._w.write(frames)
+        if self._scene is not None:
+            self._scene.write(frames)  # the frames, then their scene, with one log time
+        else:
+            self._w.write(frames)
 
     def flush(self) -> None:
         self._w.flush()  # closes the MCAP chunk in progress: it is on disk whole, with its CRC

@@ -65,6 +65,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="none",
         help="MCAP output chunk compression (default none)",
     )
+    parser.add_argument(
+        "--foxglove",
+        action="store_true",
+        help="MCAP output: also write each avatar's Foxglove channels (/avatar/<i>/tf, "
+        "/avatar/<i>/skeleton; needs the foxglove extra)",
+    )
 
 
 def _interrupt(signum: int, frame: object) -> None:
@@ -94,8 +100,9 @@ def _run(args: argparse.Namespace) -> int:
     from ..capture.convert import check_paths
 
     try:
-        check_paths(args.input, args.output, compression=args.compression)
-    except ValueError as exc:  # an unknown kind of file, --compression for CSV output
+        check_paths(args.input, args.output, compression=args.compression,
+                    foxglove=args.foxglove)
+    except ValueError as exc:  # an unknown kind of file, --compression or --foxglove for CSV
         raise UsageError(str(exc)) from None
     enabled = args.progress or sys.stderr.isatty()
     bar = Progress(None, sys.stderr, enabled)
@@ -114,6 +121,7 @@ def _run(args: argparse.Namespace) -> int:
                 compression=args.compression,
                 skeleton=args.skeleton,
                 rotation_order=args.rotation_order,
+                foxglove=args.foxglove,
             )
     except KeyboardInterrupt:
         if bar.done:

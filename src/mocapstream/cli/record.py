@@ -132,6 +132,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="none",
         help="MCAP chunk compression (default none); chunks close at every flush",
     )
+    parser.add_argument(
+        "--foxglove",
+        action="store_true",
+        help="MCAP output: also write each avatar's Foxglove channels (/avatar/<i>/tf, "
+        "/avatar/<i>/skeleton) next to the lossless one (needs the foxglove extra)",
+    )
 
 
 def receiver_kwargs(args: argparse.Namespace) -> dict[str, Any]:
@@ -208,6 +214,12 @@ async def _main(args: argparse.Namespace) -> int:
         check_output(args.out, overwrite=args.overwrite)
     if args.compression != "none" and "compression" not in kind.write_options:
         raise UsageError("--compression applies to .mcap output", "drop it or record to .mcap")
+    if args.foxglove:
+        if "foxglove" not in kind.write_options:
+            raise UsageError("--foxglove applies to .mcap output", "drop it or record to .mcap")
+        from mocapstream.capture.mcap_scene import scene_schemas
+
+        scene_schemas("record --foxglove")  # the extra, before the source opens (exit 1)
     if args.flush_interval <= 0 or args.flush_interval > 1.0:
         raise UsageError(f"--flush-interval must be in (0, 1] s, got {args.flush_interval:g}")
     label = source_label(args)
@@ -237,6 +249,7 @@ async def _main(args: argparse.Namespace) -> int:
                 names=lambda: source_names(stats()),
                 skeleton=args.skeleton,
                 compression=args.compression,
+                foxglove=args.foxglove,
                 split_duration=args.split_duration,
                 split_size=None if args.split_size is None else int(args.split_size * 1e6),
             )
