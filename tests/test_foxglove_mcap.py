@@ -172,7 +172,16 @@ def test_convert_csv_gz_adds_the_channels_with_the_records_values(tmp_path) -> N
     convert(FIXTURE, plain)
     from_view = csv_of(view, tmp_path / "from-view.csv")
     assert from_view == csv_of(plain, tmp_path / "from-plain.csv")
-    assert from_view == csv_of(FIXTURE, tmp_path / "direct.csv")
+    direct = csv_of(FIXTURE, tmp_path / "direct.csv")
+    assert from_view == direct
+    # from a plain CSV too (Axis Studio's export, no rate in the name: --rate's 60 Hz)
+    view2 = tmp_path / "view2.mcap"
+    convert(tmp_path / "direct.csv", view2, foxglove=True)
+    back2 = read_back(view2)
+    want60 = np.round(rec["frame"].astype(np.int64) * (1e9 / 60)).astype(np.int64).tolist()
+    assert [t for t, _ in back2["messages"]["/avatar/0/skeleton"]] == want60
+    assert [t for t, _ in back2["messages"]["/avatar/0"]] == want60
+    assert csv_of(view2, tmp_path / "from-view2.csv") == direct
     assert mcap_frame_counts(view) == {0: n}
     info = mcap_info(view)
     assert info["frames"] == n and info["channels"] == back["counts"]

@@ -15,7 +15,10 @@ Layout, so that any MCAP tool can list and read a capture:
   version, ...) written first, and ``mocapstream.summary`` (frames per avatar, loss counters)
   written on close;
 - the schema, channel and metadata records outside chunks; a summary section (schemas,
-  channels, statistics, chunk and metadata indexes, summary offsets) and footer on close.
+  channels, statistics, chunk and metadata indexes, summary offsets) and footer on close;
+- optionally other channels of any schema in the same chunks (``McapWriter.add_channel`` /
+  ``write_messages``): ``foxglove=True`` adds per avatar ``/avatar/<i>/tf`` and
+  ``/avatar/<i>/skeleton`` (``capture.mcap_scene``). Readers of frames skip them.
 
 Chunks and crash safety: ``McapWriter.flush()`` - which the recorder calls at least every flush
 interval - closes the chunk in progress (with its CRC and message indexes) and hands it to the
