@@ -6,17 +6,30 @@ against the records' values computed here with plain numpy; the lossless channel
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 import textwrap
+import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
 
 from mocapstream.capture.convert import convert
-from mocapstream.capture.mcap import McapWriter, mcap_frame_counts, mcap_info, open_mcap
+from mocapstream.capture.mcap import (
+    McapNotClosedWarning,
+    McapWriter,
+    mcap_frame_counts,
+    mcap_info,
+    open_mcap,
+)
 from mocapstream.capture.open import create_capture, open_capture
 from mocapstream.record import concat
 from mocapstream.skeleton import AXIS_STUDIO
@@ -289,6 +302,64 @@ def test_record_foxglove_writes_the_channels_per_frame(tmp_path) -> None:
         i = 3
         _, spheres = spheres_and_colours(back["messages"][f"/avatar/{a}/skeleton"][i][1])
         assert [c for _, c in spheres] == [{0: MEASURED, 1: LOST}[int(x)] for x in mine["lost"][i]]
+
+
+def scene_times(path: Path) -> dict[str, list[int]]:
+    """Log times of the Foxglove messages in the whole chunks of a file that may be cut short
+    (the package's streaming reader, CRCs checked, up to the cut)."""
+    times: dict[str, list[int]] = {"/avatar/0/tf": [], "/avatar/0/skeleton": []}
+    topics: dict[int, str] = {}
+    if not path.exists():
+        return times
+    with open(path, "rb") as fh:
+        try:
+            for r in StreamReader(fh, validate_crcs=True).records:
+                if isinstance(r, Channel):
+                    topics[r.id] = r.topic
+                elif isinstance(r, Message) and topics[r.channel_id] in times:
+                    times[topics[r.channel_id]].append(r.log_time)
+        except EndOfFile:  # the cut (or the end of what is written so far)
+            pass
+    return times
+
+
+def test_sigkill_keeps_the_flushed_frames_and_their_scene(tmp_path) -> None:
+    """A chunk holds a batch's frames and then their scene, and a flush closes it: a killed
+    recorder keeps every whole chunk, each frame's scene messages with it or in the next."""
+    out = tmp_path / "take.mcap"
+    pub = Publisher("tcp://127.0.0.1:*")
+    try:
+        proc = recorder("--zmq", pub.endpoint, "--out", str(out), "--foxglove",
+                        "--flush-interval", "0.2")
+        try:
+            wait_for_recorder(pub, proc)
+            sent = 0
+            deadline = time.monotonic() + 60
+            while len(scene_times(out)["/avatar/0/skeleton"]) < 600:
+                assert time.monotonic() < deadline, "recorder did not flush"
+                pub.publish(zmq_frames(60, start=sent))
+                sent += 60
+                time.sleep(0.01)
+            on_disk = len(scene_times(out)["/avatar/0/skeleton"])
+            for _ in range(5):  # more in flight while it dies
+                pub.publish(zmq_frames(60, start=sent))
+                sent += 60
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        finally:
+            proc.kill()
+            proc.wait()
+    finally:
+        pub.close(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", McapNotClosedWarning)
+        got = concat(open_mcap(out).batches())
+    assert got["frame"].tolist() == list(range(len(got)))
+    times = scene_times(out)
+    tf, scene = times["/avatar/0/tf"], times["/avatar/0/skeleton"]
+    assert on_disk <= len(scene) <= len(got) <= sent  # what was on disk whole stayed
+    assert scene == tf[: len(scene)] and len(tf) - len(scene) in (0, 1)  # tf, skeleton, tf...
+    assert tf == got["recv_wall_ns"][: len(tf)].tolist()  # each the frame's receive time
 
 
 def test_record_foxglove_to_csv_is_a_usage_error(tmp_path) -> None:
