@@ -198,6 +198,14 @@ def test_convert_csv_gz_adds_the_channels_with_the_records_values(tmp_path) -> N
     assert mcap_frame_counts(view) == {0: n}
     info = mcap_info(view)
     assert info["frames"] == n and info["channels"] == back["counts"]
+    assert info["other_channels"] == {
+        "/avatar/0/tf": {"schema": "foxglove.FrameTransforms", "messages": n},
+        "/avatar/0/skeleton": {"schema": "foxglove.SceneUpdate", "messages": n}}
+    r = subprocess.run([sys.executable, "-m", "mocapstream", "info", str(view)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert f"  channel    /avatar/0/tf: {n} messages (foxglove.FrameTransforms)" in r.stderr
+    assert f"  channel    /avatar/0/skeleton: {n} messages (foxglove.SceneUpdate)" in r.stderr
 
 
 def test_convert_mcap_keeps_receive_times_and_every_avatar(tmp_path) -> None:
@@ -268,6 +276,31 @@ def test_create_capture_foxglove_option(tmp_path) -> None:
     assert [t for t, _ in back["messages"]["/avatar/0/tf"]] == f["recv_wall_ns"].tolist()
     with pytest.raises(Exception, match="takes no foxglove"):
         create_capture(tmp_path / "t.csv", foxglove=True)
+
+
+def test_split_parts_each_carry_their_frames_scene(tmp_path) -> None:
+    """``record --split-size`` with ``--foxglove``: every part has its own frames' channels (the
+    size counts them too)."""
+    from mocapstream.capture.recorder import open_sink
+
+    f = frames(400)
+    sink = open_sink(tmp_path / "take.mcap", foxglove=True, split_size=3_000_000)
+    for i in range(0, 400, 40):
+        sink.write(f[i : i + 40])
+        sink.flush()
+    sink.close({})
+    parts = sorted(tmp_path.glob("take_*.mcap"))
+    assert len(parts) >= 3
+    seen = []
+    for part in parts:
+        back = read_back(part)
+        n = back["counts"]["/avatar/0"]
+        assert back["counts"] == {"/avatar/0": n, "/avatar/0/tf": n, "/avatar/0/skeleton": n}
+        assert [t for t, _ in back["messages"]["/avatar/0/tf"]] == \
+            [t for t, _ in back["messages"]["/avatar/0"]]
+        assert part.stat().st_size < 3_000_000 + 40 * 30_000  # a part ends at a batch
+        seen += [t for t, _ in back["messages"]["/avatar/0/skeleton"]]
+    assert seen == f["recv_wall_ns"].tolist()
 
 
 # ---- record ----------------------------------------------------------------------------------

@@ -96,7 +96,9 @@ def mcap_info(path: str | os.PathLike[str]) -> dict:
     """Frames per avatar, session metadata, closed state and integrity, from one pass over the
     file. Damaged chunks are skipped and listed under ``damaged`` (nothing raises for them).
     ``rate_hz`` per avatar: what replay takes from the receive times (``capture.rate.
-    infer_rate`` over the avatar's first ``RATE_SAMPLE`` frames), None without them."""
+    infer_rate`` over the avatar's first ``RATE_SAMPLE`` frames), None without them.
+    ``channels``: messages per topic, every channel; ``other_channels``: the ones that hold no
+    frames (e.g. the Foxglove scene), with their schema's name."""
     from .rate import RATE_SAMPLE, infer_rate
 
     cap = open_mcap(path)
@@ -125,6 +127,8 @@ def mcap_info(path: str | os.PathLike[str]) -> dict:
             str(a): infer_rate(np.concatenate(samples[a])[:RATE_SAMPLE]) for a in sorted(samples)
         },
         "channels": {c.topic: c.messages for c in cap.channels.values()},
+        "other_channels": {c.topic: {"schema": c.schema, "messages": c.messages}
+                           for c in cap.channels.values() if not c.ours},
         "closed": cap.closed,
         "session": cap.session,
         "summary": cap.metadata.get(SUMMARY_METADATA, {}),

@@ -59,6 +59,7 @@ class ChannelInfo:
     name: str
     ours: bool
     messages: int = 0
+    schema: str = ""  # its schema's name
 
 
 @dataclass
@@ -248,6 +249,7 @@ class _Read:
         self.cap, self.path, self.batch_size = cap, cap.path, batch_size
         self.skip_damaged = skip_damaged
         self.ours: dict[int, bool] = {}  # schema id -> ours
+        self.schema_names: dict[int, str] = {}
         self.channel_ours: dict[int, bool] = {}  # channel id -> ours
         self.mine = np.zeros(0, dtype=np.uint16)  # our channel ids, for numpy
         self._new_batch()
@@ -274,6 +276,7 @@ class _Read:
         if op == Op.SCHEMA:
             id_, name, encoding, data = rec.parse_schema(body)
             self.ours[id_] = is_our_schema(name, encoding, data, self.path)
+            self.schema_names[id_] = name
         elif op == Op.CHANNEL:
             id_, schema_id, topic, _encoding, meta = rec.parse_channel(body)
             if id_ in cap.channels:  # channels are repeated in the summary section
@@ -290,6 +293,7 @@ class _Read:
                 else None,
                 name=meta.get("name", ""),
                 ours=mine,
+                schema=self.schema_names.get(schema_id, ""),
             )
         elif op == Op.METADATA:
             name, values = rec.parse_metadata(body)

@@ -123,6 +123,9 @@ def _run_mcap(args: argparse.Namespace, kind: Any) -> int:
         lines.append(f"  {'duration':<10} {info['duration_s']:.3f} s (receive times)")
     if _positions(info):
         lines.append(f"  {'positions':<10} {_positions(info)}")
+    for topic, other in (info.get("other_channels") or {}).items():  # e.g. --foxglove's
+        lines.append(f"  {'channel':<10} {topic}: {other['messages']} messages "
+                     f"({other['schema'] or 'no schema'})")
     for key, value in sorted((info["session"] or {}).items()):
         lines.append(f"  {key:<10} {_readable(key, value)}")
     if not info["closed"]:
