@@ -15,7 +15,10 @@ Layout, so that any MCAP tool can list and read a capture:
   version, ...) written first, and ``mocapstream.summary`` (frames per avatar, loss counters)
   written on close;
 - the schema, channel and metadata records outside chunks; a summary section (schemas,
-  channels, statistics, chunk and metadata indexes, summary offsets) and footer on close.
+  channels, statistics, chunk and metadata indexes, summary offsets) and footer on close;
+- optionally other channels of any schema in the same chunks (``McapWriter.add_channel`` /
+  ``write_messages``): ``foxglove=True`` adds per avatar ``/avatar/<i>/tf`` and
+  ``/avatar/<i>/skeleton`` (``capture.mcap_scene``). Readers of frames skip them.
 
 Chunks and crash safety: ``McapWriter.flush()`` - which the recorder calls at least every flush
 interval - closes the chunk in progress (with its CRC and message indexes) and hands it to the
@@ -93,7 +96,9 @@ def mcap_info(path: str | os.PathLike[str]) -> dict:
     """Frames per avatar, session metadata, closed state and integrity, from one pass over the
     file. Damaged chunks are skipped and listed under ``damaged`` (nothing raises for them).
     ``rate_hz`` per avatar: what replay takes from the receive times (``capture.rate.
-    infer_rate`` over the avatar's first ``RATE_SAMPLE`` frames), None without them."""
+    infer_rate`` over the avatar's first ``RATE_SAMPLE`` frames), None without them.
+    ``channels``: messages per topic, every channel; ``other_channels``: the ones that hold no
+    frames (e.g. the Foxglove scene), with their schema's name."""
     from .rate import RATE_SAMPLE, infer_rate
 
     cap = open_mcap(path)
@@ -122,6 +127,8 @@ def mcap_info(path: str | os.PathLike[str]) -> dict:
             str(a): infer_rate(np.concatenate(samples[a])[:RATE_SAMPLE]) for a in sorted(samples)
         },
         "channels": {c.topic: c.messages for c in cap.channels.values()},
+        "other_channels": {c.topic: {"schema": c.schema, "messages": c.messages}
+                           for c in cap.channels.values() if not c.ours},
         "closed": cap.closed,
         "session": cap.session,
         "summary": cap.metadata.get(SUMMARY_METADATA, {}),
