@@ -123,6 +123,10 @@ CASES: list[tuple[str, int]] = [
     ("convert FIXTURE EXISTS", U),
     ("convert FIXTURE /sys/out.csv", F),
     ("convert FIXTURE NEW --rate -5", U),
+    ("foxglove --host 10.1.2.3", U),
+    ("foxglove --port 70000", U),
+    ("foxglove --zmq garbage", U),
+    ("foxglove --udp UDP --port 0", F),
 ]
 
 
