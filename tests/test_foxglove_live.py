@@ -266,7 +266,7 @@ async def test_a_stalled_viewer_slows_neither_the_receiver_nor_another_viewer() 
         port = await served.port()
         url = f"ws://127.0.0.1:{port}"
         stalled = await websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None,
-                                           max_queue=1)
+                                           max_queue=1, close_timeout=1)
         info = json.loads(await stalled.recv())
         advertised = json.loads(await stalled.recv())
         assert info["op"] == "serverInfo" and advertised["op"] == "advertise"

@@ -8,8 +8,9 @@ over loopback UDP for ``--seconds`` s, with ``ReplayServer`` (real Calc packets,
 performer and frame). The receiving side is a real ``mocapstream`` process:
 
 - baseline: ``mocapstream listen --json`` (the receiver, its ring and a per-batch callback);
-- foxglove: ``mocapstream foxglove --json --avatars N`` (the same receiver, a ring subscription,
-  the scene encoder in a worker thread and the SDK's WebSocket server), with one viewer connected
+- foxglove: ``mocapstream foxglove --json --avatars N`` (the same receiver and a ring
+  subscription; the scene encoder and the SDK's WebSocket server in its server process, whose CPU
+  is shown on its own line), with one viewer connected
   and subscribed to every channel: this process's Foxglove WebSocket client
   (tests/foxglove_ws.py), which counts the messages it receives;
 - foxglove, no viewer: the same command with nobody connected (nothing is encoded).
@@ -17,8 +18,8 @@ performer and frame). The receiving side is a real ``mocapstream`` process:
 Figures per run: frames sent, received (and per second), the receiver's loss (gaps, kernel
 drops, malformed, subscription drops) while the viewer is connected, frames published and the
 viewer's messages received, and the receiving process's CPU (user + system, every thread, from
-/proc) from the replay's start to its end (foxglove: to the viewer's last message), start-up
-excluded: microseconds per frame and percent of one core, and the ratio to the baseline.
+/proc) from the replay's start to its end, start-up excluded: microseconds per frame and
+percent of one core, and the ratio to the baseline.
 The machine's load average is printed before and after: the machine is shared, so compare the
 rows of one run (``--repeat`` alternates the two).
 
@@ -124,10 +125,25 @@ class Child:
         return summary, usage.ru_utime + usage.ru_stime
 
 
-def cpu_s(pid: int) -> float:
+def own_cpu_s(pid: int) -> float:
     """A process's CPU time so far (user + system, every thread), from /proc (Linux)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except FileNotFoundError:
+        return 0.0
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def children(pid: int) -> list[int]:
+    try:
+        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except FileNotFoundError:
+        return []
+
+
+def cpu_s(pid: int) -> tuple[float, float]:
+    """(the process's CPU s, its child processes' CPU s): ``foxglove`` serves from a child."""
+    return own_cpu_s(pid), sum(own_cpu_s(c) for c in children(pid))
 
 
 def wait_udp_bound(port: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
@@ -168,12 +184,12 @@ def run_baseline(args: argparse.Namespace) -> dict:
     go.set()
     sent = out.get(timeout=args.seconds + 120)
     sender.join()
-    wall, cpu = time.monotonic() - t0, cpu_s(child.proc.pid) - c0
+    c1, wall = cpu_s(child.proc.pid), time.monotonic() - t0
     summary, _ = child.stop()
     return {"mode": "baseline (listen)", "sent": sent["frames_sent"],
             "send_s": sent["duration_s"],
-            "received": summary.get("frames", 0), "wall_s": wall, "cpu_s": cpu,
-            "loss": loss(summary)}
+            "received": summary.get("frames", 0), "wall_s": wall, "cpu_s": c1[0] - c0[0],
+            "server_cpu_s": c1[1] - c0[1], "loss": loss(summary)}
 
 
 def run_foxglove_alone(args: argparse.Namespace) -> dict:
@@ -203,13 +219,14 @@ def run_foxglove(args: argparse.Namespace, viewer: bool = True) -> dict:
         go.set()
         sent = await asyncio.to_thread(out.get, True, args.seconds + 120)
         await asyncio.to_thread(sender.join)
+        c1, wall = cpu_s(child.proc.pid), time.monotonic() - t0  # the sending window
+        cpu = (c1[0] - c0[0], c1[1] - c0[1])
         want = 2 * sent["frames_sent"]
         if client is not None:
             try:  # what is still on its way to the viewer; one that lost some stops short
                 await client.wait_until(lambda: sum(client.counts.values()) >= want, 10)
             except TimeoutError:
                 pass
-        wall, cpu = time.monotonic() - t0, cpu_s(child.proc.pid) - c0
         summary, _ = await asyncio.to_thread(child.stop)
         counts = {} if client is None else dict(client.counts)
         if client is not None:
@@ -222,7 +239,8 @@ def run_foxglove(args: argparse.Namespace, viewer: bool = True) -> dict:
             "sent": sent["frames_sent"],
             "send_s": sent["duration_s"],
             "received": s.get("frames", 0), "published": s.get("frames_published", 0),
-            "viewer_messages": sum(got["counts"].values()), "wall_s": wall, "cpu_s": cpu,
+            "viewer_messages": sum(got["counts"].values()), "wall_s": wall, "cpu_s": cpu[0],
+            "server_cpu_s": cpu[1],
             "encode_cpu_s": s.get("encode_cpu_s"), "loss": loss(s)}
 
 
@@ -233,7 +251,10 @@ def show(r: dict) -> str:
             f"({rate:7.1f}/s)  CPU {per_frame:6.1f} us/frame, "
             f"{100 * r['cpu_s'] / r['wall_s']:5.1f} % of a core  loss {r['loss']}")
     if "published" in r:
-        text += (f"\n{'':<22} published {r['published']} "
+        server = 1e6 * r["server_cpu_s"] / max(r["received"], 1)
+        text += (f"\n{'':<22} server process CPU {server:6.1f} us/frame, "
+                 f"{100 * r['server_cpu_s'] / r['wall_s']:5.1f} % of a core"
+                 f"\n{'':<22} published {r['published']} "
                  f"({r['published'] / (r['send_s'] or r['wall_s']):.1f}/s)"
                  f", viewer got {r['viewer_messages']} messages (want {2 * r['sent']}), "
                  f"encode+log {r['encode_cpu_s']} s CPU")
@@ -255,18 +276,22 @@ def main() -> None:
         for fn in (run_baseline, run_foxglove, run_foxglove_alone):
             r = fn(args)
             runs.append(r)
-            print(show(r), flush=True)
+            print(show(r), f"(load {os.getloadavg()[0]:.2f})", flush=True)
     print(f"load average after {os.getloadavg()}")
     base = [r for r in runs if r["mode"].startswith("baseline")]
     fox = [r for r in runs if r["mode"] == "foxglove + 1 viewer"]
     alone = [r for r in runs if r["mode"] == "foxglove, no viewer"]
 
-    def per_frame(rs: list[dict]) -> float:
-        return sorted(1e6 * r["cpu_s"] / max(r["received"], 1) for r in rs)[len(rs) // 2]
+    def per_frame(rs: list[dict], key: str = "cpu_s") -> float:
+        return sorted(1e6 * r[key] / max(r["received"], 1) for r in rs)[len(rs) // 2]
 
     b, f, a = per_frame(base), per_frame(fox), per_frame(alone)
-    print(f"median CPU per frame: baseline {b:.1f} us; foxglove with a viewer {f:.1f} us "
-          f"({f / b:.2f}x the baseline); foxglove without a viewer {a:.1f} us ({a / b:.2f}x)")
+    fs, as_ = per_frame(fox, "server_cpu_s"), per_frame(alone, "server_cpu_s")
+    print(f"median receiving-process CPU per frame: baseline {b:.1f} us; foxglove with a viewer "
+          f"{f:.1f} us ({f / b:.2f}x the baseline); foxglove without a viewer {a:.1f} us "
+          f"({a / b:.2f}x)")
+    print(f"median server-process CPU per frame: with a viewer {fs:.1f} us, without {as_:.1f} us;"
+          f" receiver + server with a viewer {(f + fs) / b:.2f}x the baseline")
     if args.json:
         print(json.dumps(runs))
 

@@ -1,12 +1,19 @@
 """``mocapstream foxglove``: receive a live stream and serve it to Foxglove / Lichtblick.
 
 The wiring, receiver -> subscription -> ``SceneEncoder`` -> ``LiveServer`` (docs/FOXGLOVE.md,
-"Live"). The receiver never waits for the viewers: frames are read from a ``ring`` subscription
-(a reader that falls a full ring behind skips to the oldest frame held, and the frames it missed
-are counted as subscriber drops); each batch read is encoded and logged by one worker thread
-while the loop goes on receiving (frames arriving meanwhile wait in the ring, and the next read
-takes them all). The SDK queues each client's messages and drops a slow client's oldest
-(``--backlog``). Frames of an avatar nobody subscribes to are not encoded (counted unviewed).
+"Live"), in two processes so that encoding never takes the receiver's interpreter (its GIL):
+
+- this process receives and reads a ``ring`` subscription (a reader a full ring behind skips to
+  the oldest frame held; the frames it missed are counted as subscriber drops) and hands each
+  batch read, as raw records, to the server process over a local SOCK_SEQPACKET socket, awaiting
+  the socket without blocking the loop (while the server process is busy, frames wait in the
+  ring and the next read takes them all);
+- the server process (``python -m mocapstream.cli.foxglove --serve FD ...``, started first: a
+  busy port fails before the receiver opens) runs the SDK's WebSocket server, encodes what
+  arrives and logs it; it reports its port, its counters (a JSON line a second on its stdout) and
+  what it serves (on the shared stderr). The SDK queues each client's messages and drops a slow
+  client's oldest (``--backlog``). Frames of an avatar nobody subscribes to are not encoded
+  (counted unviewed).
 """
 
 from __future__ import annotations
@@ -32,8 +39,14 @@ HELP = (
 LIVE = True  # runs until stopped: Ctrl-C is a normal end
 
 FEATURE = "mocapstream foxglove"
-#: Frames one read takes from the subscription (what waited while the worker was busy).
+#: Frames one read takes from the subscription (what waited while the server was busy).
 READ_BATCH = 4096
+#: Bytes of records per message to the server process (SOCK_SEQPACKET keeps each whole).
+CHUNK_BYTES = 256 * 1024
+#: Socket buffer asked for on each side of the hand-over socket.
+SOCKET_BUFFER = 4 << 20
+#: Seconds the server process gives the SDK's server to stop at the end.
+STOP_S = 2.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -68,8 +81,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 class ScenePump:
-    """Encodes batches of frames (or BVH poses) and logs them on the server; runs in the worker
-    thread, one batch at a time."""
+    """Encodes batches of frames (or BVH poses) and logs them on the server; runs in the server
+    process, one batch at a time."""
 
     def __init__(self, server: Any, skeleton: Any) -> None:
         from mocapstream.codecs.pose import POSE_DTYPE
@@ -108,14 +121,104 @@ class ScenePump:
         self.cpu_ns += time.thread_time_ns() - t0
 
 
+def serve(argv: list[str]) -> int:
+    """The server process: ``--serve FD HOST PORT BACKLOG AVATARS SKELETON KIND``. Reads record
+    batches from the socket FD, encodes and logs them; JSON lines on stdout for the parent."""
+    import json
+    import os
+    import select
+    import signal
+    import socket
+    import threading
+
+    import numpy as np
+
+    from mocapstream.codecs.pose import POSE_DTYPE
+    from mocapstream.live.line_writer import LineWriter
+    from mocapstream.record import FRAME_DTYPE
+    from mocapstream.scene.live_server import LiveServer
+
+    # Ctrl-C reaches the whole process group: this process ends when the receiver closes the
+    # socket, after logging what it was handed, not halfway through a batch
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    fd, host, port, backlog, avatars, skeleton, kind = argv
+    dtype = POSE_DTYPE if kind == "pose" else FRAME_DTYPE
+    sock = socket.socket(fileno=int(fd))
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_BUFFER)
+    notes = LineWriter(sys.stderr, max_pending=256)  # never blocks this loop or the SDK
+
+    def say(text: str) -> None:
+        notes.write(f"mocapstream foxglove: {text}\n")
+
+    def tell(**what: Any) -> None:  # the parent reads every line: a plain blocking write
+        sys.stdout.write(json.dumps(what) + "\n")
+        sys.stdout.flush()
+
+    try:
+        server = LiveServer(host=host, port=int(port), backlog=int(backlog), on_event=say,
+                            feature=FEATURE)
+    except RuntimeError as exc:  # the SDK's bind error (port in use, address not here)
+        tell(error=str(exc).removeprefix("FoxgloveError: "))
+        notes.close(timeout=2.0)
+        return 1
+    pump = ScenePump(server, skeleton)
+
+    def counters(final: bool = False) -> None:
+        tell(kind="final" if final else "stats", unviewed=pump.unviewed,
+             encode_cpu_s=round(pump.cpu_ns / 1e9, 3), **server.stats())
+
+    try:
+        for avatar in range(int(avatars)):
+            server.add_avatar(avatar)
+        tell(port=server.port, url=server.url)
+        buf = bytearray(CHUNK_BYTES + dtype.itemsize)
+        view = memoryview(buf)
+        sock.setblocking(False)
+        last = time.monotonic()
+        ended = False
+        while not ended:
+            readable, _, _ = select.select([sock], [], [], 1.0)
+            parts = []
+            while readable and sum(len(p) for p in parts) < READ_BATCH:  # what waits: a batch
+                try:
+                    n = sock.recv_into(buf)
+                except BlockingIOError:
+                    break
+                if n == 0:
+                    ended = True  # the receiver closed its end: everything sent has been read
+                    break
+                parts.append(np.frombuffer(view[:n], dtype=dtype).copy())
+            if parts:
+                pump.publish(parts[0] if len(parts) == 1 else np.concatenate(parts))
+            now = time.monotonic()
+            if now - last >= 1.0:
+                counters()
+                last = now
+        counters(final=True)
+    finally:
+        # the SDK's stop waits for its clients' sockets, for tens of seconds when a viewer
+        # stopped reading: give it STOP_S, then leave (the exit closes every socket)
+        closer = threading.Thread(target=server.close, daemon=True)
+        closer.start()
+        closer.join(STOP_S)
+        notes.close(timeout=2.0)
+        if closer.is_alive():
+            sys.stdout.flush()
+            os._exit(0)
+    return 0
+
+
 async def _main(args: argparse.Namespace) -> int:
     import asyncio
-    import concurrent.futures
+    import json
+    import socket
+
+    import numpy as np
 
     from mocapstream.codecs.registry import skeleton_for
     from mocapstream.errors import require_extra
     from mocapstream.live.line_writer import LineWriter, write_bounded
-    from mocapstream.scene.live_server import DEFAULT_BACKLOG, LiveServer, is_loopback
+    from mocapstream.scene.live_server import DEFAULT_BACKLOG, is_loopback
 
     from ._common import live_view, report_output
     from .contract import Failure, UsageError
@@ -129,30 +232,54 @@ async def _main(args: argparse.Namespace) -> int:
         )
     require_extra("foxglove", "foxglove", FEATURE)  # before anything opens: a one-line hint
     resolve_skeleton(args)
-    skeleton = skeleton_for(args.format, args.skeleton)
+    skeleton = skeleton_for(args.format, args.skeleton).name
     label = source_label(args)
-    notes = LineWriter(sys.stderr, max_pending=256)  # never blocks the loop or the SDK
-    say = lambda text: notes.write(f"mocapstream foxglove: {text}\n")  # noqa: E731
-    try:
-        server = LiveServer(host=args.host, port=args.port, backlog=args.backlog or DEFAULT_BACKLOG,
-                            on_event=say, feature=FEATURE)
-    except RuntimeError as exc:  # the SDK's bind error (port in use, address not here)
-        notes.close(timeout=2.0)
-        why = str(exc).removeprefix("FoxgloveError: ")
-        raise Failure(f"cannot serve on {args.host}:{args.port}: {why}") from None
-    stop = asyncio.Event()
-    install_stop_signals(stop)
-    worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mocapstream-foxglove")
-    pump = ScenePump(server, skeleton)
     zmq = getattr(args, "zmq", None)
+    kind = "frame"
+    if not zmq:
+        from mocapstream.codecs import FORMATS
+        from mocapstream.codecs.pose import POSE_DTYPE
+
+        kind = "pose" if FORMATS[args.format].dtype == POSE_DTYPE else "frame"
+    mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    mine.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER)
+    mine.setblocking(False)
+    child = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "mocapstream.cli.foxglove", "--serve", str(theirs.fileno()),
+        args.host, str(args.port), str(args.backlog or DEFAULT_BACKLOG), str(args.avatars),
+        skeleton, kind,
+        pass_fds=(theirs.fileno(),), stdout=asyncio.subprocess.PIPE,
+        stdin=asyncio.subprocess.DEVNULL,
+    )
+    theirs.close()
+    latest: dict = {}
+    reader: Any = None
     errors: list[BaseException] = []
     view = None
     received = 0
     rx: Any = None
     sub: Any = None
+    stop = asyncio.Event()
+    install_stop_signals(stop)
+    loop = asyncio.get_running_loop()
+    notes = LineWriter(sys.stderr, max_pending=16)
+
+    def say(text: str) -> None:
+        notes.write(f"mocapstream foxglove: {text}\n")
+
     try:
-        for avatar in range(args.avatars):
-            server.add_avatar(avatar)
+        first = json.loads((await child.stdout.readline()) or b'{"error": "it exited"}')
+        if "error" in first:
+            raise Failure(f"cannot serve on {args.host}:{args.port}: {first['error']}")
+
+        async def read_counters() -> None:
+            while True:
+                line = await child.stdout.readline()
+                if not line:
+                    return
+                latest.update(json.loads(line))
+
+        reader = asyncio.ensure_future(read_counters())
         if zmq:
             from mocapstream.zmq import subscribe
 
@@ -169,15 +296,13 @@ async def _main(args: argparse.Namespace) -> int:
             try:
                 await rx.start()
             except OSError as exc:  # the --udp port is busy, the --tcp host unknown, ...
-                await rx.close()
                 from .contract import describe
 
                 raise Failure(f"cannot receive from {label}: {describe(exc)[1]}") from None
-        say(f"{label} -> {server.url} (open it in Foxglove or Lichtblick: "
-            f"Open connection, Foxglove WebSocket)")
+        say(f"{label} -> {first['url']} (open it in Foxglove or Lichtblick: Open connection, "
+            "Foxglove WebSocket)")
         if args.port == 0:
-            say(f"port {server.port}")
-        loop = asyncio.get_running_loop()
+            say(f"port {first['port']}")
         done = asyncio.Event()
 
         async def pump_frames() -> None:
@@ -189,12 +314,15 @@ async def _main(args: argparse.Namespace) -> int:
                 if args.frames is not None:
                     frames = frames[: args.frames - received]
                 received += len(frames)
+                raw = memoryview(np.ascontiguousarray(frames).view(np.uint8))
+                step = max(1, CHUNK_BYTES // frames.dtype.itemsize) * frames.dtype.itemsize
                 try:
-                    await loop.run_in_executor(worker, pump.publish, frames)
-                except Exception as exc:  # an encoding bug must reach the user, not vanish
+                    for at in range(0, len(raw), step):
+                        await loop.sock_sendall(mine, raw[at : at + step])
+                except OSError as exc:  # the server process is gone
                     errors.append(exc)
                     done.set()
-                    raise
+                    return
                 if args.frames is not None and received >= args.frames:
                     done.set()
 
@@ -219,27 +347,35 @@ async def _main(args: argparse.Namespace) -> int:
             stats = _source_stats(rx, sub)
             notices.check(stats)
             if view is not None:
-                published = server.frames_published
-                fx = server.stats()
-                view.title = (f"foxglove -> {server.url} {published} frames published "
-                              f"({published - last}/s), {fx['viewers']} viewer(s)")
-                view.update({**stats, "foxglove": fx})
+                published = int(latest.get("frames_published", 0))
+                view.title = (f"foxglove -> {first['url']} {published} frames published "
+                              f"({published - last}/s), {latest.get('viewers', 0)} viewer(s)")
+                view.update({**stats, "foxglove": dict(latest)})
                 last = published
         done.set()
-        task.cancel()
+        task.cancel()  # a message is sent whole or not at all (SOCK_SEQPACKET)
         try:
             await task
-        except (asyncio.CancelledError, Exception):
+        except asyncio.CancelledError:
             pass
-        final = _summary(rx, sub, server, pump, received)
+        source = (_source_stats(rx, sub), sub.stats())  # before the sockets close
     finally:
-        worker.shutdown(wait=True)  # the batch being logged goes out first
+        mine.close()  # end of stream for the server process: it logs what it has, then exits
+        try:
+            await asyncio.wait_for(child.wait(), 30)
+        except asyncio.TimeoutError:
+            child.kill()
+            await child.wait()
+        if reader is not None:
+            await reader
         if rx is not None:
             await rx.close()
         elif sub is not None:
             sub.close()
-        server.close()
         notes.close(timeout=2.0)
+    if latest.get("kind") != "final":
+        errors.append(RuntimeError(f"the server process ended with status {child.returncode}"))
+    final = _summary(*source, rx is not None, latest, received)
     from .report import json_line, live_stats
 
     if args.json and not errors:
@@ -254,7 +390,7 @@ async def _main(args: argparse.Namespace) -> int:
     elif text:
         write_bounded(sys.stdout if args.json else sys.stderr, text)
     if errors:
-        raise Failure(f"serving failed: {errors[0]!r}")
+        raise Failure(f"serving failed: {errors[0]}")
     return 0
 
 
@@ -267,23 +403,21 @@ def _source_stats(rx: Any, sub: Any) -> dict:
     return as_receiver_stats(sub.stats(), {})
 
 
-def _summary(rx: Any, sub: Any, server: Any, pump: ScenePump, received: int) -> dict:
+def _summary(stats: dict, s: dict, ring: bool, served: dict, received: int) -> dict:
     """The final figures: the source's, what the subscription dropped, what was served."""
-    stats = _source_stats(rx, sub)
-    s = sub.stats()
-    if rx is not None:  # a ring subscription: frames it skipped falling a full ring behind
+    if ring:  # a ring subscription: frames it skipped falling a full ring behind
         dropped = int(s.get("overrun_frames", 0)) + int(s.get("lost", 0))
     else:  # ZeroMQ: frames the publisher dropped for this subscriber
         dropped = int(s.get("dropped", 0))
-    fx = server.stats()
+    fx = {k: v for k, v in served.items() if k != "kind"}
     return {
         **stats,
         "frames_read": received,
-        "frames_published": fx["frames_published"],
-        "messages_published": fx["messages_published"],
-        "frames_unviewed": pump.unviewed,
+        "frames_published": int(fx.get("frames_published", 0)),
+        "messages_published": int(fx.get("messages_published", 0)),
+        "frames_unviewed": int(fx.get("unviewed", 0)),
         "subscriber_dropped": dropped,
-        "encode_cpu_s": round(pump.cpu_ns / 1e9, 3),
+        "encode_cpu_s": fx.get("encode_cpu_s", 0.0),
         "foxglove": fx,
     }
 
@@ -298,8 +432,8 @@ def _human(s: dict) -> str:
     return (
         f"mocapstream foxglove: {shared['frames']} frames received, {shared['gaps']} gaps, "
         f"{malformed} malformed{f' ({kinds})' if kinds else ''}; "
-        f"{s['frames_published']} frames published to {fx['url']} "
-        f"({s['messages_published']} messages, {fx['avatars']} avatar(s)), "
+        f"{s['frames_published']} frames published to {fx.get('url', '?')} "
+        f"({s['messages_published']} messages, {fx.get('avatars', 0)} avatar(s)), "
         f"{s['frames_unviewed']} not viewed, {s['subscriber_dropped']} subscriber drops\n"
     )
 
@@ -308,3 +442,9 @@ def run(args: argparse.Namespace) -> int:
     from mocapstream.live import run as run_loop
 
     return run_loop(_main(args))
+
+
+if __name__ == "__main__":
+    if sys.argv[1:2] != ["--serve"]:
+        sys.exit("usage: python -m mocapstream.cli.foxglove --serve FD HOST PORT BACKLOG ...")
+    sys.exit(serve(sys.argv[2:]))
