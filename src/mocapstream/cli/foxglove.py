@@ -241,7 +241,11 @@ async def _main(args: argparse.Namespace) -> int:
         from mocapstream.codecs.pose import POSE_DTYPE
 
         kind = "pose" if FORMATS[args.format].dtype == POSE_DTYPE else "frame"
-    mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    except (AttributeError, OSError) as exc:  # Windows has none
+        raise Failure(f"this system has no Unix SOCK_SEQPACKET sockets ({exc}): the foxglove "
+                      "command hands frames to its server process over one (Linux)") from None
     mine.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER)
     mine.setblocking(False)
     child = await asyncio.create_subprocess_exec(
