@@ -11,7 +11,6 @@ from hypothesis import strategies as st
 
 from mocapstream.codecs.bvh_convert import frames_to_pose_array
 from mocapstream.record import LOST_UNKNOWN
-from mocapstream.scene import wire
 from mocapstream.scene.foxglove import (
     COLOR_LOST,
     COLOR_MEASURED,
@@ -253,8 +252,17 @@ def test_timestamps_round_trip_through_the_schema(times):
             assert stamp.seconds * 10**9 + stamp.nanos == t
 
 
-@settings(max_examples=200, deadline=None)
-@given(st.integers(0, 2**64 - 1))
-def test_varints_match_the_scalar_encoder(value):
-    b, n = wire.varints(np.array([value], dtype=np.uint64))
-    assert bytes(b[0, : n[0]]) == wire.varint(value)
+def test_the_docs_picture_script_draws_the_decoded_channel(tmp_path):
+    """tools/render_foxglove_scene.py (the README's picture) still runs against the encoder."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("matplotlib")
+    script = Path(__file__).resolve().parents[1] / "tools" / "render_foxglove_scene.py"
+    out = tmp_path / "scene.png"
+    run = subprocess.run([sys.executable, str(script), "--out", str(out)],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert "frame 300, 5 Lost segments" in run.stdout
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -32,6 +32,7 @@ COMMANDS: dict[str, str] = {
     "record": "record",
     "convert": "convert",
     "foxglove": "foxglove",
+    "plot": "plot",
 }
 
 
