@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -312,3 +313,91 @@ async def test_the_old_subprotocol_name_is_refused_by_the_sdk() -> None:
     finally:
         served.kill()
     assert status == 0
+
+
+async def test_a_bvh_broadcast_is_served_from_its_poses_with_the_json_summary() -> None:
+    """``--format bvh``: the receiver's BVH poses go to the server process as poses and are
+    encoded from their own rotations; the Lost flags are unknown (grey). ``--json``: the summary
+    line follows the CLI's schema and counts what was served."""
+    import json
+
+    from mocapstream.cli.report import validate
+    from mocapstream.scene.foxglove import COLOR_UNKNOWN
+
+    n = 360
+    udp = free_port()
+    served = Served("--udp", f"127.0.0.1:{udp}", "--format", "bvh", "--port", "0",
+                    "--avatars", "1", "--backlog", "100000", "--json")
+    client = None
+    tf, sk = tf_topic(0), skeleton_topic(0)
+    try:
+        port = await served.port()
+        client = await FoxgloveClient.connect(f"ws://127.0.0.1:{port}", auto_subscribe=True)
+        for topic in (tf, sk):
+            await served.line(lambda s, t=topic: s.endswith(f"subscribed to {t}"))
+        done = await asyncio.to_thread(replay, str(CAPTURE), "--format", "bvh", "--udp",
+                                       f"127.0.0.1:{udp}")
+        assert done.returncode == 0, done.stderr
+        await client.wait_until(
+            lambda: client.counts.get(tf, 0) >= n and client.counts.get(sk, 0) >= n, WAIT_S)
+        status, lines = await served.stop()
+        out = served.proc.stdout.read()
+    finally:
+        served.kill()
+        if client is not None:
+            await client.close()
+    assert status == 0, lines
+    assert client.counts == {tf: n, sk: n}
+    msg = client.decode(client.of(tf)[0])
+    assert [t.child_frame_id for t in msg.transforms[1:3]] == ["avatar/0/Hips",
+                                                              "avatar/0/RightUpLeg"]
+    (entity,) = client.decode(client.of(sk)[0]).entities
+    for sphere in entity.spheres:
+        np.testing.assert_allclose(rgba(sphere.color), COLOR_UNKNOWN, atol=1e-6)
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert validate(summary) == [] and summary["type"] == "summary"
+    assert summary["command"] == "foxglove"
+    assert (summary["frames"], summary["gaps"], summary["frames_published"],
+            summary["subscriber_dropped"], summary["frames_unviewed"]) == (n, 0, n, 0, 0)
+
+
+async def test_a_zeromq_publisher_is_served_too() -> None:
+    """``--zmq``: frames from ``mocapstream publish`` are served as from a receiver; from the
+    first one the client gets, frame after frame of the capture."""
+    from mocapstream import ReplayServer
+    from mocapstream.synth import generate
+
+    source = generate(480, 240.0, seed=21)
+    udp, zport = free_port(), free_port(socket.SOCK_STREAM)
+    url = f"tcp://127.0.0.1:{zport}"
+    publisher = subprocess.Popen(
+        [sys.executable, "-m", "mocapstream", "publish", "--udp", f"127.0.0.1:{udp}", "--bind",
+         url, "--quiet"], stderr=subprocess.PIPE, text=True, env=ENV)
+    served = client = None
+    tf = tf_topic(0)
+    want = 300
+    try:
+        line = await asyncio.wait_for(asyncio.to_thread(publisher.stderr.readline), WAIT_S)
+        assert url in line, line
+        served = Served("--zmq", url, "--port", "0", "--avatars", "1", "--backlog", "100000")
+        port = await served.port()
+        client = await FoxgloveClient.connect(f"ws://127.0.0.1:{port}", auto_subscribe=True)
+        await served.line(lambda s: s.endswith(f"subscribed to {tf}"))
+        async with ReplayServer(source, udp=("127.0.0.1", udp), fps=480.0, loop=True):
+            await client.wait_until(lambda: client.counts.get(tf, 0) >= want, WAIT_S)
+        status, lines = await served.stop()
+    finally:
+        if served is not None:
+            served.kill()
+        if client is not None:
+            await client.close()
+        publisher.terminate()
+        publisher.wait(WAIT_S)
+    assert status == 0, lines
+    hips = [client.decode(m).transforms[1].translation for m in client.of(tf)]
+    got = np.array([[h.x, h.y, h.z] for h in hips])
+    first = _first_index(source, list(got[0]))
+    expect = source["joint_posi"][(first + np.arange(len(got))) % len(source), 0]
+    np.testing.assert_allclose(got, expect, atol=1e-6)
+    numbers = summary_numbers(lines)
+    assert numbers["dropped"] == 0 and numbers["malformed"] == 0
