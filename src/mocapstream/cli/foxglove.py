@@ -362,6 +362,8 @@ async def _main(args: argparse.Namespace) -> int:
             await task
         except asyncio.CancelledError:
             pass
+        except Exception as exc:  # the source failed (a ZeroMQ envelope of another version...)
+            errors.append(exc)
         source = (_source_stats(rx, sub), sub.stats())  # before the sockets close
     finally:
         mine.close()  # end of stream for the server process: it logs what it has, then exits
