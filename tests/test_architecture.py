@@ -19,14 +19,14 @@ from .conftest import REPO
 SRC = REPO / "src" / "mocapstream"
 
 #: Layer of each top-level module or package of mocapstream; a module may import its own
-#: package and lower layers only. live, capture and zmq are siblings: none imports another.
+#: package and lower layers only. live, capture, zmq and lsl are siblings: none imports another.
 LAYERS: dict[str, int] = {
     "errors": 0, "skeleton": 0, "quat": 0, "framenumbers": 0,
     "record": 1, "tpose": 1,
     "synth": 2,
     "codecs": 3,
     "scene": 4,
-    "live": 5, "capture": 5, "zmq": 5,
+    "live": 5, "capture": 5, "zmq": 5, "lsl": 5,
     "replay": 6, "plot": 6,
     "cli": 7,
     "__main__": 8,

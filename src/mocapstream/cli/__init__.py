@@ -31,6 +31,7 @@ COMMANDS: dict[str, str] = {
     "subscribe": "subscribe",
     "record": "record",
     "convert": "convert",
+    "lsl": "lsl",
 }
 
 

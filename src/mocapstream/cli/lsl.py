@@ -1,0 +1,290 @@
+"""``mocapstream lsl``: receive a stream and open one Lab Streaming Layer outlet per avatar.
+
+The wiring: receiver -> a ``block`` subscription (the receiver never waits for it; a reader
+that falls further behind than ring + spill loses frames, and they are counted) -> one task
+that pushes what it reads, per avatar one chunk (``lsl.outlet.Outlets``). docs/LSL.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+from .record import add_source_arguments, install_stop_signals, resolve_skeleton, source_label
+
+HELP = ("Receive a stream (UDP, TCP or ZeroMQ) and open a Lab Streaming Layer outlet per avatar "
+        "(visible to the local network).")
+
+LIVE = True  # runs until stopped: Ctrl-C is a normal end
+
+EPILOG = (
+    "LSL outlets are visible to every machine on the local network by design (LSL has no "
+    "authentication). To restrict them, use liblsl's own config file (lsl_api.cfg: $LSLAPICFG, "
+    "./lsl_api.cfg, ~/lsl_api/lsl_api.cfg or /etc/lsl_api/lsl_api.cfg), e.g. [multicast] "
+    "ResolveScope = machine; mocapstream reads it and only adds a quiet log level when it has "
+    "no [log] section. See docs/LSL.md."
+)
+
+#: Frames read from the subscription at most per push.
+READ_BATCH = 4096
+
+
+def _names(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from .contract import non_negative_float, positive_float, positive_int
+
+    parser.epilog = EPILOG
+    add_source_arguments(parser, zmq=True)
+    parser.add_argument("--name", default="mocapstream", metavar="PREFIX",
+                        help="stream name prefix: '<PREFIX> <avatar name or index>' "
+                        "(default mocapstream)")
+    parser.add_argument("--rate", type=positive_float, metavar="HZ",
+                        help="nominal rate of the outlets (default: measured from the first "
+                        "0.5 s of each avatar, whole Hz)")
+    parser.add_argument("--fields", type=_names, metavar="LIST",
+                        help="comma-separated per-segment fields to carry: lost, sensor_quat, "
+                        "sensor_gyro, sensor_acce, joint_velo, joint_posi, bone_quat "
+                        "(default all)")
+    parser.add_argument("--segments", type=_names, metavar="LIST",
+                        help="comma-separated segment names to carry, e.g. Hips,RightHand "
+                        "(default all 59)")
+    parser.add_argument("--max-buffered", type=positive_int, default=None, metavar="S",
+                        help="seconds liblsl keeps for a consumer that falls behind (default 60)")
+    parser.add_argument("--wait-consumer", type=non_negative_float, default=0.0, metavar="S",
+                        help="hold a new outlet's frames until a consumer (LabRecorder) connects "
+                        "or S seconds pass, so it gets the take from the first frame (default 0)")
+    parser.add_argument("--frames", type=positive_int, metavar="N", help="stop after N frames")
+    parser.add_argument("--duration", type=positive_float, metavar="S",
+                        help="stop after S seconds")
+    parser.add_argument("--json", action="store_true",
+                        help="one JSON stats line a second (and a final one) on stdout")
+    parser.add_argument("--quiet", action="store_true", help="no periodic stats")
+
+
+def _loss(stats: dict) -> dict:
+    """Gaps and drops of a source's stats (a Receiver or a ZeroMQ subscription)."""
+    from mocapstream.capture.recorder import source_summary
+
+    s = source_summary(stats)
+    return {k: s.get(k) for k in ("gaps", "kernel_drops", "dropped_by_zeromq", "malformed")
+            if s.get(k) is not None} | {"per_avatar": s.get("per_avatar", {})}
+
+
+async def _main(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from mocapstream import __version__
+    from mocapstream.capture.recorder import source_names
+    from mocapstream.live.subscription import SubscriberOverrun
+    from mocapstream.lsl.channels import Layout
+    from mocapstream.lsl.outlet import MAX_BUFFERED_S, Outlets
+    from mocapstream.skeleton import get as get_skeleton
+
+    from .contract import Failure, UsageError
+
+    zmq_source = getattr(args, "zmq", None)
+    if not zmq_source:
+        resolve_skeleton(args)
+    skeleton = get_skeleton(args.skeleton or "axis-studio")
+    try:
+        layout = Layout.select(args.fields, args.segments, skeleton)
+    except ValueError as exc:
+        raise UsageError(str(exc), "see 'mocapstream lsl --help'") from None
+    label = source_label(args)
+    names: dict[int, str] = {}
+    stats_of: Any = None
+    # a ZeroMQ publisher's receive stamps are its machine's clock: on this machine (loopback,
+    # ipc) they are ours; from another machine the frames are stamped when read here
+    stamps = "receive"
+    if zmq_source:
+        from mocapstream.zmq.publisher import _is_loopback_url
+
+        if not (zmq_source.startswith(("ipc://", "inproc://")) or _is_loopback_url(zmq_source)):
+            stamps = "now"
+    outlets = Outlets(
+        layout, prefix=args.name, source=label,
+        wire_format="mocapstream-zmq" if zmq_source else args.format,
+        rate=args.rate, max_buffered=args.max_buffered or MAX_BUFFERED_S,
+        names=lambda a: names.get(a) or source_names(stats_of()).get(a, ""),
+        stamps=stamps, software=f"mocapstream {__version__}", wait_consumer=args.wait_consumer,
+    )
+    stop = asyncio.Event()
+    install_stop_signals(stop)
+    started = time.monotonic()
+    deadline = None if args.duration is None else started + args.duration
+    counts = {"frames": 0, "dropped_by_outlet": 0}
+    ended = asyncio.Event()
+
+    async def pump(source: Any) -> None:
+        """Read what arrived, push it: under load the reads (and chunks) grow, up to
+        READ_BATCH frames; frames a slow pump loses are counted, never silent."""
+        try:
+            while not stop.is_set():
+                want = READ_BATCH
+                if args.frames is not None:
+                    want = min(want, args.frames - counts["frames"])
+                    if want <= 0:
+                        break
+                try:
+                    batch = await source.read(want, timeout=0.25)
+                except TimeoutError:
+                    outlets.poll()
+                    continue
+                except SubscriberOverrun as exc:
+                    counts["dropped_by_outlet"] += exc.lost
+                    continue
+                if not len(batch):
+                    break
+                counts["frames"] += len(batch)
+                outlets.push(batch)
+        finally:
+            ended.set()
+
+    async def run_with(source: Any, stats: Any) -> dict:
+        nonlocal stats_of
+        stats_of = stats
+        from .notices import Notices
+
+        print(f"mocapstream lsl: {label} -> LSL outlets '{args.name} <avatar>' "
+              f"({len(layout)} channels; visible to the local network)", file=sys.stderr,
+              flush=True)
+        notices = Notices("lsl", label, wire_format=args.format)
+        task = asyncio.ensure_future(pump(source))
+        try:
+            while not stop.is_set() and not ended.is_set():
+                wait = 1.0 if deadline is None else min(1.0, deadline - time.monotonic())
+                if wait <= 0:
+                    break
+                waiters = [asyncio.ensure_future(stop.wait()), asyncio.ensure_future(ended.wait())]
+                await asyncio.wait(waiters, timeout=wait, return_when=asyncio.FIRST_COMPLETED)
+                for w in waiters:
+                    w.cancel()
+                st = stats()
+                notices.check(st)
+                names.update(source_names(st))
+                outlets.poll()
+                if not args.quiet:
+                    _progress(args, _body(outlets, counts, st))
+        finally:
+            stop.set()
+            task.cancel()
+            try:
+                await task
+            except asyncio.CancelledError:
+                pass
+        # frames still held (rate being measured, or waiting for a consumer) go out now
+        await asyncio.to_thread(outlets.flush)
+        return _body(outlets, counts, stats())
+
+    try:
+        if zmq_source:
+            from mocapstream.zmq import subscribe
+
+            async with subscribe(zmq_source) as sub:
+                body = await run_with(sub, sub.stats)
+        else:
+            from mocapstream import Receiver
+            from mocapstream.capture.pose_records import FrameRecords
+
+            from .record import receiver_kwargs
+
+            try:
+                rx = Receiver(**receiver_kwargs(args))
+            except ValueError as exc:
+                raise UsageError(str(exc)) from None
+            # subscribed before the socket opens: the first frame is pushed too
+            sub = FrameRecords(rx.subscribe(policy="block"), skeleton=args.skeleton,
+                               rotation_order=args.rotation_order)
+            try:
+                try:
+                    await rx.start()
+                except OSError as exc:
+                    from .contract import describe
+
+                    raise Failure(f"cannot receive from {label}: {describe(exc)[1]}") from None
+                body = await run_with(sub, rx.stats)
+            finally:
+                await rx.close()
+    finally:
+        outlets.close()
+    body["duration_s"] = round(time.monotonic() - started, 3)
+    if args.json:
+        from .report import json_line
+
+        print(json_line("lsl", "summary", body), end="", flush=True)
+    else:
+        print(_human(body), file=sys.stderr, flush=True)
+    return 0
+
+
+def _body(outlets: Any, counts: dict, stats: dict) -> dict:
+    lsl = outlets.stats()
+    loss = _loss(stats)
+    per = {}
+    for a, o in lsl["per_avatar"].items():
+        src = loss["per_avatar"].get(a, {})
+        per[a] = {"frames": o["frames"], "name": o["name"], "rate_hz": o["rate_hz"],
+                  "gaps": int(src.get("gaps", 0) or 0), "pushed": o["pushed"],
+                  "pending": o["pending"], "source_id": o["source_id"],
+                  "consumers": o["consumers"],
+                  "pushed_without_consumer": o["pushed_without_consumer"]}
+    body = {
+        "frames": counts["frames"],
+        "pushed": lsl["pushed"],
+        "pending": lsl["pending"],
+        "dropped_by_outlet": counts["dropped_by_outlet"],
+        "pushed_without_consumer": lsl["pushed_without_consumer"],
+        "gaps": int(loss.get("gaps", 0) or 0),
+        "outlets": lsl["outlets"],
+        "channels": lsl["channels"],
+        "chunks": lsl["chunks"],
+        "max_buffered_s": lsl["max_buffered_s"],
+        "clock": lsl["clock"],
+        "per_avatar": per,
+    }
+    for key in ("kernel_drops", "dropped_by_zeromq"):
+        if loss.get(key):
+            body[key] = loss[key]
+    return body
+
+
+def _progress(args: argparse.Namespace, body: dict) -> None:
+    from mocapstream.live.line_writer import write_bounded
+
+    if args.json:
+        from .report import json_line
+
+        write_bounded(sys.stdout, json_line("lsl", "progress", body), timeout=0.5)
+        return
+    text = (f"lsl: {body['frames']:,} frames, {body['pushed']:,} pushed to {body['outlets']} "
+            f"outlet(s), gaps {body['gaps']:,}, dropped {body['dropped_by_outlet']:,}\n")
+    write_bounded(sys.stderr, text, timeout=0.5)
+
+
+def _human(body: dict) -> str:
+    lines = [
+        f"lsl: {body['frames']:,} frames received, {body['pushed']:,} pushed to "
+        f"{body['outlets']} outlet(s) in {body['duration_s']} s; gaps {body['gaps']:,}, "
+        f"dropped before the outlet {body['dropped_by_outlet']:,}, pushed while no consumer "
+        f"was connected {body['pushed_without_consumer']:,}"
+    ]
+    for a, p in body["per_avatar"].items():
+        lines.append(f"  avatar {a} {p['name']!r}: {p['frames']:,} frames, {p['rate_hz']:g} Hz, "
+                     f"gaps {p['gaps']:,}, source_id {p['source_id']!r}")
+    if body["dropped_by_outlet"]:
+        lines.append(f"INCOMPLETE: {body['dropped_by_outlet']:,} frames arrived but the outlet "
+                     "did not keep up and skipped them.")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mocapstream.live import run as run_loop
+    from mocapstream.lsl._pylsl import load
+
+    load("mocapstream lsl")  # before a socket opens: a missing extra is a one-line hint
+    return run_loop(_main(args))
