@@ -7,6 +7,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -230,3 +231,28 @@ BLOCKED = (
     "import sys; sys.modules['pylsl'] = None; sys.argv = ['mocapstream', *sys.argv[1:]]; "
     "from mocapstream.cli import main; raise SystemExit(main(sys.argv[1:]))"
 )
+
+
+def test_time_stamps_are_the_receive_stamps_exactly_and_unheard_frames_are_counted() -> None:
+    from mocapstream.lsl.outlet import Outlets
+    from mocapstream.record import empty_frames
+
+    layout = Layout.select(["joint_posi"], ["Hips"])
+    outlets = Outlets(layout, source="test-stamps", wire_format="calc", rate=240,
+                      wait_consumer=0)
+    try:
+        frames = empty_frames(50, fill_nan=False)
+        frames["frame"] = np.arange(50)
+        base = time.monotonic_ns()
+        frames["recv_mono_ns"] = base + np.arange(50) * 4_166_667 + 17  # not on a 1/240 grid
+        outlets.push(frames[:10])  # nobody listens yet: pushed, and counted as unheard
+        inlet = open_inlet(resolve(outlets.stats()["per_avatar"]["0"]["source_id"]))
+        assert outlets.outlets()[0].wait_for_consumers(30)
+        outlets.push(frames[10:])
+        samples, stamps = pull(inlet, 40, len(layout))
+        stats = outlets.stats()
+    finally:
+        outlets.close()
+    assert stats["pushed"] == 50 and stats["pushed_without_consumer"] == 10
+    assert stamps.tolist() == (frames["recv_mono_ns"][10:] / 1e9).tolist()
+    assert layout.to_frames(samples)["frame"].tolist() == list(range(10, 50))
