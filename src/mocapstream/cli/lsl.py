@@ -110,7 +110,7 @@ async def _main(args: argparse.Namespace) -> int:
         layout, prefix=args.name, source=label,
         wire_format="mocapstream-zmq" if zmq_source else args.format,
         rate=args.rate, max_buffered=args.max_buffered or MAX_BUFFERED_S,
-        names=lambda a: names.get(a) or source_names(stats_of()).get(a, ""),
+        names=lambda a: names.get(a, ""),
         stamps=stamps, software=f"mocapstream {__version__}", wait_consumer=args.wait_consumer,
     )
     stop = asyncio.Event()
@@ -133,7 +133,7 @@ async def _main(args: argparse.Namespace) -> int:
                 try:
                     batch = await source.read(want, timeout=0.25)
                 except TimeoutError:
-                    outlets.poll()
+                    await asyncio.to_thread(outlets.poll)
                     continue
                 except SubscriberOverrun as exc:
                     counts["dropped_by_outlet"] += exc.lost
@@ -141,7 +141,11 @@ async def _main(args: argparse.Namespace) -> int:
                 if not len(batch):
                     break
                 counts["frames"] += len(batch)
-                outlets.push(batch)
+                if int(batch["avatar"][0]) not in names or int(batch["avatar"][-1]) not in names:
+                    names.update(source_names(stats_of()))  # on the loop, not in the thread
+                # off the loop (liblsl copies; creating an outlet takes tens of ms): the
+                # receiver goes on reading meanwhile, the next read takes what came
+                await asyncio.to_thread(outlets.push, batch)
         finally:
             ended.set()
 
@@ -167,7 +171,6 @@ async def _main(args: argparse.Namespace) -> int:
                 st = stats()
                 notices.check(st)
                 names.update(source_names(st))
-                outlets.poll()
                 if not args.quiet:
                     _progress(args, _body(outlets, counts, st))
         finally:

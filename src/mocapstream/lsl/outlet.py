@@ -20,6 +20,7 @@ the take from its first frame.
 from __future__ import annotations
 
 import ctypes
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -130,6 +131,7 @@ class Outlets:
         self.wait_consumer = float(wait_consumer)
         self.clock = ClockMap.measure(self._pylsl.local_clock)
         self._avatars: dict[int, _Avatar] = {}
+        self._lock = threading.Lock()  # push/poll/flush may run in a worker thread, stats not
         self.chunks = 0
         self.closed = False
 
@@ -138,6 +140,10 @@ class Outlets:
         """Push a FRAME_DTYPE batch: per avatar one chunk, in arrival order within the avatar."""
         if not len(frames):
             return
+        with self._lock:
+            self._push_batch(frames)
+
+    def _push_batch(self, frames: np.ndarray) -> None:
         avatars = frames["avatar"]
         first = int(avatars[0])
         if (avatars == first).all():
@@ -147,6 +153,8 @@ class Outlets:
             self._push_avatar(int(a), frames[avatars == a])
 
     def _push_avatar(self, avatar: int, frames: np.ndarray) -> None:
+        if self.closed:
+            raise RuntimeError("the outlets are closed")
         st = self._avatars.get(avatar)
         if st is None:
             st = self._avatars[avatar] = _Avatar()
@@ -183,9 +191,10 @@ class Outlets:
 
     def poll(self) -> None:
         """Release held frames whose consumer came (or whose wait ended) between pushes."""
-        for st in self._avatars.values():
-            if st.waiting:
-                self._release(st)
+        with self._lock:
+            for st in self._avatars.values():
+                if st.waiting:
+                    self._release(st)
 
     def _open(self, avatar: int, st: _Avatar) -> None:
         held = np.concatenate(st.pending) if st.pending else None
@@ -239,17 +248,23 @@ class Outlets:
     def flush(self) -> None:
         """The source ended: open the outlets still measuring their rate, push what they hold
         (waiting out ``wait_consumer`` first: this blocks)."""
-        for avatar, st in self._avatars.items():
-            if st.outlet is None and st.pending:
-                self._open(avatar, st)
-            if st.waiting:
-                self._release(st, wait=True)
+        with self._lock:
+            for avatar, st in self._avatars.items():
+                if st.outlet is None and st.pending:
+                    self._open(avatar, st)
+                if st.waiting:
+                    self._release(st, wait=True)
 
     # -- facts ---------------------------------------------------------------------------------
     def outlets(self) -> dict[int, Any]:
-        return {a: st.outlet for a, st in self._avatars.items() if st.outlet is not None}
+        with self._lock:
+            return {a: st.outlet for a, st in self._avatars.items() if st.outlet is not None}
 
     def stats(self) -> dict:
+        with self._lock:
+            return self._stats()
+
+    def _stats(self) -> dict:
         per = {
             str(a): {
                 "name": st.name,
@@ -277,13 +292,12 @@ class Outlets:
 
     def close(self) -> None:
         """Close every outlet (inlets see the stream end)."""
-        if self.closed:
-            return
-        self.closed = True
-        for st in self._avatars.values():
-            if st.outlet is not None:
-                del st.outlet
-                st.outlet = None
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            for st in self._avatars.values():
+                st.outlet = None  # the last reference: liblsl destroys the outlet
 
 
 __all__ = ["MAX_BUFFERED_S", "Outlets", "build_xml", "measure_rate", "source_id"]
