@@ -38,7 +38,15 @@ def resolve_skeleton(args: argparse.Namespace) -> None:
     args.skeleton = skeleton_for(args.format, args.skeleton).name
 
 
-def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
+def add_lsl_argument(group: Any) -> None:
+    """``--lsl NAME_OR_QUERY``: an LSL MoCap stream as the source (``mocapstream.lsl.inlet``)."""
+    group.add_argument("--lsl", metavar="NAME_OR_QUERY",
+                       help="take an LSL MoCap stream (a stream name or source_id, or a liblsl "
+                       "query such as \"type='MoCap' and hostname='lab1'\"); needs "
+                       "mocapstream[lsl]")
+
+
+def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool, lsl: bool = False) -> None:
     src = parser.add_mutually_exclusive_group()
     src.add_argument(
         "--udp", type=host_port(), metavar="HOST:PORT", help="listen for UDP (default 0.0.0.0:7012)"
@@ -50,6 +58,8 @@ def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool) -> None:
 
         src.add_argument("--zmq", metavar="URL", type=zmq_url(bind=False),
                          help="subscribe to a mocapstream publisher (tcp://HOST:PORT)")
+    if lsl:
+        add_lsl_argument(src)
     parser.add_argument(
         "--format",
         default="calc",
@@ -86,7 +96,7 @@ def add_max_avatars_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_source_arguments(parser, zmq=True)
+    add_source_arguments(parser, zmq=True, lsl=True)
     parser.add_argument(
         "--out",
         metavar="PATH",
@@ -153,6 +163,8 @@ def receiver_kwargs(args: argparse.Namespace) -> dict[str, Any]:
 def source_label(args: argparse.Namespace) -> str:
     if getattr(args, "zmq", None):
         return args.zmq
+    if getattr(args, "lsl", None):
+        return f"lsl:{args.lsl}"
     if args.tcp:
         return f"tcp://{args.tcp[0]}:{args.tcp[1]}"
     host, port = args.udp or ("0.0.0.0", 7012)
@@ -213,12 +225,14 @@ async def _main(args: argparse.Namespace) -> int:
     label = source_label(args)
     session = {
         "source": label,
-        "wire_format": "mocapstream-zmq" if getattr(args, "zmq", None) else args.format,
+        "wire_format": "mocapstream-zmq" if getattr(args, "zmq", None) else (
+            "lsl" if getattr(args, "lsl", None) else args.format),
         "skeleton": args.skeleton,
         "software": f"mocapstream {__version__}",
         **(
             {"records_from": f"BVH poses by forward kinematics ({args.rotation_order})"}
             if _formats()[args.format].poses and not getattr(args, "zmq", None)
+            and not getattr(args, "lsl", None)
             else {}
         ),
         "command": " ".join(sys.argv[1:]) or "record",
@@ -268,6 +282,12 @@ async def _main(args: argparse.Namespace) -> int:
 
         async with subscribe(args.zmq) as sub:
             summary = await go(sub, sub.stats)
+    elif getattr(args, "lsl", None):  # an LSL stream instead of a receiver (docs/LSL.md)
+        from mocapstream.lsl.inlet import Inlet
+
+        async with Inlet(args.lsl) as inlet:
+            args.skeleton = inlet.layout.skeleton.name  # the stream's, from its desc
+            summary = await go(inlet, inlet.stats)
     else:
         from mocapstream import Receiver
         from mocapstream.capture.pose_records import FrameRecords
@@ -407,6 +427,10 @@ def run(args: argparse.Namespace) -> int:
 
     from .contract import Failure, describe
 
+    if getattr(args, "lsl", None):  # before anything opens: a missing extra is a one-line hint
+        from mocapstream.lsl._pylsl import load
+
+        load("record --lsl")
     try:
         return run_loop(_main(args))
     except SourceError as exc:  # nothing was recorded
