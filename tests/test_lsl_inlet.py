@@ -103,3 +103,34 @@ def test_record_lsl_without_pylsl_is_a_one_line_hint(tmp_path) -> None:
     assert proc.stderr.strip().splitlines() == [
         "mocapstream record: record --lsl needs pylsl: python3 -m pip install 'mocapstream[lsl]'"]
     assert not (tmp_path / "a.mcap").exists()
+
+
+def test_listen_lsl_shows_the_stream_with_its_counts() -> None:
+    expected = capture_frames(CAPTURE_240)
+    port = free_port()
+    proc = lsl_command(port)
+    player = None
+    try:
+        player = replay(port, CAPTURE_240)
+        seen = subprocess.run(
+            [sys.executable, "-m", "mocapstream", "listen", "--lsl", udp_source_id(port),
+             "--frames", str(len(expected)), "--json"],
+            capture_output=True, text=True, env=ENV, timeout=120,
+        )
+        assert player.wait(timeout=60) == 0
+    finally:
+        stop(proc)
+        if player is not None and player.poll() is None:
+            player.kill()
+    assert seen.returncode == 0, seen.stderr
+    from mocapstream.cli.report import validate
+
+    lines = [json.loads(line) for line in seen.stdout.strip().splitlines()]
+    assert all(not validate(line) for line in lines)
+    summary = lines[-1]
+    assert summary["type"] == "summary" and summary["frames"] == len(expected)
+    assert summary["gaps"] == 0
+    avatar = summary["per_avatar"]["0"]
+    assert avatar["frames"] == len(expected)
+    want = 100 * (expected["lost"] == 1).sum() / expected["lost"].size
+    assert avatar["lost_pct"] == round(want, 3)

@@ -25,6 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--tcp", metavar="HOST:PORT",
         help="connect to a TCP server (Axis Studio's demos: port 7001); reconnects with backoff",
     )
+    from .record import add_lsl_argument
+
+    add_lsl_argument(src)
     parser.add_argument("--format", choices=list(FORMATS), default="calc",
                         help="wire format (default calc)")
     from .record import SKELETON_HELP
@@ -146,6 +149,10 @@ def run(args: argparse.Namespace) -> int:
     from ._common import AddressError, parse_host_port
     from .contract import Failure, UsageError
 
+    if getattr(args, "lsl", None):  # an LSL stream instead of a receiver (docs/LSL.md)
+        from .lsl import listen_lsl
+
+        return listen_lsl(args)
     udp = tcp = None
     try:
         if args.tcp:

@@ -174,6 +174,7 @@ async def _main(args: argparse.Namespace) -> int:
                 if not args.quiet:
                     _progress(args, _body(outlets, counts, st))
         finally:
+            signalled = stop.is_set()  # Ctrl-C / SIGTERM: end now, no waiting for consumers
             stop.set()
             task.cancel()
             try:
@@ -181,7 +182,7 @@ async def _main(args: argparse.Namespace) -> int:
             except asyncio.CancelledError:
                 pass
         # frames still held (rate being measured, or waiting for a consumer) go out now
-        await asyncio.to_thread(outlets.flush)
+        await asyncio.to_thread(outlets.flush, wait=not signalled)
         return _body(outlets, counts, stats())
 
     try:
@@ -291,3 +292,68 @@ def run(args: argparse.Namespace) -> int:
 
     load("mocapstream lsl")  # before a socket opens: a missing extra is a one-line hint
     return run_loop(_main(args))
+
+
+async def _listen_lsl(args: argparse.Namespace) -> int:
+    """``listen --lsl``: the view of ``listen`` over an LSL stream taken by the inlet."""
+    import asyncio
+
+    from mocapstream.lsl.inlet import Inlet
+
+    from ._common import live_view, report_output
+    from .subscribe import as_receiver_stats
+
+    stop = asyncio.Event()
+    install_stop_signals(stop)
+    started = time.monotonic()
+    loop = asyncio.get_running_loop()
+    view = live_view(sys.stdout if args.json else sys.stderr, json_lines=args.json,
+                     command="listen", on_broken=lambda: loop.call_soon_threadsafe(stop.set))
+    state = {"last": {}, "t": started}
+
+    def snapshot(inlet: Inlet) -> dict:
+        stats = inlet.stats()
+        now = time.monotonic()
+        dt = max(now - state["t"], 1e-9)
+        avatars = stats["avatars"]
+        rates = {a: (s["received"] - state["last"].get(a, 0)) / dt for a, s in avatars.items()}
+        state["last"], state["t"] = {a: s["received"] for a, s in avatars.items()}, now
+        out = as_receiver_stats({**stats, "received": inlet.received,
+                                 "url": f"lsl {inlet.stream_name!r}",
+                                 "elapsed_s": round(now - started, 3)}, rates)
+        for a, s in avatars.items():
+            out["streams"][a]["lost_pct"] = s["lost_pct"]
+            out["streams"][a]["numbered"] = stats["lsl"]["frame_numbers"]
+        return out
+
+    async with Inlet(args.lsl) as inlet:
+        total = 0
+        next_report = started + args.interval
+        while not stop.is_set():
+            now = time.monotonic()
+            if args.duration is not None and now - started >= args.duration:
+                break
+            if args.frames is not None and total >= args.frames:
+                break
+            if now >= next_report:
+                view.update(snapshot(inlet))
+                next_report = now + args.interval
+            try:
+                batch = await inlet.read(4096, timeout=min(0.25, max(next_report - now, 0.01)))
+            except TimeoutError:
+                continue
+            if not len(batch):
+                break
+            total += len(batch)
+        final = snapshot(inlet)
+    view.final(final)
+    report_output("listen", view, what="stdout" if args.json else "stderr")
+    return 0
+
+
+def listen_lsl(args: argparse.Namespace) -> int:
+    from mocapstream.live import run as run_loop
+    from mocapstream.lsl._pylsl import load
+
+    load("listen --lsl")
+    return run_loop(_listen_lsl(args))

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..errors import MocapstreamError
 from ..framenumbers import FrameNumbers
-from ..record import FRAME_DTYPE
+from ..record import FRAME_DTYPE, LOST_UNKNOWN
 from ..skeleton import SKELETONS
 from .channels import STREAM_TYPE, Layout
 from .clock import ClockMap
@@ -79,6 +79,7 @@ class Inlet:
         self._closed = False
         self.numbers = FrameNumbers()
         self.received = 0
+        self.lost_known = self.lost_flagged = 0  # segment-frames with a Lost flag, flagged 1
         self.unmapped: list[str] = []
         self.clock = ClockMap()
         self.correction = 0.0
@@ -161,6 +162,11 @@ class Inlet:
             self.received += k
             if self.layout.has_frame_numbers:
                 self.numbers.note_many(frames["frame"].tolist())
+            lost = frames["lost"]
+            known = int((lost != LOST_UNKNOWN).sum())
+            if known:
+                self.lost_known += known
+                self.lost_flagged += int((lost == 1).sum())
             return frames
 
     async def read(self, n: int = 1024, timeout: float | None = None) -> np.ndarray:
@@ -192,6 +198,9 @@ class Inlet:
             "reordered": c.reordered,
             "restarts": c.restarts,
             "dropped": 0,
+            "last_frame": c.last_frame,
+            "lost_pct": (round(100.0 * self.lost_flagged / self.lost_known, 3)
+                         if self.lost_known else None),
         }
         return {
             "avatars": {getattr(self, "avatar", 0): per} if self._inlet is not None else {},

@@ -245,15 +245,17 @@ class Outlets:
         st.pushed += len(frames)
         self.chunks += 1
 
-    def flush(self) -> None:
+    def flush(self, *, wait: bool = True) -> None:
         """The source ended: open the outlets still measuring their rate, push what they hold
-        (waiting out ``wait_consumer`` first: this blocks)."""
+        (``wait``: waiting out ``wait_consumer`` first, which blocks; else at once)."""
         with self._lock:
             for avatar, st in self._avatars.items():
                 if st.outlet is None and st.pending:
                     self._open(avatar, st)
                 if st.waiting:
-                    self._release(st, wait=True)
+                    if not wait:
+                        self.wait_consumer = 0.0
+                    self._release(st, wait=wait)
 
     # -- facts ---------------------------------------------------------------------------------
     def outlets(self) -> dict[int, Any]:
