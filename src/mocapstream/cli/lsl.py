@@ -29,6 +29,11 @@ EPILOG = (
 
 #: Frames read from the subscription at most per push.
 READ_BATCH = 4096
+#: Pushes are at least this far apart: what arrives meanwhile goes out as one chunk per avatar
+#: (a push per datagram costs liblsl and numpy more than the frame itself: at 10 x 240 Hz a push
+#: every 4 ms took 38 % of a core, every 10 ms 24 %, tools/bench_lsl.py); a sample waits at most
+#: this long before it is pushed, and its time stamp is its receive time anyway.
+CHUNK_INTERVAL_S = 0.010
 
 
 def _names(text: str) -> list[str]:
@@ -121,10 +126,16 @@ async def _main(args: argparse.Namespace) -> int:
     ended = asyncio.Event()
 
     async def pump(source: Any) -> None:
-        """Read what arrived, push it: under load the reads (and chunks) grow, up to
-        READ_BATCH frames; frames a slow pump loses are counted, never silent."""
+        """Read what arrived, push it, at most every CHUNK_INTERVAL_S: under load the reads
+        (and chunks) grow, up to READ_BATCH frames; frames a slow pump loses are counted
+        (``dropped_by_outlet``), never silent."""
+        loop = asyncio.get_running_loop()
+        pushed_at = 0.0
         try:
             while not stop.is_set():
+                early = pushed_at + CHUNK_INTERVAL_S - loop.time()
+                if early > 0:
+                    await asyncio.sleep(early)
                 want = READ_BATCH
                 if args.frames is not None:
                     want = min(want, args.frames - counts["frames"])
@@ -146,6 +157,7 @@ async def _main(args: argparse.Namespace) -> int:
                 # off the loop (liblsl copies; creating an outlet takes tens of ms): the
                 # receiver goes on reading meanwhile, the next read takes what came
                 await asyncio.to_thread(outlets.push, batch)
+                pushed_at = loop.time()
         finally:
             ended.set()
 
