@@ -123,6 +123,14 @@ CASES: list[tuple[str, int]] = [
     ("convert FIXTURE EXISTS", U),
     ("convert FIXTURE /sys/out.csv", F),
     ("convert FIXTURE NEW --rate -5", U),
+    ("lsl --udp UDP", F),
+    ("lsl --udp 127.0.0.1:0 --fields speed", U),
+    ("lsl --udp 127.0.0.1:0 --segments Hips,Tail", U),
+    ("lsl --rate 0", U),
+    ("lsl --frames 0", U),
+    ("lsl --zmq garbage", U),
+    ("record --lsl x --udp 127.0.0.1:0 --out NEW", U),
+    ("listen --lsl x --tcp 127.0.0.1:7001", U),
 ]
 
 
