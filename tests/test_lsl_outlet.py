@@ -80,7 +80,10 @@ def test_every_frame_in_order_with_values_lost_flags_and_receive_stamps() -> Non
     # in receive order
     assert t0 <= stamps[0] and stamps[-1] <= t1
     assert (np.diff(stamps) >= 0).all()
+    from mocapstream.cli.report import validate
+
     summary = json.loads(out.strip().splitlines()[-1])
+    assert validate(summary) == []
     assert summary["type"] == "summary" and summary["command"] == "lsl"
     assert summary["frames"] == summary["pushed"] == len(expected)
     assert summary["gaps"] == 0 and summary["dropped_by_outlet"] == 0
