@@ -41,6 +41,8 @@ def test_records_to_samples_and_back_are_the_same_bits(frames: np.ndarray) -> No
     layout = Layout.select()
     samples = layout.to_samples(frames)
     assert samples.dtype == np.float32 and samples.shape == (len(frames), 59 * 21 + 2)
+    # a strided batch takes the per-field path, a contiguous one the one-gather path: the same
+    assert layout.to_samples(frames[::2]).tobytes() == samples[::2].tobytes()
     back = layout.to_frames(samples)
     np.testing.assert_array_equal(back["frame"], frames["frame"])
     np.testing.assert_array_equal(back["lost"], frames["lost"])

@@ -30,9 +30,10 @@ EPILOG = (
 #: Frames read from the subscription at most per push.
 READ_BATCH = 4096
 #: Pushes are at least this far apart: what arrives meanwhile goes out as one chunk per avatar
-#: (a push per datagram costs liblsl and numpy more than the frame itself: at 10 x 240 Hz a push
-#: every 4 ms took 38 % of a core, every 10 ms 24 %, tools/bench_lsl.py); a sample waits at most
-#: this long before it is pushed, and its time stamp is its receive time anyway.
+#: (a push per datagram costs liblsl and numpy more than the frame itself: at 10 x 240 Hz,
+#: before the one-conversion push, a push every 4 ms took 38 % of a core, every 10 ms 24 %;
+#: tools/bench_lsl.py); a sample waits at most this long before it is pushed, and its time
+#: stamp is its receive time anyway.
 CHUNK_INTERVAL_S = 0.010
 
 

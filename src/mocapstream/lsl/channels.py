@@ -105,6 +105,21 @@ class Layout:
             src.append(max(ch.segment, 0) * width + ch.component)
         self._gather = {f: (np.array(c, np.intp), np.array(s, np.intp))
                         for f, (c, s) in gather.items()}
+        # the float fields lie back to back in a record: one gather over that block instead of
+        # one per field (a push of a few frames is dominated by numpy's per-call cost)
+        self._float_cols = self._float_src = None
+        offsets = [FRAME_DTYPE.fields[f][1] for f in FLOAT_FIELDS]
+        sizes = [FRAME_DTYPE.fields[f][0].itemsize for f in FLOAT_FIELDS]
+        pairs = zip(offsets[:-1], sizes[:-1], offsets[1:], strict=True)
+        if all(o + n == nxt for o, n, nxt in pairs):
+            base = {f: (o - offsets[0]) // 4 for f, o in zip(FLOAT_FIELDS, offsets, strict=True)}
+            cols = [c for f in FLOAT_FIELDS if f in self._gather for c in self._gather[f][0]]
+            src = [base[f] + i for f in FLOAT_FIELDS if f in self._gather
+                   for i in self._gather[f][1]]
+            self._float_cols = np.array(cols, np.intp)
+            self._float_src = np.array(src, np.intp)
+            self._float_offset = offsets[0]
+            self._float_width = (offsets[-1] + sizes[-1] - offsets[0]) // 4
 
     @classmethod
     def select(cls, fields: Iterable[str] | None = None, segments: Iterable[str] | None = None,
@@ -168,7 +183,14 @@ class Layout:
         n = len(frames)
         if out is None:
             out = np.empty((n, len(self.channels)), np.float32)
+        fast = self._float_cols is not None and frames.flags.c_contiguous and n
+        if fast:
+            block = np.ndarray((n, self._float_width), np.float32, buffer=frames,
+                               offset=self._float_offset, strides=(FRAME_DTYPE.itemsize, 4))
+            out[:, self._float_cols] = block[:, self._float_src]
         for field, (cols, src) in self._gather.items():
+            if fast and field in FLOAT_FIELDS:
+                continue
             if field == "frame_high":
                 out[:, cols[0]] = frames["frame"] >> 16
             elif field == "frame_low":

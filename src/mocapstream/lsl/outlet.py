@@ -20,6 +20,7 @@ the take from its first frame.
 from __future__ import annotations
 
 import ctypes
+import itertools
 import threading
 import time
 from collections.abc import Callable
@@ -149,8 +150,24 @@ class Outlets:
         if (avatars == first).all():
             self._push_avatar(first, frames)
             return
-        for a in np.unique(avatars):
-            self._push_avatar(int(a), frames[avatars == a])
+        order = np.argsort(avatars, kind="stable")  # arrival order within each avatar
+        frames = frames[order]
+        avatars = frames["avatar"]
+        cuts = [0, *(np.flatnonzero(avatars[1:] != avatars[:-1]) + 1).tolist(), len(frames)]
+        runs = [(int(avatars[a]), a, b) for a, b in itertools.pairwise(cuts)]
+        steady = all((st := self._avatars.get(a)) is not None and st.outlet is not None
+                     and not st.waiting for a, _, _ in runs)
+        if not steady:  # an avatar new, measuring its rate or waiting: one at a time
+            for a, lo, hi in runs:
+                self._push_avatar(a, frames[lo:hi])
+            return
+        # every outlet open: the samples of all avatars in one conversion, a chunk per avatar
+        samples = self.layout.to_samples(frames)
+        stamps = self._stamps(frames)
+        for a, lo, hi in runs:
+            st = self._avatars[a]
+            st.frames += hi - lo
+            self._push_samples(st, samples[lo:hi], stamps[lo:hi])
 
     def _push_avatar(self, avatar: int, frames: np.ndarray) -> None:
         if self.closed:
@@ -222,12 +239,15 @@ class Outlets:
         elif held is not None:
             self._send(st, held)
 
-    def _send(self, st: _Avatar, frames: np.ndarray) -> None:
-        samples = self.layout.to_samples(frames)
+    def _stamps(self, frames: np.ndarray) -> np.ndarray:
         if self.stamps == "receive":
-            stamps = self.clock.to_lsl(frames["recv_mono_ns"])
-        else:
-            stamps = np.full(len(frames), self._pylsl.local_clock())
+            return self.clock.to_lsl(frames["recv_mono_ns"])
+        return np.full(len(frames), self._pylsl.local_clock())
+
+    def _send(self, st: _Avatar, frames: np.ndarray) -> None:
+        self._push_samples(st, self.layout.to_samples(frames), self._stamps(frames))
+
+    def _push_samples(self, st: _Avatar, samples: np.ndarray, stamps: np.ndarray) -> None:
         # liblsl's own call with both arrays by pointer (pylsl's push_chunk copies a stamp list)
         code = self._push(
             st.outlet.obj,
@@ -241,8 +261,8 @@ class Outlets:
 
             handle_error(code)
         if not st.outlet.have_consumers():
-            st.unheard += len(frames)
-        st.pushed += len(frames)
+            st.unheard += len(samples)
+        st.pushed += len(samples)
         self.chunks += 1
 
     def flush(self, *, wait: bool = True) -> None:
