@@ -259,3 +259,53 @@ def test_time_stamps_are_the_receive_stamps_exactly_and_unheard_frames_are_count
     assert stats["pushed"] == 50 and stats["pushed_without_consumer"] == 10
     assert stamps.tolist() == (frames["recv_mono_ns"][10:] / 1e9).tolist()
     assert layout.to_frames(samples)["frame"].tolist() == list(range(10, 50))
+
+
+async def test_frames_a_slow_outlet_loses_are_counted_not_silent() -> None:
+    """The receiver never waits for the outlet: a pusher further behind than ring + spill loses
+    frames, and ``dropped_by_outlet`` says exactly how many."""
+    import asyncio
+    import threading
+
+    from mocapstream import Receiver
+    from mocapstream.cli.lsl import pump
+
+    from .receiver_helpers import Sender, make_frames, packets
+
+    class StuckOutlets:  # the first push blocks until released: liblsl stalled
+        def __init__(self) -> None:
+            self.release = threading.Event()
+            self.entered = threading.Event()
+            self.pushed = 0
+
+        def push(self, frames: np.ndarray) -> None:
+            self.entered.set()
+            assert self.release.wait(60)
+            self.pushed += len(frames)
+
+        def poll(self) -> None:
+            pass
+
+    outlets = StuckOutlets()
+    sent = make_frames(400)
+    counts = {"frames": 0, "dropped_by_outlet": 0}
+    stop, ended = asyncio.Event(), asyncio.Event()
+    async with Receiver(udp=("127.0.0.1", 0), capacity=64, spill=64) as rx:
+        sub = rx.subscribe(policy="block")
+        task = asyncio.ensure_future(pump(sub, outlets, counts, stop, ended))
+        with Sender(rx.bound_address) as tx:
+            tx.send(*packets(sent[:1]))
+            assert await asyncio.to_thread(outlets.entered.wait, 30)
+            tx.send(*packets(sent[1:]))  # 399 more while the push is stuck: ring + spill = 128
+            deadline = asyncio.get_running_loop().time() + 30
+            while rx.stats()["receiver"]["frames"] < len(sent):
+                assert asyncio.get_running_loop().time() < deadline, rx.stats()["receiver"]
+                await asyncio.sleep(0.01)  # polling the receiver's count
+        outlets.release.set()
+        while counts["frames"] + counts["dropped_by_outlet"] < len(sent):
+            await asyncio.sleep(0.01)  # polling the pump's counts (the test's timeout bounds it)
+        stop.set()
+        await asyncio.wait_for(task, 30)
+    assert counts["dropped_by_outlet"] > 0
+    assert counts["frames"] + counts["dropped_by_outlet"] == len(sent)
+    assert outlets.pushed == counts["frames"]

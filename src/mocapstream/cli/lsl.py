@@ -86,7 +86,6 @@ async def _main(args: argparse.Namespace) -> int:
 
     from mocapstream import __version__
     from mocapstream.capture.recorder import source_names
-    from mocapstream.live.subscription import SubscriberOverrun
     from mocapstream.lsl.channels import Layout
     from mocapstream.lsl.outlet import MAX_BUFFERED_S, Outlets
     from mocapstream.skeleton import get as get_skeleton
@@ -103,7 +102,6 @@ async def _main(args: argparse.Namespace) -> int:
         raise UsageError(str(exc), "see 'mocapstream lsl --help'") from None
     label = source_label(args)
     names: dict[int, str] = {}
-    stats_of: Any = None
     # a ZeroMQ publisher's receive stamps are its machine's clock: on this machine (loopback,
     # ipc) they are ours; from another machine the frames are stamped when read here
     stamps = "receive"
@@ -126,52 +124,19 @@ async def _main(args: argparse.Namespace) -> int:
     counts = {"frames": 0, "dropped_by_outlet": 0}
     ended = asyncio.Event()
 
-    async def pump(source: Any) -> None:
-        """Read what arrived, push it, at most every CHUNK_INTERVAL_S: under load the reads
-        (and chunks) grow, up to READ_BATCH frames; frames a slow pump loses are counted
-        (``dropped_by_outlet``), never silent."""
-        loop = asyncio.get_running_loop()
-        pushed_at = 0.0
-        try:
-            while not stop.is_set():
-                early = pushed_at + CHUNK_INTERVAL_S - loop.time()
-                if early > 0:
-                    await asyncio.sleep(early)
-                want = READ_BATCH
-                if args.frames is not None:
-                    want = min(want, args.frames - counts["frames"])
-                    if want <= 0:
-                        break
-                try:
-                    batch = await source.read(want, timeout=0.25)
-                except TimeoutError:
-                    await asyncio.to_thread(outlets.poll)
-                    continue
-                except SubscriberOverrun as exc:
-                    counts["dropped_by_outlet"] += exc.lost
-                    continue
-                if not len(batch):
-                    break
-                counts["frames"] += len(batch)
-                if int(batch["avatar"][0]) not in names or int(batch["avatar"][-1]) not in names:
-                    names.update(source_names(stats_of()))  # on the loop, not in the thread
-                # off the loop (liblsl copies; creating an outlet takes tens of ms): the
-                # receiver goes on reading meanwhile, the next read takes what came
-                await asyncio.to_thread(outlets.push, batch)
-                pushed_at = loop.time()
-        finally:
-            ended.set()
-
     async def run_with(source: Any, stats: Any) -> dict:
-        nonlocal stats_of
-        stats_of = stats
         from .notices import Notices
 
         print(f"mocapstream lsl: {label} -> LSL outlets '{args.name} <avatar>' "
               f"({len(layout)} channels; visible to the local network)", file=sys.stderr,
               flush=True)
         notices = Notices("lsl", label, wire_format=args.format)
-        task = asyncio.ensure_future(pump(source))
+        def on_new_avatar() -> None:
+            names.update(source_names(stats()))
+
+        task = asyncio.ensure_future(pump(source, outlets, counts, stop, ended,
+                                          limit=args.frames, on_new_avatar=on_new_avatar,
+                                          known=names))
         try:
             while not stop.is_set() and not ended.is_set():
                 wait = 1.0 if deadline is None else min(1.0, deadline - time.monotonic())
@@ -237,6 +202,51 @@ async def _main(args: argparse.Namespace) -> int:
     else:
         print(_human(body), file=sys.stderr, flush=True)
     return 0
+
+
+async def pump(source: Any, outlets: Any, counts: dict, stop: Any, ended: Any, *,
+               limit: int | None = None, on_new_avatar: Any = None,
+               known: dict | None = None) -> None:
+    """Read what arrived, push it, at most every CHUNK_INTERVAL_S: under load the reads (and
+    chunks) grow, up to READ_BATCH frames. Frames the reader lost because it fell further
+    behind than ring + spill (``SubscriberOverrun``) are counted in
+    ``counts["dropped_by_outlet"]``, never silent; ``counts["frames"]`` counts those read."""
+    import asyncio
+
+    from mocapstream.live.subscription import SubscriberOverrun
+
+    loop = asyncio.get_running_loop()
+    pushed_at = 0.0
+    try:
+        while not stop.is_set():
+            early = pushed_at + CHUNK_INTERVAL_S - loop.time()
+            if early > 0:
+                await asyncio.sleep(early)
+            want = READ_BATCH
+            if limit is not None:
+                want = min(want, limit - counts["frames"])
+                if want <= 0:
+                    break
+            try:
+                batch = await source.read(want, timeout=0.25)
+            except TimeoutError:
+                await asyncio.to_thread(outlets.poll)
+                continue
+            except SubscriberOverrun as exc:
+                counts["dropped_by_outlet"] += exc.lost
+                continue
+            if not len(batch):
+                break
+            counts["frames"] += len(batch)
+            if on_new_avatar is not None and known is not None and (
+                    int(batch["avatar"][0]) not in known or int(batch["avatar"][-1]) not in known):
+                on_new_avatar()  # on the loop, not in the thread
+            # off the loop (liblsl copies; creating an outlet takes tens of ms): the receiver
+            # goes on reading meanwhile, the next read takes what came
+            await asyncio.to_thread(outlets.push, batch)
+            pushed_at = loop.time()
+    finally:
+        ended.set()
 
 
 def _body(outlets: Any, counts: dict, stats: dict) -> dict:
