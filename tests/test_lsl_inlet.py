@@ -134,3 +134,35 @@ def test_listen_lsl_shows_the_stream_with_its_counts() -> None:
     assert avatar["frames"] == len(expected)
     want = 100 * (expected["lost"] == 1).sum() / expected["lost"].size
     assert avatar["lost_pct"] == round(want, 3)
+
+
+def test_record_lsl_of_another_programs_mocap_stream_maps_its_labels(tmp_path) -> None:
+    """Any LSL MoCap stream labelled our way records, without frame numbers (-1, nothing
+    counted) and with its other channels left out."""
+    from .lsl_helpers import pylsl
+
+    info = pylsl.StreamInfo("other mocap", "MoCap", 3, 100, "float32", "other-mocap-test")
+    chans = info.desc().append_child("channels")
+    for label in ("Hips_JointPosi_Y", "Hips_Lost", "Trigger"):
+        chans.append_child("channel").append_child_value("label", label)
+    outlet = pylsl.StreamOutlet(info)
+    out = tmp_path / "other.csv"
+    rec = subprocess.Popen(
+        [sys.executable, "-m", "mocapstream", "record", "--lsl", "other mocap", "--out",
+         str(out), "--frames", "5", "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    try:
+        assert outlet.wait_for_consumers(60), "record never connected"
+        outlet.push_chunk([[0.5 * i, i % 2, 99.0] for i in range(5)])
+        stdout, stderr = rec.communicate(timeout=60)
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+    assert rec.returncode == 0, stderr
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["frames"] == 5 and summary["gaps"] == 0
+    with open_capture(out) as cap:
+        got = concat(cap.frames(1024))
+    assert got["joint_posi"][:, 0, 1].tolist() == [0.0, 0.5, 1.0, 1.5, 2.0]
+    assert got["lost"][:, 0].tolist() == [0, 1, 0, 1, 0]
+    assert (got["lost"][:, 1:] == LOST_UNKNOWN).all() and np.isnan(got["bone_quat"]).all()
