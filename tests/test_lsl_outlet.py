@@ -309,3 +309,41 @@ async def test_frames_a_slow_outlet_loses_are_counted_not_silent() -> None:
     assert counts["dropped_by_outlet"] > 0
     assert counts["frames"] + counts["dropped_by_outlet"] == len(sent)
     assert outlets.pushed == counts["frames"]
+
+
+def test_a_zeromq_source_on_this_machine_keeps_its_receive_stamps() -> None:
+    import socket
+
+    from mocapstream.lsl.outlet import source_id
+
+    expected = capture_frames(CAPTURE_240)
+    port, zport = free_port(), free_port(socket.SOCK_STREAM)
+    url = f"tcp://127.0.0.1:{zport}"
+    pub = start("publish", "--udp", f"127.0.0.1:{port}", "--bind", url, "--quiet")
+    procs = [pub]
+    try:
+        wait_udp_bound(port, pub)
+        lsl = start("lsl", "--zmq", url, "--quiet", "--json")
+        procs.append(lsl)
+        # a loop: frames published before the subscription connected are not the point here
+        player = subprocess.Popen(
+            [sys.executable, "-m", "mocapstream", "replay", str(CAPTURE_240), "--udp",
+             f"127.0.0.1:{port}", "--quiet", "--loop"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+        procs.append(player)
+        t0 = pylsl.local_clock()
+        inlet = open_inlet(resolve(source_id(url, "mocapstream-zmq", 0, LAYOUT)))
+        samples, stamps = pull(inlet, 200, len(LAYOUT))
+        t1 = pylsl.local_clock()
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        outs = [p.communicate(timeout=60) for p in procs]
+    assert len(samples) == 200
+    frames = LAYOUT.to_frames(samples)
+    assert (np.diff(frames["frame"]) == 1).all()
+    np.testing.assert_array_equal(samples, LAYOUT.to_samples(expected[frames["frame"] % 360]))
+    assert t0 <= stamps[0] and stamps[-1] <= t1 and (np.diff(stamps) >= 0).all()
+    summary = json.loads(outs[1][0].strip().splitlines()[-1])
+    assert summary["dropped_by_outlet"] == 0 and summary["pushed"] >= 200
