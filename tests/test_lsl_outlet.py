@@ -343,7 +343,8 @@ def test_a_zeromq_source_on_this_machine_keeps_its_receive_stamps() -> None:
     assert len(samples) == 200
     frames = LAYOUT.to_frames(samples)
     assert (np.diff(frames["frame"]) == 1).all()
-    np.testing.assert_array_equal(samples, LAYOUT.to_samples(expected[frames["frame"] % 360]))
+    want = LAYOUT.to_samples(expected[frames["frame"] % 360])  # the loop numbers on: values
+    np.testing.assert_array_equal(samples[:, :-2], want[:, :-2])  # by frame number mod 360
     assert t0 <= stamps[0] and stamps[-1] <= t1 and (np.diff(stamps) >= 0).all()
     summary = json.loads(outs[1][0].strip().splitlines()[-1])
     assert summary["dropped_by_outlet"] == 0 and summary["pushed"] >= 200

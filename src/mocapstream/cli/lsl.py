@@ -35,6 +35,8 @@ READ_BATCH = 4096
 #: tools/bench_lsl.py); a sample waits at most this long before it is pushed, and its time
 #: stamp is its receive time anyway.
 CHUNK_INTERVAL_S = 0.010
+#: On stop, frames the source already holds are still pushed, for at most this long.
+DRAIN_S = 0.5
 
 
 def _names(text: str) -> list[str]:
@@ -131,6 +133,7 @@ async def _main(args: argparse.Namespace) -> int:
               f"({len(layout)} channels; visible to the local network)", file=sys.stderr,
               flush=True)
         notices = Notices("lsl", label, wire_format=args.format)
+
         def on_new_avatar() -> None:
             names.update(source_names(stats()))
 
@@ -154,11 +157,7 @@ async def _main(args: argparse.Namespace) -> int:
         finally:
             signalled = stop.is_set()  # Ctrl-C / SIGTERM: end now, no waiting for consumers
             stop.set()
-            task.cancel()
-            try:
-                await task
-            except asyncio.CancelledError:
-                pass
+            await task  # it pushes what the source still holds, then ends
         # frames still held (rate being measured, or waiting for a consumer) go out now
         await asyncio.to_thread(outlets.flush, wait=not signalled)
         return _body(outlets, counts, stats())
@@ -210,26 +209,35 @@ async def pump(source: Any, outlets: Any, counts: dict, stop: Any, ended: Any, *
     """Read what arrived, push it, at most every CHUNK_INTERVAL_S: under load the reads (and
     chunks) grow, up to READ_BATCH frames. Frames the reader lost because it fell further
     behind than ring + spill (``SubscriberOverrun``) are counted in
-    ``counts["dropped_by_outlet"]``, never silent; ``counts["frames"]`` counts those read."""
+    ``counts["dropped_by_outlet"]``, never silent; ``counts["frames"]`` counts those read.
+    Once ``stop`` is set, what the source already holds is still pushed (for up to DRAIN_S)."""
     import asyncio
 
     from mocapstream.live.subscription import SubscriberOverrun
 
     loop = asyncio.get_running_loop()
     pushed_at = 0.0
+    drain_until = None
     try:
-        while not stop.is_set():
-            early = pushed_at + CHUNK_INTERVAL_S - loop.time()
-            if early > 0:
-                await asyncio.sleep(early)
+        while True:
+            if stop.is_set() and drain_until is None:
+                drain_until = loop.time() + DRAIN_S
+            if drain_until is None:
+                early = pushed_at + CHUNK_INTERVAL_S - loop.time()
+                if early > 0:
+                    await asyncio.sleep(early)
+            elif loop.time() >= drain_until:
+                break
             want = READ_BATCH
             if limit is not None:
                 want = min(want, limit - counts["frames"])
                 if want <= 0:
                     break
             try:
-                batch = await source.read(want, timeout=0.25)
+                batch = await source.read(want, timeout=0.25 if drain_until is None else 0.001)
             except TimeoutError:
+                if drain_until is not None:
+                    break  # stopped, and nothing more had arrived
                 await asyncio.to_thread(outlets.poll)
                 continue
             except SubscriberOverrun as exc:
