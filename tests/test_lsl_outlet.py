@@ -212,12 +212,13 @@ def test_gaps_are_counted_like_listen_and_nothing_else_is_lost() -> None:
     assert summary["dropped_by_outlet"] == 0
 
 
-@pytest.mark.parametrize("command", [["--help"], ["listen", "--help"], ["lsl", "--help"]])
-def test_help_works_without_pylsl(command: list[str]) -> None:
+@pytest.mark.parametrize("command", [["--help"], ["listen", "--help"], ["lsl", "--help"],
+                                     ["info", str(CAPTURE_60)]])
+def test_help_and_other_commands_work_without_pylsl(command: list[str]) -> None:
     proc = subprocess.run([sys.executable, "-c", BLOCKED, *command], capture_output=True,
                           text=True, env=ENV, timeout=60)
     assert proc.returncode == 0, proc.stderr
-    assert "usage" in proc.stdout
+    assert ("usage" in proc.stdout) if "--help" in command else ("360" in proc.stderr)
 
 
 def test_lsl_without_pylsl_is_a_one_line_hint() -> None:
