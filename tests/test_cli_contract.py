@@ -140,6 +140,14 @@ CASES: list[tuple[str, int]] = [
     ("plot GARBAGE --out DIR/p.png", F),
     ("plot NOTES --out DIR/p.png", U),
     ("plot FIXTURE --out DIR/no-such-dir/p.png", F),
+    ("lsl --udp UDP", F),
+    ("lsl --udp 127.0.0.1:0 --fields speed", U),
+    ("lsl --udp 127.0.0.1:0 --segments Hips,Tail", U),
+    ("lsl --rate 0", U),
+    ("lsl --frames 0", U),
+    ("lsl --zmq garbage", U),
+    ("record --lsl x --udp 127.0.0.1:0 --out NEW", U),
+    ("listen --lsl x --tcp 127.0.0.1:7001", U),
 ]
 
 

@@ -33,6 +33,7 @@ COMMANDS: dict[str, str] = {
     "convert": "convert",
     "foxglove": "foxglove",
     "plot": "plot",
+    "lsl": "lsl",
 }
 
 
