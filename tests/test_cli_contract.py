@@ -440,3 +440,16 @@ def test_messages_name_options_not_keywords(
                      "--max"]) == 0
     err = capfd.readouterr().err
     assert "--fps" in err and "fps=" not in err, err
+
+
+@pytest.mark.parametrize(("source", "words"), [
+    ("lsl:mocapstream 0", "LSL outlet"),
+    ("tcp://127.0.0.1:7020", "publisher bound there"),
+])
+def test_a_silent_source_is_named_by_its_kind(source: str, words: str) -> None:
+    """An LSL inlet that gets nothing is not told to start a ZeroMQ publisher."""
+    from mocapstream.cli.notices import Notices
+
+    n = Notices("record", source, wire_format="calc", after_s=3.0)
+    n.check({"receiver": {"frames": 0}}, now=n.started + 3.5)
+    assert words in n.said["nothing"] and source in n.said["nothing"]

@@ -27,7 +27,7 @@ class Notices:
     def __init__(self, command: str, source: str, *, wire_format: str = "",
                  after_s: float = NOTHING_AFTER_S) -> None:
         self.command = command
-        self.source = source  # udp://HOST:PORT, tcp://HOST:PORT or a ZeroMQ URL
+        self.source = source  # udp://HOST:PORT, tcp://HOST:PORT, a ZeroMQ URL or lsl:QUERY
         self.wire_format = wire_format
         self.after_s = after_s
         self.started = time.monotonic()
@@ -68,6 +68,9 @@ class Notices:
             reason = f" ({state}: {tcp['reason']})" if tcp.get("reason") else ""
             return (f"{waited}{reason}; is the server running there with TCP broadcasting "
                     "on (Axis Studio's demos: port 7001)?")
+        if self.source.startswith("lsl:"):
+            return (f"{waited}; is an LSL outlet of that name or query pushing samples on this "
+                    "network (mocapstream lsl on the receiving machine, its sender streaming)?")
         return (f"{waited}; is a publisher bound there (mocapstream publish --bind "
                 f"{self.source}) and receiving a stream?")
 
