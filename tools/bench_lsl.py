@@ -235,6 +235,9 @@ def main() -> int:
                 "cpu_share": round(share["lsl"], 3)},
         "listen": {"received": s_listen.get("frames"), "gaps": s_listen.get("gaps"),
                    "cpu_share": round(share["listen"], 3)},
+        # the same stream, the same run: what the outlet costs over receiving alone
+        "cpu_ratio_lsl_to_listen": round(share["lsl"] / share["listen"], 2)
+        if share["listen"] > 0 else None,
         "inlet": taken,
         "lost_outlet_to_inlet": None if not taken else (s_lsl.get("pushed") or 0) - taken.get(
             "taken", 0),
