@@ -143,3 +143,36 @@ def test_liblsl_config_keeps_the_labs_settings_and_adds_a_quiet_log(tmp_path, mo
     assert content.endswith(f"[log]\nlevel = {_pylsl.LOG_LEVEL}\n")
     cfg.write_text("[log]\nlevel = 0\n")  # the lab's own log level holds: left alone
     assert _pylsl.config_content() is None
+
+
+def test_a_remote_publishers_stamps_keep_their_spacing_on_this_clock() -> None:
+    """Frames received on another machine, read here in batches with varying delays: every
+    stamp keeps its spacing from the others, anchored at the least delayed read."""
+    from mocapstream.lsl.clock import RemoteClock
+
+    remote = 5_000_000_000_000 + np.arange(40) * 4_166_667  # 240 Hz on the remote clock
+    offset = -3_000_000_000_000  # this machine's clock is 3000 s behind
+    delays = [9_000_000, 2_000_000, 30_000_000, 2_500_000]  # read 9, 2, 30, 2.5 ms late
+    clock = RemoteClock()
+    out = []
+    for i, delay in zip(range(0, 40, 10), delays, strict=True):
+        batch = remote[i:i + 10]
+        out.append(clock.map(batch, int(batch[-1]) + offset + delay))
+    got = np.concatenate(out)
+    assert (np.diff(got) >= 0).all()
+    # from the second batch on, anchored at the 2 ms read: exact spacing, 2 ms late, except
+    # its first two frames, which would go back before the first batch's last (held there)
+    want = remote + offset + 2_000_000
+    assert np.array_equal(got[12:], want[12:])
+    assert np.array_equal(got[10:12], np.maximum(want[10:12], got[9]))
+    # the first batch (anchored at 9 ms, before a better read came) is not moved back
+    assert np.array_equal(got[:10] - (remote[:10] + offset), np.full(10, 9_000_000))
+    assert clock.anchors == 1
+    # the publisher restarts on another machine: its clock jumps; anchored anew, never ahead
+    jumped = remote[:5] - 4_000_000_000_000
+    read = int(got[-1]) + 50_000_000
+    again = clock.map(jumped, read)
+    assert clock.anchors == 2 and (again <= read).all() and (np.diff(again) >= 0).all()
+    assert np.array_equal(np.diff(again), np.diff(jumped))
+    # a frame without a remote stamp gets the read time
+    assert clock.map(np.array([0]), read + 10)[0] == read + 10

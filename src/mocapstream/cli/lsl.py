@@ -105,19 +105,21 @@ async def _main(args: argparse.Namespace) -> int:
     label = source_label(args)
     names: dict[int, str] = {}
     # a ZeroMQ publisher's receive stamps are its machine's clock: on this machine (loopback,
-    # ipc) they are ours; from another machine the frames are stamped when read here
-    stamps = "receive"
+    # ipc) they are ours; from another machine they are mapped onto ours as they are read
+    # (lsl.clock.RemoteClock: their spacing kept, anchored at the least delayed read)
+    remote_clock = None
     if zmq_source:
+        from mocapstream.lsl.clock import RemoteClock
         from mocapstream.zmq.publisher import _is_loopback_url
 
         if not (zmq_source.startswith(("ipc://", "inproc://")) or _is_loopback_url(zmq_source)):
-            stamps = "now"
+            remote_clock = RemoteClock()
     outlets = Outlets(
         layout, prefix=args.name, source=label,
         wire_format="mocapstream-zmq" if zmq_source else args.format,
         rate=args.rate, max_buffered=args.max_buffered or MAX_BUFFERED_S,
         names=lambda a: names.get(a, ""),
-        stamps=stamps, software=f"mocapstream {__version__}", wait_consumer=args.wait_consumer,
+        software=f"mocapstream {__version__}", wait_consumer=args.wait_consumer,
     )
     stop = asyncio.Event()
     install_stop_signals(stop)
@@ -139,7 +141,7 @@ async def _main(args: argparse.Namespace) -> int:
 
         task = asyncio.ensure_future(pump(source, outlets, counts, stop, ended,
                                           limit=args.frames, on_new_avatar=on_new_avatar,
-                                          known=names))
+                                          known=names, remote_clock=remote_clock))
         try:
             while not stop.is_set() and not ended.is_set():
                 wait = 1.0 if deadline is None else min(1.0, deadline - time.monotonic())
@@ -205,12 +207,13 @@ async def _main(args: argparse.Namespace) -> int:
 
 async def pump(source: Any, outlets: Any, counts: dict, stop: Any, ended: Any, *,
                limit: int | None = None, on_new_avatar: Any = None,
-               known: dict | None = None) -> None:
+               known: dict | None = None, remote_clock: Any = None) -> None:
     """Read what arrived, push it, at most every CHUNK_INTERVAL_S: under load the reads (and
     chunks) grow, up to READ_BATCH frames. Frames the reader lost because it fell further
     behind than ring + spill (``SubscriberOverrun``) are counted in
     ``counts["dropped_by_outlet"]``, never silent; ``counts["frames"]`` counts those read.
-    Once ``stop`` is set, what the source already holds is still pushed (for up to DRAIN_S)."""
+    Once ``stop`` is set, what the source already holds is still pushed (for up to DRAIN_S).
+    ``remote_clock``: the source's receive stamps are another machine's, mapped as read."""
     import asyncio
 
     from mocapstream.live.subscription import SubscriberOverrun
@@ -245,6 +248,10 @@ async def pump(source: Any, outlets: Any, counts: dict, stop: Any, ended: Any, *
                 continue
             if not len(batch):
                 break
+            if remote_clock is not None:  # as read, before any wait: the least delay
+                batch = batch.copy()
+                batch["recv_mono_ns"] = remote_clock.map(batch["recv_mono_ns"],
+                                                         time.monotonic_ns())
             counts["frames"] += len(batch)
             if on_new_avatar is not None and known is not None and (
                     int(batch["avatar"][0]) not in known or int(batch["avatar"][-1]) not in known):

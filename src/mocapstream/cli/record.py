@@ -299,7 +299,8 @@ async def _main(args: argparse.Namespace) -> int:
         from mocapstream.lsl.inlet import Inlet
 
         async with Inlet(args.lsl) as inlet:
-            args.skeleton = inlet.layout.skeleton.name  # the stream's, from its desc
+            # the stream's skeleton, from its desc: the session says it, the sink writes it
+            args.skeleton = session["skeleton"] = inlet.layout.skeleton.name
             summary = await go(inlet, inlet.stats)
     else:
         from mocapstream import Receiver

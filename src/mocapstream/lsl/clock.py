@@ -64,3 +64,40 @@ class ClockMap:
 
 
 __all__ = ["ClockMap"]
+
+
+class RemoteClock:
+    """Another machine's receive stamps (a ZeroMQ publisher's ``recv_mono_ns``) on this clock.
+
+    The two monotonic clocks differ by an unknown offset; what a frame's stamp must keep is its
+    spacing from the others (the receive times of the machine that received it). So each batch
+    read here anchors the offset: ``read_ns - newest remote stamp`` is the offset plus the delay
+    on the way, and the smallest one seen is kept (the least delayed). A change of more than
+    ``jump_s`` upwards means the remote clock restarted (another publisher): anchored anew.
+    Stamps never go back (a lower anchor cannot reorder frames already stamped) and never past
+    the read time; a frame without a remote stamp gets the read time.
+    """
+
+    def __init__(self, jump_s: float = 1.0) -> None:
+        self.jump_ns = int(jump_s * 1e9)
+        self.offset_ns: int | None = None
+        self.anchors = 0  # times the offset was set anew after a jump (and the first)
+        self._last_ns = 0
+
+    def map(self, remote_ns: np.ndarray, read_ns: int) -> np.ndarray:
+        """This machine's ``monotonic_ns`` stamps of a batch read at ``read_ns``."""
+        remote = np.asarray(remote_ns, np.int64)
+        known = remote > 0
+        if known.any():
+            candidate = int(read_ns) - int(remote[known].max())
+            if self.offset_ns is None or candidate - self.offset_ns > self.jump_ns:
+                self.offset_ns = candidate
+                self.anchors += 1
+            elif candidate < self.offset_ns:
+                self.offset_ns = candidate
+        offset = 0 if self.offset_ns is None else self.offset_ns
+        out = np.where(known, remote + offset, int(read_ns))
+        out = np.minimum(np.maximum.accumulate(np.maximum(out, self._last_ns)), int(read_ns))
+        if len(out):
+            self._last_ns = int(out[-1])
+        return out

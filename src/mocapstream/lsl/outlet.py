@@ -110,7 +110,6 @@ class Outlets:
         rate: float | None = None,
         max_buffered: int = MAX_BUFFERED_S,
         names: Callable[[int], str] | None = None,
-        stamps: str = "receive",
         software: str = "",
         wait_consumer: float = 0.0,
     ) -> None:
@@ -125,9 +124,6 @@ class Outlets:
         self.rate = rate
         self.max_buffered = int(max_buffered)
         self.names = names or (lambda avatar: "")
-        if stamps not in ("receive", "now"):
-            raise ValueError(f"stamps must be 'receive' or 'now', not {stamps!r}")
-        self.stamps = stamps
         self.software = software
         self.wait_consumer = float(wait_consumer)
         self.clock = ClockMap.measure(self._pylsl.local_clock)
@@ -240,9 +236,7 @@ class Outlets:
             self._send(st, held)
 
     def _stamps(self, frames: np.ndarray) -> np.ndarray:
-        if self.stamps == "receive":
-            return self.clock.to_lsl(frames["recv_mono_ns"])
-        return np.full(len(frames), self._pylsl.local_clock())
+        return self.clock.to_lsl(frames["recv_mono_ns"])
 
     def _send(self, st: _Avatar, frames: np.ndarray) -> None:
         self._push_samples(st, self.layout.to_samples(frames), self._stamps(frames))
