@@ -156,3 +156,14 @@ def test_the_docs_picture_is_small_and_its_script_draws_it() -> None:
     assert run.returncode == 0, run.stderr
     size = int(run.stdout.split(": ")[1].split()[0])
     assert 0 < size < 200_000
+
+
+@pytest.mark.parametrize("dpi", ["100000", "0.001"])
+def test_a_resolution_out_of_range_is_a_usage_error_not_a_traceback(tmp_path, dpi) -> None:
+    out = tmp_path / "x.png"
+    r = subprocess.run([sys.executable, "-m", "mocapstream", "plot", str(FIXTURE), "--out",
+                        str(out), "--dpi", dpi], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines() == [
+        f"mocapstream plot: --dpi: dpi {float(dpi):g} is outside 10-1200"]
+    assert not out.exists() and list(tmp_path.iterdir()) == []

@@ -24,6 +24,9 @@ DEFAULT_JOINTS: tuple[str, ...] = ("Hips", "RightHand", "LeftHand", "RightFoot",
 FORMATS: dict[str, str] = {".png": "png", ".svg": "svg", ".pdf": "pdf"}
 #: Resolution of a PNG written unless told (SVG and PDF are vector; their images too).
 DPI = 100
+#: The resolutions a figure may be drawn at: below, nothing is legible; above, a long
+#: capture's figure takes gigabytes (matplotlib's raster is width x height x dpi^2 x 4 bytes).
+DPI_RANGE = (10.0, 1200.0)
 
 
 class PlotError(MocapstreamError, ValueError):
@@ -132,6 +135,8 @@ def render(path_or_reader: Any, *, panels: Sequence[str] | str | None = None,
     """``capture``, with a summary of what the figure shows (``mocapstream plot`` reports
     it)."""
     wanted = check_panels(panels)
+    if not DPI_RANGE[0] <= dpi <= DPI_RANGE[1]:
+        raise PlotError(f"dpi {dpi:g} is outside {DPI_RANGE[0]:g}-{DPI_RANGE[1]:g}", option="dpi")
     fmt = output_format(out) if out is not None else None
     require_extra("matplotlib", "plot", "mocapstream plot")  # before a long pass, not after
     if out is not None:
@@ -157,7 +162,11 @@ def render(path_or_reader: Any, *, panels: Sequence[str] | str | None = None,
         staged = StagedOutputs(overwrite=overwrite)
         work = staged.stage(out)
         try:
-            fig.savefig(work, format=fmt, dpi=dpi)
+            try:
+                fig.savefig(work, format=fmt, dpi=dpi)
+            except MemoryError:
+                raise PlotError(f"not enough memory to draw at dpi {dpi:g}; ask for less",
+                                option="dpi") from None
             staged.commit()
         finally:
             staged.abort()
