@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import re
 import signal
 import socket
@@ -401,3 +402,22 @@ async def test_a_zeromq_publisher_is_served_too() -> None:
     np.testing.assert_allclose(got, expect, atol=1e-6)
     numbers = summary_numbers(lines)
     assert numbers["dropped"] == 0 and numbers["malformed"] == 0
+
+
+async def test_a_server_process_that_dies_ends_the_command_with_a_failure() -> None:
+    """With no stream arriving, nothing would fail on the hand-over socket: the server process's
+    end itself must stop the command (status 1, one line), not leave it printing forever."""
+    udp = free_port()
+    served = Served("--udp", f"127.0.0.1:{udp}", "--port", "0")
+    try:
+        await served.port()
+        children = Path(f"/proc/{served.proc.pid}/task/{served.proc.pid}/children")
+        (server_pid,) = [int(p) for p in children.read_text().split()]
+        os.kill(server_pid, signal.SIGKILL)
+        status = await asyncio.to_thread(served.proc.wait, WAIT_S)
+        await asyncio.to_thread(served._reader.join, WAIT_S)
+    finally:
+        served.kill()
+    assert status == 1, served.lines
+    assert [s for s in served.lines if "serving failed" in s] == [
+        "mocapstream foxglove: serving failed: the server process ended with status -9"]

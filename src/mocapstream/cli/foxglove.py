@@ -339,12 +339,14 @@ async def _main(args: argparse.Namespace) -> int:
         started = time.monotonic()
         deadline = None if args.duration is None else started + args.duration
         last = 0
-        while not stop.is_set() and not done.is_set() and not task.done():
+        # the server process ending on its own (killed, crashed) ends its counters' stream:
+        # that stops the command too, even when no frame comes to fail on its socket
+        while not stop.is_set() and not done.is_set() and not task.done() and not reader.done():
             wait = 1.0 if deadline is None else min(1.0, deadline - time.monotonic())
             if wait <= 0:
                 break
             waiters = {asyncio.ensure_future(stop.wait()), asyncio.ensure_future(done.wait())}
-            await asyncio.wait({*waiters, task}, timeout=wait,
+            await asyncio.wait({*waiters, task, reader}, timeout=wait,
                                return_when=asyncio.FIRST_COMPLETED)
             for w in waiters:
                 w.cancel()
