@@ -66,6 +66,23 @@ def test_the_lost_map_is_the_binned_lost_fractions(tmp_path: Path) -> None:
     assert (x0, x1) == pytest.approx((-0.5 / 240, 4999.5 / 240))
 
 
+def test_a_partly_filled_last_column_does_not_squeeze_the_others(tmp_path: Path) -> None:
+    """1001 frames in columns of 2: the last holds one frame; a burst at frames 900-999 is
+    drawn from frame 900's time, not shifted left."""
+    f = generate(1001, 100.0, seed=5, lost_bursts=False)
+    f["lost"][:] = 0
+    f["lost"][900:1000, 0] = 1
+    path = write_csv(tmp_path, f, "partial-100hz.csv.gz")
+    (im,) = by_gid(capture(path, panels="lost", max_bins=1000), "lost").get_images()
+    x0, x1, _, _ = im.get_extent()
+    got = np.ma.getdata(im.get_array())
+    assert got.shape == (59, 501)
+    column_s = (x1 - x0) / got.shape[1]
+    assert column_s == pytest.approx(0.02)  # two frames at 100 Hz, every column
+    first_lost = int(np.flatnonzero(got[0] == 1)[0])
+    assert x0 + first_lost * column_s == pytest.approx(899.5 / 100)  # frame 900's left edge
+
+
 def test_the_bundled_capture_shows_its_lost_bursts_and_per_segment_percentages() -> None:
     with mocapstream.open_capture(LOST_FIXTURE) as cap:
         f = np.concatenate(list(cap.frames()))
@@ -73,6 +90,10 @@ def test_the_bundled_capture_shows_its_lost_bursts_and_per_segment_percentages()
     assert gids(fig) == ["lost", "trajectories-x", "trajectories-y", "trajectories-z",
                          "skeleton-0"]  # no receive times: no timing panel
     assert "timing left out: no receive times" in fig._suptitle.get_text()
+    asked = capture(LOST_FIXTURE, panels="timing")  # asked for: drawn empty, and said
+    assert asked.mocapstream_notes == (
+        "timing is empty: no receive times (recv_mono_ns / recv_wall_ns are 0): the timing "
+        "panel needs a recording made by mocapstream record",)
     ax = by_gid(fig, "lost")
     assert np.array_equal(np.ma.getdata(ax.get_images()[0].get_array()), f["lost"].T.astype(float))
     head = [t.get_text() for t in ax.get_yticklabels()][AXIS_STUDIO.index("Head")]

@@ -182,10 +182,6 @@ class Inlet:
                 raise TimeoutError(f"no frame within {timeout} s")
         return np.empty(0, FRAME_DTYPE)
 
-    def available(self) -> int:
-        with self._lock:
-            return 0 if self._inlet is None else int(self._inlet.samples_available())
-
     # -- facts ---------------------------------------------------------------------------------
     def stats(self) -> dict:
         """In a ZeroMQ subscription's shape (``avatars``), so the recorder's summary reads it."""

@@ -78,13 +78,6 @@ class PositionBins:
         last = np.minimum(first + self.width, self.frames) - 1
         return (first + last) / 2
 
-    def edges(self) -> np.ndarray:
-        """Positions where the columns start, and the end of the last one (``frames``)."""
-        e = np.arange(self.columns + 1, dtype=np.float64) * self.width
-        if len(e):
-            e[-1] = self.frames
-        return e
-
 
 def _pairs(a: np.ndarray, how: str, empty: float | int = 0) -> None:
     """Merge neighbouring bins of ``a`` in place: bin i becomes bins 2i and 2i+1."""

@@ -70,6 +70,8 @@ def draw(red: Reductions, *, panels: Sequence[str] | None, title: str, skeleton:
     if panels is None:
         panels = [p for p in PANELS if why[p] is None]
         notes += [f"{p} left out: {why[p]}" for p in PANELS if why[p] is not None]
+    else:  # asked for, drawn empty with its reason: said as well
+        notes += [f"{p} is empty: {why[p]}" for p in panels if why[p] is not None]
     fig = Figure(figsize=(WIDTH, sum(HEIGHTS[p] for p in panels) + 0.8), layout="constrained")
     FigureCanvasAgg(fig)
     fig.mocapstream_panels = tuple(panels)  # what was drawn, and why the rest was not
@@ -109,7 +111,9 @@ def _lost(fig: Any, spec: Any, red: Reductions, skeleton: Any, rate: float | Non
     ax.set_gid("lost")
     cmap = matplotlib.colormaps["Reds"].with_extremes(bad=UNKNOWN_COLOUR)
     image = np.ma.masked_invalid(lm.fractions().T)  # segments by columns
-    x0, x1 = _time(-0.5, rate), _time(lm.frames - 0.5, rate)  # frame k centred on its time
+    # frame k centred on its time; every column as wide as the frames it can hold, so the
+    # last one, when partly filled, reaches past the last frame instead of squeezing them all
+    x0, x1 = _time(-0.5, rate), _time(lm.columns * lm.width - 0.5, rate)
     im = ax.imshow(image, aspect="auto", interpolation="nearest", cmap=cmap, vmin=0.0,
                    vmax=1.0, extent=(x0, x1, lm.segments - 0.5, -0.5))
     im.set_gid("lost")

@@ -172,10 +172,6 @@ class LiveServer:
         self.frames_published += len(avatars)
         self.messages_published += 2 * len(avatars)
 
-    def topics(self) -> list[str]:
-        with self._lock:
-            return [t for a in sorted(self._channels) for t in (tf_topic(a), skeleton_topic(a))]
-
     def stats(self) -> dict:
         """What the server did: frames and messages logged, channels, viewers."""
         listener = self._listener
