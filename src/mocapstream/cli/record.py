@@ -42,7 +42,8 @@ def add_lsl_argument(group: Any) -> None:
     """``--lsl NAME_OR_QUERY``: an LSL MoCap stream as the source (``mocapstream.lsl.inlet``)."""
     group.add_argument("--lsl", metavar="NAME_OR_QUERY",
                        help="take an LSL MoCap stream (a stream name or source_id, or a liblsl "
-                       "query such as \"type='MoCap' and hostname='lab1'\"); needs "
+                       "query such as \"type='MoCap' and hostname='lab1'\"); its desc says "
+                       "what it carries, so --format and --skeleton do not apply; needs "
                        "mocapstream[lsl]")
 
 

@@ -92,7 +92,10 @@ class Inlet:
         pylsl = self._pylsl
         found = pylsl.resolve_bypred(self.query, 1, self.timeout)
         if not found:
-            raise InletError(f"no LSL stream matches {self.query!r} within {self.timeout:g} s")
+            raise InletError(
+                f"no LSL stream matches {self.query!r} within {self.timeout:g} s (is the outlet "
+                "running on this network? a query must be valid XPath: liblsl matches nothing "
+                "for one that is not)")
         info = found[0]
         inlet = pylsl.StreamInlet(info, max_buflen=self.max_buflen, recover=True)
         full = inlet.info(timeout=self.timeout)
