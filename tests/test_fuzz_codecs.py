@@ -37,6 +37,11 @@ def test_fuzz_100k_packets_only_records_or_typed_errors():
             "unknown-device-type", "bad-data-count", "bad-field-mask", "too-many-segments",
             "bad-lost-word", "non-finite"} <= kinds, kinds
     assert rep.framer_frames["calc"] > 1000 and rep.framer_frames["calc-legacy"] > 1000
+    # command frames: decoded and refused by kind, and cut out of the stream by the framer
+    assert rep.ok["command.decode_message"] > 50, rep.summary()
+    assert {"command-bad-json", "command-bad-trailer"} <= {
+        k for (d, k) in rep.errors if d == "command.decode"}, rep.summary()
+    assert rep.framer_frames["calc commands"] > 1000, rep.summary()
 
 
 def test_fuzz_seeds_decode_cleanly():

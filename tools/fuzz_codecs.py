@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mocapstream.codecs import FORMATS, Framer, calc, calc_legacy
+from mocapstream.codecs import FORMATS, Framer, calc, calc_legacy, command
 from mocapstream.errors import DecodeError
 from mocapstream.record import FLOAT_FIELDS, FRAME_DTYPE, empty_frames
 
@@ -106,6 +106,15 @@ def build_seeds(seed: int = 0) -> dict[str, list[bytes]]:
         seeds["calc-legacy"].append(calc_legacy.encode(f))
         seeds["calc-legacy"].append(calc_legacy.encode(f, n_segments=21))
         seeds["calc-legacy"].append(calc_legacy.encode(f, n_segments=1) * 3)
+    c = seeds["command"] = []
+    for name, extra in command.COMMANDS.items():
+        fields = {k: "Hibernate" if k == "ExtraFlag" else "x" for k in extra}
+        c.append(command.encode_message(command.Command(name, int(rng.integers(0, 2**32)),
+                                                        float(rng.standard_normal()), fields)))
+    c.append(command.encode_message(command.Result("StartRecored", 5, 0, "ok", 1.5)))
+    c.append(command.encode_message(command.Response("StartRecored", 5)))
+    c.append(command.encode_message(command.Notify("RecordStarted", {"TakeName": "t"})))
+    c.append(seeds["calc"][0] + c[0] + seeds["calc"][1] + c[-1])  # interleaved with data
     if _try_import("bvh") is not None:
         b = seeds["bvh"] = []
         for disp, ref in ((1, 0), (0, 0), (1, 1), (0, 1)):
@@ -222,6 +231,9 @@ def _decoders() -> list[tuple[str, Callable[[bytes], object]]]:
         ("calc_legacy.decode_into", legacy_into),
         ("calc_legacy.parse_header", calc_legacy.parse_header),
         ("calc_legacy.frame_length", calc_legacy.frame_length),
+        ("command.decode", command.decode),
+        ("command.decode_message", command.decode_message),
+        ("command.frame_length", command.frame_length),
     ]
     bvh = _try_import("bvh")
     if bvh is not None:
@@ -349,6 +361,16 @@ def _feed_framers(framers, blob: bytes, rng: random.Random, rep: FuzzReport, che
             if fr.buffered > fr.max_buffer and len(rep.failures) < max_failures:
                 rep.failures.append((f"Framer({name})", f"holds {fr.buffered} bytes", b""))
             rep.framer_frames[name] += len(frames)
+            for c in fr.take_commands():  # whole command frames: their JSON may still be bad
+                rep.framer_frames[f"{name} commands"] += 1
+                try:
+                    command.decode_message(c)
+                except DecodeError:
+                    pass
+                except Exception as e:
+                    if len(rep.failures) < max_failures:
+                        rep.failures.append((f"Framer({name})->command",
+                                             f"{type(e).__name__}: {e}", c))
             check = checks.get(name)
             for f in frames:
                 if check is None:

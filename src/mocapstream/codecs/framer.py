@@ -6,6 +6,10 @@ frame is. Anything that is not a valid frame start is skipped one scan at a time
 the framer never gives up and never raises for what the stream holds. Axis Studio's "Advanced"
 BVH frames (``CCCC``, u32 length, gzip payload) are recognised, counted and skipped by their
 length as unsupported rather than as garbage. ``bvh-string`` is text cut at the ``||`` delimiter.
+MocapApi's command frames (``DF D4 4A 00``, u32 length, JSON, ``DF E4``: ``codecs.command``),
+which share the TCP connection with the binary formats' frames, are cut whole and handed up
+in ``commands`` (``take_commands()``), not returned as frames nor skipped as garbage; one whose
+trailer is wrong is counted under its kind and skipped.
 
 A frame cut short costs that frame only. The binary formats end with no token of their own, so
 each frame's bytes are searched for a start token with a valid header (start token, end token at
@@ -28,6 +32,7 @@ import re
 import struct
 from collections import Counter
 
+from . import command as _command
 from .errors import DecodeError, Oversized, TooShort
 from .registry import FORMATS
 from .registry import get as _get_codec
@@ -60,7 +65,8 @@ class Framer:
     Attributes: ``skipped_bytes`` (garbage skipped while resynchronising), ``errors`` (a Counter
     of DecodeError kinds met at would-be frame starts, plus "unsupported" for Advanced BVH
     frames and "oversized"), ``frames`` (frames returned), ``unsupported_frames`` /
-    ``unsupported_bytes``, ``buffered`` (bytes held), ``max_buffer``.
+    ``unsupported_bytes``, ``buffered`` (bytes held), ``max_buffer``, ``commands`` (whole
+    command frames cut since the last ``take_commands()``), ``command_frames`` (their count).
     """
 
     def __init__(self, name: str, *, max_buffer: int = 1 << 20) -> None:
@@ -86,6 +92,8 @@ class Framer:
         self.unsupported_bytes = 0
         self.frames = 0
         self.errors: Counter[str] = Counter()
+        self.commands: list[bytes] = []
+        self.command_frames = 0
 
     @property
     def buffered(self) -> int:
@@ -99,8 +107,15 @@ class Framer:
         self._discard = 0
         self._overflow = False
 
+    def take_commands(self) -> list[bytes]:
+        """The command frames cut since the last call (each whole, framing checked)."""
+        out, self.commands = self.commands, []
+        return out
+
     def split(self, datagram: bytes) -> list[bytes]:
-        """Frames of one datagram on its own: a partial frame at its end is skipped, not kept."""
+        """Frames of one datagram on its own: a partial frame at its end is skipped, not kept.
+        (Command frames do not travel over UDP: one met here is counted, not kept.)"""
+        held = len(self.commands)
         saved = (self._buf, self._pos, self._discard, self._overflow, self._scanned)
         self._buf, self._pos, self._discard, self._overflow = bytearray(), 0, 0, False
         self._scanned, self._final = 1, True
@@ -116,6 +131,7 @@ class Framer:
         finally:
             self._buf, self._pos, self._discard, self._overflow, self._scanned = saved
             self._final = False
+            del self.commands[held:]
 
     def finish(self) -> list[bytes]:
         """No more bytes will come (the connection ended): the frames still held that are
@@ -192,8 +208,10 @@ class Framer:
         """
         end = len(buf)
         nxt = buf.find(self._start, pos + 1)
-        adv = buf.find(ADVANCED_TOKEN, pos + 1, end if nxt < 0 else nxt + 3)
-        cand = [i for i in (nxt, adv) if i >= 0]
+        bound = end if nxt < 0 else nxt + 3
+        adv = buf.find(ADVANCED_TOKEN, pos + 1, bound)
+        cmd = buf.find(_command.COMMAND_TOKEN, pos + 1, bound)
+        cand = [i for i in (nxt, adv, cmd) if i >= 0]
         if cand:
             self._skip(min(cand) - pos)
         else:
@@ -237,6 +255,24 @@ class Framer:
                 if avail < n or (cut is None and not self._final):
                     return  # wait for the rest, or to tell (bounded: n <= max_buffer)
                 out.append(bytes(buf[pos:pos + n]))
+                self._pos = pos + n
+                self._scanned = 1
+                continue
+            if buf[pos] == 0xDF and buf[pos + 1] == 0xD4:
+                try:
+                    n = _command.frame_length(buf, pos)
+                except DecodeError as e:
+                    self.errors[e.kind] += 1
+                    self._resync(buf, pos)
+                    continue
+                if n is None or avail < n:
+                    return  # wait for the rest (bounded by command.MAX_PAYLOAD)
+                if buf[pos + n - 2:pos + n] != _command.COMMAND_TRAILER:
+                    self.errors[_command.BadCommandTrailer.kind] += 1
+                    self._resync(buf, pos)
+                    continue
+                self.commands.append(bytes(buf[pos:pos + n]))
+                self.command_frames += 1
                 self._pos = pos + n
                 self._scanned = 1
                 continue
