@@ -83,6 +83,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="stop after S seconds")
     pace.add_argument("--wait-clients", type=non_negative_int, default=0, metavar="N",
                       help="with --tcp-listen: start once N clients are connected")
+    parser.add_argument("--record-dir", metavar="DIR",
+                        help="with --tcp-listen: a client's StartRecored command records what "
+                        "it is sent to DIR/<TakeName>.mcap (default: recording is refused)")
     faults = parser.add_argument_group("fault injection (per packet, seeded)")
     for name, what in (("drop", "drop"), ("duplicate", "send twice"),
                        ("reorder", "send after the next one"), ("truncate", "cut short"),
@@ -199,6 +202,12 @@ async def _main(args: argparse.Namespace) -> int:
 
     if args.wait_clients and not args.tcp_listen:
         raise UsageError("--wait-clients waits for TCP clients", "add --tcp-listen HOST:PORT")
+    if args.record_dir is not None:
+        if not args.tcp_listen:
+            raise UsageError("--record-dir records takes TCP clients ask for",
+                             "add --tcp-listen HOST:PORT")
+        if not Path(args.record_dir).is_dir():
+            raise UsageError(f"--record-dir {args.record_dir}: not a directory")
     captures = list(args.captures)
     for capture in captures:
         check_readable(capture)
@@ -227,7 +236,7 @@ async def _main(args: argparse.Namespace) -> int:
             duration=args.duration, faults=faults,
             skeleton=skeleton, rotation_order=args.rotation_order,
             wait_for_clients=args.wait_clients,
-            skip_damaged=args.skip_damaged, **kwargs,
+            skip_damaged=args.skip_damaged, record_dir=args.record_dir, **kwargs,
         )
     except (ValueError, KeyError) as exc:
         from ..capture.bvh_file import BvhSettingsError

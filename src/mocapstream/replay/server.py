@@ -19,6 +19,7 @@ import os
 import threading
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -84,7 +85,9 @@ class ReplayServer:
     own first frame: by receive times where the capture has them (``recv_mono_ns``, else
     ``recv_wall_ns``), else by position at the capture's rate. A capture that ends before it
     raises ``StartTimeError`` on opening, before anything is sent. ``progress()`` says where
-    the replay is.
+    the replay is. TCP clients' remote commands (MocapApi's) are answered (``replay.control``);
+    ``record_dir`` is where a client's StartRecored records its take (None: refused);
+    ``summary()["tcp"]["commands"]`` counts every command and reply.
     """
 
     def __init__(
@@ -111,6 +114,7 @@ class ReplayServer:
         tcp_client_buffer: int = TCP_CLIENT_BUFFER,
         tcp_stall_s: float | None = 10.0,
         skip_damaged: bool = False,
+        record_dir: str | os.PathLike[str] | None = None,
     ) -> None:
         self._captures = _captures(captures)
         if udp is _UNSET:
@@ -157,6 +161,10 @@ class ReplayServer:
         self.wait_for_clients = int(wait_for_clients)
         self.tcp_client_buffer = int(tcp_client_buffer)
         self.tcp_stall_s = tcp_stall_s
+        #: where StartRecored from a TCP client records its take (None: recording refused)
+        self.record_dir = None if record_dir is None else Path(record_dir)
+        if self.record_dir is not None and not self.record_dir.is_dir():
+            raise ReplayError(f"--record-dir {self.record_dir}: not a directory")
         #: damaged MCAP chunks skipped (``skip_damaged``), by (path, offset); else they raise
         self.damaged: dict | None = {} if skip_damaged else None
 
@@ -319,8 +327,12 @@ class ReplayServer:
         if self.udp is not None:
             self._udp = UdpTarget(*self.udp)
         if self.tcp_listen is not None:
+            from .control import ClientControl
+
+            fmt, record_dir = self.format, self.record_dir
             self._tcp = TcpFanout(*self.tcp_listen, client_buffer=self.tcp_client_buffer,
-                                  stall_s=self.tcp_stall_s)
+                                  stall_s=self.tcp_stall_s,
+                                  control=lambda c: ClientControl(c, fmt, record_dir))
             self._tcp.open()
 
     # --- the sending thread ---------------------------------------------------------------

@@ -1,7 +1,9 @@
 """TCP fan-out: every connected client gets every packet, and no client can stall another.
 
-The event loop accepts clients and drains what they send (MocapApi sends commands over the same
-connection); the sending thread writes to each client's non-blocking socket. A client has its
+The event loop accepts clients and reads what they send: MocapApi's commands over the same
+connection, answered by ``control.ClientControl`` when the fan-out has a ``control`` factory
+(else drained and dropped); the sending thread writes to each client's non-blocking socket. A
+per-client lock keeps a reply frame and the data packets whole on the wire. A client has its
 own bounded buffer of bytes the kernel did not take yet; when it is full that client's packets
 are dropped and counted (only whole packets, so its byte stream stays well framed), and a client
 that stays full for ``stall_s`` is disconnected. The others are unaffected.
@@ -13,8 +15,10 @@ import asyncio
 import contextlib
 import queue
 import socket
+import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 from .errors import ReplayError
@@ -42,8 +46,39 @@ class TcpClient:
         self.bytes_received = 0
         self.loop: asyncio.AbstractEventLoop | None = None
         self.reason: str | None = None
+        self.lock = threading.Lock()  # the sending thread's packets vs. the loop's replies
+        self.paused = False  # StopCapture: packets are not sent to this client
+        self.paused_packets = 0
+        self.recorder: Any = None  # StartRecored: what is sent is also queued to it
+        self.control: Any = None
+
+    def set_paused(self, paused: bool) -> None:
+        """StopCapture / StartCapture: once this returns, no packet goes out (or all do)."""
+        with self.lock:
+            self.paused = paused
+
+    def set_recorder(self, recorder: Any) -> None:
+        with self.lock:
+            self.recorder = recorder
+
+    def send_reply(self, frame: bytes) -> None:
+        """Queue a reply frame (event loop), after whatever is pending: never dropped; a client
+        that reads no replies at all is closed once its buffer is full."""
+        with self.lock:
+            if self.closed:
+                return
+            if self.pending_bytes + len(frame) > self.limit + (1 << 20):
+                self.close("it reads neither frames nor replies")
+                return
+            self.pending.append(memoryview(frame))
+            self.pending_bytes += len(frame)
+            self._flush()
 
     def flush(self) -> None:
+        with self.lock:
+            self._flush()
+
+    def _flush(self) -> None:
         while self.pending and not self.closed:
             head = self.pending[0]
             try:
@@ -61,8 +96,15 @@ class TcpClient:
                 return
 
     def push(self, packet: bytes, now: float, stall_s: float | None) -> None:
-        self.flush()
+        with self.lock:
+            self._push(packet, now, stall_s)
+
+    def _push(self, packet: bytes, now: float, stall_s: float | None) -> None:
+        self._flush()
         if self.closed:
+            return
+        if self.paused:
+            self.paused_packets += 1
             return
         if self.pending_bytes + len(packet) > self.limit:
             self.dropped += 1
@@ -73,6 +115,8 @@ class TcpClient:
             return
         self.full_since = None
         self.packets += 1
+        if self.recorder is not None:
+            self.recorder.put(packet)
         if self.pending:
             self.pending.append(memoryview(packet))
             self.pending_bytes += len(packet)
@@ -109,8 +153,16 @@ class TcpClient:
         self.sock.close()
 
     def drain_input(self) -> None:
-        """Read and drop what the client sends, so it never blocks on a full buffer; notice a
-        client that left. Runs on the event loop (``add_reader``)."""
+        """Read what the client sends (its commands answered, anything else dropped), so it
+        never blocks on a full buffer; notice a client that left. Runs on the event loop
+        (``add_reader``)."""
+        try:
+            self._read_input()
+        finally:
+            if self.closed and self.control is not None:
+                self.control.finish_take()  # the take's file is complete when its client leaves
+
+    def _read_input(self) -> None:
         while not self.closed:
             try:
                 data = self.sock.recv(65536)
@@ -123,6 +175,9 @@ class TcpClient:
                 self.close("the client closed the connection")
                 return
             self.bytes_received += len(data)
+            if self.control is not None:
+                for reply in self.control.feed(data):
+                    self.send_reply(reply)
         if self.reading and self.loop is not None:  # closed: stop watching it (EOF stays readable)
             with contextlib.suppress(Exception):
                 self.loop.remove_reader(self.sock.fileno())
@@ -136,7 +191,9 @@ class TcpClient:
             "dropped": self.dropped,
             "pending_bytes": self.pending_bytes,
             "bytes_received": self.bytes_received,
+            "paused_packets": self.paused_packets,
             "closed": self.reason,
+            **({} if self.control is None else {"commands": self.control.as_dict()}),
         }
 
 
@@ -146,8 +203,11 @@ class TcpFanout:
     every client; ``close`` ends everything."""
 
     def __init__(self, host: str, port: int, *, client_buffer: int = TCP_CLIENT_BUFFER,
-                 stall_s: float | None = 10.0) -> None:
+                 stall_s: float | None = 10.0,
+                 control: Callable[[TcpClient], Any] | None = None) -> None:
         self.host, self.port = host, port
+        self.control = control
+        self.controls: list[Any] = []  # every client's ClientControl, as accepted (event loop)
         self.client_buffer = int(client_buffer)
         self.stall_s = stall_s
         self.sock: socket.socket | None = None
@@ -200,6 +260,9 @@ class TcpFanout:
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             client = TcpClient(conn, addr, self.client_buffer)
             client.loop = self._loop
+            if self.control is not None:
+                client.control = self.control(client)
+                self.controls.append(client.control)
             self._loop.add_reader(conn.fileno(), client.drain_input)
             client.reading = True
             self._new.put(client)
@@ -254,17 +317,24 @@ class TcpFanout:
         for c in self.all_clients:
             c.close("server closed")
             c.release(self._loop)
+        for control in self.controls:
+            control.finish_take()
         if self.sock is not None:
             self.sock.close()
 
     def as_dict(self) -> dict:
         host, port = self.address or ("?", 0)
-        return {
+        out = {
             "listen": f"{host}:{port}",
             "clients_total": len(self.all_clients),
             "clients_now": self.open_clients,
             "clients": [c.as_dict() for c in self.all_clients],
         }
+        if self.control is not None:
+            from .control import totals
+
+            out["commands"] = totals(list(self.controls))
+        return out
 
 
 __all__ = ["TCP_CLIENT_BUFFER", "TcpClient", "TcpFanout"]
