@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+from .control import CommandError, CommandFailed, CommandTimeout, NoCommandChannel
 from .loop import run
 from .receiver import DEFAULT_MAX_AVATARS, Receiver
 from .ring import FrameRing
@@ -14,8 +15,12 @@ from .subscription import POLICIES, SubscriberOverrun, Subscription
 __all__ = [
     "DEFAULT_MAX_AVATARS",
     "POLICIES",
+    "CommandError",
+    "CommandFailed",
+    "CommandTimeout",
     "FrameNumbers",
     "FrameRing",
+    "NoCommandChannel",
     "Receiver",
     "SubscriberOverrun",
     "Subscription",

@@ -194,6 +194,7 @@ class Receiver:
         self._closed = False
         self._udp: UdpTransport | None = None
         self._tcp: Any = None
+        self._control: Any = None  # RemoteControl, over TCP
         self._udp_args = udp
         self._tcp_args = tcp
         self._udp_opts = {
@@ -251,15 +252,18 @@ class Receiver:
             self._udp.open(loop)
             self.malformed.where = f"udp {host}:{self._udp.bound_address[1]}"
         if self._tcp_args is not None:
+            from .control import RemoteControl
             from .tcp import TcpClient
 
             host, port = self._tcp_args
+            self._control = RemoteControl(self._send_command)
             self._tcp = TcpClient(
                 host,
                 port,
                 self._fmt.framer,
                 self,
                 self.malformed.add,
+                on_command=self._control.received,
                 **self._tcp_opts,
             )
             self._tcp.start()
@@ -277,6 +281,8 @@ class Receiver:
             self._udp.close()
         if self._tcp is not None:
             await self._tcp.close()
+        if self._control is not None:
+            self._control.close("receiver closed")
         # Readers are closed (they may still read what they hold) and every reference back to
         # this receiver is dropped (transport callbacks, streams' cursors, callbacks): without
         # these cycles the rings are freed as soon as the program drops the receiver, not at
@@ -314,6 +320,85 @@ class Receiver:
     def tcp(self) -> Any:
         """The TCP client (its ``state``, ``wait_state(state, timeout)``), or None."""
         return self._tcp
+
+    # -- remote commands (docs/PROTOCOL.md, "Remote commands") -------------------------------
+    def _send_command(self, frame: bytes) -> None:
+        self._tcp.send(frame)
+
+    def _remote(self) -> Any:
+        if self._control is None:
+            from .control import NoCommandChannel
+
+            raise NoCommandChannel(
+                "remote commands travel over TCP only (MocapApi sends none over UDP): "
+                "make the receiver with tcp=(host, port)"
+            )
+        return self._control
+
+    async def command(self, name: str, *, timeout: float | None = 5.0, check: bool = True,
+                      **fields: Any) -> Any:
+        """Send remote command ``name`` (``fields`` are its JSON fields, e.g. ``TakeName``) and
+        return its Result (``code``, ``message``, ``ok``). Waits up to ``timeout`` s for the
+        connection, then as long again for the Result. Raises ``CommandTimeout``,
+        ``CommandFailed`` (a failure code, when ``check``), ``NoCommandChannel`` over UDP."""
+        control = self._remote()
+        from .control import CommandTimeout
+
+        if self._tcp.state != "connected":
+            try:
+                await self._tcp.wait_state("connected", timeout)
+            except asyncio.TimeoutError:
+                raise CommandTimeout(
+                    f"{name}: not connected to {self._tcp.host}:{self._tcp.port} "
+                    f"in {timeout:g} s ({self._tcp.reason})") from None
+        return await control.command(name, timeout=timeout, check=check, **fields)
+
+    async def start_capture(self, device_radio: Any = None, **kw: Any) -> Any:
+        """StartCapture (``DeviceRadio`` when given)."""
+        fields = {} if device_radio is None else {"DeviceRadio": device_radio}
+        return await self.command("StartCapture", **fields, **kw)
+
+    async def stop_capture(self, extra: str = "Hibernate", **kw: Any) -> Any:
+        """StopCapture with ``ExtraFlag`` ``Hibernate`` or ``PowerOff``."""
+        if extra not in ("Hibernate", "PowerOff"):
+            raise ValueError(f"extra must be 'Hibernate' or 'PowerOff', got {extra!r}")
+        return await self.command("StopCapture", ExtraFlag=extra, **kw)
+
+    async def start_recording(self, take: str, **kw: Any) -> Any:
+        """StartRecored (MocapApi's spelling) of take ``take``."""
+        return await self.command("StartRecored", TakeName=take, **kw)
+
+    async def stop_recording(self, **kw: Any) -> Any:
+        """StopRecored (MocapApi's spelling)."""
+        return await self.command("StopRecored", **kw)
+
+    async def zero_position(self, avatar: str, **kw: Any) -> Any:
+        return await self.command("ZeroPosition", AvatarName=avatar, **kw)
+
+    async def calibrate(self, avatar: str, device_radio: Any = None, **kw: Any) -> Any:
+        """CalibrateMotion of ``avatar`` (progress messages are not known: only the Result)."""
+        fields: dict[str, Any] = {"AvatarName": avatar}
+        if device_radio is not None:
+            fields["DeviceRadio"] = device_radio
+        return await self.command("CalibrateMotion", **fields, **kw)
+
+    async def resume_original_posture(self, avatar: str, **kw: Any) -> Any:
+        return await self.command("ResumeOriginalPosture", AvatarName=avatar, **kw)
+
+    async def wait_notification(self, event: str | None = None, *,
+                                timeout: float | None = 5.0, after: int = 0) -> Any:
+        """The first kept notification (``Notify``: ``event``, ``body``) of ``event``, waiting
+        up to ``timeout`` s; ``after`` skips that many kept ones."""
+        return await self._remote().wait_notification(event, timeout=timeout, after=after)
+
+    def notifications(self) -> Any:
+        """``async for note in rx.notifications():`` every notification from now on."""
+        return self._remote().notifications()
+
+    @property
+    def received_notifications(self) -> list:
+        """The notifications kept so far (the last ``control.NOTIFY_BACKLOG``)."""
+        return [] if self._control is None else list(self._control.notes)
 
     @property
     def avatars(self) -> list[int]:
@@ -728,6 +813,7 @@ class Receiver:
             receiver["udp"] = self._udp.stats()
         if self._tcp is not None:
             receiver["tcp"] = self._tcp.stats()
+            receiver["tcp"]["commands"] = self._control.stats()
         return {
             "receiver": receiver,
             "streams": {

@@ -10,6 +10,10 @@ as lost: the idle timeout is counted, the connection closed, and the client reco
 backoff (Axis Studio accepts connections before broadcasting is switched on, so reconnecting is
 the useful reaction; the counter and the state make it visible).
 
+Remote commands (docs/PROTOCOL.md, "Remote commands") share the connection: ``send(frame)``
+writes one, and the command frames the framer cuts from the stream (replies, notifications)
+go to ``on_command(frame)``, not to the intake.
+
 Receive timestamps: every frame completed by one ``recv`` carries that ``recv``'s time. Frames
 go to the receiver through the same ``udp.Intake`` interface as datagrams (``feed``, then
 ``end_batch`` once per ``recv``).
@@ -100,8 +104,12 @@ class TcpClient:
         backoff_initial: float = 0.1,
         backoff_max: float = 5.0,
         on_state: StateCallback | None = None,
+        on_command: Callable[[bytes], None] | None = None,
     ) -> None:
         self.host, self.port = host, int(port)
+        self._on_command = on_command
+        self.commands_sent = 0
+        self.command_frames = 0
         self._framer_factory = framer_factory
         self._intake: Intake | None = intake
         self._malformed = malformed
@@ -155,7 +163,7 @@ class TcpClient:
         self._set_state("closed", "receiver closed")
         # the intake is the receiver, which holds this client: dropped, so no cycle outlives
         # close (the on_state callback too)
-        self._intake = self._on_state = None
+        self._intake = self._on_state = self._on_command = None
 
     def _set_state(self, state: str, reason: str = "") -> None:
         if state == self.state and reason == self.reason:
@@ -192,6 +200,8 @@ class TcpClient:
         self._stamps = (recv_mono_ns, recv_wall_ns)
         framer = self._framer
         frames = framer.feed(self._mv[:nbytes])
+        if getattr(framer, "commands", None):
+            self._commands(framer.take_commands())
         intake = self._intake
         if intake is None:
             return
@@ -200,6 +210,25 @@ class TcpClient:
             feed(frame, len(frame), recv_mono_ns, recv_wall_ns)
         self._account_framer()
         intake.end_batch()
+
+    def _commands(self, frames: list[bytes]) -> None:
+        self.command_frames += len(frames)
+        on_command = self._on_command
+        if on_command is None:
+            return
+        for frame in frames:
+            try:
+                on_command(frame)
+            except Exception:  # a reply handler must not stop the stream
+                log.exception("command reply handler failed")
+
+    def send(self, frame: bytes) -> None:
+        """Write ``frame`` (a command) on the connection; ConnectionError when not connected."""
+        transport = self._transport
+        if transport is None or transport.is_closing():
+            raise ConnectionError(f"tcp {self.host}:{self.port} is not connected ({self.state})")
+        transport.write(frame)
+        self.commands_sent += 1
 
     def _account_framer(self) -> None:
         framer = self._framer
@@ -306,6 +335,8 @@ class TcpClient:
             "bytes": self.bytes,
             "reads": self.reads,
             "skipped_bytes": self.skipped_bytes,
+            "commands_sent": self.commands_sent,
+            "command_frames": self.command_frames,
             "next_backoff_s": self.backoff,
             "state_changes": [
                 {"time": round(t, 3), "state": s, "reason": r} for t, s, r in self.state_changes

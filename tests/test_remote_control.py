@@ -1,0 +1,230 @@
+"""Remote commands end to end: ``Receiver(tcp=...)`` against the real replay server over
+loopback TCP, for every command (docs/PROTOCOL.md, "Remote commands"), and the replay server
+against raw frames written byte by byte, as a MocapApi application sends them."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import struct
+
+import numpy as np
+import pytest
+
+from mocapstream import Receiver, open_capture
+from mocapstream.codecs import command
+from mocapstream.live import CommandFailed, CommandTimeout, NoCommandChannel
+from mocapstream.replay import ReplayServer
+from mocapstream.synth import generate
+
+SOURCE = generate(600, 60.0, seed=5)
+
+
+def _server(**kw) -> ReplayServer:
+    return ReplayServer(SOURCE, tcp_listen=("127.0.0.1", 0), fps=200, loop=True,
+                        wait_for_clients=1, **kw)
+
+
+def _rx(srv: ReplayServer) -> Receiver:
+    return Receiver(udp=None, tcp=srv.tcp_address, idle_timeout=None)
+
+
+async def _until(cond, timeout: float = 10.0) -> None:
+    """Wait for a condition the server's own thread makes true (checked each loop turn)."""
+    async def _wait() -> None:
+        while not cond():
+            await asyncio.sleep(0.005)
+    await asyncio.wait_for(_wait(), timeout)
+
+
+async def test_every_command_round_trips_and_is_counted(tmp_path):
+    async with _server(record_dir=tmp_path) as srv, _rx(srv) as rx:
+        await rx.wait_for_frames(5, timeout=10)
+        results = [
+            await rx.start_capture(),
+            await rx.stop_capture(extra="PowerOff"),
+            await rx.start_capture(device_radio=2471),
+            await rx.start_recording("take1"),
+            await rx.stop_recording(),
+            await rx.zero_position("Avatar00"),
+            await rx.calibrate("Avatar00"),
+            await rx.resume_original_posture("Avatar00"),
+            await rx.command("StopCapture", ExtraFlag="Hibernate"),
+        ]
+        assert [r.command for r in results] == [
+            "StartCapture", "StopCapture", "StartCapture", "StartRecored", "StopRecored",
+            "ZeroPosition", "CalibrateMotion", "ResumeOriginalPosture", "StopCapture"]
+        assert all(r.code == command.SUCCESS and r.ok for r in results)
+        assert [r.index for r in results] == list(range(1, 10))  # a per-client counter
+        assert all(isinstance(r.timestamp, float) for r in results)
+        stats = rx.stats()["receiver"]["tcp"]["commands"]
+        assert stats["received"] == {"Response": 9, "Result": 9, "Notify": 2}
+        assert stats["unmatched"] == 0 and stats["pending"] == 0
+        summary = srv.summary()
+    counted = summary["tcp"]["commands"]
+    assert counted["received"] == 9 and counted["failures"] == 0
+    assert counted["by_command"] == {"StartCapture": 2, "StopCapture": 2, "StartRecored": 1,
+                                     "StopRecored": 1, "ZeroPosition": 1,
+                                     "CalibrateMotion": 1, "ResumeOriginalPosture": 1}
+    assert counted["replies"] == {"Response": 9, "Result": 9, "Notify": 2}
+
+
+async def test_unknown_command_gets_a_failure_result():
+    async with _server() as srv, _rx(srv) as rx:
+        with pytest.raises(CommandFailed) as e:
+            await rx.command("MakeCoffee", Strength=3)
+        assert e.value.result.code == command.FAILURE
+        assert "unknown command 'MakeCoffee'" in e.value.result.message
+        res = await rx.command("MakeCoffee", check=False)
+        assert not res.ok and res.index == 2
+        assert srv.summary()["tcp"]["commands"]["failures"] == 2
+
+
+async def test_stop_capture_pauses_that_client_and_start_capture_resumes():
+    async with _server() as srv, _rx(srv) as rx, _rx(srv) as other:
+        await rx.wait_for_frames(5, timeout=10)
+        await rx.stop_capture()
+        # every frame sent before the pause came before its Result, in the same stream
+        held = rx.frames
+        client = next(c for c in srv._tcp.all_clients if c.paused)
+        await _until(lambda: client.paused_packets >= 20)
+        await rx.zero_position("Avatar00")  # a round trip: a frame sent meanwhile is ahead
+        assert rx.frames == held
+        n_other = other.frames
+        await other.wait_for_frames(n_other + 20, timeout=10)  # the other client goes on
+        await rx.start_capture()
+        await rx.wait_for_frames(held + 20, timeout=10)
+        assert not client.paused
+
+
+async def test_recording_writes_what_that_client_is_sent(tmp_path):
+    async with _server(record_dir=tmp_path) as srv, _rx(srv) as rx:
+        await rx.wait_for_frames(5, timeout=10)
+        start = await rx.start_recording("take1")
+        assert str(tmp_path / "take1.mcap") in start.message
+        started = await rx.wait_notification("RecordStarted")
+        assert started.body["TakeName"] == "take1"
+        first = rx.frames
+        await rx.wait_for_frames(first + 50, timeout=10)
+        stop = await rx.stop_recording()
+        finished = await rx.wait_notification("RecordFinished")
+        last = rx.frames
+        assert rx.received_notifications == [started, finished]
+    n = finished.body["Frames"]
+    assert finished.body["TakeName"] == "take1" and 50 <= n <= last - first
+    with open_capture(tmp_path / "take1.mcap") as cap:
+        got = np.concatenate(list(cap.frames()))
+    assert len(got) == n and str(n) in stop.message
+    frames = got["frame"]
+    assert np.all(np.diff(frames) == 1), "a take holds consecutive frames"
+    # looping continues the frame numbers: frame f is the source's frame f mod its length
+    assert np.array_equal(SOURCE["frame"], np.arange(len(SOURCE)))
+    idx = frames % len(SOURCE)
+    np.testing.assert_array_equal(got["bone_quat"], SOURCE["bone_quat"][idx])
+
+
+@pytest.mark.parametrize("take", ["../escape", "a/b", "a\\b", "", ".."])
+async def test_take_names_with_paths_are_refused(tmp_path, take):
+    record = tmp_path / "takes"
+    record.mkdir()
+    async with _server(record_dir=record) as srv, _rx(srv) as rx:
+        with pytest.raises(CommandFailed) as e:
+            await rx.start_recording(take)
+        assert e.value.result.code == command.FAILURE
+        assert rx.received_notifications == []
+    assert list(record.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == [
+        "takes"]
+
+
+async def test_recording_without_a_record_dir_and_stopping_when_not_recording_fail():
+    async with _server() as srv, _rx(srv) as rx:
+        with pytest.raises(CommandFailed, match="--record-dir"):
+            await rx.start_recording("take1")
+        with pytest.raises(CommandFailed, match="not recording"):
+            await rx.stop_recording()
+
+
+async def test_notifications_can_be_iterated(tmp_path):
+    async with _server(record_dir=tmp_path) as srv, _rx(srv) as rx:
+        got: list = []
+        ready = asyncio.Event()
+
+        async def collect() -> None:
+            it = rx.notifications()
+            ready.set()
+            async for note in it:
+                got.append(note.event)
+                if len(got) == 2:
+                    return
+
+        task = asyncio.ensure_future(collect())
+        await ready.wait()
+        await asyncio.sleep(0)  # the generator registers its queue on its first step
+        await rx.start_recording("t")
+        await rx.stop_recording()
+        await asyncio.wait_for(task, 10)
+    assert got == ["RecordStarted", "RecordFinished"]
+
+
+async def test_over_udp_there_are_no_commands():
+    async with Receiver(udp=("127.0.0.1", 0)) as rx:
+        with pytest.raises(NoCommandChannel, match="TCP only"):
+            await rx.start_capture()
+        with pytest.raises(NoCommandChannel):
+            await rx.wait_notification()
+
+
+async def test_a_peer_that_never_answers_times_out():
+    async def silent(reader, writer):
+        await reader.read(1 << 16)
+        await reader.read()
+        writer.close()
+
+    server = await asyncio.start_server(silent, "127.0.0.1", 0)
+    async with server:
+        addr = server.sockets[0].getsockname()[:2]
+        async with Receiver(udp=None, tcp=addr, idle_timeout=None) as rx:
+            with pytest.raises(CommandTimeout, match="no Result") as e:
+                await rx.zero_position("Avatar00", timeout=0.3)
+            assert e.value.response is False
+
+
+# --- a MocapApi application's bytes, written out ------------------------------------------
+
+
+def _frame(body: bytes) -> bytes:
+    return b"\xdf\xd4\x4a\x00" + struct.pack("<I", len(body)) + body + b"\xdf\xe4"
+
+
+def _read_replies(sock: socket.socket, n: int) -> list[bytes]:
+    """The first ``n`` command frames in what the server sends (data frames skipped)."""
+    from mocapstream.codecs import Framer
+
+    fr = Framer("calc")
+    out: list[bytes] = []
+    while len(out) < n:
+        data = sock.recv(65536)
+        assert data, "server closed"
+        fr.feed(data)
+        out += fr.take_commands()
+    return out[:n]
+
+
+async def test_replay_answers_raw_mocapapi_frames_golden():
+    async with _server() as srv:
+        def client() -> list[bytes]:
+            with socket.create_connection(srv.tcp_address, timeout=10) as s:
+                s.sendall(_frame(b'{"AvatarName":"Avatar00","Command":"ZeroPosition",'
+                                 b'"Index":1981205253,"TimeStamp":-1644310097.6857417,'
+                                 b'"Type":"Command"}'))
+                return _read_replies(s, 2)
+
+        response, result = await asyncio.get_running_loop().run_in_executor(None, client)
+    assert response == _frame(b'{"Command":"ZeroPosition","Index":1981205253,'
+                              b'"Type":"Response"}')
+    assert result[:4] == b"\xdf\xd4\x4a\x00" and result[-2:] == b"\xdf\xe4"
+    res = command.decode(result)
+    assert set(res) == {"Type", "Command", "Index", "Code", "Message", "TimeStamp"}
+    assert (res["Type"], res["Command"], res["Index"], res["Code"]) == (
+        "Result", "ZeroPosition", 1981205253, 0)
+    assert isinstance(res["TimeStamp"], float)
