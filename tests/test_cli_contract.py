@@ -91,6 +91,8 @@ CASES: list[tuple[str, int]] = [
     ("replay --frames 0", U),
     ("replay --start 1000000 --max --quiet --udp 127.0.0.1:9", U),
     ("replay --tcp-listen TCP", F),
+    ("replay --record-dir DIR --udp 127.0.0.1:9", U),
+    ("replay --tcp-listen 127.0.0.1:0 --record-dir MISSING", U),
     ("replay --udp no-such-host.invalid:7012", F),
     ("publish --bind foo", U),
     ("publish --bind tcp://10.1.2.3:7020", U),
@@ -148,6 +150,13 @@ CASES: list[tuple[str, int]] = [
     ("lsl --zmq garbage", U),
     ("record --lsl x --udp 127.0.0.1:0 --out NEW", U),
     ("listen --lsl x --tcp 127.0.0.1:7001", U),
+    ("control start-capture", U),
+    ("control --tcp 127.0.0.1:0 start-capture", U),
+    ("control --tcp 127.0.0.1:7001", U),
+    ("control --tcp 127.0.0.1:7001 start-recording", U),
+    ("control --tcp 127.0.0.1:7001 stop-capture --extra Nap", U),
+    ("control --tcp 127.0.0.1:7001 --timeout 0 stop-recording", U),
+    ("control --tcp TCP --timeout 0.5 stop-recording", F),
 ]
 
 

@@ -34,6 +34,7 @@ COMMANDS: dict[str, str] = {
     "foxglove": "foxglove",
     "plot": "plot",
     "lsl": "lsl",
+    "control": "control",
 }
 
 
