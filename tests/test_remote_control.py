@@ -228,3 +228,22 @@ async def test_replay_answers_raw_mocapapi_frames_golden():
     assert (res["Type"], res["Command"], res["Index"], res["Code"]) == (
         "Result", "ZeroPosition", 1981205253, 0)
     assert isinstance(res["TimeStamp"], float)
+
+
+async def test_a_bvh_string_replay_answers_commands_too():
+    async with ReplayServer(SOURCE[:50], tcp_listen=("127.0.0.1", 0), format="bvh-string",
+                            fps=100, loop=True) as srv:
+        def client() -> list[bytes]:
+            with socket.create_connection(srv.tcp_address, timeout=10) as s:
+                s.sendall(_frame(b'{"Command":"StopRecored","Index":3,"TimeStamp":0.5,'
+                                 b'"Type":"Command"}'))
+                data = b""
+                while data.count(b"\xdf\xe4") < 2:
+                    chunk = s.recv(65536)
+                    assert chunk
+                    data += chunk
+                return data
+
+        data = await asyncio.get_running_loop().run_in_executor(None, client)
+    resp = _frame(b'{"Command":"StopRecored","Index":3,"Type":"Response"}')
+    assert resp in data

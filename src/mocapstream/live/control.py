@@ -55,7 +55,7 @@ class RemoteControl:
     """Commands and replies on one TCP connection; ``send(frame)`` writes a frame to it."""
 
     def __init__(self, send: Callable[[bytes], None]) -> None:
-        self._send = send
+        self._send: Callable[[bytes], None] | None = send
         self._index = 0
         self._pending: dict[int, tuple[str, asyncio.Future, asyncio.Future]] = {}
         self.notes: deque[cmd.Notify] = deque(maxlen=NOTIFY_BACKLOG)
@@ -80,6 +80,8 @@ class RemoteControl:
         self._pending[index] = (name, response, result)
         frame = cmd.encode_message(cmd.Command(name, index, time.time(), fields))
         try:
+            if self._send is None:
+                raise CommandError(f"{name}: the receiver is closed")
             self._send(frame)
             self.sent[name] += 1
             try:
@@ -151,6 +153,8 @@ class RemoteControl:
             self._queues.discard(q)
 
     def close(self, reason: str) -> None:
+        """Fail what is pending and drop the sender (the receiver: no cycle outlives close)."""
+        self._send = None
         for name, _, result in self._pending.values():
             if not result.done():
                 result.set_exception(CommandError(f"{name}: {reason}"))

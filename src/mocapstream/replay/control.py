@@ -108,7 +108,10 @@ class ClientControl:
         self.client = client
         self.format = format
         self.record_dir = record_dir
-        self._framer = Framer(format)
+        # a client sends command frames only: cut them with a binary framer whatever the
+        # stream's format (a text format's framer cuts at "||")
+        self._framer = Framer(format if not FORMATS[format].text else
+                              next(c.name for c in FORMATS.values() if not c.text))
         self.commands: Counter[str] = Counter()  # received, by name
         self.replies: Counter[str] = Counter()  # sent, by Type
         self.failures = 0  # Results with a failure code
