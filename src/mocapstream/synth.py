@@ -39,6 +39,7 @@ What ``generate`` models, and the choices it makes where MocapApi's data descrip
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -268,16 +269,23 @@ def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def _draw_bursts(
-    rng: np.random.Generator, n: int, rate_hz: float, sensors: np.ndarray, per_second: float
+    rng: np.random.Generator, n: int, rate_hz: float, sensors: np.ndarray, per_second: float,
+    exact: int | None = None,
 ) -> list[tuple[int, int, int]]:
-    """(segment, first, end) Lost bursts, end exclusive, each with a good frame on both sides."""
+    """(segment, first, end) Lost bursts, end exclusive, each with a good frame on both sides.
+
+    ``exact``: that many bursts (drawn again while one would touch another of its sensor, so
+    that each stays a run of its own), instead of a Poisson count at ``per_second``.
+    """
     longest = max(LOST_MIN_FRAMES, round(LOST_MAX_SECONDS * rate_hz))
     if n < LOST_MIN_FRAMES + 2:
         return []
-    count = max(1, int(rng.poisson(per_second * n / rate_hz)))
+    count = max(1, int(rng.poisson(per_second * n / rate_hz))) if exact is None else exact
     taken: dict[int, list[tuple[int, int]]] = {}
-    out = []
-    for _ in range(count):
+    out: list[tuple[int, int, int]] = []
+    for _ in range(count if exact is None else 1000 * max(1, exact)):
+        if exact is not None and len(out) == exact:
+            break
         seg = int(rng.choice(sensors))
         length = round(float(np.exp(rng.uniform(np.log(LOST_MIN_FRAMES), np.log(longest)))))
         length = min(length, n - 2)
@@ -294,8 +302,8 @@ def generate(
     n_frames: int,
     rate_hz: float = 60.0,
     *,
-    seed: int = 0,
-    lost_bursts: bool = True,
+    seed: int | Sequence[int] = 0,
+    lost_bursts: bool | int = True,
     avatar: int = 0,
     skeleton: Skeleton = AXIS_STUDIO,
     start_frame: int = 0,
@@ -306,7 +314,10 @@ def generate(
 
     Frame numbers are ``start_frame ..``, receive times 0. ``gloves`` puts a sensor on each
     finger (else the fingers copy the hand's); ``bursts_per_s`` is the mean Lost burst rate over
-    the whole suit (at least one burst when ``lost_bursts``). See the module doc for the model.
+    the whole suit (at least one burst when ``lost_bursts`` is True); an int ``lost_bursts``
+    is the exact number of bursts (0: none; fewer only when the capture is too short to hold
+    them apart). ``seed`` is anything ``numpy.random.default_rng`` takes (an int, a sequence of
+    ints). See the module doc for the model.
     """
     if n_frames < 0:
         raise ValueError(f"n_frames must be >= 0, not {n_frames}")
@@ -316,7 +327,11 @@ def generate(
     gait = _Gait.draw(rng)
     mounts = _random_rotations(rng, len(skeleton))
     sensors = sensor_segments(skeleton, gloves=gloves)
-    bursts = _draw_bursts(rng, n_frames, rate_hz, sensors, bursts_per_s) if lost_bursts else []
+    exact = None if isinstance(lost_bursts, bool) else int(lost_bursts)
+    if exact is not None and exact < 0:
+        raise ValueError(f"lost_bursts must be >= 0, not {exact}")
+    bursts = (_draw_bursts(rng, n_frames, rate_hz, sensors, bursts_per_s, exact)
+              if lost_bursts else [])
 
     parents = skeleton.parent_array()
     offsets = bone_offsets(skeleton)

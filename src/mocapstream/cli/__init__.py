@@ -31,6 +31,7 @@ COMMANDS: dict[str, str] = {
     "subscribe": "subscribe",
     "record": "record",
     "convert": "convert",
+    "synth": "synth",
     "foxglove": "foxglove",
     "plot": "plot",
     "lsl": "lsl",
