@@ -28,7 +28,7 @@ LAYERS: dict[str, int] = {
     "scene": 4,
     "live": 5, "capture": 5, "zmq": 5, "lsl": 5,
     "replay": 6, "plot": 6,
-    "cli": 7,
+    "cli": 7, "testing": 7,
     "__main__": 8,
 }
 #: Imports against the layers, each with its reason.
