@@ -148,6 +148,17 @@ CASES: list[tuple[str, int]] = [
     ("lsl --zmq garbage", U),
     ("record --lsl x --udp 127.0.0.1:0 --out NEW", U),
     ("listen --lsl x --tcp 127.0.0.1:7001", U),
+    ("synth", U),
+    ("synth --out DIR/take.bvh", U),
+    ("synth --out DIR/take.txt", U),
+    ("synth --out EXISTS", U),
+    ("synth --out DIR/t.mcap --seconds 0", U),
+    ("synth --out DIR/t.mcap --seconds 4000", U),
+    ("synth --out DIR/t.mcap --rate -1", U),
+    ("synth --out DIR/t.mcap --performers 0", U),
+    ("synth --out DIR/t.mcap --lost-bursts -1", U),
+    ("synth --out DIR/t.mcap --seconds 0.01 --lost-bursts 1", U),
+    ("synth --out NODIR", F),
 ]
 
 
