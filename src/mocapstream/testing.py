@@ -218,7 +218,7 @@ def _read_all(capture: Any) -> list[np.ndarray]:
     from .capture.open import open_capture
 
     with open_capture(capture) as cap:
-        frames = np.concatenate(list(cap.frames(batch_size=65536)) or
+        frames = np.concatenate(list(cap.frames(batch_size=4096)) or
                                 [np.zeros(0, FRAME_DTYPE)])
     avatars = sorted(set(frames["avatar"].tolist())) or [0]
     return [frames[frames["avatar"] == a] for a in avatars]
