@@ -4,6 +4,7 @@ the plugin's failures must say which frames, segments and fields differ."""
 
 from __future__ import annotations
 
+import re
 import socket
 import threading
 from pathlib import Path
@@ -25,6 +26,7 @@ asyncio_default_fixture_loop_scope = function
 """
 
 SAMPLE = '''
+import re
 import socket
 import threading
 
@@ -211,3 +213,11 @@ def test_frames_diff_skips_fields_the_wire_does_not_carry() -> None:
     assert "avatar 0 frame 2 Hips.w:" in text
     assert "sensor_gyro: not compared" in text
     assert_frames_match(received, sent, atol=1e-2)
+
+
+def test_the_readme_shows_the_example_test_that_passes() -> None:
+    """The README's section shows docs/examples/user_project's test, every line of it."""
+    readme = (REPO / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", readme, re.S)
+    assert README_TEST.read_text() in blocks
+    assert len(README_TEST.read_text().strip().splitlines()) <= 10
