@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import re
 import socket
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -18,6 +20,7 @@ pytest_plugins = ["pytester"]
 
 REPO = Path(__file__).resolve().parents[1]
 README_TEST = REPO / "docs" / "examples" / "user_project" / "tests" / "test_replay.py"
+TESTING_MD = REPO / "docs" / "TESTING.md"
 
 INI = """
 [pytest]
@@ -28,6 +31,8 @@ asyncio_default_fixture_loop_scope = function
 SAMPLE = '''
 import re
 import socket
+import subprocess
+import sys
 import threading
 
 import pytest
@@ -117,11 +122,14 @@ def test_a_sample_project_passes_and_fails_readably(pytester: pytest.Pytester) -
     pytester.makeini(INI)
     pytester.makepyfile(test_sample=SAMPLE)
     (pytester.path / "test_readme.py").write_text(README_TEST.read_text())
-    result = pytester.runpytest("-p", "no:cacheprovider", "-p", "no:randomly")
-    result.assert_outcomes(passed=4, failed=3)
+    docs_example = re.findall(r"```python\n(.*?)```", TESTING_MD.read_text(), re.S)[0]
+    (pytester.path / "test_docs_example.py").write_text(docs_example)
+    result = pytester.runpytest("-p", "no:cacheprovider")
+    result.assert_outcomes(passed=5, failed=3)
     out = result.stdout.str()
     for name in ("test_asyncio_udp_two_performers", "test_anyio_tcp",
-                 "test_synthetic_capture_file", "test_my_app_gets_every_frame"):
+                 "test_synthetic_capture_file", "test_my_app_gets_every_frame",
+                 "test_my_pipeline_sees_every_frame"):
         assert f"FAILED test_sample.py::{name}" not in out and f"::{name} FAILED" not in out
     # the gaps: which avatar, how many, which frame numbers
     result.stdout.re_match_lines([r".*avatar 0: received \d+ frames, sent 60",
@@ -221,3 +229,14 @@ def test_the_readme_shows_the_example_test_that_passes() -> None:
     blocks = re.findall(r"```python\n(.*?)```", readme, re.S)
     assert README_TEST.read_text() in blocks
     assert len(README_TEST.read_text().strip().splitlines()) <= 10
+
+
+def test_the_plugin_imports_no_async_framework() -> None:
+    """Loaded in every pytest run where mocapstream is installed: it must not pull in
+    pytest-asyncio or anyio (a user may have neither, or want the other)."""
+    code = ("import sys, mocapstream.testing; "
+            "print([m for m in ('pytest_asyncio', 'anyio', 'mocapstream.replay') "
+            "if m in sys.modules])")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
