@@ -125,7 +125,8 @@ def test_a_sample_project_passes_and_fails_readably(pytester: pytest.Pytester) -
     docs_example = re.findall(r"```python\n(.*?)```", TESTING_MD.read_text(), re.S)[0]
     (pytester.path / "test_docs_example.py").write_text(docs_example)
     result = pytester.runpytest("-p", "no:cacheprovider")
-    result.assert_outcomes(passed=5, failed=3)
+    outcomes = {k: v for k, v in result.parseoutcomes().items() if k in ("passed", "failed")}
+    assert outcomes == {"passed": 5, "failed": 3}, result.stdout.str()
     out = result.stdout.str()
     for name in ("test_asyncio_udp_two_performers", "test_anyio_tcp",
                  "test_synthetic_capture_file", "test_my_app_gets_every_frame",

@@ -17,8 +17,8 @@ Where the stream goes:
 
 - UDP, ``udp=None`` (default): the fixture chooses a free port on 127.0.0.1 and gives it as
   ``replay.address``; the code under test binds it, and the replay starts sending once that
-  port is bound (it looks every 5 ms by trying to bind it, for at most ``start_timeout``), so no
-  frame goes out before anyone listens.
+  port is bound (it looks every 5 ms, in /proc/net/udp on Linux, elsewhere by trying to bind it,
+  for at most ``start_timeout``), so no frame goes out before anyone listens.
 - UDP, ``udp=(host, port)``: the code under test is bound already (e.g. to port 0); the replay
   sends there at once.
 - TCP: the replay listens on 127.0.0.1 (``replay.address``) and starts when ``wait_for_clients``
@@ -58,8 +58,21 @@ VALUE_FIELDS = ("bone_quat", "joint_posi", "joint_velo", "sensor_quat", "sensor_
                 "sensor_acce", "lost")
 
 
+_PROC_UDP = ("/proc/net/udp", "/proc/net/udp6")
+
+
 def _port_is_held(host: str, port: int) -> bool:
-    """Someone has bound the UDP port once binding it here fails."""
+    """Someone has bound the UDP port: Linux lists it in /proc/net/udp (no race with the code
+    under test binding it); elsewhere binding it here fails (a probe held for microseconds)."""
+    tables = [p for p in _PROC_UDP if os.path.exists(p)]
+    if tables:
+        tag = f":{port:04X} "
+        for table in tables:
+            with open(table, encoding="ascii") as f:
+                next(f, None)  # the header
+                if any(tag in line.split(None, 2)[1] + " " for line in f if line.strip()):
+                    return True
+        return False
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         probe.bind((host, port))
@@ -280,9 +293,14 @@ class Captures:
         """The bundled captures' file names."""
         from importlib import resources
 
-        folder = resources.files("mocapstream.fixtures")
-        return sorted(p.name for p in folder.iterdir()
-                      if p.name.endswith((".csv.gz", ".mcap", ".bvh", ".bvh.gz")))
+        from .capture.kinds import CaptureError, capture_kind
+
+        names = []
+        for p in resources.files("mocapstream.fixtures").iterdir():
+            with contextlib.suppress(CaptureError):
+                capture_kind(p.name)  # a capture by its name (the kinds table says)
+                names.append(p.name)
+        return sorted(names)
 
     def bundled(self, name: str = "walk-60hz.csv.gz") -> Path:
         """A bundled capture's path (``names`` lists them)."""

@@ -40,6 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import contextlib
     from pathlib import Path
 
     from ..capture.kinds import CaptureError, capture_kind
@@ -48,9 +49,10 @@ def run(args: argparse.Namespace) -> int:
     from .contract import UsageError
 
     out = Path(args.out)
-    if out.name.lower().endswith((".bvh", ".bvh.gz")):
-        raise UsageError(f"{out}: cannot write BVH (no BVH writer exists); "
-                         "give a .mcap, .csv or .csv.gz file")
+    with contextlib.suppress(CaptureError):  # by its name (the file need not exist)
+        if capture_kind(out).writer is None:
+            raise UsageError(f"{out}: cannot write BVH (no BVH writer exists); "
+                             "give a .mcap, .csv or .csv.gz file")
     try:
         capture_kind(out, writable=True)
     except CaptureError as exc:
