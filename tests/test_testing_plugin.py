@@ -4,6 +4,7 @@ the plugin's failures must say which frames, segments and fields differ."""
 
 from __future__ import annotations
 
+import importlib.util
 import re
 import socket
 import subprocess
@@ -29,6 +30,7 @@ asyncio_default_fixture_loop_scope = function
 """
 
 SAMPLE = '''
+import importlib.util
 import re
 import socket
 import subprocess
@@ -65,6 +67,7 @@ async def test_asyncio_udp_two_performers(mocap_replay):
     assert_frames_match(got, replay.frames)
 
 
+@pytest.mark.skipif(importlib.util.find_spec("anyio") is None, reason="anyio not installed")
 @pytest.mark.anyio
 async def test_anyio_tcp(mocap_replay):
     replay, summary, got = await _receive({"speed": 8}, mocap_replay, "tcp")
@@ -126,7 +129,8 @@ def test_a_sample_project_passes_and_fails_readably(pytester: pytest.Pytester) -
     (pytester.path / "test_docs_example.py").write_text(docs_example)
     result = pytester.runpytest("-p", "no:cacheprovider")
     outcomes = {k: v for k, v in result.parseoutcomes().items() if k in ("passed", "failed")}
-    assert outcomes == {"passed": 5, "failed": 3}, result.stdout.str()
+    anyio = importlib.util.find_spec("anyio") is not None  # the test extra has it
+    assert outcomes == {"passed": 5 if anyio else 4, "failed": 3}, result.stdout.str()
     out = result.stdout.str()
     for name in ("test_asyncio_udp_two_performers", "test_anyio_tcp",
                  "test_synthetic_capture_file", "test_my_app_gets_every_frame",
