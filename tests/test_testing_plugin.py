@@ -238,9 +238,10 @@ def test_the_readme_shows_the_example_test_that_passes() -> None:
 
 def test_the_plugin_imports_no_async_framework() -> None:
     """Loaded in every pytest run where mocapstream is installed: it must not pull in
-    pytest-asyncio or anyio (a user may have neither, or want the other)."""
+    pytest-asyncio or anyio (a user may have neither, or want the other), nor asyncio and the
+    replay until a test asks for one (a cheap import)."""
     code = ("import sys, mocapstream.testing; "
-            "print([m for m in ('pytest_asyncio', 'anyio', 'mocapstream.replay') "
+            "print([m for m in ('pytest_asyncio', 'anyio', 'asyncio', 'mocapstream.replay') "
             "if m in sys.modules])")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr

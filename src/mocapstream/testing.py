@@ -27,8 +27,6 @@ Where the stream goes:
 
 from __future__ import annotations
 
-import asyncio
-import concurrent.futures
 import contextlib
 import errno
 import os
@@ -37,12 +35,19 @@ import threading
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
 
 from .record import FRAME_DTYPE
+
+if TYPE_CHECKING:
+    import asyncio
+    import concurrent.futures
+
+# asyncio and concurrent.futures load on a replay's first use: the plugin loads in every pytest
+# run where mocapstream is installed, and most of those never ask for a replay.
 
 #: Frames and rate of the capture ``mocap_replay`` sends when given none: one second of the
 #: synthetic walk (``capture.synthetic``, seed 0), performer ``k`` as avatar ``k``.
@@ -96,6 +101,8 @@ class Replay:
     def __init__(self, captures: list[Any], frames: np.ndarray, *, transport: str,
                  udp: tuple[str, int] | None, start_timeout: float,
                  wait_for_clients: int, options: dict[str, Any]) -> None:
+        import concurrent.futures
+
         if transport not in ("udp", "tcp"):
             raise ValueError(f"transport must be 'udp' or 'tcp', got {transport!r}")
         self.transport = transport
@@ -131,6 +138,8 @@ class Replay:
     # --- the replay's thread ---------------------------------------------------------------
 
     def _run(self) -> None:
+        import asyncio
+
         try:
             summary = asyncio.run(self._main())
         except BaseException as exc:
@@ -142,6 +151,8 @@ class Replay:
             self._done.set_result(summary)
 
     async def _main(self) -> dict:
+        import asyncio
+
         from .replay import ReplayServer
 
         self._loop = asyncio.get_running_loop()
@@ -194,6 +205,8 @@ class Replay:
         test) this returns an awaitable: ``summary = await replay.wait_done()``; elsewhere it
         blocks. Raises the replay's error (a bad capture, nobody bound the port), and
         ``TimeoutError`` after ``timeout`` s (with ``loop=True`` it never ends by itself)."""
+        import asyncio
+
         try:
             asyncio.get_running_loop()
         except RuntimeError:
@@ -201,6 +214,8 @@ class Replay:
         return self.wait_done_async(timeout)
 
     def _wait_sync(self, timeout: float | None) -> dict:
+        import concurrent.futures
+
         # wait first, then take the result: the replay's own TimeoutError is not this one
         concurrent.futures.wait([self._done], timeout)
         if not self._done.done():
@@ -209,6 +224,8 @@ class Replay:
 
     async def wait_done_async(self, timeout: float | None = DONE_TIMEOUT_S) -> dict:
         """``wait_done`` for an asyncio loop (anyio's asyncio backend included)."""
+        import asyncio
+
         await asyncio.wait({asyncio.wrap_future(self._done)}, timeout=timeout)
         if not self._done.done():
             raise TimeoutError(f"the replay did not end within {timeout:g} s")
