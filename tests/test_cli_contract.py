@@ -157,6 +157,17 @@ CASES: list[tuple[str, int]] = [
     ("control --tcp 127.0.0.1:7001 stop-capture --extra Nap", U),
     ("control --tcp 127.0.0.1:7001 --timeout 0 stop-recording", U),
     ("control --tcp TCP --timeout 0.5 stop-recording", F),
+    ("synth", U),
+    ("synth --out DIR/take.bvh", U),
+    ("synth --out DIR/take.txt", U),
+    ("synth --out EXISTS", U),
+    ("synth --out DIR/t.mcap --seconds 0", U),
+    ("synth --out DIR/t.mcap --seconds 4000", U),
+    ("synth --out DIR/t.mcap --rate -1", U),
+    ("synth --out DIR/t.mcap --performers 0", U),
+    ("synth --out DIR/t.mcap --lost-bursts -1", U),
+    ("synth --out DIR/t.mcap --seconds 0.01 --lost-bursts 1", U),
+    ("synth --out NODIR", F),
 ]
 
 
