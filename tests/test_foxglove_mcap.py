@@ -5,9 +5,11 @@ against the records' values computed here with plain numpy; the lossless channel
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -20,7 +22,7 @@ import pytest
 from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
 from mcap.records import Channel, Message
-from mcap.stream_reader import StreamReader
+from mcap.stream_reader import CRCValidationError, StreamReader
 
 from mocapstream.capture.convert import convert
 from mocapstream.capture.mcap import (
@@ -344,15 +346,22 @@ def scene_times(path: Path) -> dict[str, list[int]]:
     topics: dict[int, str] = {}
     if not path.exists():
         return times
-    with open(path, "rb") as fh:
-        try:
-            for r in StreamReader(fh, validate_crcs=True).records:
-                if isinstance(r, Channel):
-                    topics[r.id] = r.topic
-                elif isinstance(r, Message) and topics[r.channel_id] in times:
-                    times[topics[r.channel_id]].append(r.log_time)
-        except EndOfFile:  # the cut (or the end of what is written so far)
-            pass
+    data = path.read_bytes()  # what is on disk now (the recorder may be writing on)
+    fh = io.BytesIO(data)
+    try:
+        for r in StreamReader(fh, validate_crcs=True).records:
+            if isinstance(r, Channel):
+                topics[r.id] = r.topic
+            elif isinstance(r, Message) and topics[r.channel_id] in times:
+                times[topics[r.channel_id]].append(r.log_time)
+    except EndOfFile:  # the cut (or the end of what is written so far)
+        pass
+    except (CRCValidationError, struct.error):
+        # the package reads a record cut short by the end of the bytes as it is (a short read):
+        # a chunk's CRC fails, a field does not unpack. That is the cut only when the read ran
+        # to the end of the bytes
+        if fh.tell() != len(data):
+            raise
     return times
 
 
