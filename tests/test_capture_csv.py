@@ -643,3 +643,20 @@ def test_repeated_row_layout_errors_and_torn_tail(tmp_path) -> None:
         reader = read_csv(t, batch_size=16, allow_torn_tail=True)
         assert_same(concat(reader), frames[: 40 if cut == 1 else 39])
         assert reader.torn_tail == (cut != 1)
+
+
+def test_a_batch_larger_than_the_file_allocates_only_what_the_file_holds() -> None:
+    """batch_size=10**7 on a 360-row file: the read buffer stays near the file's size (it used
+    to be sized by the batch asked for: gigabytes, seconds to allocate)."""
+    from mocapstream.capture.csv import CsvReader
+
+    path = Path(__file__).resolve().parents[1] / "fixtures" / "walk-240hz-lost.csv.gz"
+    small = CsvReader(path, batch_size=1000)
+    want = np.concatenate(list(small))
+    with CsvReader(path, batch_size=10**7) as reader:
+        got = np.concatenate(list(reader))
+        held = reader._lines.buffered
+    for name in want.dtype.names:  # field by field, bit for bit (padding bytes are not data)
+        assert got[name].tobytes() == want[name].tobytes(), name
+    raw = len(gzip.decompress(path.read_bytes()))
+    assert held < raw + (32 << 20), (held, raw)

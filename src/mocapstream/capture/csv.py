@@ -56,6 +56,9 @@ PathLike = str | os.PathLike
 _GZIP_MAGIC = b"\x1f\x8b"
 _BOM = b"\xef\xbb\xbf"
 _READ_SIZE = 1 << 20
+#: The most one read asks for: a batch larger than the file must not allocate what it asked
+#: (``take`` reads on until it has its lines or the file ends).
+_MAX_READ_SIZE = 16 << 20
 #: Bytes searched for the first newline when learning a row layout (a row is ~20 KB).
 _LAYOUT_PROBE = 1 << 16
 #: A line longer than this is not a capture row (1240 columns are ~20 KB).
@@ -194,7 +197,7 @@ class _Lines:
         if start:
             buf[:rest] = buf[start:end]
             self._start, self._end = 0, rest
-        size = max(_READ_SIZE, want)
+        size = max(_READ_SIZE, min(want, _MAX_READ_SIZE))
         if len(buf) < rest + size:
             buf.extend(bytes(rest + size - len(buf)))
         try:
