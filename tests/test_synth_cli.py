@@ -95,3 +95,25 @@ def test_json_summary(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
                                                                      "1": str(out)}
     with mocapstream.open_capture(out) as cap:
         assert cap.rate_hz == 120 and cap.avatars == [0, 1]
+
+
+def test_another_performers_existing_file_is_not_replaced(tmp_path: Path, capsys) -> None:
+    keep = tmp_path / "c.avatar1.csv"
+    keep.write_text("keep\n")
+    assert main(["synth", "--seconds", "1", "--performers", "2", "--out",
+                 str(tmp_path / "c.csv")]) == 2
+    assert keep.read_text() == "keep\n"
+    assert "c.avatar1.csv exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("args", "words"), [
+    (["--seed", "-1"], "--seed: must not be negative"),
+    (["--lost-bursts", "500"], "500 Lost bursts do not fit in 60 frames"),
+    (["--rate", "10000", "--seconds", "3600"], "is more than 2000000"),
+])
+def test_what_cannot_be_made_is_a_usage_error(tmp_path: Path, capsys, args, words) -> None:
+    out = tmp_path / "x.mcap"
+    assert main(["synth", "--seconds", "1", "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0], err
+    assert not out.exists()

@@ -283,7 +283,7 @@ def _draw_bursts(
     count = max(1, int(rng.poisson(per_second * n / rate_hz))) if exact is None else exact
     taken: dict[int, list[tuple[int, int]]] = {}
     out: list[tuple[int, int, int]] = []
-    for _ in range(count if exact is None else 1000 * max(1, exact)):
+    for _ in range(count if exact is None else 100 * exact + 1000):
         if exact is not None and len(out) == exact:
             break
         seg = int(rng.choice(sensors))
@@ -295,7 +295,14 @@ def _draw_bursts(
             continue  # would touch another burst of the same sensor: drop it
         taken.setdefault(seg, []).append((first, end))
         out.append((seg, first, end))
+    if exact is not None and len(out) < exact:
+        raise BurstsDoNotFit(f"{exact} Lost bursts do not fit in {n} frames of "
+                             f"{len(sensors)} sensors: {len(out)} did")
     return sorted(out)
+
+
+class BurstsDoNotFit(ValueError):
+    """More exact Lost bursts than a capture's frames and sensors can hold apart."""
 
 
 def generate(

@@ -16,6 +16,8 @@ LIVE = False  # finite work: Ctrl-C is status 130
 
 #: Longest capture the command writes (a typo such as --seconds 36000 should not fill a disk).
 MAX_SECONDS = 3600.0
+#: The most frames (all performers) one run builds; they are built in memory, 4808 bytes each.
+MAX_FRAMES = 2_000_000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lost-bursts", type=non_negative_int, default=None, metavar="K",
                         help="exactly K Lost bursts per performer (default: about 0.8 per "
                         "second, at least one)")
-    parser.add_argument("--seed", type=int, default=0, metavar="X",
+    parser.add_argument("--seed", type=non_negative_int, default=0, metavar="X",
                         help="random seed (default 0): the same seed, the same file")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing file")
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
@@ -45,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ..capture.kinds import CaptureError, capture_kind
     from ..capture.synthetic import write_synthetic
-    from ..synth import LOST_MIN_FRAMES
+    from ..synth import LOST_MIN_FRAMES, BurstsDoNotFit
     from .contract import UsageError
 
     out = Path(args.out)
@@ -60,13 +62,20 @@ def run(args: argparse.Namespace) -> int:
     if args.seconds > MAX_SECONDS:
         raise UsageError(f"--seconds {args.seconds:g} is more than {MAX_SECONDS:g}")
     n = max(1, round(args.seconds * args.rate))
+    if n * args.performers > MAX_FRAMES:  # built in memory: 4808 bytes a frame
+        raise UsageError(f"{n * args.performers} frames (--seconds x --rate x --performers) "
+                         f"is more than {MAX_FRAMES}; write shorter captures")
     if args.lost_bursts and n < LOST_MIN_FRAMES + 2:
         raise UsageError(f"{n} frames cannot hold a Lost burst ({LOST_MIN_FRAMES} frames with a "
                          "good frame on each side): give more --seconds")
     if out.exists() and not args.overwrite:
         raise UsageError(f"{out} exists; give --overwrite to replace it")
-    files = write_synthetic(out, args.seconds, args.rate, performers=args.performers,
-                            lost_bursts=args.lost_bursts, seed=args.seed, overwrite=True)
+    try:  # the sink refuses any existing file (each performer's of a CSV) without --overwrite
+        files = write_synthetic(out, args.seconds, args.rate, performers=args.performers,
+                                lost_bursts=args.lost_bursts, seed=args.seed,
+                                overwrite=args.overwrite)
+    except BurstsDoNotFit as exc:
+        raise UsageError(str(exc), "ask for fewer --lost-bursts or more --seconds") from None
     body = {"out": str(out), "files": {str(a): str(p) for a, p in files.items()},
             "frames": n * args.performers, "frames_per_performer": n, "rate_hz": args.rate,
             "performers": args.performers, "lost_bursts": args.lost_bursts, "seed": args.seed}
