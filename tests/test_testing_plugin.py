@@ -151,7 +151,10 @@ def test_a_sample_project_passes_and_fails_readably(pytester: pytest.Pytester) -
 def test_the_readme_test_needs_no_async_plugin(pytester: pytest.Pytester) -> None:
     pytester.makeini(INI)
     (pytester.path / "test_readme.py").write_text(README_TEST.read_text())
-    result = pytester.runpytest("-p", "no:asyncio", "-p", "no:anyio", "-p", "no:cacheprovider")
+    result = pytester.runpytest("-p", "no:asyncio", "-p", "no:anyio", "-p", "no:cacheprovider",
+                                # a project strict about leaks: an unclosed socket fails it
+                                "-W", "error::ResourceWarning",
+                                "-W", "error::pytest.PytestUnraisableExceptionWarning")
     result.assert_outcomes(passed=1)
 
 
