@@ -13,7 +13,7 @@ import pytest
 
 from mocapstream import Receiver, open_capture
 from mocapstream.codecs import command
-from mocapstream.live import CommandFailed, CommandTimeout, NoCommandChannel
+from mocapstream.live import CommandError, CommandFailed, CommandTimeout, NoCommandChannel
 from mocapstream.replay import ReplayServer
 from mocapstream.synth import generate
 
@@ -158,8 +158,7 @@ async def test_notifications_can_be_iterated(tmp_path):
                     return
 
         task = asyncio.ensure_future(collect())
-        await ready.wait()
-        await asyncio.sleep(0)  # the generator registers its queue on its first step
+        await ready.wait()  # the iterator exists: from here on nothing is missed
         await rx.start_recording("t")
         await rx.stop_recording()
         await asyncio.wait_for(task, 10)
@@ -247,3 +246,23 @@ async def test_a_bvh_string_replay_answers_commands_too():
         data = await asyncio.get_running_loop().run_in_executor(None, client)
     resp = _frame(b'{"Command":"StopRecored","Index":3,"Type":"Response"}')
     assert resp in data
+
+
+async def test_notifications_from_the_call_on_even_before_the_first_step(tmp_path):
+    """The queue exists when notifications() returns, not at the first __anext__."""
+    async with _server(record_dir=tmp_path) as srv, _rx(srv) as rx:
+        it = rx.notifications()
+        await rx.start_recording("early")
+        note = await asyncio.wait_for(it.__anext__(), 10)
+        assert note.event == "RecordStarted"
+        await rx.stop_recording()
+        await it.aclose()
+
+
+async def test_fields_json_cannot_carry_are_a_command_error_and_leave_nothing_pending():
+    async with _server() as srv, _rx(srv) as rx:
+        await rx.wait_for_frames(1, timeout=10)
+        for bad in (float("nan"), object()):
+            with pytest.raises(CommandError, match="cannot be sent"):
+                await rx.zero_position(bad)
+        assert rx.stats()["receiver"]["tcp"]["commands"]["pending"] == 0

@@ -76,9 +76,12 @@ class RemoteControl:
         for a failure code when ``check``."""
         loop = asyncio.get_running_loop()
         index = self.next_index()
+        try:  # before anything is pending: fields JSON cannot carry leave nothing behind
+            frame = cmd.encode_message(cmd.Command(name, index, time.time(), fields))
+        except (TypeError, ValueError) as exc:
+            raise CommandError(f"{name}: its fields cannot be sent ({exc})") from None
         response, result = loop.create_future(), loop.create_future()
         self._pending[index] = (name, response, result)
-        frame = cmd.encode_message(cmd.Command(name, index, time.time(), fields))
         try:
             if self._send is None:
                 raise CommandError(f"{name}: the receiver is closed")
@@ -142,15 +145,20 @@ class RemoteControl:
         except asyncio.TimeoutError:
             raise CommandTimeout(f"no {event or 'notification'} in {timeout:g} s") from None
 
-    async def notifications(self) -> AsyncIterator[cmd.Notify]:
-        """Every notification from now on, as it arrives."""
+    def notifications(self) -> AsyncIterator[cmd.Notify]:
+        """Every notification from this call on, as it arrives (the queue exists from the
+        call, not from the first ``__anext__``: none arriving in between is missed)."""
         q: asyncio.Queue = asyncio.Queue()
         self._queues.add(q)
-        try:
-            while True:
-                yield await q.get()
-        finally:
-            self._queues.discard(q)
+
+        async def follow() -> AsyncIterator[cmd.Notify]:
+            try:
+                while True:
+                    yield await q.get()
+            finally:
+                self._queues.discard(q)
+
+        return follow()
 
     def close(self, reason: str) -> None:
         """Fail what is pending and drop the sender (the receiver: no cycle outlives close)."""
