@@ -266,3 +266,16 @@ async def test_fields_json_cannot_carry_are_a_command_error_and_leave_nothing_pe
             with pytest.raises(CommandError, match="cannot be sent"):
                 await rx.zero_position(bad)
         assert rx.stats()["receiver"]["tcp"]["commands"]["pending"] == 0
+
+
+async def test_a_bvh_string_receiver_refuses_commands_at_once():
+    """Its stream is cut as text: a reply would never come up and would corrupt a frame."""
+    async with ReplayServer(SOURCE[:50], tcp_listen=("127.0.0.1", 0), format="bvh-string",
+                            fps=100, loop=True, wait_for_clients=1) as srv:
+        async with Receiver(udp=None, tcp=srv.tcp_address, format="bvh-string",
+                            idle_timeout=None) as rx:
+            await rx.wait_for_frames(3, timeout=10)
+            with pytest.raises(NoCommandChannel, match="as text"):
+                await rx.zero_position("A", timeout=3)
+            await rx.wait_for_frames(6, timeout=10)
+            assert rx.stats()["receiver"]["malformed"] == {}

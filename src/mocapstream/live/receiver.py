@@ -326,9 +326,17 @@ class Receiver:
         self._tcp.send(frame)
 
     def _remote(self) -> Any:
-        if self._control is None:
+        from ..codecs.registry import FORMATS
+
+        if self._control is None or FORMATS[self.format].text:
             from .control import NoCommandChannel
 
+            if self._control is not None:  # its stream is cut as text: a reply never comes up
+                raise NoCommandChannel(
+                    f"a {self.format} receiver reads its TCP stream as text and cannot take "
+                    "command replies (sending one would also corrupt the next frame): use a "
+                    "binary format's receiver for commands"
+                )
             raise NoCommandChannel(
                 "remote commands travel over TCP only (MocapApi sends none over UDP): "
                 "make the receiver with tcp=(host, port)"
