@@ -177,3 +177,22 @@ def test_framer_finds_a_command_after_garbage():
     fr = Framer("calc")
     assert fr.feed(b"\x01\x02" + cmd + data[0]) + fr.finish() == data
     assert fr.take_commands() == [cmd]
+
+
+def test_a_command_right_after_a_cut_data_frame_is_kept_and_the_cut_counted():
+    """A data frame cut short, then a command frame: the command is handed up (it used to be
+    skipped with the cut frame's bytes), the cut is one too-short frame, the next frames whole;
+    fed whole and split at every byte."""
+    stream, data, cmds = _interleaved()
+    first = data[0]
+    cut_frame = data[1][: len(data[1]) // 2]
+    stream = first + cut_frame + cmds[0] + data[2]
+    for step in (len(stream), 1, 3, 1000):
+        fr = Framer("calc")
+        frames = []
+        for at in range(0, len(stream), step):
+            frames += fr.feed(stream[at:at + step])
+        frames += fr.finish()
+        assert frames == [first, data[2]], step
+        assert fr.take_commands() == [cmds[0]], step
+        assert fr.skipped_bytes == len(cut_frame) and fr.errors == {"too-short": 1}, step

@@ -87,6 +87,7 @@ class Framer:
         # the start token's search: a compiled literal runs several times faster than find()
         self._find = re.compile(re.escape(self._start)).search if self._start else None
         self._cut_n = 0  # the length the header at the last cut declared
+        self._cut_command = False  # the last cut was at a command frame, not a data frame
         self.skipped_bytes = 0
         self.unsupported_frames = 0
         self.unsupported_bytes = 0
@@ -181,9 +182,18 @@ class Framer:
         find, flen = self._find, self._frame_length
         end = min(pos + n + 1, len(buf))  # a token starting at pos + n - 1 at the latest
         i = pos + self._scanned
+        command = self._command_inside(buf, max(pos + 1, i - 3), end)
+        if command == -1:
+            return None  # a command frame may be arriving: tell once it is whole
+        if command is not None:  # a command frame interleaved after a cut data frame
+            end = command + 1  # a data frame starting before it still cuts first
+        self._cut_command = False
         while True:
             hit = find(buf, i, end)
             i = -1 if hit is None else hit.start()
+            if i < 0 and command is not None:
+                self._cut_command = True
+                return command
             if i < 0:
                 self._scanned = max(1, end - 1 - pos)
                 if end == len(buf) and end - 1 > pos and buf[end - 1] == self._start[0]:
@@ -199,6 +209,31 @@ class Framer:
                 return None
             self._cut_n = m
             return i
+
+    @staticmethod
+    def _command_inside(buf: bytearray, start: int, end: int) -> int | None:
+        """The first whole, well-framed command frame starting in ``buf[start:end]`` (its
+        header's length within the cap and its trailer where the length says), -1 while one may
+        still be arriving (its header or body not all held, or the bytes held end with the
+        start of a header), else None: a frame's floats rarely hold all of that by chance."""
+        head = _command.COMMAND_HEAD
+        at = buf.find(head, start, end)
+        while at >= 0:
+            try:
+                m = _command.frame_length(buf, at)
+            except DecodeError:
+                m = 0
+            if m is None or (m and at + m > len(buf)):
+                return -1  # its header or its body is not all here yet: cannot tell
+            if m and buf[at + m - 2:at + m] == _command.COMMAND_TRAILER:
+                return at
+            at = buf.find(head, at + 1, end)
+        tail = bytes(buf[max(start, len(buf) - 3):])  # the bytes held may begin a command
+        if end == len(buf) + 1 or end >= len(buf):
+            for k in range(len(tail), 0, -1):
+                if head.startswith(tail[-k:]):
+                    return -1
+        return None
 
     def _resync(self, buf: bytearray, pos: int) -> None:
         """Skip from ``pos`` to the next possible frame start (start token or ``CCCC``).
@@ -250,7 +285,7 @@ class Framer:
                 if cut is not None and cut > 0:  # a frame starts inside this one: cut short
                     self.errors[TooShort.kind] += 1
                     self._skip(cut - pos)
-                    checked, checked_n = cut, self._cut_n
+                    checked, checked_n = (-1, 0) if self._cut_command else (cut, self._cut_n)
                     continue
                 if avail < n or (cut is None and not self._final):
                     return  # wait for the rest, or to tell (bounded: n <= max_buffer)
