@@ -2,8 +2,9 @@
 Studio (docs/TESTING.md).
 
 Installed with mocapstream as the ``pytest11`` entry point ``mocapstream`` (``-p no:mocapstream``
-turns it off). It imports only the standard library and mocapstream's light modules at load time,
-needs neither pytest-asyncio nor anyio, and its fixtures do nothing unless a test asks for them:
+turns it off). At load time it imports mocapstream itself (with numpy: about 0.1-0.2 s of a
+pytest run's start) but not the replay, asyncio or any async framework; it needs neither
+pytest-asyncio nor anyio, and its fixtures do nothing unless a test asks for them:
 
 - ``mocap_replay``: a factory, ``mocap_replay(capture=None, format="calc", transport="udp",
   fps=None, speed=1.0, loop=False, faults=None, performers=1, ...)`` -> ``Replay``. The replay
