@@ -249,3 +249,11 @@ def test_the_plugin_imports_no_async_framework() -> None:
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
+
+
+def test_an_unknown_format_is_said_when_the_replay_is_asked_for() -> None:
+    """Not as a timeout after the code under test bound the port."""
+    from mocapstream.testing import start_replay
+
+    with pytest.raises(ValueError, match="unknown format 'nope'"):
+        start_replay(seconds=0.1, format="nope")

@@ -269,6 +269,10 @@ def start_replay(capture: Any = None, format: str = "calc", transport: str = "ud
     fields (``{"drop": 0.05, "seed": 1}``). Other keywords go to ``ReplayServer`` (``frames``,
     ``max_speed``, ``start``, ...).
     """
+    from .codecs.registry import FORMATS
+
+    if format not in FORMATS:  # said now, not after the code under test bound its port
+        raise ValueError(f"unknown format {format!r}; one of {', '.join(FORMATS)}")
     if faults is not None and not hasattr(faults, "probabilities"):
         from .replay.faults import FaultConfig
 
