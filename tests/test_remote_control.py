@@ -279,3 +279,27 @@ async def test_a_bvh_string_receiver_refuses_commands_at_once():
                 await rx.zero_position("A", timeout=3)
             await rx.wait_for_frames(6, timeout=10)
             assert rx.stats()["receiver"]["malformed"] == {}
+
+
+async def test_a_connection_lost_fails_the_pending_command_at_once():
+    """The peer reads the command and hangs up: no reply can come, so the command fails now
+    (a CommandError naming the lost connection), not at its timeout."""
+    got_command = asyncio.Event()
+
+    async def peer(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await reader.readexactly(len(command.COMMAND_HEAD))
+        got_command.set()
+        writer.close()
+
+    server = await asyncio.start_server(peer, "127.0.0.1", 0)
+    try:
+        addr = server.sockets[0].getsockname()[:2]
+        async with Receiver(udp=None, tcp=addr, idle_timeout=None) as rx:
+            with pytest.raises(CommandError) as e:
+                await rx.zero_position("A", timeout=30)
+            assert not isinstance(e.value, CommandTimeout)
+            assert "ZeroPosition: the connection to" in str(e.value)
+            assert got_command.is_set()
+    finally:
+        server.close()
+        await server.wait_closed()

@@ -85,7 +85,10 @@ class RemoteControl:
         try:
             if self._send is None:
                 raise CommandError(f"{name}: the receiver is closed")
-            self._send(frame)
+            try:
+                self._send(frame)
+            except ConnectionError as exc:
+                raise CommandError(f"{name}: {exc}") from None
             self.sent[name] += 1
             try:
                 res: cmd.Result = await asyncio.wait_for(asyncio.shield(result), timeout)
@@ -160,9 +163,17 @@ class RemoteControl:
 
         return follow()
 
+    def connection_lost(self, reason: str) -> None:
+        """The connection the pending commands went out on is gone: no reply will come on it,
+        so they fail now (a CommandError naming ``reason``) instead of at their timeout."""
+        self._fail_pending(reason)
+
     def close(self, reason: str) -> None:
         """Fail what is pending and drop the sender (the receiver: no cycle outlives close)."""
         self._send = None
+        self._fail_pending(reason)
+
+    def _fail_pending(self, reason: str) -> None:
         for name, _, result in self._pending.values():
             if not result.done():
                 result.set_exception(CommandError(f"{name}: {reason}"))

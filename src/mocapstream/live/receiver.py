@@ -256,15 +256,23 @@ class Receiver:
             from .tcp import TcpClient
 
             host, port = self._tcp_args
-            self._control = RemoteControl(self._send_command)
+            control = self._control = RemoteControl(self._send_command)
+            user_on_state = self._tcp_opts.get("on_state")
+
+            def on_state(state: str, reason: str) -> Any:
+                if state != "connected":  # what was sent on that connection gets no reply
+                    control.connection_lost(f"the connection to {host}:{port} is {state}"
+                                            f"{f' ({reason})' if reason else ''}")
+                return None if user_on_state is None else user_on_state(state, reason)
+
             self._tcp = TcpClient(
                 host,
                 port,
                 self._fmt.framer,
                 self,
                 self.malformed.add,
-                on_command=self._control.received,
-                **self._tcp_opts,
+                on_command=control.received,
+                **{**self._tcp_opts, "on_state": on_state},
             )
             self._tcp.start()
             if self._udp is None:
