@@ -34,6 +34,23 @@ from ..skeleton import get as get_skeleton
 from .bvh import POSE_DTYPE, Pose, _check_order, euler_to_quat
 
 
+def local_rotations(g: np.ndarray, parents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each segment's rotation in its parent's frame, ``conj(G_parent) * G_k`` (Hips: G_0), from
+    global orientations (N, 59, 4); also ``conj(G_parent)`` of segments 1.., for
+    ``offsets_in_parents``. ``parents[0]`` is the root (Noitom's tree: ``bvh=True``)."""
+    local = g.copy()
+    g_parent_conj = quat.conjugate(g[:, parents[1:]])
+    local[:, 1:] = quat.multiply(g_parent_conj, g[:, 1:])
+    return local, g_parent_conj
+
+
+def offsets_in_parents(g_parent_conj: np.ndarray, p: np.ndarray,
+                       parents: np.ndarray) -> np.ndarray:
+    """Joints 1.. in their parent's frame, ``rotate(conj(G_parent), p_k - p_parent)``, in the
+    unit of the global positions ``p`` (N, 59, 3)."""
+    return quat.rotate(g_parent_conj, p[:, 1:] - p[:, parents[1:]])
+
+
 def frames_to_pose_array(
     frames: np.ndarray,
     *,
@@ -56,16 +73,14 @@ def frames_to_pose_array(
     parents = skel.parent_array(bvh=True)
     g = quat.normalize(frames["bone_quat"].astype(np.float64))  # (N, 59, 4)
     p = frames["joint_posi"].astype(np.float64)  # (N, 59, 3) m
-    local = g.copy()
-    g_parent_conj = quat.conjugate(g[:, parents[1:]])
-    local[:, 1:] = quat.multiply(g_parent_conj, g[:, 1:])
+    local, g_parent_conj = local_rotations(g, parents)
     out["euler"] = quat.to_euler(local, order)
     # of the float32 angles, as a decoder computes them
     out["quat"] = euler_to_quat(out["euler"], order) if with_quat else np.nan
     translation = out["translation"]
     translation[:, 0] = p[:, 0] * 100.0
     if with_disp:
-        translation[:, 1:] = quat.rotate(g_parent_conj, p[:, 1:] - p[:, parents[1:]]) * 100.0
+        translation[:, 1:] = offsets_in_parents(g_parent_conj, p, parents) * 100.0
     else:
         translation[:, 1:] = np.nan
     for name in ("frame", "avatar", "recv_mono_ns", "recv_wall_ns"):

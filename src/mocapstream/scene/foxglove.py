@@ -143,10 +143,10 @@ class SceneEncoder:
             line_colors.reshape(n, -1),
         ), axis=1)
         for idx, stamps in wire.stamp_bodies(times):
+            size = stamps.shape[1]
             for avatar in np.unique(avatars[idx]):
-                rows = idx[avatars[idx] == avatar]
-                sub = stamps[avatars[idx] == avatar]
-                size = stamps.shape[1]
+                mine = avatars[idx] == avatar
+                rows, sub = idx[mine], stamps[mine]
                 for kind, values, out in (("tf", tf_values, tf), ("scene", scene_values, scene)):
                     filled = self._template(kind, int(avatar), size).fill(values[rows], sub)
                     for row, message in zip(rows, filled, strict=True):

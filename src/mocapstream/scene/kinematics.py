@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import quat
-from ..codecs.bvh_convert import forward_kinematics
+from ..codecs.bvh_convert import forward_kinematics, local_rotations, offsets_in_parents
 from ..record import FRAME_DTYPE, LOST_UNKNOWN
 from ..skeleton import Skeleton
 from ..tpose import bone_offsets
@@ -36,11 +36,9 @@ def from_frames(frames: np.ndarray, skeleton: Skeleton) -> Body:
     with np.errstate(invalid="ignore", divide="ignore"):
         g = quat.normalize(frames["bone_quat"].astype(np.float64))
     p = frames["joint_posi"].astype(np.float64)
-    rotation = g.copy()
+    rotation, g_parent_conj = local_rotations(g, parents)  # the BVH conversion's own math
     translation = p.copy()
-    g_parent_conj = quat.conjugate(g[:, parents[1:]])
-    rotation[:, 1:] = quat.multiply(g_parent_conj, g[:, 1:])
-    translation[:, 1:] = quat.rotate(g_parent_conj, p[:, 1:] - p[:, parents[1:]])
+    translation[:, 1:] = offsets_in_parents(g_parent_conj, p, parents)
     return Body(rotation, translation, p, frames["lost"])
 
 
