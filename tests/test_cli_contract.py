@@ -48,6 +48,7 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
         "NODIR": str(tmp / "no-such-dir" / "out.csv"),
         "FIXTURE": FIXTURE,
         "NOTES": str(notes),
+        "EMPTY": "",  # an empty argument
     }
     udp.close()
     tcp.close()
@@ -93,6 +94,7 @@ CASES: list[tuple[str, int]] = [
     ("replay --tcp-listen TCP", F),
     ("replay --record-dir DIR --udp 127.0.0.1:9", U),
     ("replay --tcp-listen 127.0.0.1:0 --record-dir MISSING", U),
+    ("replay --tcp-listen 127.0.0.1:0 --record-dir EMPTY", U),  # not "this directory"
     ("replay --udp no-such-host.invalid:7012", F),
     ("publish --bind foo", U),
     ("publish --bind tcp://10.1.2.3:7020", U),

@@ -17,6 +17,8 @@ from mocapstream.cli import main
 from mocapstream.replay import ReplayServer
 from mocapstream.synth import generate
 
+SOURCE = generate(300, 60.0, seed=2)
+
 
 @pytest.fixture()
 def replay(tmp_path) -> Iterator[dict]:
@@ -27,7 +29,7 @@ def replay(tmp_path) -> Iterator[dict]:
     def serve() -> None:
         async def main_() -> None:
             box["stop"] = stop = asyncio.Event()
-            async with ReplayServer(generate(300, 60.0, seed=2), tcp_listen=("127.0.0.1", 0),
+            async with ReplayServer(SOURCE, tcp_listen=("127.0.0.1", 0),
                                     fps=200, loop=True, record_dir=tmp_path) as srv:
                 host, port = srv.tcp_address
                 box["server"], box["address"] = srv, f"{host}:{port}"
@@ -68,23 +70,49 @@ def test_each_action_prints_its_result(replay, capsys, action, name):
         assert out.startswith(f"{name} (Index 1): code 0: ") and err == ""
 
 
-def test_start_recording_writes_the_take_its_connection_ends(replay, capsys):
-    addr = replay["address"]
+def _until(cond, timeout: float = 20.0) -> None:
+    """Wait for a condition the server's threads make true."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, "the condition never held"
+        time.sleep(0.005)
+
+
+def test_a_take_started_from_the_command_line_records_until_stop_from_another(replay, capsys):
+    """Recording is the server's: the connection that started the take is long gone while it
+    records, and a second ``control`` run (another connection) stops it."""
+    addr, srv = replay["address"], replay["server"]
     assert main(["control", "--tcp", addr, "start-recording", "--take", "walk1"]) == 0
     out = capsys.readouterr().out.splitlines()
     path = replay["record_dir"] / "walk1.mcap"
     assert out[0] == f"StartRecored (Index 1): code 0: recording to {path}"
     assert out[1].startswith("RecordStarted: ")
     assert json.loads(out[1].split(": ", 1)[1]) == {"TakeName": "walk1", "Path": str(path)}
-    # the take was that connection's, and ended with it (once the server read its end):
-    # a complete file, whatever it holds
-    deadline = time.monotonic() + 10
-    while not (takes := replay["server"].summary()["tcp"]["commands"]["takes"]):
-        assert time.monotonic() < deadline, "the server never saw the connection end"
-        time.sleep(0.01)
+    _until(lambda: srv.clients == 0)  # the starting connection has ended...
+    _until(lambda: (srv.recording() or {}).get("frames", 0) >= 120)  # ...the take goes on
+    # one take at a time, whoever asks
+    assert main(["control", "--tcp", addr, "start-recording", "--take", "walk2"]) == 1
+    assert "already recording take 'walk1'" in capsys.readouterr().out
+    assert main(["control", "--tcp", addr, "--json", "stop-recording"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    finished = got["notifications"][0]
+    assert got["result"]["Code"] == 0 and finished["Type"] == "Notify"
+    body = finished["RecordFinished"]
+    n = body["Frames"]
+    assert body == {"TakeName": "walk1", "Path": str(path), "Frames": n, "Dropped": 0}
+    assert n >= 120 and f"recorded {n} frames" in got["result"]["Message"]
+    assert srv.recording() is None and not (replay["record_dir"] / "walk2.mcap").exists()
     with open_capture(path) as cap:
-        n = sum(len(b) for b in cap.frames())
-    assert [(t["take"], t["frames"], t["error"]) for t in takes] == [("walk1", n, None)]
+        frames = np.concatenate(list(cap.frames()))
+    assert len(frames) == n
+    assert np.all(np.diff(frames["frame"]) == 1), "a take holds every frame streamed"
+    idx = frames["frame"] % len(SOURCE)  # looping continues the numbers
+    np.testing.assert_array_equal(frames["bone_quat"], SOURCE["bone_quat"][idx])
+    np.testing.assert_array_equal(frames["joint_posi"], SOURCE["joint_posi"][idx])
+    takes = srv.summary()["tcp"]["commands"]["takes"]
+    assert [(t["take"], t["frames"], t["dropped"], t["error"]) for t in takes] == [
+        ("walk1", n, 0, None)]
+    assert takes[0]["ended"].startswith("StopRecored from 127.0.0.1:")
     assert main(["control", "--tcp", addr, "--json", "stop-recording"]) == 1  # not recording
     got = json.loads(capsys.readouterr().out)
     assert got["result"]["Code"] == 1 and got["notifications"] == []

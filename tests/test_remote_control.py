@@ -97,7 +97,7 @@ async def test_stop_capture_pauses_that_client_and_start_capture_resumes():
         assert not client.paused
 
 
-async def test_recording_writes_what_that_client_is_sent(tmp_path):
+async def test_recording_writes_what_the_server_streams(tmp_path):
     async with _server(record_dir=tmp_path) as srv, _rx(srv) as rx:
         await rx.wait_for_frames(5, timeout=10)
         start = await rx.start_recording("take1")
@@ -108,10 +108,9 @@ async def test_recording_writes_what_that_client_is_sent(tmp_path):
         await rx.wait_for_frames(first + 50, timeout=10)
         stop = await rx.stop_recording()
         finished = await rx.wait_notification("RecordFinished")
-        last = rx.frames
         assert rx.received_notifications == [started, finished]
     n = finished.body["Frames"]
-    assert finished.body["TakeName"] == "take1" and 50 <= n <= last - first
+    assert finished.body["TakeName"] == "take1" and n >= 50
     with open_capture(tmp_path / "take1.mcap") as cap:
         got = np.concatenate(list(cap.frames()))
     assert len(got) == n and str(n) in stop.message
@@ -142,6 +141,11 @@ async def test_recording_without_a_record_dir_and_stopping_when_not_recording_fa
             await rx.start_recording("take1")
         with pytest.raises(CommandFailed, match="not recording"):
             await rx.stop_recording()
+
+
+def test_an_empty_record_dir_is_refused_not_taken_as_the_current_directory():
+    with pytest.raises(ValueError, match="must not be empty"):
+        ReplayServer(SOURCE, tcp_listen=("127.0.0.1", 0), record_dir="")
 
 
 async def test_notifications_can_be_iterated(tmp_path):
@@ -303,3 +307,191 @@ async def test_a_connection_lost_fails_the_pending_command_at_once():
     finally:
         server.close()
         await server.wait_closed()
+
+
+# --- takes are the server's (docs/PROTOCOL.md, "Our replay server's answers") -------------
+
+
+def _take_frames(path) -> np.ndarray:
+    with open_capture(path) as cap:
+        return np.concatenate(list(cap.frames()))
+
+
+def _check_streamed(got: np.ndarray) -> None:
+    """Every frame streamed, none missing: looping continues the frame numbers, and frame f
+    is the source's frame f mod its length."""
+    assert np.all(np.diff(got["frame"]) == 1), "a take holds every frame streamed"
+    idx = got["frame"] % len(SOURCE)
+    np.testing.assert_array_equal(got["bone_quat"], SOURCE["bone_quat"][idx])
+
+
+async def test_a_take_records_the_stream_whoever_is_connected_and_any_client_stops_it(tmp_path):
+    async with _server(record_dir=tmp_path) as srv:
+        async with _rx(srv) as a, _rx(srv) as b:
+            await b.wait_for_frames(5, timeout=10)
+            await a.start_recording("t1")
+            for rx in (a, b):  # a notification: to every client
+                started = await rx.wait_notification("RecordStarted")
+                assert started.body == {"TakeName": "t1", "Path": str(tmp_path / "t1.mcap")}
+            with pytest.raises(CommandFailed, match="already recording take 't1'") as e:
+                await b.start_recording("t2")  # one take at a time, whoever asks
+            assert e.value.result.code == command.FAILURE
+            await b.stop_capture()  # pauses b's stream, not the take
+            held = srv.recording()["frames"]
+            await _until(lambda: srv.recording()["frames"] >= held + 50)
+        await _until(lambda: srv.clients == 0)  # nobody connected: the take goes on
+        held = srv.recording()["frames"]
+        await _until(lambda: srv.recording()["frames"] >= held + 50)
+        assert srv.recording()["take"] == "t1"
+        async with _rx(srv) as c:
+            stop = await c.stop_recording()
+            finished = await c.wait_notification("RecordFinished")
+        summary = srv.summary()
+    n = finished.body["Frames"]
+    assert finished.body == {"TakeName": "t1", "Path": str(tmp_path / "t1.mcap"), "Frames": n,
+                             "Dropped": 0}
+    assert stop.ok and f"recorded {n} frames" in stop.message
+    got = _take_frames(tmp_path / "t1.mcap")
+    assert len(got) == n >= 100
+    _check_streamed(got)
+    commands = summary["tcp"]["commands"]
+    assert commands["recording"] is None and commands["failures"] == 1
+    [take] = commands["takes"]
+    assert (take["take"], take["frames"], take["packets"], take["dropped"]) == ("t1", n, n, 0)
+    assert commands["replies"]["Notify"] == 3  # RecordStarted to a and b, RecordFinished to c
+
+
+async def test_a_take_ends_with_the_replay_and_its_file_is_complete(tmp_path):
+    async with ReplayServer(SOURCE, tcp_listen=("127.0.0.1", 0), fps=200, wait_for_clients=1,
+                            record_dir=tmp_path) as srv, _rx(srv) as rx:
+        await rx.wait_for_frames(5, timeout=10)
+        await rx.start_recording("tail")
+        finished = await rx.wait_notification("RecordFinished", timeout=20)  # unasked
+        summary = await srv.wait_done(10)
+    assert summary["ended"] == "end of capture"
+    got = _take_frames(tmp_path / "tail.mcap")
+    assert len(got) == finished.body["Frames"] and got["frame"][-1] == len(SOURCE) - 1
+    _check_streamed(got)
+    [take] = summary["tcp"]["commands"]["takes"]
+    assert take["frames"] == len(got) and take["ended"] == "the replay ended (end of capture)"
+
+
+async def test_a_take_running_when_the_server_stops_is_closed_cleanly(tmp_path):
+    async with _server(record_dir=tmp_path) as srv, _rx(srv) as rx:
+        await rx.start_recording("cut")
+        await rx.wait_for_frames(rx.frames + 30, timeout=10)
+    summary = srv.summary()  # after close(): the take was finished by it
+    [take] = summary["tcp"]["commands"]["takes"]
+    assert take["ended"] == "the server stopped" and take["error"] is None
+    got = _take_frames(tmp_path / "cut.mcap")
+    assert len(got) == take["frames"] >= 30
+    _check_streamed(got)
+
+
+class _GatedSink:
+    """A take's MCAP sink whose ``write`` / ``close`` wait for ``gate`` (a slow disk)."""
+
+    def __init__(self, sink, gate: str, box: dict) -> None:
+        self._sink, self._gate, self._box = sink, gate, box
+
+    def _hold(self, what: str) -> None:
+        if what == self._gate:
+            self._box["entered"].set()
+            assert self._box["release"].wait(30)
+
+    def write(self, recs) -> None:
+        self._hold("write")
+        self._sink.write(recs)
+
+    def close(self) -> None:
+        self._hold("close")
+        self._sink.close()
+
+
+def _gate(monkeypatch, what: str) -> dict:
+    import threading
+
+    from mocapstream.capture import open as capture_open
+
+    box = {"entered": threading.Event(), "release": threading.Event()}
+    real = capture_open.create_capture
+    monkeypatch.setattr(capture_open, "create_capture",
+                        lambda path, *a, **kw: _GatedSink(real(path, *a, **kw), what, box))
+    return box
+
+
+async def test_the_loop_answers_commands_while_a_take_is_closing(tmp_path, monkeypatch):
+    """StopRecored closes the file off the event loop: another command is answered while the
+    take's file is still being finished (``close`` held by a gate only the test opens)."""
+    import threading
+
+    box = _gate(monkeypatch, "close")
+    released = threading.Event()
+
+    def release() -> None:  # a test that would hang the loop fails instead (see below)
+        released.set()
+        box["release"].set()
+
+    safety = threading.Timer(10.0, release)
+    safety.start()
+    try:
+        async with _server(record_dir=tmp_path) as srv, _rx(srv) as rx, _rx(srv) as other:
+            await rx.start_recording("big")
+            await rx.wait_for_frames(rx.frames + 30, timeout=10)
+            stopping = asyncio.ensure_future(rx.stop_recording(timeout=30))
+            await asyncio.to_thread(box["entered"].wait, 20)  # the file is being closed
+            zero = await other.zero_position("Avatar00")  # from a second connection
+            again = await rx.calibrate("Avatar00")  # and from the one that is waiting
+            assert zero.ok and again.ok
+            assert not released.is_set(), "the commands waited for the take's file"
+            assert not stopping.done()
+            box["release"].set()
+            stop = await stopping
+            finished = await rx.wait_notification("RecordFinished")
+    finally:
+        safety.cancel()
+    assert stop.ok and finished.body["Frames"] == len(_take_frames(tmp_path / "big.mcap"))
+
+
+async def test_a_full_take_queue_drops_and_counts_and_says_so(tmp_path, monkeypatch):
+    """A writer that falls behind (its disk held by a gate) costs dropped frames, counted and
+    said in RecordFinished, the StopRecored Result and the summary; the queue stays bounded."""
+    from mocapstream.replay import control
+
+    box = _gate(monkeypatch, "write")
+    monkeypatch.setattr(control, "TAKE_QUEUE_PACKETS", 8)
+    async with _server(record_dir=tmp_path) as srv, _rx(srv) as rx:
+        await rx.start_recording("slow")
+        await asyncio.to_thread(box["entered"].wait, 20)  # the writer is stuck in a write
+        await _until(lambda: srv.recording()["dropped"] >= 40)
+        assert srv.recording()["queued"] == 8
+        box["release"].set()
+        stop = await rx.stop_recording()
+        finished = await rx.wait_notification("RecordFinished")
+        summary = srv.summary()
+    [take] = summary["tcp"]["commands"]["takes"]
+    dropped = finished.body["Dropped"]
+    assert dropped == take["dropped"] >= 40 and f"{dropped} dropped" in stop.message
+    got = _take_frames(tmp_path / "slow.mcap")
+    assert len(got) == finished.body["Frames"] == take["frames"]
+    assert take["frames"] + take["dropped"] == take["packets"]  # every packet: one or other
+
+
+def test_take_recorder_queues_at_most_its_cap(tmp_path, monkeypatch):
+    from mocapstream.codecs import FORMATS
+    from mocapstream.replay.control import TakeRecorder
+
+    box = _gate(monkeypatch, "write")
+    packets = FORMATS["calc"].encode_batch(SOURCE[:21].copy())
+    rec = TakeRecorder(tmp_path / "cap.mcap", "calc", max_queued=4)
+    rec.put(packets[0])
+    assert box["entered"].wait(10)  # the writer holds packet 0, the queue is empty
+    for p in packets[1:]:
+        rec.put(p)
+    assert (rec.queued, rec.dropped, rec.offered) == (4, 16, 21)
+    box["release"].set()
+    assert rec.close() is None
+    got = _take_frames(tmp_path / "cap.mcap")
+    np.testing.assert_array_equal(got["frame"], SOURCE["frame"][:5])
+    with pytest.raises(ValueError, match="at least 1"):
+        TakeRecorder(tmp_path / "none.mcap", "calc", max_queued=0)

@@ -84,8 +84,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pace.add_argument("--wait-clients", type=non_negative_int, default=0, metavar="N",
                       help="with --tcp-listen: start once N clients are connected")
     parser.add_argument("--record-dir", metavar="DIR",
-                        help="with --tcp-listen: a client's StartRecored command records what "
-                        "it is sent to DIR/<TakeName>.mcap (default: recording is refused)")
+                        help="with --tcp-listen: StartRecored from any client records what the "
+                        "replay streams to DIR/<TakeName>.mcap until StopRecored from any client "
+                        "or the replay's end (default: recording is refused)")
     faults = parser.add_argument_group("fault injection (per packet, seeded)")
     for name, what in (("drop", "drop"), ("duplicate", "send twice"),
                        ("reorder", "send after the next one"), ("truncate", "cut short"),
@@ -145,6 +146,12 @@ def format_summary(s: dict) -> str:
         dropped = sum(c["dropped"] for c in t["clients"])
         lines.append(f"tcp: {t['clients_total']} client(s) served, {dropped} packets dropped "
                      "for clients that lagged")
+        for take in (t.get("commands") or {}).get("takes", []):
+            lines.append(f"take {take['take']}: {take['frames']} frames to {take['path']} "
+                         f"({take['ended']})"
+                         + (f", {take['dropped']} dropped: the writer fell behind"
+                            if take["dropped"] else "")
+                         + (f", error: {take['error']}" if take["error"] else ""))
     if "udp" in s and s["udp"]["send_errors"]:
         lines.append(f"udp: {s['udp']['send_errors']} send errors")
     from ..codecs import FORMATS
@@ -203,6 +210,9 @@ async def _main(args: argparse.Namespace) -> int:
     if args.wait_clients and not args.tcp_listen:
         raise UsageError("--wait-clients waits for TCP clients", "add --tcp-listen HOST:PORT")
     if args.record_dir is not None:
+        if not args.record_dir:  # Path("") is the current directory: never by accident
+            raise UsageError("--record-dir must not be empty", "give a directory ('.' for this "
+                             "one)")
         if not args.tcp_listen:
             raise UsageError("--record-dir records takes TCP clients ask for",
                              "add --tcp-listen HOST:PORT")

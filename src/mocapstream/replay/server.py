@@ -86,8 +86,10 @@ class ReplayServer:
     ``recv_wall_ns``), else by position at the capture's rate. A capture that ends before it
     raises ``StartTimeError`` on opening, before anything is sent. ``progress()`` says where
     the replay is. TCP clients' remote commands (MocapApi's) are answered (``replay.control``);
-    ``record_dir`` is where a client's StartRecored records its take (None: refused);
-    ``summary()["tcp"]["commands"]`` counts every command and reply.
+    ``record_dir`` is where StartRecored records the server's take (None: refused): every
+    packet streamed until StopRecored from any client or the end of the replay, whoever is
+    connected (``recording()`` says how far it is); ``summary()["tcp"]["commands"]`` counts
+    every command and reply, and lists the takes.
     """
 
     def __init__(
@@ -162,6 +164,8 @@ class ReplayServer:
         self.tcp_client_buffer = int(tcp_client_buffer)
         self.tcp_stall_s = tcp_stall_s
         #: where StartRecored from a TCP client records its take (None: recording refused)
+        if record_dir is not None and not os.fspath(record_dir):  # Path("") would be "."
+            raise ValueError("record_dir must not be empty (give '.' for this directory)")
         self.record_dir = None if record_dir is None else Path(record_dir)
         if self.record_dir is not None and not self.record_dir.is_dir():
             raise ReplayError(f"--record-dir {self.record_dir}: not a directory")
@@ -189,6 +193,7 @@ class ReplayServer:
         self._t_first: int | None = None
         self._t_last: int | None = None
         self._ended = "running"
+        self._ending: asyncio.Future | None = None  # the take closing at the stream's end
 
     # --- lifecycle ------------------------------------------------------------------------
 
@@ -223,6 +228,11 @@ class ReplayServer:
             await self._tcp.stop_accepting()
         for t in self._threads:
             await asyncio.to_thread(t.join)
+        if self._tcp is not None and self._tcp.takes is not None:  # a complete file, off the loop
+            await self._tcp.takes.wait_closed("the server stopped")
+        if self._ending is not None:
+            with contextlib.suppress(Exception):
+                await self._ending
         self._close_all()
 
     def _close_all(self) -> None:
@@ -260,6 +270,16 @@ class ReplayServer:
     @property
     def clients(self) -> int:
         return 0 if self._tcp is None else self._tcp.open_clients
+
+    def recording(self) -> dict | None:
+        """The take being recorded (``take``, ``path``, ``frames`` written so far, ``dropped``,
+        ``queued``), or None."""
+        takes = None if self._tcp is None else self._tcp.takes
+        rec = None if takes is None else takes.recorder
+        if rec is None:
+            return None
+        return {"take": takes.take, "path": str(rec.path), "frames": rec.frames,
+                "dropped": rec.dropped, "queued": rec.queued}
 
     @property
     def _ticks(self) -> int:
@@ -327,12 +347,13 @@ class ReplayServer:
         if self.udp is not None:
             self._udp = UdpTarget(*self.udp)
         if self.tcp_listen is not None:
-            from .control import ClientControl
+            from .control import ClientControl, Takes
 
-            fmt, record_dir = self.format, self.record_dir
+            fmt = self.format
             self._tcp = TcpFanout(*self.tcp_listen, client_buffer=self.tcp_client_buffer,
                                   stall_s=self.tcp_stall_s,
-                                  control=lambda c: ClientControl(c, fmt, record_dir))
+                                  control=lambda c: ClientControl(c, fmt, takes))
+            takes = self._tcp.takes = Takes(fmt, self.record_dir, self._tcp)
             self._tcp.open()
 
     # --- the sending thread ---------------------------------------------------------------
@@ -438,6 +459,22 @@ class ReplayServer:
                 self._tcp.push(packet)
 
     def _set_done(self) -> None:
+        """The sending thread ended (the event loop): nothing more is streamed, so a take being
+        recorded ends too; done once its file is complete."""
+        takes = None if self._tcp is None else self._tcp.takes
+        if takes is not None and takes.recorder is not None and self._ending is None:
+            self._ending = asyncio.ensure_future(self._end_take(takes))
+            return
+        self._resolve_done()
+
+    async def _end_take(self, takes: Any) -> None:
+        try:
+            await takes.wait_closed("the server stopped" if self._stop.is_set()
+                                    else f"the replay ended ({self._ended})")
+        finally:
+            self._resolve_done()
+
+    def _resolve_done(self) -> None:
         if self._done is not None and not self._done.done():
             self._done.set_result(None)
 

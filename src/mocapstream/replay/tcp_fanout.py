@@ -2,7 +2,8 @@
 
 The event loop accepts clients and reads what they send: MocapApi's commands over the same
 connection, answered by ``control.ClientControl`` when the fan-out has a ``control`` factory
-(else drained and dropped); the sending thread writes to each client's non-blocking socket. A
+(else drained and dropped); the sending thread writes to each client's non-blocking socket,
+and queues each packet to the server's take while one is recording (``control.Takes``). A
 per-client lock keeps a reply frame and the data packets whole on the wire. A client has its
 own bounded buffer of bytes the kernel did not take yet; when it is full that client's packets
 are dropped and counted (only whole packets, so its byte stream stays well framed), and a client
@@ -49,17 +50,12 @@ class TcpClient:
         self.lock = threading.Lock()  # the sending thread's packets vs. the loop's replies
         self.paused = False  # StopCapture: packets are not sent to this client
         self.paused_packets = 0
-        self.recorder: Any = None  # StartRecored: what is sent is also queued to it
         self.control: Any = None
 
     def set_paused(self, paused: bool) -> None:
         """StopCapture / StartCapture: once this returns, no packet goes out (or all do)."""
         with self.lock:
             self.paused = paused
-
-    def set_recorder(self, recorder: Any) -> None:
-        with self.lock:
-            self.recorder = recorder
 
     def send_reply(self, frame: bytes) -> None:
         """Queue a reply frame (event loop), after whatever is pending: never dropped; a client
@@ -115,8 +111,6 @@ class TcpClient:
             return
         self.full_since = None
         self.packets += 1
-        if self.recorder is not None:
-            self.recorder.put(packet)
         if self.pending:
             self.pending.append(memoryview(packet))
             self.pending_bytes += len(packet)
@@ -154,15 +148,8 @@ class TcpClient:
 
     def drain_input(self) -> None:
         """Read what the client sends (its commands answered, anything else dropped), so it
-        never blocks on a full buffer; notice a client that left. Runs on the event loop
-        (``add_reader``)."""
-        try:
-            self._read_input()
-        finally:
-            if self.closed and self.control is not None:
-                self.control.finish_take()  # the take's file is complete when its client leaves
-
-    def _read_input(self) -> None:
+        never blocks on a full buffer; notice a client that left (a take it started goes on:
+        recording is the server's). Runs on the event loop (``add_reader``)."""
         while not self.closed:
             try:
                 data = self.sock.recv(65536)
@@ -208,6 +195,9 @@ class TcpFanout:
         self.host, self.port = host, port
         self.control = control
         self.controls: list[Any] = []  # every client's ClientControl, as accepted (event loop)
+        self.takes: Any = None  # the server's control.Takes (with ``control``)
+        self._recorder: Any = None  # the take recording: every packet pushed is queued to it
+        self._recorder_lock = threading.Lock()
         self.client_buffer = int(client_buffer)
         self.stall_s = stall_s
         self.sock: socket.socket | None = None
@@ -287,7 +277,17 @@ class TcpFanout:
             self._clients = [c for c in self._clients if not c.closed]
         return len(self._clients)
 
+    def set_recorder(self, recorder: Any) -> None:
+        """Start (or, with None, stop) queuing every packet pushed to ``recorder`` (any thread:
+        once this returns, no packet goes to the previous one)."""
+        with self._recorder_lock:
+            self._recorder = recorder
+
     def push(self, packet: bytes) -> None:
+        if self._recorder is not None:  # recording is the server's: clients or none
+            with self._recorder_lock:
+                if self._recorder is not None:
+                    self._recorder.put(packet)
         if self._clients:
             now = time.monotonic()
             for c in self._clients:
@@ -317,8 +317,8 @@ class TcpFanout:
         for c in self.all_clients:
             c.close("server closed")
             c.release(self._loop)
-        for control in self.controls:
-            control.finish_take()
+        if self.takes is not None:
+            self.takes.close_now("the server closed")
         if self.sock is not None:
             self.sock.close()
 
@@ -333,7 +333,7 @@ class TcpFanout:
         if self.control is not None:
             from .control import totals
 
-            out["commands"] = totals(list(self.controls))
+            out["commands"] = totals(list(self.controls), self.takes)
         return out
 
 
