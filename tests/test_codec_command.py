@@ -133,9 +133,9 @@ def test_framer_hands_up_commands_interleaved_with_data_split_at_every_byte():
         fr = Framer("calc")
         frames = fr.feed(stream[:cut]) + fr.feed(stream[cut:]) + fr.finish()
         assert frames == data, cut
-        assert fr.take_commands() == cmds, cut
+        assert fr.take_commands() == cmds and len(cmds) == 3, cut
+        assert fr.take_commands() == [], cut  # handed up once
         assert fr.skipped_bytes == 0 and not fr.errors, (cut, fr.errors)
-        assert fr.command_frames == 3
 
 
 def test_framer_byte_by_byte_and_commands_come_in_order():

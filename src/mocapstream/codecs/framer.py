@@ -66,7 +66,7 @@ class Framer:
     of DecodeError kinds met at would-be frame starts, plus "unsupported" for Advanced BVH
     frames and "oversized"), ``frames`` (frames returned), ``unsupported_frames`` /
     ``unsupported_bytes``, ``buffered`` (bytes held), ``max_buffer``, ``commands`` (whole
-    command frames cut since the last ``take_commands()``), ``command_frames`` (their count).
+    command frames cut since the last ``take_commands()``; whoever takes them counts them).
     """
 
     def __init__(self, name: str, *, max_buffer: int = 1 << 20) -> None:
@@ -94,7 +94,6 @@ class Framer:
         self.frames = 0
         self.errors: Counter[str] = Counter()
         self.commands: list[bytes] = []
-        self.command_frames = 0
 
     @property
     def buffered(self) -> int:
@@ -307,7 +306,6 @@ class Framer:
                     self._resync(buf, pos)
                     continue
                 self.commands.append(bytes(buf[pos:pos + n]))
-                self.command_frames += 1
                 self._pos = pos + n
                 self._scanned = 1
                 continue
