@@ -245,13 +245,31 @@ def test_high_start_frame_keeps_the_physics() -> None:
     check_physics(frames, 240.0)
 
 
-def test_deterministic() -> None:
-    a = synth.generate(300, 240.0, seed=11)
-    b = synth.generate(300, 240.0, seed=11)
-    c = synth.generate(300, 240.0, seed=12)
-    assert a.tobytes() == b.tobytes()
-    assert a.tobytes() != c.tobytes()
-    assert not np.array_equal(a["joint_posi"], c["joint_posi"])
+def _generate_elsewhere(out, seed: int, hash_seed: str) -> bytes:
+    """``generate(300, 240.0, seed)``'s bytes, made by a fresh interpreter (its own hash seed,
+    nothing shared with this process but the code)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys; from mocapstream import synth; open(sys.argv[1], 'wb').write("
+            "synth.generate(300, 240.0, seed=int(sys.argv[2])).tobytes())")
+    subprocess.run([sys.executable, "-c", code, str(out), str(seed)], check=True, timeout=120,
+                   env={**os.environ, "PYTHONHASHSEED": hash_seed})
+    return out.read_bytes()
+
+
+def test_deterministic_across_processes(tmp_path) -> None:
+    """The same seed gives the same bytes in two other processes and in this one (so nothing
+    per-process, such as the hash seed or import order, leaks in); another seed other data."""
+    first = _generate_elsewhere(tmp_path / "a", 11, "1")
+    second = _generate_elsewhere(tmp_path / "b", 11, "2")
+    here = synth.generate(300, 240.0, seed=11)
+    assert len(first) == 300 * FRAME_DTYPE.itemsize
+    assert first == second == here.tobytes()
+    other = synth.generate(300, 240.0, seed=12)
+    assert not np.array_equal(here["joint_posi"], other["joint_posi"])
+    assert not np.array_equal(here["bone_quat"], other["bone_quat"])
 
 
 def test_legacy_skeleton() -> None:
