@@ -475,6 +475,11 @@ async def test_a_full_take_queue_drops_and_counts_and_says_so(tmp_path, monkeypa
     got = _take_frames(tmp_path / "slow.mcap")
     assert len(got) == finished.body["Frames"] == take["frames"]
     assert take["frames"] + take["dropped"] == take["packets"]  # every packet: one or other
+    from mocapstream.cli.replay import format_summary
+
+    assert (f"take slow: {take['frames']} frames to {tmp_path / 'slow.mcap'} (StopRecored from "
+            f"127.0.0.1:") in format_summary(summary)
+    assert f", {dropped} dropped: the writer fell behind" in format_summary(summary)
 
 
 def test_take_recorder_queues_at_most_its_cap(tmp_path, monkeypatch):
