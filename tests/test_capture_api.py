@@ -170,7 +170,7 @@ def test_convert_is_a_library_function(tmp_path: Path) -> None:
     with pytest.raises(FileExistsError):  # no clobbering
         convert(out, back)
     with pytest.raises(ValueError, match="unknown output format"):
-        convert(out, tmp_path / "x.bvh")
+        convert(out, tmp_path / "x.txt")
 
 
 def test_unknown_kinds_and_options_are_refused(tmp_path: Path) -> None:
@@ -182,7 +182,9 @@ def test_unknown_kinds_and_options_are_refused(tmp_path: Path) -> None:
     with pytest.raises(CaptureError, match="no such file"):
         open_capture(tmp_path / "missing.mcap")
     with pytest.raises(CaptureError, match="unknown kind of capture"):
-        create_capture(tmp_path / "out.bvh")
+        create_capture(tmp_path / "out.txt")
+    with pytest.raises(CaptureError, match=r"takes no compression= \(it applies to MCAP"):
+        create_capture(tmp_path / "out.bvh", compression="zstd")
     with pytest.raises(CaptureError, match="takes no compression"):
         create_capture(tmp_path / "out.csv", compression="zstd")
     with pytest.raises(CaptureError, match=r"takes no rotation_order= \(it applies to BVH"):
@@ -209,7 +211,7 @@ def test_the_table_keeps_extensions_whole() -> None:
     assert split_name(Path("d/take.csv.gz")) == ("take", ".csv.gz")
     assert split_name(Path("take.bvh.gz")) == ("take", ".bvh.gz")
     assert split_name(Path("take.tar.gz")) == ("take.tar", ".gz")
-    assert [k for k in KINDS if KINDS[k].writer] == ["mcap", "csv"]
+    assert [k for k in KINDS if KINDS[k].writer] == ["mcap", "bvh", "csv"]
 
 
 #: Testing a name's extension outside the kinds table (``name.endswith(".csv")``, ``suffix ==``).

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import mocapstream
-from mocapstream import synth
+from mocapstream import LOST_UNKNOWN, synth
 from mocapstream.cli import main
 
 
@@ -77,13 +77,25 @@ def test_an_exact_burst_count_leaves_the_default_draw_alone() -> None:
     assert np.array_equal(a["lost"], synth.generate(600, 60.0, seed=2)["lost"])
 
 
-def test_bvh_is_a_usage_error_that_names_the_kinds(tmp_path: Path,
-                                                   capsys: pytest.CaptureFixture) -> None:
-    assert _synth(tmp_path / "take.bvh") == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f"mocapstream synth: {tmp_path / 'take.bvh'}: cannot write BVH (no BVH "
-                   "writer exists); give a .mcap, .csv or .csv.gz file"]
-    assert not (tmp_path / "take.bvh").exists()
+def test_bvh_output_holds_the_motion_without_lost(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture) -> None:
+    """synth writes BVH too (the BVH writer exists): each performer's file, the motion read
+    back as the records' bone orientations; Lost flags are not in it (unknown)."""
+    out = tmp_path / "take.bvh"
+    assert _synth(out, "--seconds", "1", "--performers", "2", "--json") == 0
+    body = json.loads(capsys.readouterr().out)
+    assert body["files"] == {"0": str(out), "1": str(tmp_path / "take.avatar1.bvh")}
+    from mocapstream import open_capture
+    from mocapstream.capture.synthetic import synthetic_frames
+    from mocapstream.quat import canonical
+
+    want = synthetic_frames(1.0, 60.0, performers=2)[1]
+    with open_capture(tmp_path / "take.avatar1.bvh") as cap:
+        assert cap.rate_hz == 60.0
+        got = np.concatenate(list(cap.frames()))
+    assert len(got) == 60 and (got["lost"] == LOST_UNKNOWN).all()
+    np.testing.assert_allclose(canonical(got["bone_quat"]), canonical(want["bone_quat"]),
+                               atol=3e-6)
 
 
 def test_json_summary(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

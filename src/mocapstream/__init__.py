@@ -27,6 +27,7 @@ _LAZY = {
     "CsvReader": "mocapstream.capture.csv",
     "csv_info": "mocapstream.capture.csv",
     "read_mcap": "mocapstream.capture.mcap",
+    "write_bvh": "mocapstream.capture.bvh_writer",
     "McapWriter": "mocapstream.capture.mcap",
     "Receiver": "mocapstream.live",
     "Subscription": "mocapstream.live",

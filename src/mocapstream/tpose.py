@@ -81,4 +81,27 @@ def bone_offsets(skeleton: Skeleton = AXIS_STUDIO, *, bvh: bool = False) -> np.n
     return out
 
 
-__all__ = ["bone_offsets", "tpose_positions"]
+#: End Sites (the tips a BVH file draws past its leaf joints), metres in the leaf's frame: Axis
+#: Neuron's default actor's. Right side; the left mirrors x.
+_END_SITES_RIGHT: dict[str, tuple[float, float, float]] = {
+    "RightFoot": (0.0, -0.0769, 0.175),
+    "Head": (0.0, 0.1595, 0.0),
+    "RightHandThumb3": (-0.02194, 0.0, 0.0),
+    "RightHandIndex3": (-0.01805, 0.0, 0.0),
+    "RightHandMiddle3": (-0.01975, 0.0, 0.0),
+    "RightHandRing3": (-0.01857, 0.0, 0.0),
+    "RightHandPinky3": (-0.01645, 0.0, 0.0),
+}
+
+
+def end_sites(skeleton: Skeleton = AXIS_STUDIO) -> dict[int, np.ndarray]:
+    """Leaf joint index -> its End Site offset (3,), metres (the standard body's; no motion
+    depends on it: it only gives the last bone a length in an animation tool)."""
+    table = dict(_END_SITES_RIGHT)
+    for name, off in _END_SITES_RIGHT.items():
+        if name.startswith("Right"):
+            table["Left" + name[5:]] = (-off[0], off[1], off[2])
+    return {skeleton.index(n): np.array(v) for n, v in table.items() if n in skeleton}
+
+
+__all__ = ["bone_offsets", "end_sites", "tpose_positions"]

@@ -1,4 +1,5 @@
-"""``convert``: one capture to another (MCAP <-> CSV, MCAP -> MCAP, CSV -> CSV, BVH -> either).
+"""``convert``: one capture to another (MCAP <-> CSV, MCAP -> MCAP, CSV -> CSV, BVH -> either;
+any of them -> BVH for animation tools).
 
 Reads through ``open_capture`` and writes through ``create_capture``, so every kind the table in
 ``capture.kinds`` knows converts the same way. CSV output follows the CSV sink's rule: the first
@@ -40,16 +41,21 @@ def _output_kind(dst: str) -> Any:
 
 
 def check_paths(src: str, dst: str, *, compression: str = "none",
-                foxglove: bool = False) -> None:
+                foxglove: bool = False, offsets: Any = None, displacement: bool = False,
+                lost_sidecar: bool = False) -> None:
     """The mistakes a command line can make, before anything opens (``ValueError``): an
     unknown kind of input or output, ``compression`` or ``foxglove`` for an output that takes
-    none."""
+    none, a BVH output option (``offsets``, ``displacement``, ``lost_sidecar``) for another."""
     _input_kind(src)
     out = _output_kind(dst)
     if compression != "none" and "compression" not in out.write_options:
         raise ValueError(f"{dst}: --compression applies to .mcap output only")
     if foxglove and "foxglove" not in out.write_options:
         raise ValueError(f"{dst}: --foxglove applies to .mcap output only")
+    for option, given in (("offsets", offsets is not None), ("displacement", displacement),
+                          ("lost_sidecar", lost_sidecar)):
+        if given and option not in out.write_options:
+            raise ValueError(f"{dst}: --{option.replace('_', '-')} applies to .bvh output only")
 
 
 def _batches(reader: Any, kind: str) -> tuple[Iterator[np.ndarray], int | None]:
@@ -77,6 +83,9 @@ def convert(
     skeleton: str | None = None,
     rotation_order: str | None = None,
     foxglove: bool = False,
+    offsets: Any = None,
+    displacement: bool = False,
+    lost_sidecar: bool = False,
 ) -> dict:
     """Convert ``src`` to ``dst`` (their kinds from ``capture.kinds``); returns a summary dict
     (``frames``, ``per_avatar``, ``files``: avatar -> file written, and for MCAP input
@@ -102,6 +111,14 @@ def convert(
     (``capture.mcap_scene``), for the input's skeleton, with the frames' log times: receive
     times where known, else frame numbers at the rate. Needs the ``foxglove`` extra: without it
     ``MissingExtra`` is raised before anything is opened.
+
+    BVH output (``capture.bvh_writer``, docs/BVH_EXPORT.md): one file per avatar (as CSV), the
+    input's skeleton (``skeleton``, when given, must agree with what the input states),
+    ``rotation_order`` the order written (default YXZ; for BVH input the file's own order is
+    read whatever it says), ``offsets`` (``median`` by default, ``first``, ``standard``),
+    ``displacement`` (6 channels on every joint), ``lost_sidecar`` (the Lost flags next to each
+    file); Frame Time from the rate the input states, else ``rate_hz``. The summary's
+    ``bvh_output`` says per avatar what was written (rate, offsets, held NaN values, sidecar).
     """
     from .open import create_capture, open_capture
     from .output_files import StagedOutputs, check_output
@@ -109,18 +126,26 @@ def convert(
     src, dst = str(src), str(dst)
     if Path(src).resolve() == Path(dst).resolve():
         raise ValueError("input and output are the same file")
-    check_paths(src, dst, compression=compression, foxglove=foxglove)
+    check_paths(src, dst, compression=compression, foxglove=foxglove, offsets=offsets,
+                displacement=displacement, lost_sidecar=lost_sidecar)
     if foxglove:
         from .mcap_scene import scene_schemas
 
         scene_schemas("convert --foxglove")  # the extra, before anything is opened
     in_kind = _input_kind(src)
     out_kind = _output_kind(dst).name
-    if in_kind != "bvh" and (skeleton is not None or rotation_order is not None):
-        raise ValueError(f"{src}: a skeleton or rotation order applies to BVH input only")
+    bvh_out = out_kind == "bvh"
+    if in_kind != "bvh" and not bvh_out and (skeleton is not None or rotation_order is not None):
+        raise ValueError(f"{src}: a skeleton or rotation order applies to BVH input or output "
+                         "only")
     options: dict[str, Any] = {"avatar": avatar}
+    bvh: dict[str, Any] | None = None
+    if bvh_out:  # the order is the one written; the input's skeleton must be the one asked
+        bvh = {"rotation_order": rotation_order or "YXZ", "offsets": offsets or "median",
+               "displacement": displacement, "lost_sidecar": lost_sidecar,
+               "skeleton": skeleton}
     if in_kind == "bvh":
-        options.update(skeleton=skeleton, rotation_order=rotation_order)
+        options.update(skeleton=skeleton, rotation_order=None if bvh_out else rotation_order)
         reader = open_capture(src, kind=in_kind, **options)  # refuses a contradiction
         check_output(dst, overwrite=overwrite)  # before reading frames: the error names dst
     else:
@@ -132,12 +157,25 @@ def convert(
         return _convert(reader, in_kind, src, dst, out_kind, overwrite=overwrite,
                         rate_hz=rate_hz, progress=progress, compression=compression,
                         staging=StagedOutputs(overwrite=overwrite),
-                        create_capture=create_capture, foxglove=foxglove)
+                        create_capture=create_capture, foxglove=foxglove, bvh=bvh)
+
+
+def _bvh_settings(reader: Any, src: str, bvh: dict[str, Any], rate_hz: float) -> dict[str, Any]:
+    """The BVH sink's options: the skeleton the input states (one asked that contradicts it is
+    refused), the rate it states, else ``rate_hz``."""
+    stated = reader.metadata.get("skeleton")
+    asked = bvh["skeleton"]
+    if asked is not None and stated is not None and stated != asked:
+        raise ValueError(f"{src} states the {stated} skeleton, not {asked} as asked; leave "
+                         "--skeleton out to use the input's")
+    return {**bvh, "skeleton": asked or stated or "axis-studio",
+            "rate_hz": reader.rate_hz or rate_hz}
 
 
 def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, overwrite: bool,
              rate_hz: float, progress: Any, compression: str, staging: Any,
-             create_capture: Any, foxglove: bool = False) -> dict:
+             create_capture: Any, foxglove: bool = False,
+             bvh: dict[str, Any] | None = None) -> dict:
     batches, estimate = _batches(reader, in_kind)
     if progress is not None:
         progress.total = estimate
@@ -174,6 +212,9 @@ def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, ov
                 else {}
             sink = create_capture(dst, staging=staging, metadata=metadata, rate_hz=rate_hz,
                                   compression=compression, names=names or None, **scene)
+        elif bvh is not None:
+            sink = create_capture(dst, overwrite=overwrite, staging=staging,
+                                  **_bvh_settings(reader, src, bvh, rate_hz))
         else:
             sink = create_capture(dst, overwrite=overwrite, staging=staging,
                                   skeleton=reader.metadata["skeleton"] if in_kind == "bvh"
@@ -202,6 +243,9 @@ def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, ov
         staging.abort()
         raise
     summary["files"] = {str(a): p for a, p in sink.files().items()}
+    if bvh is not None:
+        summary["bvh_output"] = sink.summary()
+        summary["rate_origin"] = reader.rate_origin or "rate_hz"
     if in_kind == "bvh":
         meta = reader.metadata
         summary["skeleton"], summary["rotation_order"] = meta["skeleton"], meta["rotation_order"]

@@ -63,7 +63,7 @@ class CaptureKind:
     """One kind of capture file: its names, how its content starts, what reads and writes it.
 
     ``reader`` / ``writer`` are ``"module:attribute"`` (imported on first use) of a callable
-    ``(path, **options)``; ``writer`` is None for a kind that is read only (BVH).
+    ``(path, **options)``; ``writer`` is None for a kind that is read only.
     ``holds`` is what its reader yields natively: ``"records"`` (FRAME_DTYPE) or ``"poses"``.
     ``read_options`` / ``write_options``: the keywords its reader / writer take, so that an
     option a kind does not take is refused by name before anything opens.
@@ -130,8 +130,12 @@ KINDS: dict[str, CaptureKind] = {
                                "skeleton", "staging", "foxglove"}),
                     summary="mocapstream.capture.mcap:mcap_info"),
         CaptureKind("bvh", (".bvh", ".bvh.gz"), _looks_bvh,
-                    "mocapstream.capture.readers:BvhCaptureReader", None,
+                    "mocapstream.capture.readers:BvhCaptureReader",
+                    "mocapstream.capture.bvh_writer:BvhSink",
                     frozenset({"avatar", "avatar_name", "skeleton", "rotation_order"}),
+                    frozenset({"overwrite", "skeleton", "staging", "main_avatar",
+                               "rotation_order", "displacement", "offsets", "rate_hz",
+                               "lost_sidecar", "decimals", "compresslevel"}),
                     holds="poses", summary="mocapstream.capture.bvh_file:bvh_info"),
         CaptureKind("csv", (".csv", ".csv.gz"), _looks_csv,
                     "mocapstream.capture.readers:CsvCaptureReader",

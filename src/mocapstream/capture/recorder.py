@@ -33,7 +33,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..errors import MocapstreamError
-from .kinds import capture_kind
+from .kinds import CaptureError, capture_kind
 from .sinks import CsvSink, McapSink, avatar_path
 
 log = logging.getLogger("mocapstream.record")
@@ -82,6 +82,9 @@ def open_sink(
     from .open import create_capture
 
     kind = capture_kind(out, writable=True, what="output format")
+    if kind.name == "bvh":  # written whole at its end: a recording must be readable as it runs
+        raise CaptureError(f"{out}: a recording is .mcap, .csv or .csv.gz, not BVH (convert "
+                           "it to BVH afterwards)")
     mcap = "metadata" in kind.write_options  # a kind that keeps the session in the file
 
     def one(path: str | os.PathLike[str], main: int | None = None, part: int = 0) -> Sink:

@@ -5,7 +5,8 @@ every reader takes back. Performer ``k`` is avatar ``k``, drawn from the seeds `
 that adding a performer leaves the others as they were), with frame numbers from 0. Receive
 times are those of a stream received exactly at the rate (``recv_mono_ns = k / rate``, wall
 time from 2026-01-01T00:00:00Z), so that the replay finds the rate in any kind of file.
-A BVH file is not written: no BVH writer exists (BVH captures are read only).
+A BVH file (``capture.bvh_writer``) holds the bone orientations and joint positions only: no
+Lost flags, no sensor fields.
 """
 
 from __future__ import annotations
@@ -49,16 +50,17 @@ def synthetic_frames(seconds: float, rate_hz: float = 60.0, *, performers: int =
 def write_synthetic(path: str | os.PathLike[str], seconds: float, rate_hz: float = 60.0, *,
                     performers: int = 1, lost_bursts: int | None = None, seed: int = 0,
                     overwrite: bool = False) -> dict[int, Path]:
-    """Write a synthetic capture (CSV, .csv.gz or MCAP, by the name); returns avatar -> file
-    (a CSV holds one avatar: the others go to ``<stem>.avatar<k><ext>`` next to it)."""
-    kind = capture_kind(path, writable=True)  # a .bvh path: CaptureError, before any work
+    """Write a synthetic capture (CSV, .csv.gz, MCAP or BVH, by the name); returns avatar ->
+    file (a CSV or BVH holds one avatar: the others go to ``<stem>.avatar<k><ext>``)."""
+    kind = capture_kind(path, writable=True)  # an unknown name: CaptureError, before any work
     if kind.writer is None:
         raise CaptureError(f"{path}: cannot write {kind.name}")
     batches = synthetic_frames(seconds, rate_hz, performers=performers,
                                lost_bursts=lost_bursts, seed=seed)
     options: dict = {"overwrite": overwrite}
-    if kind.name == "mcap":
+    if "rate_hz" in kind.write_options:  # MCAP: log-time spacing; BVH: Frame Time
         options["rate_hz"] = rate_hz
+    if kind.name == "mcap":
         # the session's creation time is the capture's own clock: the same seed, the same bytes
         options["metadata"] = {"created_wall_ns": SYNTH_EPOCH_NS,
                                "synth": f"seed={seed} rate_hz={rate_hz:g} seconds={seconds:g} "

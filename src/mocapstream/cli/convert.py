@@ -1,5 +1,6 @@
 """``mocapstream convert IN OUT``: MCAP capture <-> dataset CSV (and MCAP -> MCAP, CSV -> CSV);
-a BVH motion file to either, by the forward kinematics of a live BVH stream.
+a BVH motion file to either, by the forward kinematics of a live BVH stream; any of them to a BVH
+motion file for animation tools (``capture.bvh_writer``).
 
 The conversion is the library's ``mocapstream.convert`` (``capture/convert.py``): this parses the
 arguments, calls it with a progress bar, and reports (warnings, damage, the summary).
@@ -16,7 +17,8 @@ import sys
 from ..capture.convert import convert
 from ..live.progress import Progress
 
-HELP = "Convert a capture between MCAP and CSV (.csv, .csv.gz), or a BVH file to either."
+HELP = ("Convert a capture between MCAP and CSV (.csv, .csv.gz), a BVH file to either, or any "
+        "of them to BVH.")
 
 LIVE = False  # finite work: Ctrl-C leaves no output and is status 130
 
@@ -25,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "input", help="capture to read: .mcap, .csv, .csv.gz, or a BVH motion file (.bvh, .bvh.gz)"
     )
-    parser.add_argument("output", help="file to write: .mcap, .csv or .csv.gz")
+    parser.add_argument("output", help="file to write: .mcap, .csv, .csv.gz, or BVH (.bvh, "
+                        ".bvh.gz; one file per avatar, as CSV)")
     parser.add_argument("--overwrite", action="store_true", help="replace existing output")
     parser.add_argument(
         "--progress",
@@ -41,18 +44,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=positive_float,
         default=60.0,
         metavar="HZ",
-        help="MCAP log-time spacing for frames without receive times (default 60)",
+        help="MCAP log-time spacing for frames without receive times, and a BVH output's "
+        "Frame Time when the input states no rate (default 60)",
     )
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
     parser.add_argument(
         "--skeleton", choices=("axis-studio", "legacy"), default=None,
         help="BVH input: the file's skeleton (default: its joint names say; a contradiction "
-        "is refused)",
+        "is refused); BVH output: the joint tree, which must be the input's (default: the "
+        "input's)",
     )
     parser.add_argument(
         "--rotation-order", default=None, metavar="ORDER", type=rotation_order,
-        help="BVH input: the file's rotation order (default: its CHANNELS say; a "
-        "contradiction is refused)",
+        help="BVH output: the Euler order written (default YXZ, as Axis Studio writes); "
+        "BVH input to CSV/MCAP: the file's order (default: its CHANNELS say; a contradiction "
+        "is refused)",
+    )
+    parser.add_argument(
+        "--offsets", choices=("median", "first", "standard"), default=None,
+        help="BVH output: the OFFSETs: per-joint median over the frames (default), the first "
+        "frame that has the joint, or the standard body's",
+    )
+    parser.add_argument(
+        "--displacement", action="store_true",
+        help="BVH output: 6 channels on every joint (its per-frame offset too); default: Hips "
+        "6, the others 3 (rotations only)",
+    )
+    parser.add_argument(
+        "--lost-sidecar", action="store_true",
+        help="BVH output: BVH has no place for Lost flags; write them to <stem>.lost.csv next "
+        "to each file (Frame-No, then 0/1 per segment, empty when unknown)",
     )
     parser.add_argument(
         "--skip-damaged",
@@ -101,7 +122,8 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         check_paths(args.input, args.output, compression=args.compression,
-                    foxglove=args.foxglove)
+                    foxglove=args.foxglove, offsets=args.offsets,
+                    displacement=args.displacement, lost_sidecar=args.lost_sidecar)
     except ValueError as exc:  # an unknown kind of file, --compression or --foxglove for CSV
         raise UsageError(str(exc)) from None
     enabled = args.progress or sys.stderr.isatty()
@@ -122,6 +144,9 @@ def _run(args: argparse.Namespace) -> int:
                 skeleton=args.skeleton,
                 rotation_order=args.rotation_order,
                 foxglove=args.foxglove,
+                offsets=args.offsets,
+                displacement=args.displacement,
+                lost_sidecar=args.lost_sidecar,
             )
     except KeyboardInterrupt:
         if bar.done:
@@ -147,6 +172,8 @@ def _run(args: argparse.Namespace) -> int:
     bar.close()
     for w in seen:
         print(f"mocapstream convert: warning: {w.message}", file=sys.stderr)
+    for note in _bvh_notes(summary):
+        print(f"mocapstream convert: note: {note}", file=sys.stderr)
     damage = summary.pop("damage_text", "")
     if damage:
         print(f"mocapstream convert: {damage}", file=sys.stderr)
@@ -160,6 +187,25 @@ def _run(args: argparse.Namespace) -> int:
         files = ", ".join(sorted(set(summary["files"].values()))) or args.output
         print(f"converted {summary['frames']} frames: {args.input} -> {files}", file=sys.stderr)
     return 0
+
+
+def _bvh_notes(summary: dict) -> list[str]:
+    """What a BVH output could not take from the capture, said (nothing succeeds silently)."""
+    notes = []
+    per_avatar = summary.get("bvh_output", {})
+    if per_avatar and summary.get("rate_origin") == "rate_hz":
+        rate = next(iter(per_avatar.values()))["rate_hz"]
+        notes.append(f"the input states no rate: Frame Time is 1/{rate:g} s (give --rate)")
+    for a, s in per_avatar.items():
+        std = s["offsets_from_standard"]
+        if std:
+            notes.append(f"avatar {a}: {len(std)} joints have no position in the capture "
+                         f"({', '.join(std[:3])}{' ...' if len(std) > 3 else ''}): their "
+                         "OFFSETs are the standard body's")
+        if s["held_rotations"] or s["held_positions"]:
+            notes.append(f"avatar {a}: {s['held_rotations']} NaN joint rotations and "
+                         f"{s['held_positions']} NaN positions held at their last value")
+    return notes
 
 
 __all__ = ["HELP", "LIVE", "add_arguments", "convert", "run"]

@@ -216,6 +216,10 @@ async def _main(args: argparse.Namespace) -> int:
         kind = capture_kind(args.out, writable=True, what="output format")
     except CaptureError as exc:
         raise UsageError(f"--out {exc}") from None
+    if kind.name == "bvh":  # written whole at its end: nothing readable while recording
+        raise UsageError(f"--out {args.out}: record writes .mcap, .csv or .csv.gz, not BVH "
+                         "(a BVH file is complete only at its end)",
+                         "record to .mcap, then: mocapstream convert take.mcap take.bvh")
     # before the source opens: an output we cannot write is said first, naming it (an existing
     # file is a usage error, FileExistsError; a directory that is not there a failure)
     if split:

@@ -24,8 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from .contract import non_negative_int, positive_float, positive_int
 
     parser.add_argument("--out", required=True, metavar="PATH",
-                        help="file to write: .mcap, .csv or .csv.gz (another performer of a CSV "
-                        "goes to <stem>.avatar<k><ext>)")
+                        help="file to write: .mcap, .csv, .csv.gz, or BVH (.bvh, .bvh.gz: no "
+                        "Lost flags, no sensor fields); another performer of a CSV or BVH "
+                        "goes to <stem>.avatar<k><ext>")
     parser.add_argument("--seconds", type=positive_float, default=10.0, metavar="S",
                         help=f"length of the capture (default 10, at most {MAX_SECONDS:g})")
     parser.add_argument("--rate", type=positive_float, default=60.0, metavar="HZ",
@@ -52,9 +53,9 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     with contextlib.suppress(CaptureError):  # by its name (the file need not exist)
-        if capture_kind(out).writer is None:
-            raise UsageError(f"{out}: cannot write BVH (no BVH writer exists); "
-                             "give a .mcap, .csv or .csv.gz file")
+        kind = capture_kind(out)
+        if kind.writer is None:
+            raise UsageError(f"{out}: cannot write {kind.name.upper()} files")
     try:
         capture_kind(out, writable=True)
     except CaptureError as exc:
