@@ -1,9 +1,11 @@
 """Benchmark the BVH codecs: frames/s for decode and encode, against plain struct / str baselines
 measured in the same run (compare the ratios; absolute figures vary a lot on shared machines).
 
-    python tools/bench_bvh.py [--seconds 0.3] [--repeat 5]
+    python tools/bench_bvh.py [--seconds 0.3] [--repeat 5] [--write-frames 2048]
 
-Goal (issue 3): BVH binary decode at least 200,000 frames/s on one core.
+Goal (issue 3): BVH binary decode at least 200,000 frames/s on one core. The BVH motion file
+writer (``write_bvh``, issue 17) is measured against our CSV writer on the same records, both
+writing a plain file to a temporary directory.
 """
 
 from __future__ import annotations
@@ -62,10 +64,36 @@ def struct_encoder(with_disp: bool, values: tuple) -> Callable[[], bytes]:
     return encode
 
 
+def file_writers(n: int, seconds: float, repeat: int) -> list[tuple[str, float, float]]:
+    """``write_bvh`` to a plain .bvh (without and with displacement, median offsets), against
+    ``write_csv`` of the same records to a plain .csv."""
+    import tempfile
+    from pathlib import Path
+
+    from mocapstream.capture.bvh_writer import write_bvh
+    from mocapstream.capture.csv import write_csv
+    from mocapstream.capture.synthetic import synthetic_frames
+
+    frames = synthetic_frames(n / 60.0, 60.0)[0]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        base = rate(lambda: write_csv(out / "b.csv", frames, overwrite=True), n, seconds, repeat)
+        for disp in (False, True):
+            ours = rate(lambda d=disp: write_bvh(out / "a.bvh", frames, displacement=d,
+                                                 overwrite=True, rate_hz=60.0),
+                        n, seconds, repeat)
+            rows.append((f"write_bvh file (disp {'on' if disp else 'off'}), {n} frames", ours,
+                         base))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=0.3, help="per measurement run")
     parser.add_argument("--repeat", type=int, default=5, help="runs per figure (best is kept)")
+    parser.add_argument("--write-frames", type=int, default=2048,
+                        help="records per file for the BVH file writer (default 2048)")
     args = parser.parse_args(argv)
     s, r = args.seconds, args.repeat
 
@@ -116,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
                  rate(lambda: bvh_string.encode(pose, decimals=6), 1, s, r),
                  rate(lambda v=values: " ".join(f"{x:.6f}" for x in v).encode(), 1, s, r)))
 
+    rows += file_writers(args.write_frames, s, r)
+
     width = max(len(n) for n, _, _ in rows)
     print(f"{'codec':<{width}}  {'frames/s':>10}  {'baseline/s':>10}  ratio")
     for name, ours, base in rows:
@@ -124,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"goal: BVH binary decode >= 200,000 frames/s: {'met' if goal >= 2e5 else 'NOT met'} "
           f"({goal:,.0f})")
     print("baselines: struct.unpack of header + floats (decode), struct.pack (encode), "
-          "str.split + float (string decode), repr/format join (string encode)")
+          "str.split + float (string decode), repr/format join (string encode), our CSV "
+          "writer on the same records (BVH file write)")
     return 0
 
 

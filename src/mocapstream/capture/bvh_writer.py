@@ -69,6 +69,8 @@ MAX_VALUE = 1e9
 #: Receive times kept per avatar to find the rate when none is given.
 _RATE_SAMPLE = 1024
 _SPOOL_BUFFER = 1 << 20
+#: Records converted at a time (keeps the temporaries in cache).
+_BLOCK = 256
 
 
 # --- fixed-decimal text, vectorised ----------------------------------------------------------
@@ -264,32 +266,55 @@ class BvhWriter:
         if self._closed:
             raise ValueError("write to a closed BvhWriter")
         batch = as_frames(frames)
+        for i in range(0, len(batch), _BLOCK):  # blocks: the temporaries stay in cache
+            self._write_block(batch[i : i + _BLOCK])
+
+    def _write_block(self, batch: np.ndarray) -> None:
         n = len(batch)
         if n == 0:
             return
+        parents = self._parents
         with np.errstate(invalid="ignore", divide="ignore"):
             g = quat.normalize(batch["bone_quat"].astype(np.float64))
             p = batch["joint_posi"].astype(np.float64) * 100.0  # cm
-            local, g_parent_conj = local_rotations(g, self._parents)
+            local, gpc = local_rotations(g, parents)
             euler = quat.to_euler(local, self.order)
-            off = np.empty_like(p)
-            off[:, 0] = p[:, 0]
-            off[:, 1:] = offsets_in_parents(g_parent_conj, p, self._parents)
+            # the offsets of every frame only where they are written or still looked for; the
+            # median's sample needs its own frames only
+            every = self.displacement or (self.offsets_mode == "first"
+                                          and np.isnan(self._first[:, 0]).any())
+            off = None
+            if every:
+                off = np.empty_like(p)
+                off[:, 0] = p[:, 0]
+                off[:, 1:] = offsets_in_parents(gpc, p, parents)
+            if self.offsets_mode == "median":
+                pick = slice((-self._seen) % self._stride, None, self._stride)
+                if off is not None:
+                    picked = off[pick]
+                else:
+                    picked = np.empty_like(p[pick])
+                    picked[:, 0] = p[pick, 0]
+                    picked[:, 1:] = offsets_in_parents(gpc[pick], p[pick], parents)
+                self._add_to_sample(picked, n)
         ok_rot = np.isfinite(euler).all(axis=2)
-        ok_off = np.isfinite(off).all(axis=2)
-        self._collect_offsets(off, ok_off)
+        if self.offsets_mode == "first" and off is not None:
+            self._first_offsets(off, np.isfinite(off).all(axis=2))
         self._collect_rate(batch)
         self.held_rotations += int(ok_rot.size - np.count_nonzero(ok_rot))
         euler = _ffill(euler, ok_rot, self._last_euler)
         self._last_euler = euler[-1].copy()
         if self.displacement:
+            assert off is not None
+            ok_off = np.isfinite(off).all(axis=2)
             self.held_positions += int(ok_off.size - np.count_nonzero(ok_off))
             trans = _ffill(off, ok_off, self._last_trans)
             self._last_trans = trans[-1].copy()
             values = np.concatenate((trans, euler), axis=2).reshape(n, -1)
         else:
-            self.held_positions += int(n - np.count_nonzero(ok_off[:, 0]))
-            hips = _ffill(off[:, :1], ok_off[:, :1], self._last_trans[:1])
+            ok_hips = np.isfinite(p[:, :1]).all(axis=2)
+            self.held_positions += int(n - np.count_nonzero(ok_hips))
+            hips = _ffill(p[:, :1], ok_hips, self._last_trans[:1])
             self._last_trans[0] = hips[-1, 0]
             values = np.concatenate((hips[:, 0], euler.reshape(n, -1)), axis=1)
         self._spool.write(format_fixed(values, self.decimals))
@@ -297,25 +322,23 @@ class BvhWriter:
             self._write_lost(batch)
         self.frames_written += n
 
-    def _collect_offsets(self, off: np.ndarray, ok: np.ndarray) -> None:
-        if self.offsets_mode == "first":
-            missing = np.isnan(self._first[:, 0])
-            if missing.any():
-                for j in np.flatnonzero(missing & ok.any(axis=0)):
-                    self._first[j] = off[int(np.argmax(ok[:, j])), j]
-        elif self.offsets_mode == "median":
-            # every ``stride``-th frame; a full sample drops every other one and doubles it
-            start = (-self._seen) % self._stride
-            picked = off[start :: self._stride].astype(np.float32)
-            self._seen += len(off)
-            if len(picked):
-                self._sample.append(picked)
-                self._sampled += len(picked)
-            while self._sampled > MEDIAN_SAMPLE:
-                # the sample holds frames 0, s, 2s, ...: every other one is 0, 2s, 4s, ...
-                whole = np.concatenate(self._sample)[::2]
-                self._sample, self._sampled = [whole], len(whole)
-                self._stride *= 2
+    def _first_offsets(self, off: np.ndarray, ok: np.ndarray) -> None:
+        missing = np.isnan(self._first[:, 0])
+        for j in np.flatnonzero(missing & ok.any(axis=0)):
+            self._first[j] = off[int(np.argmax(ok[:, j])), j]
+
+    def _add_to_sample(self, picked: np.ndarray, n: int) -> None:
+        """The median's sample: every ``stride``-th frame; a full sample drops every other one
+        and doubles the stride."""
+        self._seen += n
+        if len(picked):
+            self._sample.append(picked.astype(np.float32))
+            self._sampled += len(picked)
+        while self._sampled > MEDIAN_SAMPLE:
+            # the sample holds frames 0, s, 2s, ...: every other one is 0, 2s, 4s, ...
+            whole = np.concatenate(self._sample)[::2]
+            self._sample, self._sampled = [whole], len(whole)
+            self._stride *= 2
 
     def _collect_rate(self, batch: np.ndarray) -> None:
         if self.rate_hz is None and self._rate_kept < _RATE_SAMPLE:
