@@ -62,20 +62,23 @@ def open_capture(path: str | os.PathLike[str], *, kind: str | None = None,
 
 def create_capture(path: str | os.PathLike[str], *, kind: str | None = None,
                    **options: Any) -> Any:
-    """A sink writing the capture at ``path``: CSV (``.csv``; ``.csv.gz`` compressed) or MCAP,
-    by its name (``kind`` forces one).
+    """A sink writing the capture at ``path``: CSV (``.csv``; ``.csv.gz`` compressed), MCAP or
+    BVH (``.bvh``, ``.bvh.gz``: ``capture.bvh_writer.BvhSink``), by its name (``kind`` forces
+    one).
 
     The sink has ``write(batch)`` (FRAME_DTYPE, any avatars), ``flush()``,
     ``close(summary=None)``, ``files()`` (avatar -> file), ``outputs()``; it is a context
-    manager. A CSV holds one avatar: the others go to ``<stem>.avatar<k><ext>`` next to it.
+    manager. A CSV or BVH file holds one avatar: the others go to ``<stem>.avatar<k><ext>``
+    next to it; a BVH file appears only when complete (at ``close``).
 
     Options (None means the default): ``overwrite`` (an existing file is refused without it),
     ``skeleton`` (CSV: the header's names; MCAP: stated in the session), ``staging``
     (``StagedOutputs``: files appear only on its ``commit``); MCAP: ``compression`` (``none``,
     ``zstd``, ``lz4``), ``rate_hz`` (log-time spacing of frames without receive times),
     ``metadata`` (session), ``names`` (avatar names, or a callable giving them); CSV:
-    ``compresslevel``, ``main_avatar``. An unknown kind, a BVH path or an option the kind does
-    not take raises ``CaptureError``.
+    ``compresslevel``, ``main_avatar``; BVH: ``rotation_order``, ``offsets``, ``displacement``,
+    ``rate_hz``, ``lost_sidecar``, ``decimals`` (docs/BVH_EXPORT.md). An unknown kind or an
+    option the kind does not take raises ``CaptureError``.
     """
     k = _kind(path, kind, write=True)
     return k.create(path, **k.check_options(path, options, write=True))
