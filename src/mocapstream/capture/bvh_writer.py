@@ -106,22 +106,29 @@ def format_fixed(values: np.ndarray, decimals: int = 6) -> bytes:
     width = 1 + w + (1 + decimals if decimals else 0) + 1
     out = np.empty((n, c, width), dtype=np.uint8)
     out[..., 0] = 45  # "-"
-    rest = ip
-    for j in range(w, 0, -1):
-        out[..., j] = 48 + rest % 10
-        rest = rest // 10
+    _digits(out, ip, 1, w)
     if decimals:
         out[..., w + 1] = 46  # "."
-        rest = fp
-        for j in range(w + 1 + decimals, w + 1, -1):
-            out[..., j] = 48 + rest % 10
-            rest = rest // 10
+        _digits(out, fp, w + 2, decimals)
     out[..., -1] = 32
     out[:, -1, -1] = 10
     keep = np.ones((n, c, width), dtype=bool)
     keep[..., 0] = neg
     keep[..., 1 : w + 1] = np.arange(w) >= (w - nd)[..., None]
     return out[keep].tobytes()
+
+
+def _digits(out: np.ndarray, value: np.ndarray, first: int, count: int) -> None:
+    """``count`` decimal digits of ``value`` (zero-padded; below 2**31, which ``MAX_VALUE`` and
+    at most 9 decimals ensure) into ``out[..., first:first+count]``; int32: faster divisions."""
+    rest = value.astype(np.int32)
+    q = np.empty_like(rest)
+    r = np.empty_like(rest)
+    for j in range(first + count - 1, first - 1, -1):
+        np.divmod(rest, 10, out=(q, r))
+        r += 48
+        out[..., j] = r
+        rest, q = q, rest
 
 
 def _fmt(v: float, decimals: int) -> str:
