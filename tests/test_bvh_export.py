@@ -519,3 +519,22 @@ def test_a_skeleton_the_input_contradicts_is_refused(tmp_path, capsys):
     assert main(["convert", str(FIXTURE), str(tmp_path / "x.bvh"), "--skeleton", "legacy"]) == 2
     assert "states the axis-studio skeleton, not legacy" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_create_capture_gives_the_bvh_sink_and_a_recording_refuses_it(tmp_path):
+    from mocapstream import CaptureError, create_capture
+    from mocapstream.capture.recorder import open_sink
+
+    frames = consistent_frames(8)
+    out = tmp_path / "s.bvh"
+    with create_capture(out, rotation_order="ZXY", rate_hz=30, offsets="standard") as sink:
+        sink.write(frames[:4])
+        sink.write(frames[4:])
+        assert not out.exists()  # a BVH file appears only when complete
+    bvh = parse_bvh(out)
+    assert bvh["frames"] == 8 and bvh["frame_time"] == 1 / 30
+    assert bvh["joints"][3]["channels"] == ["Zrotation", "Xrotation", "Yrotation"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.bvh"]
+    with pytest.raises(CaptureError, match="not BVH"):
+        open_sink(tmp_path / "r.bvh")
+    assert not (tmp_path / "r.bvh").exists()
