@@ -29,6 +29,7 @@ COMMANDS: dict[str, str] = {
     "replay": "replay",
     "publish": "publish",
     "subscribe": "subscribe",
+    "keys": "keys",
     "record": "record",
     "convert": "convert",
     "synth": "synth",

@@ -91,5 +91,37 @@ def report_output(command: str, view: Any, *, what: str = "stdout") -> None:
         write_bounded(sys.stderr, notes, timeout=NOTES_TIMEOUT_S)
 
 
-__all__ = ["AddressError", "host_port_type", "json_format", "live_view", "parse_host_port",
+def add_curve_client_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--curve-secret FILE --curve-server-key FILE``: subscribe as a CURVE client."""
+    parser.add_argument(
+        "--curve-secret", metavar="FILE",
+        help="ZeroMQ: this machine's secret key file (NAME.key_secret, from 'mocapstream keys "
+        "generate'; mode 0600) to subscribe to a CURVE publisher; with --curve-server-key",
+    )
+    parser.add_argument(
+        "--curve-server-key", metavar="FILE",
+        help="ZeroMQ: the publisher's public key file (its NAME.key); with --curve-secret",
+    )
+
+
+def curve_client_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """``subscribe()`` keywords from those options (none without them); both or neither."""
+    secret = getattr(args, "curve_secret", None)
+    server = getattr(args, "curve_server_key", None)
+    if secret is None and server is None:
+        return {}
+    if secret is None or server is None:
+        from .contract import UsageError
+
+        raise UsageError("--curve-secret and --curve-server-key go together",
+                         "give this machine's secret key file and the publisher's public key")
+    if not getattr(args, "zmq", True):
+        from .contract import UsageError
+
+        raise UsageError("--curve-secret and --curve-server-key apply to a --zmq source")
+    return {"curve_secret": secret, "curve_server_key": server}
+
+
+__all__ = ["AddressError", "add_curve_client_arguments", "curve_client_kwargs", "host_port_type",
+           "json_format", "live_view", "parse_host_port",
            "report_output"]

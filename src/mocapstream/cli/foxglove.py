@@ -235,6 +235,9 @@ async def _main(args: argparse.Namespace) -> int:
     skeleton = skeleton_for(args.format, args.skeleton).name
     label = source_label(args)
     zmq = getattr(args, "zmq", None)
+    from ._common import curve_client_kwargs
+
+    curve = curve_client_kwargs(args)  # a half-given pair is a usage error before anything
     kind = "frame"
     if not zmq:
         from mocapstream.codecs import FORMATS
@@ -287,7 +290,7 @@ async def _main(args: argparse.Namespace) -> int:
         if zmq:
             from mocapstream.zmq import subscribe
 
-            sub = subscribe(zmq)
+            sub = subscribe(zmq, **curve)
         else:
             from mocapstream import Receiver
 

@@ -95,6 +95,9 @@ async def _main(args: argparse.Namespace) -> int:
     from .contract import Failure, UsageError
 
     zmq_source = getattr(args, "zmq", None)
+    from ._common import curve_client_kwargs
+
+    curve = curve_client_kwargs(args)  # a half-given pair is a usage error before anything
     if not zmq_source:
         resolve_skeleton(args)
     skeleton = get_skeleton(args.skeleton or "axis-studio")
@@ -168,7 +171,7 @@ async def _main(args: argparse.Namespace) -> int:
         if zmq_source:
             from mocapstream.zmq import subscribe
 
-            async with subscribe(zmq_source) as sub:
+            async with subscribe(zmq_source, **curve) as sub:
                 body = await run_with(sub, sub.stats)
         else:
             from mocapstream import Receiver

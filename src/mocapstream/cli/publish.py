@@ -34,7 +34,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--bind-any",
         action="store_true",
-        help="allow binding a non-loopback address (no authentication: trusted networks only)",
+        help="allow binding a non-loopback address without CURVE (no authentication: trusted "
+        "networks only); not needed with --curve-secret",
+    )
+    parser.add_argument(
+        "--curve-secret", metavar="FILE",
+        help="this publisher's secret key file (NAME.key_secret from 'mocapstream keys "
+        "generate', mode 0600): CURVE encryption and authentication; with --curve-allow. Any "
+        "address may then be bound without --bind-any",
+    )
+    parser.add_argument(
+        "--curve-allow", metavar="DIR",
+        help="directory of the public key files (*.key) of the subscribers let in; reread when "
+        "it changes (no restart); the others are refused, counted and logged once per key",
+    )
+    parser.add_argument(
+        "--allow", metavar="HOST[,HOST...]", action="append",
+        help="accept connections only from these IP addresses (ZAP; repeatable), with or "
+        "without CURVE; others are refused and counted. Alone it still needs --bind-any",
     )
     parser.add_argument(
         "--hwm",
@@ -64,17 +81,32 @@ async def _main(args: argparse.Namespace) -> int:
     from ._common import live_view, report_output
     from .contract import Failure, UsageError
 
-    if not args.bind_any and not _is_loopback_url(args.bind):
+    if (args.curve_secret is None) != (args.curve_allow is None):
+        raise UsageError("--curve-secret and --curve-allow go together",
+                         "give the publisher's secret key file and the directory of the "
+                         "subscribers' public keys")
+    allow = None
+    if args.allow:
+        from mocapstream.zmq.security import parse_addresses
+
+        try:
+            allow = parse_addresses(",".join(args.allow).split(","))
+        except ValueError as exc:
+            raise UsageError(f"--{exc}") from None
+    if not args.bind_any and args.curve_secret is None and not _is_loopback_url(args.bind):
         raise UsageError(
             f"--bind {args.bind} is not a loopback address",
-            "add --bind-any to publish to other machines (no authentication: trusted networks "
-            "only)",
+            "secure it with --curve-secret and --curve-allow, or add --bind-any to publish to "
+            "other machines without authentication (trusted networks only)",
         )
     try:
         pub = Publisher(
             args.bind,
             hwm=args.hwm or DEFAULT_HWM,
             allow_remote=args.bind_any,
+            curve_secret=args.curve_secret,
+            curve_allow=args.curve_allow,
+            allow=allow,
         )
     except OSError as exc:  # the address is in use, not this machine's, ...
         from .contract import describe
@@ -134,8 +166,14 @@ async def _main(args: argparse.Namespace) -> int:
                 else live_view(sys.stdout if args.json else sys.stderr, json_lines=args.json,
                                command="publish")
             )
+            guard = ""
+            if pub.security is not None:
+                s = pub.security.stats()
+                guard = (f", CURVE: {s['allowed_keys']} keys allowed" if pub.security.curve
+                         else "") + (f", addresses {','.join(allow)}" if allow else "")
             print(
-                f"mocapstream publish: {source_label(args)} -> {pub.endpoint} (SNDHWM {pub.hwm})",
+                f"mocapstream publish: {source_label(args)} -> {pub.endpoint} (SNDHWM "
+                f"{pub.hwm}{guard})",
                 file=sys.stderr,
                 flush=True,
             )

@@ -59,6 +59,9 @@ def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool, lsl: boo
 
         src.add_argument("--zmq", metavar="URL", type=zmq_url(bind=False),
                          help="subscribe to a mocapstream publisher (tcp://HOST:PORT)")
+        from ._common import add_curve_client_arguments
+
+        add_curve_client_arguments(parser)
     if lsl:
         add_lsl_argument(src)
     parser.add_argument(
@@ -205,6 +208,9 @@ async def _main(args: argparse.Namespace) -> int:
     from mocapstream.capture.split import default_name, existing_parts, part_path
 
     resolve_skeleton(args)
+    from ._common import curve_client_kwargs
+
+    curve = curve_client_kwargs(args)  # a half-given pair is a usage error before anything
     split = args.split_duration is not None or args.split_size is not None
     if args.out is None:
         args.out = str(default_name(".", ".mcap", split=split))
@@ -294,7 +300,7 @@ async def _main(args: argparse.Namespace) -> int:
     if getattr(args, "zmq", None):
         from mocapstream.zmq import subscribe
 
-        async with subscribe(args.zmq) as sub:
+        async with subscribe(args.zmq, **curve) as sub:
             summary = await go(sub, sub.stats)
     elif getattr(args, "lsl", None):  # an LSL stream instead of a receiver (docs/LSL.md)
         from mocapstream.lsl.inlet import Inlet

@@ -44,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="largest message part libzmq reads (default 2 MiB); a larger one costs the "
         "connection, which is made again and counted as a reconnect",
     )
+    from ._common import add_curve_client_arguments
+
+    add_curve_client_arguments(parser)
 
 
 def as_receiver_stats(stats: dict, rates: dict[str, float]) -> dict:
@@ -70,6 +73,7 @@ def as_receiver_stats(stats: dict, rates: dict[str, float]) -> dict:
             "malformed": stats.get("malformed_by_kind", {}),
             "malformed_total": stats.get("malformed", 0),
             "dropped": stats.get("dropped", 0),
+            "refused_by_publisher": stats.get("refused", 0),
         },
         "streams": streams,
     }
@@ -80,8 +84,10 @@ async def _main(args: argparse.Namespace) -> int:
 
     from mocapstream.zmq import EnvelopeVersionError, subscribe
 
-    from ._common import live_view, report_output
+    from ._common import curve_client_kwargs, live_view, report_output
     from .record import install_stop_signals
+
+    curve = curve_client_kwargs(args)
 
     stop = asyncio.Event()
     install_stop_signals(stop)
@@ -112,7 +118,7 @@ async def _main(args: argparse.Namespace) -> int:
         notices.check({"received": stats.get("received", 0)})
         view.title = f"subscribe: zeromq dropped {stats.get('dropped', 0)}" + (
             f", reconnects {stats['reconnects']}" if stats.get("reconnects") else ""
-        )
+        ) + (f", refused by the publisher {stats['refused']}" if stats.get("refused") else "")
         return as_receiver_stats(stats, rates)
 
     try:
@@ -121,6 +127,7 @@ async def _main(args: argparse.Namespace) -> int:
             avatars=args.avatar,
             hwm=args.hwm,
             max_message_bytes=args.max_message_bytes,
+            **curve,
         )
     except ValueError as exc:  # --hwm / --max-message-bytes out of range
         from .contract import UsageError, cli_words

@@ -10,6 +10,11 @@ counted in messages: were every message a full batch (256 frames, 1.24 MiB) it c
 see ``subscriber``.) Beyond it ZeroMQ drops, and subscribers count the loss from the per-topic
 sequence numbers and frame numbers (see ``gaps.py``).
 
+Security (``security.py``): ``curve_secret=`` + ``curve_allow=`` make the socket a CURVE server
+that only clients whose public keys are in that directory get through; ``allow=`` admits only
+those IP addresses. Either starts ZeroMQ's ZAP handler in a thread of a context of the
+publisher's own; without them nothing is added to the publisher.
+
 The socket is an XPUB so that ``wait_for_subscriber()`` can learn when a subscription arrived:
 messages sent before that are lost by design of PUB/SUB (the "slow joiner").
 """
@@ -19,7 +24,8 @@ from __future__ import annotations
 import ipaddress
 import os
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
+from typing import TYPE_CHECKING
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -27,6 +33,9 @@ import zmq
 
 from ..record import FRAME_DTYPE
 from .envelope import MAX_FRAMES_PER_MESSAGE, pack, topic
+
+if TYPE_CHECKING:
+    from .security import ServerSecurity
 
 DEFAULT_URL = "tcp://127.0.0.1:7020"
 DEFAULT_HWM = 20_000
@@ -49,7 +58,10 @@ def _is_loopback_url(url: str) -> bool:
 class Publisher:
     """``Publisher(url)`` binds; ``publish(frames, name=...)`` sends every frame given.
 
-    Binds only to loopback unless ``allow_remote=True`` (a PUB socket has no authentication).
+    Binds only to loopback unless ``allow_remote=True`` (a plain PUB socket has no
+    authentication) or CURVE is on (``curve_secret`` + ``curve_allow``): then any address.
+    ``allow`` (IP addresses) refuses connections from others, with or without CURVE; refusals
+    are counted in ``stats()`` (``refused``...) and logged once per key or address.
     """
 
     def __init__(
@@ -60,17 +72,31 @@ class Publisher:
         allow_remote: bool = False,
         max_frames_per_message: int = MAX_FRAMES_PER_MESSAGE,
         context: zmq.Context | None = None,
+        curve_secret: str | os.PathLike[str] | None = None,
+        curve_allow: str | os.PathLike[str] | None = None,
+        allow: Iterable[str] | None = None,
     ) -> None:
-        if not allow_remote and not _is_loopback_url(url):
+        self.security: ServerSecurity | None = None
+        if curve_secret is not None or curve_allow is not None or allow is not None:
+            from .security import ServerSecurity
+
+            # key files read and checked here, before any socket (KeyFileError, ValueError)
+            self.security = ServerSecurity(
+                curve_secret=curve_secret, curve_allow=curve_allow, allow=allow
+            )
+        curve = self.security is not None and self.security.curve
+        if not allow_remote and not curve and not _is_loopback_url(url):
             raise ValueError(
                 f"{url} is not a loopback address: pass allow_remote=True (CLI: --bind-any) "
-                "to publish to other machines"
+                "to publish to other machines, or secure it with curve_secret + curve_allow"
             )
         if not 1 <= max_frames_per_message <= MAX_FRAMES_PER_MESSAGE:
             raise ValueError(f"max_frames_per_message must be 1..{MAX_FRAMES_PER_MESSAGE}")
         self.max_frames_per_message = max_frames_per_message
         self.hwm = hwm
-        self._ctx = context or zmq.Context.instance()
+        # a ZAP handler is one per context: a secured publisher gets a context of its own
+        self._own_ctx = self.security is not None and context is None
+        self._ctx = context or (zmq.Context() if self._own_ctx else zmq.Context.instance())
         self._sock = self._ctx.socket(zmq.XPUB)
         self._sock.setsockopt(zmq.SNDHWM, hwm)
         self._sock.setsockopt(zmq.XPUB_VERBOSE, 1)  # see every subscribe, even repeated ones
@@ -78,9 +104,13 @@ class Publisher:
         if "[" in url:
             self._sock.setsockopt(zmq.IPV6, 1)
         try:
+            if self.security is not None:
+                self.security.attach(self._ctx, self._sock)  # before bind: no client slips by
             self._sock.bind(url)
-        except zmq.ZMQError as exc:
-            self._sock.close(0)
+        except (zmq.ZMQError, ValueError) as exc:
+            self._close_now()
+            if isinstance(exc, ValueError):
+                raise
             raise OSError(exc.errno, f"cannot bind ZeroMQ publisher to {url}: {exc}") from None
         self.endpoint: str = self._sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.pub_id = int.from_bytes(os.urandom(4), "little")
@@ -144,18 +174,49 @@ class Publisher:
                 self.subscriptions += 1
                 return True
 
+    def wait_for_refusals(self, count: int = 1, timeout: float = 5.0,
+                          reason: str | None = None) -> bool:
+        """Block until ``count`` connections were refused (of ``reason``, e.g.
+        ``"unlisted-key"``, ``"no-key"``, ``"address"``), True, or ``timeout`` s pass."""
+        if self.security is None:
+            raise ValueError("this publisher refuses nobody: it has no curve_secret or allow")
+
+        def enough(s: dict) -> bool:
+            n = s["refused"] if reason is None else s["refused_by_reason"].get(reason, 0)
+            return n >= count
+
+        return self.security.wait(enough, timeout)
+
     def stats(self) -> dict:
-        return {
+        out = {
             "endpoint": self.endpoint,
             "frames_sent": self.frames_sent,
             "messages_sent": self.messages_sent,
             "sndhwm": self.hwm,
         }
+        if self.security is not None:
+            out.update(self.security.stats())
+        return out
+
+    def _close_now(self) -> None:
+        self._closed = True
+        self._shut(0)
+
+    def _shut(self, linger_ms: int) -> None:
+        # watcher first (it owns the monitor), then the socket (its listener stops at once, so
+        # no client connects after the ZAP handler is gone), then the handler, then the context
+        if self.security is not None:
+            self.security.stop_watching(self._sock)
+        self._sock.close(linger_ms)
+        if self.security is not None:
+            self.security.stop_zap()
+        if self._own_ctx:
+            self._ctx.term()  # waits for the linger: queued messages still go out
 
     def close(self, linger_ms: int | None = None) -> None:
         if not self._closed:
             self._closed = True
-            self._sock.close(DEFAULT_LINGER_MS if linger_ms is None else linger_ms)
+            self._shut(DEFAULT_LINGER_MS if linger_ms is None else linger_ms)
 
     def __enter__(self) -> Publisher:
         return self

@@ -21,6 +21,11 @@ A message larger than an envelope can be (``MAX_MESSAGE_BYTES``) but within
 one libzmq closes the connection without reading it and would never reconnect (the
 subscription went silent): a monitor socket sees every lost connection, and the subscriber
 connects again at once (``reconnects`` in stats; frames lost meanwhile show as ``dropped``).
+
+CURVE (``curve_secret=`` this client's secret key file, ``curve_server_key=`` the publisher's
+public key file; ``security.py``): a publisher that refuses the handshake (an unlisted key, no
+key, the wrong server key) sends nothing; the subscription counts it (``refused`` in stats),
+logs it once and does not hammer the publisher with reconnects.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import time
 from collections import deque
 from collections.abc import Iterable
@@ -48,6 +54,7 @@ from .envelope import (
 )
 from .gaps import GapCounter
 from .publisher import DEFAULT_URL
+from .security import apply_client
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +69,16 @@ DEFAULT_RCVHWM = 256
 #: ZMQ_MAXMSGSIZE of a subscriber (bytes a message part): above the largest valid envelope
 #: (MAX_MESSAGE_BYTES, 1.24 MiB), so a message somewhat too large is received and counted.
 DEFAULT_MAX_MESSAGE_BYTES = 2 << 20
+#: Monitor events of a handshake the publisher refused (or that failed on our side).
+_REFUSED = (
+    zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+    | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+    | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+)
+_MONITORED = zmq.EVENT_DISCONNECTED | _REFUSED
+#: A lost connection this soon after a refused handshake is that handshake's end: not
+#: reconnected by hand (libzmq retries a failed handshake itself, but not a ZAP refusal).
+REFUSED_QUIET_S = 1.0
 
 
 class _Core:
@@ -75,6 +92,7 @@ class _Core:
         avatars: Iterable[int] | None,
         hwm: int,
         max_message_bytes: int,
+        curve: tuple[object, object] = (None, None),
     ):
         if hwm < 1:
             raise ValueError(f"hwm must be at least 1 message, got {hwm}")
@@ -91,6 +109,9 @@ class _Core:
         self.hwm = int(hwm)
         self.max_message_bytes = int(max_message_bytes)
         self.reconnects = 0
+        self.refused = 0
+        self._refused_at = -1.0
+        self.curve = apply_client(sock, *curve)  # type: ignore[arg-type]
         sock.setsockopt(zmq.RCVHWM, self.hwm)
         sock.setsockopt(zmq.MAXMSGSIZE, self.max_message_bytes)
         sock.setsockopt(zmq.LINGER, 0)
@@ -154,10 +175,15 @@ class _Core:
                 event = self.monitor.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
                 break
-            if parse_monitor_message(event)["event"] == zmq.EVENT_DISCONNECTED:
+            kind = parse_monitor_message(event)["event"]
+            if kind == zmq.EVENT_DISCONNECTED:
                 lost += 1
+            elif kind & _REFUSED:
+                self._count_refusal()
         if not lost:
             return
+        if time.monotonic() - self._refused_at < REFUSED_QUIET_S:
+            return  # the end of a refused handshake: libzmq retries (or not) by itself
         self.reconnects += 1
         if self.reconnects == 1:
             log.warning(
@@ -220,6 +246,7 @@ class _Core:
         out["url"] = self.url
         out["buffered"] = self._buffered
         out["reconnects"] = self.reconnects
+        out["refused"] = self.refused
         out["rcvhwm"] = self.hwm
         out["max_message_bytes"] = self.max_message_bytes
         out["elapsed_s"] = round(time.monotonic() - self.started, 3)
@@ -240,9 +267,11 @@ class Subscription:
         hwm: int = DEFAULT_RCVHWM,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         context: zmq.asyncio.Context | None = None,
+        curve_secret: str | os.PathLike[str] | None = None,
+        curve_server_key: str | os.PathLike[str] | None = None,
     ) -> None:
         self._asock = (context or zmq.asyncio.Context.instance()).socket(zmq.SUB)
-        self._amon = self._asock.get_monitor_socket(zmq.EVENT_DISCONNECTED)
+        self._amon = self._asock.get_monitor_socket(_MONITORED)
         self._poller = zmq.asyncio.Poller()
         self._poller.register(self._asock, zmq.POLLIN)
         self._poller.register(self._amon, zmq.POLLIN)
@@ -254,6 +283,7 @@ class Subscription:
                 avatars,
                 hwm,
                 max_message_bytes,
+                (curve_secret, curve_server_key),
             )
         except BaseException:
             self._amon.close(0)
@@ -345,11 +375,14 @@ class BlockingSubscription:
         hwm: int = DEFAULT_RCVHWM,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         context: zmq.Context | None = None,
+        curve_secret: str | os.PathLike[str] | None = None,
+        curve_server_key: str | os.PathLike[str] | None = None,
     ) -> None:
         sock = (context or zmq.Context.instance()).socket(zmq.SUB)
-        monitor = sock.get_monitor_socket(zmq.EVENT_DISCONNECTED)
+        monitor = sock.get_monitor_socket(_MONITORED)
         try:
-            self._core = _Core(sock, monitor, url, avatars, hwm, max_message_bytes)
+            self._core = _Core(sock, monitor, url, avatars, hwm, max_message_bytes,
+                               (curve_secret, curve_server_key))
         except BaseException:
             monitor.close(0)
             sock.close(0)

@@ -1,0 +1,332 @@
+"""Who may subscribe to a publisher: CURVE keys from an allow directory, and/or IP addresses.
+
+A ``ServerSecurity`` is made from the options (key files read and checked there, before any
+socket), then ``attach(context, socket)`` turns the publisher's socket into a CURVE server (with
+keys) and starts two small threads beside it, never on the sending path:
+
+- the ZAP handler (``zmq.auth.ThreadAuthenticator``, subclassed to see each verdict): a client
+  whose public key is not in the allow directory, or whose address is not in ``allow``, is
+  refused; libzmq then sends it nothing;
+- a watcher on the socket's monitor (handshakes that fail before ZAP is asked: a plain client
+  at a CURVE server, a client holding the wrong server key) that also rescans the allow
+  directory every ``RELOAD_INTERVAL_S`` and swaps the key set in when a ``*.key`` file was added,
+  removed or rewritten: no restart.
+
+Every refusal is counted by reason (``unlisted-key``, ``address``, ``no-key``, ``bad-handshake``)
+and logged once per key (or address, or reason when the handshake names neither). A refused
+client is not retried by libzmq: once its key is listed it gets in when it connects again.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import threading
+import time
+from collections.abc import Iterable
+from typing import Any
+
+import zmq
+from zmq.auth.thread import ThreadAuthenticator
+from zmq.utils.monitor import parse_monitor_message
+
+from .keys import PathLike, dir_signature, load_secret, scan_allow_dir
+
+log = logging.getLogger(__name__)
+
+#: ZAP domain of a mocapstream publisher (libzmq asks ZAP about NULL clients only with one).
+DOMAIN = "mocapstream"
+#: How often the allow directory is looked at for added, removed or changed keys.
+RELOAD_INTERVAL_S = 0.5
+_ZAP_ENDPOINT = "inproc://zeromq.zap.01"
+_EVENTS = (
+    zmq.EVENT_HANDSHAKE_SUCCEEDED
+    | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+    | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+    | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+)
+REASONS = ("unlisted-key", "address", "no-key", "bad-handshake")
+
+
+def parse_addresses(addresses: Iterable[str]) -> list[str]:
+    """IP addresses as ZAP spells them (``ValueError`` for a host name: ZAP sees addresses)."""
+    out = []
+    for a in addresses:
+        text = a.strip()
+        if not text:
+            continue
+        try:
+            out.append(str(ipaddress.ip_address(text.strip("[]"))))
+        except ValueError:
+            raise ValueError(
+                f"allow: {text!r} is not an IP address (ZeroMQ's ZAP sees the peer's address, "
+                "not its name)"
+            ) from None
+    if not out:
+        raise ValueError("allow: no address given")
+    return out
+
+
+class _Authenticator(ThreadAuthenticator):
+    """``zmq.auth``'s handler, telling ``ServerSecurity`` each refusal with its client."""
+
+    def __init__(self, owner: ServerSecurity, context: zmq.Context) -> None:
+        super().__init__(context, log=logging.getLogger(__name__ + ".zap"))
+        self._owner = owner
+        self._request: tuple[str, bytes, bytes | None] = ("", b"", None)
+
+    async def handle_zap_message(self, msg: list[bytes]) -> None:
+        if len(msg) >= 6:
+            key = msg[6] if msg[5] == b"CURVE" and len(msg) == 7 else None
+            self._request = (msg[3].decode("utf-8", "replace"), msg[5], key)
+        await super().handle_zap_message(msg)
+
+    def _send_zap_reply(self, request_id: bytes, status_code: bytes, status_text: bytes,
+                        user_id: str = "anonymous") -> None:
+        super()._send_zap_reply(request_id, status_code, status_text, user_id)
+        if status_code != b"200":
+            self._owner._zap_refused(*self._request, status_text)
+
+
+class ServerSecurity:
+    """The publisher's guard: ``curve_secret`` + ``curve_allow`` (CURVE server accepting the
+    public keys in that directory) and/or ``allow`` (IP addresses; works without keys)."""
+
+    def __init__(
+        self,
+        *,
+        curve_secret: PathLike | None = None,
+        curve_allow: PathLike | None = None,
+        allow: Iterable[str] | None = None,
+    ) -> None:
+        if (curve_secret is None) != (curve_allow is None):
+            raise ValueError("curve_secret and curve_allow go together (the server's secret key "
+                             "file and the directory of the public keys it accepts)")
+        if curve_secret is None and allow is None:
+            raise ValueError("nothing to enforce: give curve_secret + curve_allow, or allow")
+        self._bad_logged: set[str] = set()
+        self.allow = None if allow is None else parse_addresses(allow)
+        self.curve_allow = None if curve_allow is None else str(curve_allow)
+        self._public = self._secret = b""
+        self._keys: dict[bytes, bool] = {}
+        self._signature: tuple = ()
+        if curve_secret is not None:
+            self._public, self._secret = load_secret(curve_secret)
+            self._signature = dir_signature(self.curve_allow)  # before the scan: never misses
+            self._keys, bad = scan_allow_dir(self.curve_allow)  # type: ignore[arg-type]
+            self._log_bad(bad)
+        self.refused: dict[str, int] = dict.fromkeys(REASONS, 0)
+        self.accepted = 0
+        self.key_reloads = 0
+        self._seen: set[tuple[str, str]] = set()
+        self._cond = threading.Condition()
+        self._auth: _Authenticator | None = None
+        self._watcher: threading.Thread | None = None
+        self._stop: zmq.Socket | None = None
+
+    @property
+    def curve(self) -> bool:
+        return bool(self._secret)
+
+    @property
+    def public_key(self) -> bytes:
+        """The server's Z85 public key (what clients pass as the server key)."""
+        return self._public
+
+    def _log_bad(self, bad: list[str]) -> None:
+        for message in bad:
+            if message not in self._bad_logged:
+                self._bad_logged.add(message)
+                log.warning("allow directory: skipped %s", message)
+
+    # --- wiring ------------------------------------------------------------------------------
+
+    def attach(self, context: zmq.Context, sock: zmq.Socket) -> None:
+        """Set ``sock`` up (before it binds) and start the ZAP handler and the watcher."""
+        auth = _Authenticator(self, context)
+        try:
+            auth.start()
+        except zmq.ZMQError as exc:
+            if auth.zap_socket is not None:
+                auth.zap_socket.close(0)
+            auth.zap_socket = None  # type: ignore[assignment]
+            raise ValueError(
+                f"this ZeroMQ context already has a ZAP handler ({exc}): give each secured "
+                "publisher its own context (the default)"
+            ) from None
+        self._auth = auth
+        if self.allow is not None:
+            auth.allow(*self.allow)
+        if self.curve:
+            auth.certs[DOMAIN] = self._keys
+            sock.curve_server = True
+            sock.curve_secretkey = self._secret
+            sock.curve_publickey = self._public
+        sock.zap_domain = DOMAIN.encode()
+        monitor = sock.get_monitor_socket(_EVENTS)
+        endpoint = f"inproc://mocapstream.security.{id(self)}"
+        self._stop = context.socket(zmq.PAIR)
+        self._stop.bind(endpoint)
+        wake = context.socket(zmq.PAIR)
+        wake.connect(endpoint)
+        self._watcher = threading.Thread(
+            target=self._watch, args=(monitor, wake), name="mocapstream-zmq-security", daemon=True
+        )
+        self._watcher.start()
+
+    def stop_watching(self, sock: zmq.Socket) -> None:
+        """Stop the monitor and the watcher (before the publisher closes its socket). The
+        monitor goes first, while the watcher still reads its socket: libzmq's last event
+        (MONITOR_STOPPED) would block a socket nobody reads."""
+        try:
+            sock.disable_monitor()
+        except zmq.ZMQError:
+            pass
+        if self._watcher is not None and self._stop is not None:
+            self._stop.send(b"stop")
+            self._watcher.join(5.0)
+            self._stop.close(0)
+            self._watcher = None
+
+    def stop_zap(self) -> None:
+        """Stop the ZAP handler (after the publisher closed its socket)."""
+        if self._auth is not None:
+            self._auth.stop()
+            self._auth = None
+
+    def _watch(self, monitor: zmq.Socket, wake: zmq.Socket) -> None:
+        poller = zmq.Poller()
+        poller.register(monitor, zmq.POLLIN)
+        poller.register(wake, zmq.POLLIN)
+        next_scan = time.monotonic() + RELOAD_INTERVAL_S
+        try:
+            while True:
+                timeout = max(0.0, next_scan - time.monotonic()) if self.curve else None
+                events = dict(poller.poll(None if timeout is None else int(timeout * 1000) + 1))
+                if wake in events:
+                    return
+                if monitor in events:
+                    while True:
+                        try:
+                            event = parse_monitor_message(monitor.recv_multipart(zmq.NOBLOCK))
+                        except zmq.Again:
+                            break
+                        self._monitor_event(event["event"], event["value"])
+                if self.curve and time.monotonic() >= next_scan:
+                    self._rescan()
+                    next_scan = time.monotonic() + RELOAD_INTERVAL_S
+        finally:
+            monitor.close(0)
+            wake.close(0)
+
+    # --- verdicts ------------------------------------------------------------------------------
+
+    def _monitor_event(self, event: int, value: int) -> None:
+        if event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
+            with self._cond:
+                self.accepted += 1
+                self._cond.notify_all()
+        elif event == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+            return  # a ZAP refusal: counted with its key or address by the handler
+        elif event not in (zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL,
+                           zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL):
+            return  # MONITOR_STOPPED at the end
+        elif self.curve and value == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH:
+            self._refuse("no-key", "", "a subscriber without CURVE keys (a plain connection)")
+        else:
+            self._refuse("bad-handshake", "",
+                         "a subscriber whose CURVE handshake failed (it holds another server "
+                         "key, or speaks another security mechanism)")
+
+    def _zap_refused(self, address: str, mechanism: bytes, key: bytes | None,
+                     text: bytes) -> None:
+        if self.allow is not None and address not in self.allow:
+            self._refuse("address", address, f"a subscriber from {address}, not in the allowed "
+                         f"addresses ({', '.join(self.allow)})")
+        elif mechanism == b"CURVE" and key is not None:
+            from zmq.utils import z85
+
+            z = z85.encode(key).decode()
+            self._refuse("unlisted-key", z, f"a subscriber from {address} with CURVE key {z}, "
+                         f"not in {self.curve_allow} (add its .key file there to let it in)")
+        else:
+            self._refuse("bad-handshake", address,
+                         f"a subscriber from {address} ({text.decode('utf-8', 'replace')})")
+
+    def _refuse(self, reason: str, who: str, what: str) -> None:
+        with self._cond:
+            self.refused[reason] += 1
+            first = (reason, who) not in self._seen
+            self._seen.add((reason, who))
+            self._cond.notify_all()
+        if first:
+            log.warning("ZeroMQ publisher refused %s; further refusals of it are counted", what)
+
+    def _rescan(self) -> None:
+        assert self.curve_allow is not None
+        signature = dir_signature(self.curve_allow)
+        if signature == self._signature:
+            return
+        self._signature = signature
+        try:
+            keys, bad = scan_allow_dir(self.curve_allow)
+        except ValueError as exc:  # the directory was removed: keep the keys it had
+            log.warning("allow directory: %s; keeping the %d keys read before", exc,
+                        len(self._keys))
+            return
+        self._log_bad(bad)
+        if self._auth is not None:
+            self._auth.certs[DOMAIN] = keys  # one assignment: the handler sees old or new
+        with self._cond:
+            self._keys = keys
+            self.key_reloads += 1
+            self._cond.notify_all()
+        log.info("allow directory %s reloaded: %d keys", self.curve_allow, len(keys))
+
+    # --- what it did -------------------------------------------------------------------------
+
+    def wait(self, predicate: Any, timeout: float) -> bool:
+        """Block until ``predicate(self.stats())`` holds (True) or ``timeout`` s pass (False)."""
+        with self._cond:
+            return self._cond.wait_for(lambda: predicate(self._stats()), timeout)
+
+    def _stats(self) -> dict:
+        out: dict[str, Any] = {
+            "security": "curve" if self.curve else "addresses",
+            "refused": sum(self.refused.values()),
+            "refused_by_reason": {k: v for k, v in self.refused.items() if v},
+            "refused_clients": len(self._seen),
+            "accepted": self.accepted,
+        }
+        if self.curve:
+            out["allowed_keys"] = len(self._keys)
+            out["key_reloads"] = self.key_reloads
+        if self.allow is not None:
+            out["allowed_addresses"] = list(self.allow)
+        return out
+
+    def stats(self) -> dict:
+        with self._cond:
+            return self._stats()
+
+
+def apply_client(sock: zmq.Socket, curve_secret: PathLike | None,
+                 curve_server_key: PathLike | None) -> bool:
+    """Make ``sock`` (before it connects) a CURVE client with the keys of these files; False
+    (nothing set) when neither is given."""
+    if curve_secret is None and curve_server_key is None:
+        return False
+    if curve_secret is None or curve_server_key is None:
+        raise ValueError("curve_secret and curve_server_key go together (this client's secret "
+                         "key file and the server's public key file)")
+    from .keys import load_public
+
+    public, secret = load_secret(curve_secret)
+    server = load_public(curve_server_key)
+    sock.curve_secretkey = secret
+    sock.curve_publickey = public
+    sock.curve_serverkey = server
+    return True
+
+
+__all__ = ["DOMAIN", "RELOAD_INTERVAL_S", "ServerSecurity", "apply_client", "parse_addresses"]
