@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Any
 
 HELP = "Make CURVE key pairs for ZeroMQ publishers and subscribers (keys generate DIR)."
 
@@ -11,7 +12,17 @@ LIVE = False
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    actions = parser.add_subparsers(dest="action", metavar="ACTION")
+    from .contract import EXIT_USAGE, ArgumentParser, one_line
+
+    class ActionParser(ArgumentParser):
+        """Errors of ``keys generate`` are the ``keys`` command's one line, as the contract
+        says (``mocapstream keys: ...``)."""
+
+        def error(self, message: str) -> Any:  # type: ignore[override]
+            sys.stderr.write(f"{parser.prog}: {one_line(message)}; see '{self.prog} --help'\n")
+            raise SystemExit(EXIT_USAGE)
+
+    actions = parser.add_subparsers(dest="action", metavar="ACTION", parser_class=ActionParser)
     gen = actions.add_parser(
         "generate",
         help="write NAME.key (public: hand it out) and NAME.key_secret (secret, mode 0600: "

@@ -130,7 +130,12 @@ async def _main(args: argparse.Namespace) -> int:
             **curve,
         )
     except ValueError as exc:  # --hwm / --max-message-bytes out of range
+        from mocapstream.errors import MocapstreamError
+
         from .contract import UsageError, cli_words
+
+        if isinstance(exc, MocapstreamError):  # a key file that will not do: a failure
+            raise
 
         raise UsageError(cli_words(str(exc), ["hwm", "max_message_bytes"])) from None
     async with sub:
