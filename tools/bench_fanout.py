@@ -5,7 +5,9 @@
    ``mocapstream publish`` (receiver + publisher) -> a subscriber process counting frames,
    gaps (frame numbers) and ZeroMQ drops (publisher sequence). Paced at increasing rates; the
    figure is the highest rate delivered with zero gaps. Baseline: raw pyzmq PUB -> SUB of the
-   same 4.8 KB bytes between two processes (no receiver, no envelope).
+   same 4.8 KB bytes between two processes (no receiver, no envelope). Each rate runs twice,
+   plain and with CURVE (``publish --curve-secret --curve-allow``, a subscriber with a listed
+   key), alternately, and the CURVE run is printed beside the plain one with the ratios.
 2. Recording, frames/s and bytes per frame, each compression (none, zstd, lz4): the ``mcap``
    package's own writer (unchunked; and chunked with CRCs, a chunk per 240-frame flush) storing
    the same bytes per frame (baselines, no logic of ours); the unchunked numpy writer mocapstream
@@ -40,11 +42,12 @@ MOCAP = [sys.executable, "-m", "mocapstream"]
 # ---- subscriber process ------------------------------------------------------------------------
 
 
-def subscriber_main(url: str, expect: int, idle: float) -> None:
+def subscriber_main(url: str, expect: int, idle: float, curve: list[str]) -> None:
     """Count frames of the measured run (after a 'warm-up' frame from another range)."""
     from mocapstream.zmq import subscribe_blocking
 
-    sub = subscribe_blocking(url)
+    keys = {"curve_secret": curve[0], "curve_server_key": curve[1]} if curve else {}
+    sub = subscribe_blocking(url, **keys)
     print("ready", flush=True)
     n = 0
     t_first = t_last = None
@@ -176,20 +179,38 @@ def capture_file(tmp: Path, n: int = 2400) -> Path:
 # ---- 1. ZeroMQ end to end ----------------------------------------------------------------------
 
 
-def zmq_end_to_end(tmp: Path, capture: Path, rate: int, seconds: float) -> dict:
+def make_keys(tmp: Path) -> dict[str, list[str]]:
+    """A server pair and a client pair, the client's public key in an allow directory."""
+    import shutil
+
+    from mocapstream.zmq.keys import generate_keys
+
+    server = generate_keys(tmp / "keys", "server", overwrite=True)
+    client = generate_keys(tmp / "keys", "client", overwrite=True)
+    allow = tmp / "keys" / "allow"
+    allow.mkdir(exist_ok=True)
+    shutil.copy(client[0], allow / "client.key")
+    return {"publish": ["--curve-secret", str(server[1]), "--curve-allow", str(allow)],
+            "subscriber": [str(client[1]), str(server[0])]}
+
+
+def zmq_end_to_end(tmp: Path, capture: Path, rate: int, seconds: float,
+                   keys: dict[str, list[str]] | None = None) -> dict:
     udp = free_port(socket.SOCK_DGRAM)
     url = f"tcp://127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     n = int(rate * seconds)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     pub = subprocess.Popen(
-        [*MOCAP, "publish", "--udp", f"127.0.0.1:{udp}", "--bind", url, "--quiet"],
+        [*MOCAP, "publish", "--udp", f"127.0.0.1:{udp}", "--bind", url, "--quiet",
+         *(keys["publish"] if keys else [])],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
         env=env,
     )
     sub = subprocess.Popen(
-        [sys.executable, __file__, "--_subscriber", url, str(n)],
+        [sys.executable, __file__, "--_subscriber", url, str(n),
+         *(keys["subscriber"] if keys else [])],
         stdout=subprocess.PIPE,
         text=True,
         env=env,
@@ -494,12 +515,13 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="one rate, fewer frames")
     ap.add_argument("--only", choices=("zmq", "recording", "live"),
                     help="run one section (recording: MCAP/CSV writing and MCAP reading)")
-    ap.add_argument("--_subscriber", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--_subscriber", nargs="+", help=argparse.SUPPRESS)
     ap.add_argument("--_raw_subscriber", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--_sender", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._subscriber:
-        subscriber_main(args._subscriber[0], int(args._subscriber[1]), idle=3.0)
+        subscriber_main(args._subscriber[0], int(args._subscriber[1]), idle=3.0,
+                        curve=args._subscriber[2:])
         return 0
     if args._sender:
         sender_main(int(args._sender[0]), float(args._sender[1]), int(args._sender[2]))
@@ -528,26 +550,40 @@ def main() -> int:
                 f"baseline raw pyzmq PUB->SUB, 4808-byte messages: {base['rate']:,.0f} msg/s "
                 f"({base['lost']} lost of 100000)"
             )
-            best = 0.0
+            keys = make_keys(tmp)
+            best = {"plain": 0.0, "curve": 0.0}
             for rate in rates:
-                r = zmq_end_to_end(tmp, capture, rate, args.seconds)
-                ok = r["gaps"] == 0 and r["dropped"] == 0 and r["missing"] == 0
-                if ok:
-                    best = max(best, r["rate"])
+                got = {}
+                for mode in ("plain", "curve"):  # alternately, at each rate
+                    r = got[mode] = zmq_end_to_end(tmp, capture, rate, args.seconds,
+                                                   keys if mode == "curve" else None)
+                    ok = r["gaps"] == 0 and r["dropped"] == 0 and r["missing"] == 0
+                    r["ok"] = ok
+                    if ok:
+                        best[mode] = max(best[mode], r["rate"])
+                    print(
+                        f"{mode:<5} paced {rate:>7,}/s (sent at {r['send_rate']:,.0f}/s): "
+                        f"delivered {r['frames']:,} of {r['expected']:,} "
+                        f"at {r['rate']:,.0f} frames/s; gaps {r['gaps']}, zmq dropped "
+                        f"{r['dropped']}, missing {r['missing']} {'OK' if ok else 'LOSS'} "
+                        f"(ratio to raw baseline {r['rate'] / base['rate']:.2f})"
+                    )
+                    r["us_pub"] = 1e6 * r["cpu_publish_s"] / max(r["frames"], 1)
+                    r["us_sub"] = 1e6 * r["cpu_subscriber_s"] / max(r["frames"], 1)
+                    print(
+                        f"      CPU: receiver+publisher {r['cpu_publish_s']:.2f} s, "
+                        f"subscriber {r['cpu_subscriber_s']:.2f} s for {r['frames']:,} frames "
+                        f"({r['us_pub']:.1f} + {r['us_sub']:.1f} us/frame)"
+                    )
+                p, c = got["plain"], got["curve"]
                 print(
-                    f"paced {rate:>7,}/s (sent at {r['send_rate']:,.0f}/s): delivered "
-                    f"{r['frames']:,} of {r['expected']:,} "
-                    f"at {r['rate']:,.0f} frames/s; gaps {r['gaps']}, zmq dropped {r['dropped']}, "
-                    f"missing {r['missing']} {'OK' if ok else 'LOSS'} (ratio to raw baseline "
-                    f"{r['rate'] / base['rate']:.2f})"
+                    f"  CURVE / plain at {rate:,}/s: frames/s {c['rate'] / max(p['rate'], 1):.2f}, "
+                    f"CPU per frame publisher {c['us_pub'] / max(p['us_pub'], 1e-9):.2f}, "
+                    f"subscriber {c['us_sub'] / max(p['us_sub'], 1e-9):.2f}"
                 )
-                print(
-                    f"    CPU: receiver+publisher {r['cpu_publish_s']:.2f} s, "
-                    f"subscriber {r['cpu_subscriber_s']:.2f} s for {r['frames']:,} frames "
-                    f"({1e6 * r['cpu_publish_s'] / max(r['frames'], 1):.1f} + "
-                    f"{1e6 * r['cpu_subscriber_s'] / max(r['frames'], 1):.1f} us/frame)"
-                )
-            print(f"highest zero-gap rate through ZeroMQ: {best:,.0f} frames/s (goal >= 50,000)")
+            print(f"highest zero-gap rate through ZeroMQ: plain {best['plain']:,.0f} frames/s, "
+                  f"CURVE {best['curve']:,.0f} frames/s (goal >= 50,000); machine load "
+                  f"{os.getloadavg()[0]:.2f} (1 min)")
 
         if args.only in (None, "recording"):
             print("== recording (to a temporary directory) ==")
