@@ -109,6 +109,10 @@ def test_only_the_listed_key_receives_and_refusals_are_counted_and_logged_once(
         assert good.stats()["dropped"] == 0 and good.stats()["refused"] == 0
         assert received_now(stranger) == 0 and stranger.stats()["received"] == 0
         assert received_now(plain) == 0 and plain.stats()["received"] == 0
+        for refused in (stranger, plain):  # each saw its refusal (a monitor event, queued)
+            with pytest.raises(TimeoutError):
+                refused.read(1, timeout=0.5)
+            assert refused.stats()["refused"] >= 1 and refused.stats()["received"] == 0
         # the same stranger again: counted again, not logged again
         again = subscribe_blocking(pub.endpoint, curve_secret=keys["stranger"][1],
                                    curve_server_key=server_pub)

@@ -196,6 +196,18 @@ class _Core:
             self.sock.disconnect(self.url)
         self.sock.connect(self.url)
 
+    def _count_refusal(self) -> None:
+        self.refused += 1
+        self._refused_at = time.monotonic()
+        if self.refused == 1:
+            log.warning(
+                "ZeroMQ publisher at %s refused this subscriber's handshake (%s); nothing will "
+                "arrive until it accepts; further refusals are counted in stats",
+                self.url,
+                "its CURVE key is not in the publisher's allow list, or the server key is wrong"
+                if self.curve else "the publisher needs CURVE keys, or refuses this address",
+            )
+
     def close(self) -> None:
         with contextlib.suppress(zmq.ZMQError):
             self.sock.disable_monitor()
