@@ -196,8 +196,10 @@ async def _main(args: argparse.Namespace) -> int:
                 names.update(source_names(stats))
                 if view is not None:
                     sent = pub.frames_sent - last_sent
-                    view.title = f"publish -> {pub.endpoint} {pub.frames_sent} sent ({sent}/s)"
-                    view.update({**stats, "published": pub.stats()})
+                    published = pub.stats()
+                    view.title = f"publish -> {pub.endpoint} {pub.frames_sent} sent ({sent}/s)" + (
+                        f", refused {published['refused']}" if published.get("refused") else "")
+                    view.update({**stats, "published": published})
                 last_sent = pub.frames_sent
             remove()
             dropped = {"output_lines_dropped": view.dropped} if view is not None else {}

@@ -19,6 +19,7 @@ from .envelope import (
     unpack,
 )
 from .gaps import GapCounter
+from .keys import KeyFileError, generate_keys
 from .publisher import DEFAULT_HWM, DEFAULT_URL, Publisher
 from .subscriber import BlockingSubscription, Subscription, subscribe, subscribe_blocking
 
@@ -31,9 +32,11 @@ __all__ = [
     "Envelope",
     "EnvelopeVersionError",
     "GapCounter",
+    "KeyFileError",
     "MalformedEnvelope",
     "Publisher",
     "Subscription",
+    "generate_keys",
     "pack",
     "subscribe",
     "subscribe_blocking",
