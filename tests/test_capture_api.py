@@ -209,7 +209,7 @@ def test_the_table_keeps_extensions_whole() -> None:
     assert split_name(Path("d/take.csv.gz")) == ("take", ".csv.gz")
     assert split_name(Path("take.bvh.gz")) == ("take", ".bvh.gz")
     assert split_name(Path("take.tar.gz")) == ("take.tar", ".gz")
-    assert [k for k in KINDS if KINDS[k].writer] == ["mcap", "csv"]
+    assert [k for k in KINDS if KINDS[k].writer] == ["mcap", "csv", "parquet"]
 
 
 #: Testing a name's extension outside the kinds table (``name.endswith(".csv")``, ``suffix ==``).

@@ -20,6 +20,8 @@ _LAZY = {
     "open_capture": "mocapstream.capture.open",
     "create_capture": "mocapstream.capture.open",
     "convert": "mocapstream.capture.convert",
+    "to_dataframe": "mocapstream.capture.dataframe",
+    "from_dataframe": "mocapstream.capture.dataframe",
     "CaptureError": "mocapstream.capture.kinds",
     "read_csv": "mocapstream.capture.csv",
     "write_csv": "mocapstream.capture.csv",

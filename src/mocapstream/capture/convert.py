@@ -1,4 +1,5 @@
-"""``convert``: one capture to another (MCAP <-> CSV, MCAP -> MCAP, CSV -> CSV, BVH -> either).
+"""``convert``: one capture to another (MCAP <-> CSV, MCAP -> MCAP, CSV -> CSV, BVH -> either;
+Parquet <-> any of them, docs/DATAFRAME.md).
 
 Reads through ``open_capture`` and writes through ``create_capture``, so every kind the table in
 ``capture.kinds`` knows converts the same way. CSV output follows the CSV sink's rule: the first
@@ -17,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import MocapstreamError
-from .kinds import CaptureError, capture_kind
+from .kinds import KINDS, CaptureError, capture_kind
 
 #: Records read at a time.
 BATCH = 1024
@@ -61,6 +62,8 @@ def _batches(reader: Any, kind: str) -> tuple[Iterator[np.ndarray], int | None]:
         return _numbered(reader.frames(MCAP_BATCH)), estimate
     if kind == "bvh":
         return reader.frames(BATCH), reader.count()
+    if kind == "parquet":
+        return reader.frames(MCAP_BATCH), reader.count()
     return reader.frames(BATCH), None
 
 
@@ -116,6 +119,10 @@ def convert(
         scene_schemas("convert --foxglove")  # the extra, before anything is opened
     in_kind = _input_kind(src)
     out_kind = _output_kind(dst).name
+    if "parquet" in (in_kind, out_kind):  # the extra, before anything is opened
+        from .parquet import require_parquet
+
+        require_parquet(f"{'reading' if in_kind == 'parquet' else 'writing'} Parquet")
     if in_kind != "bvh" and (skeleton is not None or rotation_order is not None):
         raise ValueError(f"{src}: a skeleton or rotation order applies to BVH input only")
     options: dict[str, Any] = {"avatar": avatar}
@@ -165,6 +172,12 @@ def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, ov
         metadata.update({f"source.{k}": v for k, v in meta["session"].items()})
         names = dict(meta["avatar_names"])
         batches = _chain(first, batches)
+    elif in_kind == "parquet":  # its session travels along, as an MCAP's
+        session = reader.metadata["session"]
+        metadata.update({f"source.{k}": v for k, v in session.items()})
+        if reader.rate_origin == "recorded rate":
+            rate_hz = reader.rate_hz or rate_hz
+            metadata["rate_hz"] = f"{rate_hz:g}"
     sink: Any = None
     n = 0
     try:
@@ -174,6 +187,10 @@ def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, ov
                 else {}
             sink = create_capture(dst, staging=staging, metadata=metadata, rate_hz=rate_hz,
                                   compression=compression, names=names or None, **scene)
+        elif "metadata" in KINDS[out_kind].write_options:  # Parquet: the session goes along
+            sink = create_capture(dst, overwrite=overwrite, staging=staging, metadata=metadata,
+                                  skeleton=reader.metadata.get("skeleton"),
+                                  rate_hz=known_rate or reader.rate_hz)
         else:
             sink = create_capture(dst, overwrite=overwrite, staging=staging,
                                   skeleton=reader.metadata["skeleton"] if in_kind == "bvh"

@@ -1,4 +1,4 @@
-"""The table of capture kinds: the one place that maps a file to CSV, MCAP or BVH.
+"""The table of capture kinds: the one place that maps a file to CSV, MCAP, Parquet or BVH.
 
 Every part of the project that opens or creates a capture (``open_capture``, ``create_capture``,
 replay, record, info, convert) asks this table; nothing else tests a file name's extension or a
@@ -51,6 +51,10 @@ def _looks_bvh(head: bytes) -> bool:
     return head.lstrip().upper().startswith(b"HIERARCHY")
 
 
+def _looks_parquet(head: bytes) -> bool:
+    return head.startswith(b"PAR1")
+
+
 def _looks_csv(head: bytes) -> bool:
     """A dataset CSV starts with ``Frame-No`` (after a BOM), or with Axis Studio's frame-count
     line before it."""
@@ -79,6 +83,9 @@ class CaptureKind:
     holds: str = "records"
     #: ``"module:function"`` of ``(path, **options) -> dict``: what ``mocapstream info`` shows.
     summary: str = ""
+    #: Whether a recorder may write it: readable under its final name while it grows, and
+    #: after a kill (a Parquet file is readable only once its footer is written).
+    live: bool = True
 
     def check_options(self, path: str | os.PathLike[str], options: dict[str, Any], *,
                       write: bool = False) -> dict[str, Any]:
@@ -140,6 +147,13 @@ KINDS: dict[str, CaptureKind] = {
                     frozenset({"overwrite", "skeleton", "staging", "main_avatar",
                                "compresslevel"}),
                     summary="mocapstream.capture.csv_info:csv_info"),
+        CaptureKind("parquet", (".parquet",), _looks_parquet,
+                    "mocapstream.capture.parquet:ParquetCaptureReader",
+                    "mocapstream.capture.parquet:ParquetSink",
+                    frozenset({"avatar", "skeleton"}),
+                    frozenset({"overwrite", "skeleton", "staging", "main_avatar", "metadata",
+                               "rate_hz"}),
+                    summary="mocapstream.capture.parquet:parquet_info", live=False),
     )
 }
 

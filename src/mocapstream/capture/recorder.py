@@ -82,6 +82,11 @@ def open_sink(
     from .open import create_capture
 
     kind = capture_kind(out, writable=True, what="output format")
+    if not kind.live:  # a recording must be readable while it runs and after a kill
+        from .kinds import CaptureError
+
+        raise CaptureError(f"{out}: a {kind.name.upper()} file is readable only once complete: "
+                           "record to .mcap and convert it")
     mcap = "metadata" in kind.write_options  # a kind that keeps the session in the file
 
     def one(path: str | os.PathLike[str], main: int | None = None, part: int = 0) -> Sink:

@@ -1,5 +1,6 @@
 """``mocapstream convert IN OUT``: MCAP capture <-> dataset CSV (and MCAP -> MCAP, CSV -> CSV);
-a BVH motion file to either, by the forward kinematics of a live BVH stream.
+a BVH motion file to either, by the forward kinematics of a live BVH stream; any of them <->
+Parquet for analysis (the ``dataframe`` extra; one file per avatar, docs/DATAFRAME.md).
 
 The conversion is the library's ``mocapstream.convert`` (``capture/convert.py``): this parses the
 arguments, calls it with a progress bar, and reports (warnings, damage, the summary).
@@ -16,16 +17,19 @@ import sys
 from ..capture.convert import convert
 from ..live.progress import Progress
 
-HELP = "Convert a capture between MCAP and CSV (.csv, .csv.gz), or a BVH file to either."
+HELP = ("Convert a capture between MCAP, CSV (.csv, .csv.gz) and Parquet, or a BVH file to "
+        "any of them.")
 
 LIVE = False  # finite work: Ctrl-C leaves no output and is status 130
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "input", help="capture to read: .mcap, .csv, .csv.gz, or a BVH motion file (.bvh, .bvh.gz)"
+        "input", help="capture to read: .mcap, .csv, .csv.gz, .parquet, or a BVH motion file "
+        "(.bvh, .bvh.gz)"
     )
-    parser.add_argument("output", help="file to write: .mcap, .csv or .csv.gz")
+    parser.add_argument("output", help="file to write: .mcap, .csv, .csv.gz or .parquet "
+                        "(Parquet: needs the dataframe extra)")
     parser.add_argument("--overwrite", action="store_true", help="replace existing output")
     parser.add_argument(
         "--progress",

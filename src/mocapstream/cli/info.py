@@ -1,8 +1,9 @@
 """``mocapstream info PATH``: what a capture holds. CSV: frames, rate, duration, gaps and Lost per
 segment; MCAP (as ``mocapstream record`` writes it): frames per avatar, session, closed or not,
-chunks and CRCs; BVH motion file: frames, rate, joints, skeleton, rotation order, whether every
-joint carries translation. A damaged MCAP file (a chunk or CRC that does not check) is reported
-in full (which chunks, at which byte offsets, frames lost) and the exit status is 1."""
+chunks and CRCs; Parquet: frames per avatar, rate, Lost, the session; BVH motion file: frames,
+rate, joints, skeleton, rotation order, whether every joint carries translation. A damaged
+MCAP file (a chunk or CRC that does not check) is reported in full (which chunks, at which byte
+offsets, frames lost) and the exit status is 1."""
 
 from __future__ import annotations
 
@@ -10,14 +11,16 @@ import argparse
 import sys
 from typing import Any
 
-HELP = "Summarise a capture (.csv, .csv.gz, .mcap, .bvh): frames, rate, duration, gaps, Lost"
+HELP = ("Summarise a capture (.csv, .csv.gz, .mcap, .parquet, .bvh): frames, rate, duration, "
+        "gaps, Lost")
 
 LIVE = False  # finite work: Ctrl-C is "interrupted" (130)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("path", metavar="PATH",
-                        help="capture (.csv, .csv.gz, .mcap, or a BVH motion file .bvh/.bvh.gz)")
+                        help="capture (.csv, .csv.gz, .mcap, .parquet, or a BVH motion file "
+                        ".bvh/.bvh.gz)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     from .contract import positive_float
 
@@ -44,14 +47,17 @@ def run(args: argparse.Namespace) -> int:
     try:  # by content first, so that a renamed take is still recognised
         kind = capture_kind(args.path, sniff=True)
     except CaptureError:
-        raise UsageError(f"{args.path}: not a capture (no CSV header, MCAP magic or BVH "
-                         "HIERARCHY)", "give a .csv, .csv.gz, .mcap or .bvh file") from None
+        raise UsageError(f"{args.path}: not a capture (no CSV header, MCAP or Parquet magic or "
+                         "BVH HIERARCHY)", "give a .csv, .csv.gz, .mcap, .parquet or .bvh file"
+                         ) from None
     except OSError as exc:
         raise _failure(args.path, exc) from None
     if kind.name == "mcap":
         return _run_mcap(args, kind)
     if kind.name == "bvh":
         return _run_bvh(args, kind)
+    if kind.name == "parquet":
+        return _run_parquet(args, kind)
     try:
         info = kind.summarise(args.path, rate_hz=args.rate, skeleton=args.skeleton)
     except OSError as exc:
@@ -99,6 +105,41 @@ def _run_bvh(args: argparse.Namespace, kind: Any) -> int:
         ("positions", f"from {info['positions']}"),
     ]
     print("\n".join([info["path"], *(f"  {k:<11} {v}" for k, v in rows)]), file=sys.stderr)
+    return 0
+
+
+def _run_parquet(args: argparse.Namespace, kind: Any) -> int:
+    from ..capture.parquet import ParquetFormatError
+    from .contract import Failure
+
+    try:
+        info = kind.summarise(args.path, rate_hz=args.rate, skeleton=args.skeleton)
+    except (ParquetFormatError, OSError) as exc:
+        raise Failure(str(exc)) from None
+    if args.json:
+        print(info_line(info), end="")
+        return 0
+    lines = [info["path"], f"  {'kind':<10} Parquet ({info['row_groups']} row groups, "
+             f"{info['columns']} columns)", f"  {'skeleton':<10} {info['skeleton']}"]
+    frames = f"{info['frames']}"
+    if info["frames"]:
+        frames += f" (Frame-No {info['first_frame']} .. {info['last_frame']})"
+    lines.append(f"  {'frames':<10} {frames}")
+    for avatar, n in info["per_avatar"].items():
+        lines.append(f"  {'avatar ' + avatar:<10} {n} frames")
+    rate = info["rate_hz"]
+    lines.append(f"  {'rate':<10} " + (f"{rate:.6g} Hz (from the {info['rate_source']})" if rate
+                                       else "unknown (give --rate HZ)"))
+    if info["duration_s"] is not None:
+        lines.append(f"  {'duration':<10} {info['duration_s']:.3f} s")
+    lost = info["lost_percent_all"]
+    lines.append(f"  {'Lost':<10} " + ("unknown in every frame" if lost is None else
+                                       f"{lost:.2f} % of segment-frames"
+                                       + (f"; {info['lost_unknown_frames']} frames with unknown "
+                                          "Lost" if info["lost_unknown_frames"] else "")))
+    for key, value in sorted(info["session"].items()):
+        lines.append(f"  {key:<10} {_readable(key, value)}")
+    print("\n".join(lines), file=sys.stderr)
     return 0
 
 

@@ -216,6 +216,9 @@ async def _main(args: argparse.Namespace) -> int:
         kind = capture_kind(args.out, writable=True, what="output format")
     except CaptureError as exc:
         raise UsageError(f"--out {exc}") from None
+    if not kind.live:  # a recording must be readable while it runs and after a kill
+        raise UsageError(f"--out {args.out}: a {kind.name.upper()} file is readable only once "
+                         "complete", f"record to .mcap, then convert it to {args.out}")
     # before the source opens: an output we cannot write is said first, naming it (an existing
     # file is a usage error, FileExistsError; a directory that is not there a failure)
     if split:

@@ -1,0 +1,518 @@
+"""Captures in Apache Parquet (the ``dataframe`` extra: pyarrow, and pandas for its metadata).
+
+Layout (docs/DATAFRAME.md), flat named columns that any Parquet reader shows as they are:
+
+- ``Avatar`` (uint32), ``Frame-No`` (int64), ``Recv-Mono-ns`` and ``Recv-Wall-ns`` (int64, null
+  where the receive time is unknown, the record's 0);
+- then for each segment in index order the CSV's 21 columns: ``<Segment>-Sensor-Lost`` (uint8,
+  null where Lost is unknown, the record's 255: never 0) and its float32 components
+  ``<Segment>-<Group>-<Quantity>-<x|y|z|w>`` (NaN where absent, stored as their bits:
+  ``BYTE_STREAM_SPLIT``, no dictionary, so NaN payloads and -0.0 come back as written);
+- key-value metadata: the session, with the MCAP session's names (``skeleton``, ``rate_hz``,
+  ``source``, ``software``, ...), and ``mocapstream.format`` / ``mocapstream.format_version``;
+  the ``pandas`` metadata that makes ``pandas.read_parquet`` give Lost as ``UInt8`` and the
+  receive times as ``Int64`` (NA where unknown) and keep the floats float32.
+
+One file per avatar, as the CSV (``<stem>.avatar<k>.parquet`` for avatars after the first). A
+file is written in row groups of ``ROW_GROUP_FRAMES`` records, so memory stays bounded whatever
+the capture's size, and only appears, whole, when it is closed: it is written under a working
+name and moved into place (``output_files.StagedOutputs``), so an error or an interruption
+leaves no file (a Parquet file without its footer is unreadable anyway).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import MocapstreamError, require_extra
+from ..record import FRAME_DTYPE, LOST_UNKNOWN
+from ..skeleton import AXIS_STUDIO, LEGACY, N_SEGMENTS, Skeleton
+from .csv_columns import COLUMNS_PER_SEGMENT, column_names, detect_skeleton
+from .dataframe import float_block, put_float_block
+from .output_files import StagedOutputs
+from .readers import CaptureReader, _check_file
+from .sinks import _Sink, avatar_path
+
+#: ``mocapstream.format`` of our files, and the version of the layout.
+PARQUET_FORMAT = "mocapstream.frames"
+PARQUET_FORMAT_VERSION = 1
+#: Records per row group: about 20 MB of records; what a writer holds at most per avatar.
+ROW_GROUP_FRAMES = 4096
+#: Column compression (zstd on byte-split floats: smaller than the CSV.gz, fast to read).
+COMPRESSION = "zstd"
+#: The per-frame columns before the segments'.
+AVATAR, FRAME, RECV_MONO, RECV_WALL = "Avatar", "Frame-No", "Recv-Mono-ns", "Recv-Wall-ns"
+FRAME_COLUMNS = (AVATAR, FRAME, RECV_MONO, RECV_WALL)
+
+
+class ParquetFormatError(MocapstreamError, ValueError):
+    """A Parquet file that is not a capture of this layout (says the file and what is wrong)."""
+
+
+def _pyarrow(feature: str) -> tuple[Any, Any]:
+    pa = require_extra("pyarrow", "dataframe", feature)
+    pq = require_extra("pyarrow.parquet", "dataframe", feature)
+    return pa, pq
+
+
+def require_parquet(feature: str = "Parquet captures") -> None:
+    """``MissingExtra`` (the one-line install hint) unless pyarrow and pandas import."""
+    _pyarrow(feature)
+    require_extra("pandas", "dataframe", feature)
+
+
+def column_layout(skeleton: Skeleton = AXIS_STUDIO) -> list[str]:
+    """Every column name in file order: the per-frame columns, then the CSV's segment columns."""
+    return [*FRAME_COLUMNS, *column_names(skeleton)[1:]]
+
+
+def _segment_names(skeleton: Skeleton) -> tuple[list[str], list[str]]:
+    """(Lost columns, float columns in ``dataframe.float_labels`` order)."""
+    seg = column_names(skeleton)[1:]
+    lost = seg[::COLUMNS_PER_SEGMENT]
+    floats = [n for i, n in enumerate(seg) if i % COLUMNS_PER_SEGMENT]
+    return lost, floats
+
+
+def parquet_schema(skeleton: Skeleton = AXIS_STUDIO,
+                   metadata: Mapping[str, str] | None = None) -> Any:
+    """The arrow schema of a capture file, with the session and the ``pandas`` metadata."""
+    pa, _ = _pyarrow("Parquet captures")
+    pd = require_extra("pandas", "dataframe", "Parquet captures")
+    lost, floats = _segment_names(skeleton)
+    dtypes = {AVATAR: np.uint32, FRAME: np.int64, RECV_MONO: "Int64", RECV_WALL: "Int64",
+              **dict.fromkeys(lost, "UInt8"), **dict.fromkeys(floats, np.float32)}
+    empty = pd.DataFrame({c: pd.Series([], dtype=dtypes[c]) for c in column_layout(skeleton)})
+    schema = pa.Schema.from_pandas(empty, preserve_index=False)
+    kv = dict(schema.metadata or {})
+    kv.update({str(k).encode(): str(v).encode() for k, v in (metadata or {}).items()})
+    kv[b"mocapstream.format"] = PARQUET_FORMAT.encode()
+    kv[b"mocapstream.format_version"] = str(PARQUET_FORMAT_VERSION).encode()
+    return schema.with_metadata(kv)
+
+
+def record_batch(frames: np.ndarray, schema: Any, skeleton: Skeleton = AXIS_STUDIO) -> Any:
+    """FRAME_DTYPE records as one arrow RecordBatch of ``schema`` (column operations only)."""
+    pa, _ = _pyarrow("Parquet captures")
+    arrays = [pa.array(np.ascontiguousarray(frames["avatar"])),
+              pa.array(np.ascontiguousarray(frames["frame"]))]
+    for field in ("recv_mono_ns", "recv_wall_ns"):
+        v = np.ascontiguousarray(frames[field])
+        arrays.append(pa.array(v, mask=v == 0))
+    lost = np.ascontiguousarray(frames["lost"].T)  # (59, N): each column contiguous
+    unknown = lost == LOST_UNKNOWN
+    floats = np.ascontiguousarray(float_block(frames).T)  # (1180, N)
+    per = COLUMNS_PER_SEGMENT - 1
+    for i in range(N_SEGMENTS):
+        arrays.append(pa.array(lost[i], mask=unknown[i]))
+        arrays.extend(pa.array(floats[j]) for j in range(i * per, (i + 1) * per))
+    return pa.RecordBatch.from_arrays(arrays, schema=schema)
+
+
+class _ParquetFile:
+    """One avatar's file: records buffered up to a row group, written by ``pyarrow``."""
+
+    def __init__(self, path: Path, schema: Any, skeleton: Skeleton, row_group: int) -> None:
+        _, pq = _pyarrow("Parquet captures")
+        lost, floats = _segment_names(skeleton)
+        self.schema, self.skeleton, self.row_group = schema, skeleton, row_group
+        self.writer = pq.ParquetWriter(
+            path, schema, compression=COMPRESSION, use_dictionary=[AVATAR, *lost],
+            use_byte_stream_split=floats,
+            # row-group statistics where they prune a read (by avatar, frame or time)
+            write_statistics=list(FRAME_COLUMNS))
+        self._held: list[np.ndarray] = []
+        self._n = 0
+        self.frames_written = 0
+        self.bytes_estimate = 0
+
+    def write(self, frames: np.ndarray) -> None:
+        self._held.append(frames)
+        self._n += len(frames)
+        while self._n >= self.row_group:
+            self._write_group(self.row_group)
+
+    def _write_group(self, n: int) -> None:
+        held = np.concatenate(self._held) if len(self._held) > 1 else self._held[0]
+        group, rest = held[:n], held[n:]
+        self.writer.write_batch(record_batch(group, self.schema, self.skeleton),
+                                row_group_size=n)
+        self.frames_written += len(group)
+        self.bytes_estimate += group.nbytes
+        self._held = [rest.copy()] if len(rest) else []  # the group's memory is let go
+        self._n = len(rest)
+
+    def flush(self) -> None:
+        """Writes the held records as a row group (they are on disk only once it closes)."""
+        if self._n:
+            self._write_group(self._n)
+
+    def close(self) -> None:
+        self.flush()
+        self.writer.close()
+
+
+class ParquetSink(_Sink):
+    """Write records to Parquet, one file per avatar as ``CsvSink`` (the first avatar seen, or
+    ``main_avatar``, writes the path exactly). ``metadata``: the session (text values), stored
+    in each file's key-value metadata with ``skeleton``, ``rate_hz`` (when given), ``software``,
+    ``created_wall_ns`` and ``avatar``. Files appear only on ``close()`` (or ``staging``'s
+    commit); leaving a ``with`` block by an exception leaves none. An existing file is refused
+    unless ``overwrite``."""
+
+    def __init__(
+        self,
+        out: str | os.PathLike[str],
+        *,
+        overwrite: bool = False,
+        skeleton: Any = None,
+        staging: StagedOutputs | None = None,
+        main_avatar: int | None = None,
+        metadata: Mapping[str, Any] | None = None,
+        rate_hz: float | None = None,
+        row_group_frames: int = ROW_GROUP_FRAMES,
+    ) -> None:
+        _pyarrow("Parquet output")
+        require_extra("pandas", "dataframe", "Parquet output")
+        from ..skeleton import get as by_name
+        from .mcap_layout import version_text
+
+        self.out = Path(out)
+        if self.out.exists() and not overwrite:
+            raise FileExistsError(f"{self.out} exists (pass --overwrite to replace it)")
+        self.skeleton = skeleton if isinstance(skeleton, Skeleton) else by_name(
+            skeleton or (metadata or {}).get("skeleton") or AXIS_STUDIO.name)
+        self.main_avatar = main_avatar
+        self._own = staging is None
+        self.staging = staging if staging is not None else StagedOutputs(overwrite=overwrite)
+        self.row_group = int(row_group_frames)
+        self.session: dict[str, str] = {"software": version_text(),
+                                        "created_wall_ns": str(time.time_ns())}
+        self.session.update({str(k): str(v) for k, v in (metadata or {}).items()})
+        self.session["skeleton"] = self.skeleton.name
+        if rate_hz:
+            self.session.setdefault("rate_hz", f"{rate_hz:g}")
+        self._files: dict[int, _ParquetFile] = {}
+        self._paths: dict[int, Path] = {}
+        self._closed = False
+
+    def _file(self, avatar: int) -> _ParquetFile:
+        if self.main_avatar is None:
+            self.main_avatar = avatar
+        path = self.out if avatar == self.main_avatar else avatar_path(self.out, avatar)
+        work = self.staging.stage(path)
+        schema = parquet_schema(self.skeleton, {**self.session, "avatar": str(avatar)})
+        f = _ParquetFile(work, schema, self.skeleton, self.row_group)
+        self._files[avatar], self._paths[avatar] = f, path
+        return f
+
+    def write(self, frames: np.ndarray) -> None:
+        if not len(frames):
+            return
+        avatars = frames["avatar"]
+        first = int(avatars[0])
+        if not np.any(avatars != first):
+            (self._files.get(first) or self._file(first)).write(frames)
+            return
+        uniq, first_at = np.unique(avatars, return_index=True)
+        for a in uniq[np.argsort(first_at)].tolist():  # in order of appearance
+            (self._files.get(a) or self._file(a)).write(frames[avatars == a])
+
+    def flush(self) -> None:
+        for f in self._files.values():
+            f.flush()
+
+    def close(self, summary: Mapping[str, Any] | None = None) -> None:
+        """Finish every file (footer) and, unless a ``staging`` was given, move them in."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            for f in self._files.values():
+                f.close()
+        except BaseException:
+            if self._own:
+                self.staging.abort()
+            raise
+        if self._own:
+            self.staging.commit()
+
+    def abort(self) -> None:
+        """Stop without leaving a file (the working files are removed)."""
+        if not self._closed:
+            self._closed = True
+            for f in self._files.values():
+                try:
+                    f.writer.close()
+                except Exception:
+                    pass
+        self.staging.abort()
+
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+    def files(self) -> dict[int, str]:
+        return {a: str(p) for a, p in self._paths.items()}
+
+    def outputs(self) -> list[dict]:
+        return [{"path": str(self._paths[a]), "frames": f.frames_written}
+                for a, f in self._files.items()]
+
+    def size(self) -> int:
+        return sum(f.bytes_estimate for f in self._files.values())
+
+
+def _session(kv: Mapping[bytes, bytes] | None) -> dict[str, str]:
+    """The key-value metadata a writer stated, without arrow's and pandas' own entries."""
+    out = {}
+    for k, v in (kv or {}).items():
+        key = k.decode("utf-8", "replace")
+        if key in ("ARROW:schema", "pandas") or key.startswith("mocapstream."):
+            continue
+        out[key] = v.decode("utf-8", "replace")
+    return out
+
+
+class _Layout:
+    """Where each record field is in a file's columns (by name: any order)."""
+
+    def __init__(self, path: Path, names: list[str], skeleton: Skeleton | None) -> None:
+        if skeleton is None:
+            skeleton = detect_skeleton(names)
+        self.skeleton = skeleton
+        self.lost, self.floats = _segment_names(skeleton)
+        have = set(names)
+        missing = [n for n in (*self.lost, *self.floats) if n not in have]
+        if missing:
+            raise ParquetFormatError(
+                f"{path}: not a capture of the {skeleton.name} layout: {len(missing)} missing "
+                f"column{'s' if len(missing) > 1 else ''}: {', '.join(missing[:5])}"
+                + (" ..." if len(missing) > 5 else ""))
+        self.optional = [c for c in FRAME_COLUMNS if c in have]
+        self.columns = [*self.optional, *self.lost, *self.floats]
+
+    def records(self, rb: Any, avatar: int | None) -> np.ndarray:
+        n = rb.num_rows
+        out = np.zeros(n, dtype=FRAME_DTYPE)
+        col = {name: rb.column(i) for i, name in enumerate(rb.schema.names)}
+        out["avatar"] = col[AVATAR].to_numpy() if AVATAR in col else (avatar or 0)
+        out["frame"] = col[FRAME].to_numpy() if FRAME in col else -1
+        for name, field in ((RECV_MONO, "recv_mono_ns"), (RECV_WALL, "recv_wall_ns")):
+            if name in col:
+                out[field] = col[name].fill_null(0).to_numpy()
+        lost = np.empty((N_SEGMENTS, n), dtype=np.uint8)
+        for i, name in enumerate(self.lost):
+            lost[i] = col[name].fill_null(LOST_UNKNOWN).to_numpy()
+        out["lost"] = lost.T
+        block = np.empty((len(self.floats), n), dtype=np.float32)
+        for j, name in enumerate(self.floats):
+            block[j] = col[name].to_numpy(zero_copy_only=False)  # a null (not ours) is NaN
+        put_float_block(out, block.T)
+        return out
+
+
+class ParquetCaptureReader(CaptureReader):
+    """A Parquet capture (``.parquet``): ours, or any file with the CSV's segment columns
+    (``Avatar``, ``Frame-No`` and the receive times optional). ``avatar``: read only that
+    avatar's records (a file without an ``Avatar`` column: the avatar its records get, default
+    0). ``skeleton``: the segment names to expect (default: the file's metadata, else its
+    columns). Read in batches of its row groups: memory stays bounded."""
+
+    kind = "parquet"
+
+    def __init__(self, path: str | os.PathLike[str], *, avatar: int | None = None,
+                 skeleton: Any = None) -> None:
+        super().__init__(path)
+        _check_file(self.path)
+        _, pq = _pyarrow("Parquet input")
+        from ..skeleton import get as by_name
+
+        try:
+            pf = pq.ParquetFile(self.path)
+        except Exception as exc:
+            raise ParquetFormatError(f"{self.path}: not a readable Parquet file ({exc})") from None
+        self._file = pf
+        self.session = _session(pf.schema_arrow.metadata)
+        stated = self.session.get("skeleton")
+        if skeleton is None and stated in (AXIS_STUDIO.name, LEGACY.name):
+            skeleton = stated
+        skel = skeleton if isinstance(skeleton, Skeleton) or skeleton is None else by_name(
+            skeleton)
+        self.layout = _Layout(self.path, pf.schema_arrow.names, skel)
+        self.skeleton = self.layout.skeleton
+        self.avatar = None if avatar is None else int(avatar)
+        self._metadata.update(skeleton=self.skeleton.name, session=dict(self.session),
+                              row_groups=pf.num_row_groups)
+        pf.close()
+
+    def _open(self) -> Any:
+        _, pq = _pyarrow("Parquet input")
+        return pq.ParquetFile(self.path)
+
+    def _batches(self, batch_size: int) -> Iterator[np.ndarray]:
+        pf = self._open()
+        has_avatar = AVATAR in self.layout.optional
+        try:
+            for rb in pf.iter_batches(batch_size=batch_size, columns=self.layout.columns,
+                                      use_threads=False):
+                arr = self.layout.records(rb, self.avatar)
+                if self.avatar is not None and has_avatar:
+                    arr = arr[arr["avatar"] == self.avatar]
+                if len(arr):
+                    yield arr
+        finally:
+            pf.close()
+
+    def frames(self, batch_size: int = 1024) -> Iterator[np.ndarray]:
+        return self._track(self._batches(batch_size))
+
+    def _probe(self) -> None:
+        from .rate import RATE_SAMPLE, infer_rate
+
+        pf = self._open()
+        try:
+            names = pf.schema_arrow.names
+            if AVATAR in names:
+                seen: set[int] = set()
+                for rb in pf.iter_batches(batch_size=1 << 16, columns=[AVATAR]):
+                    seen.update(np.unique(rb.column(0).to_numpy()).tolist())
+            else:
+                seen = {self.avatar or 0}
+        finally:
+            pf.close()
+        self._avatars = sorted(seen) if self.avatar is None else [self.avatar]
+        it = self._batches(RATE_SAMPLE)
+        try:
+            first = next(it, None)
+        finally:
+            it.close()
+        self._rate = infer_rate(first) if first is not None else None
+        self._rate_origin = "recv times"
+        if self._rate is None:
+            try:
+                rate = float(self.session.get("rate_hz", ""))
+            except ValueError:
+                rate = 0.0
+            self._rate, self._rate_origin = (rate if rate > 0 else None), "recorded rate"
+
+    def count(self) -> int | None:
+        """The rows the footer states (nothing is read)."""
+        if self.avatar is not None and AVATAR in self.layout.optional:
+            return None
+        pf = self._open()
+        try:
+            return int(pf.metadata.num_rows)
+        finally:
+            pf.close()
+
+
+def parquet_info(path: str | os.PathLike[str], *, rate_hz: float | None = None,
+                 skeleton: Any = None) -> dict:
+    """What ``mocapstream info`` says of a Parquet capture, from one pass: frames per avatar,
+    first and last frame number, rate and duration (receive times, else the stated rate, else
+    ``rate_hz``), Lost per segment, the session, row groups and columns."""
+    from .rate import RATE_SAMPLE, infer_rate
+
+    reader = ParquetCaptureReader(path, skeleton=skeleton)
+    names = reader.skeleton.names
+    per_avatar: dict[int, int] = {}
+    lost_count = np.zeros(len(names), dtype=np.int64)
+    known_count = np.zeros(len(names), dtype=np.int64)
+    unknown_frames = 0
+    first = last = None
+    wall: list[int] = []
+    sample: list[np.ndarray] = []
+    n_sample = 0
+    with reader:
+        for batch in reader.frames(8192):
+            if first is None:
+                first = int(batch["frame"][0])
+            last = int(batch["frame"][-1])
+            for a, c in zip(*np.unique(batch["avatar"], return_counts=True), strict=True):
+                per_avatar[int(a)] = per_avatar.get(int(a), 0) + int(c)
+            lost = batch["lost"]
+            known = lost != LOST_UNKNOWN
+            lost_count += (lost == 1).sum(axis=0)
+            known_count += known.sum(axis=0)
+            unknown_frames += int((~known).any(axis=1).sum())
+            w = batch["recv_wall_ns"][batch["recv_wall_ns"] != 0]
+            if len(w):
+                wall = [min([*wall, int(w.min())]), max([*wall, int(w.max())])]
+            if n_sample < RATE_SAMPLE:
+                sample.append(batch[:RATE_SAMPLE])
+                n_sample += len(sample[-1])
+        session = reader.session
+    frames = sum(per_avatar.values())
+    rate = infer_rate(np.concatenate(sample)[:RATE_SAMPLE]) if sample else None
+    origin = "recv times" if rate else None
+    if rate is None:
+        try:
+            rate = float(session.get("rate_hz", "")) or None
+            origin = "recorded rate"
+        except ValueError:
+            rate = None
+    if rate is None and rate_hz is not None:
+        rate, origin = rate_hz, "argument"
+    duration = (wall[1] - wall[0]) / 1e9 if len(wall) == 2 and wall[1] > wall[0] else (
+        frames / rate if rate and frames else None)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pct = np.where(known_count > 0, 100.0 * lost_count / np.maximum(known_count, 1), np.nan)
+    total_known = int(known_count.sum())
+    _, pq = _pyarrow("Parquet input")
+    meta = pq.ParquetFile(path).metadata
+    return {
+        "path": str(path),
+        "kind": "parquet",
+        "skeleton": reader.skeleton.name,
+        "frames": frames,
+        "per_avatar": {str(a): n for a, n in sorted(per_avatar.items())},
+        "first_frame": first,
+        "last_frame": last,
+        "rate_hz": rate,
+        "rate_source": origin,
+        "duration_s": duration,
+        "lost_percent": {
+            n: None if np.isnan(p) else round(float(p), 4) for n, p in zip(names, pct, strict=True)
+        },
+        "lost_percent_all": (
+            round(100.0 * int(lost_count.sum()) / total_known, 4) if total_known else None
+        ),
+        "lost_unknown_frames": unknown_frames,
+        "session": session,
+        "row_groups": meta.num_row_groups,
+        "columns": meta.num_columns,
+        "created_by": meta.created_by,
+    }
+
+
+def read_parquet_session(path: str | os.PathLike[str]) -> dict[str, str]:
+    """A Parquet capture's session metadata (key-value metadata, as text)."""
+    _, pq = _pyarrow("Parquet input")
+    return _session(pq.read_schema(path).metadata)
+
+
+__all__ = [
+    "COMPRESSION",
+    "FRAME_COLUMNS",
+    "PARQUET_FORMAT",
+    "PARQUET_FORMAT_VERSION",
+    "ROW_GROUP_FRAMES",
+    "ParquetCaptureReader",
+    "ParquetFormatError",
+    "ParquetSink",
+    "column_layout",
+    "parquet_info",
+    "parquet_schema",
+    "read_parquet_session",
+    "record_batch",
+    "require_parquet",
+]
