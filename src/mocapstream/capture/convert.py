@@ -188,6 +188,9 @@ def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, ov
             sink = create_capture(dst, staging=staging, metadata=metadata, rate_hz=rate_hz,
                                   compression=compression, names=names or None, **scene)
         elif "metadata" in KINDS[out_kind].write_options:  # Parquet: the session goes along
+            stated = reader.metadata.get("session") or {}
+            if "source" in stated:  # where the frames came from, under the MCAP's own name
+                metadata.setdefault("source", stated["source"])
             sink = create_capture(dst, overwrite=overwrite, staging=staging, metadata=metadata,
                                   skeleton=reader.metadata.get("skeleton"),
                                   rate_hz=known_rate or reader.rate_hz)

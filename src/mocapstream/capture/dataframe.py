@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import require_extra
-from ..record import FLOAT_FIELDS, FLOATS_PER_SEGMENT, FRAME_DTYPE, LOST_UNKNOWN, QUANTITIES
+from ..record import FLOATS_PER_SEGMENT, FRAME_DTYPE, LOST_UNKNOWN, QUANTITIES
 from ..record import as_frames as _as_frames
 from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
 
@@ -62,8 +62,8 @@ def column_labels(skeleton: Skeleton = AXIS_STUDIO) -> list[tuple[str, str, str]
 def float_block(frames: np.ndarray) -> np.ndarray:
     """(N, 59 * 20) float32: each record's floats in ``float_labels`` order."""
     n = len(frames)
-    return np.concatenate([frames[f].reshape(n, N_SEGMENTS, -1) for f in FLOAT_FIELDS],
-                          axis=2).reshape(n, N_SEGMENTS * FLOATS_PER_SEGMENT)
+    parts = [frames[f].reshape(n, N_SEGMENTS, len(comps)) for f, _, _, comps in QUANTITIES]
+    return np.concatenate(parts, axis=2).reshape(n, N_SEGMENTS * FLOATS_PER_SEGMENT)
 
 
 def put_float_block(out: np.ndarray, block: np.ndarray) -> None:

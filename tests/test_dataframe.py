@@ -1,0 +1,120 @@
+"""``to_dataframe`` / ``from_dataframe``: the layout docs/DATAFRAME.md states, and records back
+bit for bit (NaN payloads, -0.0, Lost unknown, receive times unknown), for any records."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import mocapstream
+from mocapstream.capture.dataframe import RECV_MONO, RECV_WALL, column_labels
+from mocapstream.capture.synthetic import synthetic_frames
+from mocapstream.record import FRAME_DTYPE, LOST_UNKNOWN
+from mocapstream.skeleton import AXIS_STUDIO, LEGACY
+
+pd = pytest.importorskip("pandas")
+
+
+def canonical(frames: np.ndarray) -> bytes:
+    """The records' field bytes (padding zeroed: numpy's fancy indexing leaves it undefined)."""
+    out = np.zeros(len(frames), dtype=FRAME_DTYPE)
+    for name in FRAME_DTYPE.names:
+        out[name] = frames[name]
+    return out.tobytes()
+
+
+def random_records(seed: int, n: int, nan_share: float) -> np.ndarray:
+    """Records of random bytes (any float bits, any Lost), with canonical and payload NaNs, -0.0,
+    Lost unknown and receive times unknown sprinkled in."""
+    rng = np.random.default_rng(seed)
+    raw = np.frombuffer(rng.bytes(n * FRAME_DTYPE.itemsize), dtype=FRAME_DTYPE).copy()
+    out = np.zeros(n, dtype=FRAME_DTYPE)
+    for name in FRAME_DTYPE.names:
+        out[name] = raw[name]
+    for name in ("sensor_quat", "joint_posi", "bone_quat"):
+        bits = out[name].view(np.uint32)
+        pick = rng.random(bits.shape) < nan_share
+        bits[pick] = rng.choice(np.array([0x7FC00000, 0xFFC00001, 0x7F800001, 0x80000000],
+                                         dtype=np.uint32), size=int(pick.sum()))
+    out["lost"][rng.random(out["lost"].shape) < 0.3] = LOST_UNKNOWN
+    out["recv_wall_ns"][rng.random(n) < 0.3] = 0
+    out["recv_mono_ns"][rng.random(n) < 0.3] = 0
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 6), nan_share=st.sampled_from([0, 0.2]))
+def test_any_records_come_back_bit_for_bit(seed: int, n: int, nan_share: float) -> None:
+    frames = random_records(seed, n, nan_share)
+    df = mocapstream.to_dataframe(frames)
+    assert len(df) == n
+    back = mocapstream.from_dataframe(df)
+    assert canonical(back) == canonical(frames)
+
+
+def test_the_layout_is_the_csv_names_in_a_multiindex() -> None:
+    frames = synthetic_frames(1, 60, lost_bursts=2)[0]
+    frames["lost"][3, :5] = LOST_UNKNOWN
+    frames["joint_posi"][7, 9, 0] = np.nan
+    frames["recv_wall_ns"][4] = 0
+    df = mocapstream.to_dataframe(frames)
+    assert df.index.names == ["avatar", "frame"]
+    assert df.columns.names == ["segment", "field", "component"]
+    assert df.columns.to_list() == column_labels()
+    assert df.shape == (60, 2 + 59 * 21)
+    i = AXIS_STUDIO.index("RightForeArm")
+    col = df[("RightForeArm", "Joint-Posi", "x")]
+    assert col.dtype == np.float32
+    assert col.to_numpy().tobytes() == frames["joint_posi"][:, i, 0].tobytes()
+    assert df.loc[(0, 7), (AXIS_STUDIO.names[9], "Joint-Posi", "x")] != \
+        df.loc[(0, 7), (AXIS_STUDIO.names[9], "Joint-Posi", "x")]  # NaN stays NaN
+    assert df[("RightForeArm", "Bone-Quat", "w")].dtype == np.float32
+    lost = df[("Hips", "Sensor-Lost", "")]
+    assert str(lost.dtype) == "UInt8"
+    assert lost.isna().to_numpy().tolist() == (frames["lost"][:, 0] == LOST_UNKNOWN).tolist()
+    assert lost.dropna().isin([0, 1]).all()  # unknown is NA, never 0
+    assert int(lost.fillna(0).sum()) == int((frames["lost"][:, 0] == 1).sum())
+    wall = df[RECV_WALL]
+    assert str(wall.dtype) == "Int64" and wall.isna().sum() == 1 and pd.isna(wall.iloc[4])
+    assert df[RECV_MONO].iloc[0] == frames["recv_mono_ns"][0]
+    assert df.index.get_level_values("frame").to_numpy().tolist() == frames["frame"].tolist()
+
+
+def test_several_avatars_are_rows_under_their_avatar() -> None:
+    a, b = synthetic_frames(0.5, 60, performers=2)
+    frames = np.concatenate([a, b])
+    df = mocapstream.to_dataframe(frames)
+    one = df.xs(1, level="avatar")
+    assert len(one) == len(b)
+    assert one[("Head", "Bone-Quat", "w")].to_numpy().tobytes() == \
+        b["bone_quat"][:, AXIS_STUDIO.index("Head"), 3].tobytes()
+    assert canonical(mocapstream.from_dataframe(df)) == canonical(frames)
+
+
+def test_negative_zero_and_nan_payloads_survive() -> None:
+    frames = synthetic_frames(0.1, 60)[0]
+    frames["sensor_gyro"][0, 0, 0] = -0.0
+    frames["sensor_gyro"][0, 0, 1:].view(np.uint32)[:] = [0x7FC0BEEF, 0xFFFFFFFF]
+    back = mocapstream.from_dataframe(mocapstream.to_dataframe(frames))
+    assert back["sensor_gyro"][0, 0].view(np.uint32).tolist() == [0x80000000, 0x7FC0BEEF,
+                                                                 0xFFFFFFFF]
+
+
+def test_legacy_names_and_missing_or_unknown_columns() -> None:
+    frames = synthetic_frames(0.1, 60)[0]
+    df = mocapstream.to_dataframe(frames, skeleton=LEGACY)
+    assert ("Spine3", "Sensor-Lost", "") in df.columns
+    assert canonical(mocapstream.from_dataframe(df)) == canonical(frames)  # detected
+    part = df.drop(columns=[("Hips", "Joint-Posi", "x"), ("Head", "Sensor-Lost", ""),
+                            RECV_WALL])
+    back = mocapstream.from_dataframe(part)
+    assert np.isnan(back["joint_posi"][:, 0, 0]).all()
+    assert (back["lost"][:, LEGACY.index("Head")] == LOST_UNKNOWN).all()
+    assert (back["recv_wall_ns"] == 0).all()
+    assert np.array_equal(back["joint_posi"][:, 0, 1], frames["joint_posi"][:, 0, 1])
+    bad = df.copy()
+    bad[("Tail", "Joint-Posi", "x")] = np.float32(0)
+    with pytest.raises(ValueError, match="Tail"):
+        mocapstream.from_dataframe(bad)

@@ -1,0 +1,239 @@
+"""Parquet captures (docs/DATAFRAME.md): convert to and from every kind bit for bit, the flat
+layout and session metadata a Parquet reader sees, one file per avatar, row groups that bound
+memory, no file on a failure, open_capture / replay / info on it, and the extra's absence."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mocapstream
+from mocapstream import convert, create_capture, open_capture
+from mocapstream.capture.synthetic import synthetic_frames
+from mocapstream.cli import main
+from mocapstream.record import FRAME_DTYPE, LOST_UNKNOWN
+
+from .cli_helpers import ENV
+from .test_dataframe import canonical
+
+pq = pytest.importorskip("pyarrow.parquet")
+pd = pytest.importorskip("pandas")
+
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "walk-240hz-lost.csv.gz"
+
+
+def read_all(path: Path, **options: object) -> np.ndarray:
+    with open_capture(path, **options) as cap:
+        return np.concatenate(list(cap.frames(4096)) or [np.zeros(0, FRAME_DTYPE)])
+
+
+def awkward(frames: np.ndarray) -> np.ndarray:
+    """Records with what a real capture has besides Lost bursts: NaN fields, NaN payloads, -0.0,
+    Lost unknown, a frame without receive times."""
+    f = frames.copy()
+    f["joint_posi"][5:9, 20:] = np.nan
+    f["sensor_acce"][2, 3].view(np.uint32)[:] = [0x7FC0BEEF, 0xFF800001, 0x80000000]
+    f["lost"][10:14, :] = LOST_UNKNOWN
+    f["recv_wall_ns"][12] = 0
+    f["recv_mono_ns"][12] = 0
+    return f
+
+
+@pytest.fixture
+def take(tmp_path: Path) -> tuple[Path, list[np.ndarray]]:
+    """An MCAP of two performers with Lost bursts and NaN fields."""
+    per = [awkward(a) for a in synthetic_frames(3, 60, performers=2, lost_bursts=3)]
+    assert all((a["lost"] == 1).any() for a in per)
+    path = tmp_path / "take.mcap"
+    session = {"source": "udp 127.0.0.1:7001", "skeleton": "axis-studio", "wire_format": "calc",
+               "rate_hz": "60"}
+    with create_capture(path, metadata=session, rate_hz=60) as sink:
+        for i in range(0, 180, 50):  # interleaved, as a recorder writes them
+            sink.write(np.concatenate([a[i:i + 50] for a in per]))
+    return path, per
+
+
+def test_mcap_to_parquet_and_back_is_bit_exact(take, tmp_path: Path) -> None:
+    path, per = take
+    summary = convert(path, tmp_path / "take.parquet")
+    files = {int(a): Path(p) for a, p in summary["files"].items()}
+    assert files == {0: tmp_path / "take.parquet", 1: tmp_path / "take.avatar1.parquet"}
+    for a, f in files.items():
+        assert canonical(read_all(f)) == canonical(per[a])
+        convert(f, tmp_path / f"back{a}.mcap")
+        assert canonical(read_all(tmp_path / f"back{a}.mcap")) == canonical(per[a])
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered in cast")  # the CSV of a sNaN
+def test_csv_to_parquet_and_back_is_the_same_text(tmp_path: Path) -> None:
+    frames = awkward(synthetic_frames(2, 60, lost_bursts=2)[0])
+    frames["recv_wall_ns"] = frames["recv_mono_ns"] = 0  # a CSV has none
+    src = tmp_path / "walk.csv"
+    with create_capture(src) as sink:
+        sink.write(frames)
+    convert(src, tmp_path / "walk.parquet")
+    assert canonical(read_all(tmp_path / "walk.parquet")) == canonical(read_all(src))
+    convert(tmp_path / "walk.parquet", tmp_path / "again.csv")
+    assert (tmp_path / "again.csv").read_bytes() == src.read_bytes()
+    # and the bundled capture with real Lost bursts, through gzip
+    convert(FIXTURE, tmp_path / "fixture.parquet")
+    convert(tmp_path / "fixture.parquet", tmp_path / "fixture.csv.gz")
+    assert canonical(read_all(tmp_path / "fixture.csv.gz")) == canonical(read_all(FIXTURE))
+
+
+def test_a_parquet_reader_sees_flat_named_typed_columns_and_the_session(take,
+                                                                       tmp_path: Path) -> None:
+    path, per = take
+    out = tmp_path / "take.parquet"
+    convert(path, out)
+    schema = pq.read_schema(out)
+    assert schema.names[:6] == ["Avatar", "Frame-No", "Recv-Mono-ns", "Recv-Wall-ns",
+                                "Hips-Sensor-Lost", "Hips-Sensor-Quat-x"]
+    assert len(schema.names) == 4 + 59 * 21
+    assert str(schema.field("Hips-Sensor-Lost").type) == "uint8"
+    assert str(schema.field("RightForeArm-Joint-Posi-x").type) == "float"
+    kv = {k.decode(): v.decode() for k, v in schema.metadata.items()}
+    assert kv["skeleton"] == "axis-studio" and kv["rate_hz"] == "60"
+    assert kv["source"] == "udp 127.0.0.1:7001" and kv["source.wire_format"] == "calc"
+    assert kv["software"] == f"mocapstream {mocapstream.__version__}"
+    assert kv["avatar"] == "0" and kv["mocapstream.format"] == "mocapstream.frames"
+    df = pd.read_parquet(out)  # plain pandas: the types come back from the pandas metadata
+    assert str(df["Hips-Sensor-Lost"].dtype) == "UInt8"
+    assert int(df["Hips-Sensor-Lost"].isna().sum()) == int((per[0]["lost"][:, 0] == 255).sum())
+    assert str(df["Recv-Wall-ns"].dtype) == "Int64" and df["Recv-Wall-ns"].isna().sum() == 1
+    assert df["RightForeArm-Joint-Posi-x"].dtype == np.float32
+    assert df["Frame-No"].tolist() == per[0]["frame"].tolist()
+    assert mocapstream.to_dataframe(read_all(out)).shape == (len(df), 2 + 59 * 21)
+
+
+def test_row_groups_bound_what_a_writer_holds(tmp_path: Path) -> None:
+    frames = synthetic_frames(5, 60)[0]
+    out = tmp_path / "rg.parquet"
+    with create_capture(out) as sink:
+        sink.row_group = 64
+        for i in range(0, len(frames), 10):
+            sink.write(frames[i:i + 10])
+            assert all(f._n < 64 for f in sink._files.values())  # never a group's worth held
+    meta = pq.ParquetFile(out).metadata
+    sizes = [meta.row_group(i).num_rows for i in range(meta.num_row_groups)]
+    assert sizes == [64] * (300 // 64) + [300 % 64]
+    assert canonical(read_all(out)) == canonical(frames)
+
+
+def test_a_failure_leaves_no_file_and_an_old_one_untouched(tmp_path: Path) -> None:
+    frames = synthetic_frames(1, 60)[0]
+    out = tmp_path / "x.parquet"
+    with pytest.raises(RuntimeError), create_capture(out) as sink:
+        sink.write(frames)
+        raise RuntimeError("stop")
+    assert list(tmp_path.iterdir()) == []
+    out.write_bytes(b"old")
+    bad = tmp_path / "bad.csv"
+    good = FIXTURE
+    lines = __import__("gzip").open(good, "rt").read().splitlines()
+    lines[200] = "1,2,3"  # a row that does not parse, well after the first row group
+    bad.write_text("\n".join(lines) + "\n")
+    with pytest.raises(mocapstream.CsvFormatError):
+        convert(bad, out, overwrite=True)
+    assert out.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv", "x.parquet"]
+
+
+def test_open_capture_and_info_read_it(take, tmp_path: Path, capsys) -> None:
+    path, per = take
+    out = tmp_path / "take.parquet"
+    convert(path, out)
+    renamed = tmp_path / "take.data"
+    renamed.write_bytes(out.read_bytes())
+    for p in (out, renamed):  # by name, and by its PAR1 magic
+        with open_capture(p) as cap:
+            assert cap.kind == "parquet" and cap.rate_hz == pytest.approx(60)
+            assert cap.avatars == [0] and cap.count() == 180
+            assert cap.metadata["skeleton"] == "axis-studio"
+            assert cap.metadata["session"]["source"] == "udp 127.0.0.1:7001"
+    assert main(["info", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["frames"] == 180 and info["per_avatar"] == {"0": {"frames": 180}}
+    assert info["rate_hz"] == pytest.approx(60) and info["session"]["skeleton"] == "axis-studio"
+    lost = per[0]["lost"]
+    known = lost != LOST_UNKNOWN
+    assert info["lost_pct"] == pytest.approx(100 * (lost == 1).sum() / known.sum(), abs=1e-3)
+    assert info["lost_unknown_frames"] == 4
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().err
+    assert "Parquet" in text and "180" in text and "60 Hz" in text
+
+
+async def test_replay_sends_a_parquet_capture(tmp_path: Path) -> None:
+    from mocapstream import Receiver
+    from mocapstream.testing import assert_frames_match, start_replay
+
+    per = synthetic_frames(3, 60, lost_bursts=3)  # what a Calc stream carries (no NaN fields)
+    out = tmp_path / "take.parquet"
+    with create_capture(out) as sink:
+        sink.write(per[0])
+    got: list[np.ndarray] = []
+    async with Receiver(udp=("127.0.0.1", 0)) as rx:
+        rx.on_frame(lambda f: got.append(f.copy()))
+        replay = start_replay(out, udp=rx.bound_address, speed=8)
+        try:
+            summary = await replay.wait_done_async()
+            await rx.wait_for_frames(summary["frames_sent"], timeout=5)
+        finally:
+            replay.stop()
+    assert summary["frames_sent"] == 180 and summary["rate_hz"] == pytest.approx(60)
+    assert canonical(replay.frames) == canonical(per[0])
+    assert_frames_match(got, replay.frames)
+
+
+def test_record_refuses_a_parquet_output(tmp_path: Path) -> None:
+    from mocapstream.capture.kinds import CaptureError
+    from mocapstream.capture.recorder import open_sink
+
+    with pytest.raises(CaptureError, match=r"record to \.mcap and convert"):
+        open_sink(tmp_path / "x.parquet")
+
+
+#: A Python whose imports of pandas and pyarrow fail, as where the dataframe extra is missing.
+BLOCKED = ("import sys; sys.modules['pandas'] = None; sys.modules['pyarrow'] = None; "
+           "sys.modules['pyarrow.parquet'] = None\n")
+
+
+def blocked(code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", BLOCKED + code], capture_output=True,
+                          text=True, env=ENV, timeout=120)
+
+
+def test_without_the_extra_parquet_says_what_to_install_and_the_rest_works(
+        tmp_path: Path) -> None:
+    cli = "from mocapstream.cli import main; sys.exit(main(sys.argv[1:]))"
+    hint = "python3 -m pip install 'mocapstream[dataframe]'"
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", BLOCKED + cli, *args], capture_output=True,
+                              text=True, env=ENV, timeout=120)
+
+    helped = run("--help")
+    assert helped.returncode == 0 and "convert" in helped.stdout, helped.stderr
+    assert run("convert", "--help").returncode == 0
+    mcap, csv = tmp_path / "a.mcap", tmp_path / "a.csv"
+    assert run("convert", str(FIXTURE), str(mcap)).returncode == 0
+    assert run("convert", str(mcap), str(csv)).returncode == 0
+    assert run("info", str(mcap)).returncode == 0
+    done = run("convert", str(mcap), str(tmp_path / "a.parquet"))
+    assert done.returncode == 1
+    assert done.stderr.splitlines() == [f"mocapstream convert: writing Parquet needs pyarrow: "
+                                        f"{hint}"]
+    assert not (tmp_path / "a.parquet").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.csv", "a.mcap"]
+    code = ("import mocapstream\nfrom mocapstream.errors import MissingExtra\n"
+            "try:\n    mocapstream.to_dataframe(mocapstream.empty_frames(1))\n"
+            "except MissingExtra as e:\n    print(e)")
+    done = blocked(code)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == f"mocapstream.to_dataframe needs pandas: {hint}"
