@@ -22,6 +22,7 @@ leaves no file (a Parquet file without its footer is unreadable anyway).
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from collections.abc import Iterator, Mapping
@@ -31,10 +32,11 @@ from typing import Any
 import numpy as np
 
 from ..errors import MocapstreamError, require_extra
-from ..record import FRAME_DTYPE, LOST_UNKNOWN
+from ..record import FRAME_DTYPE, LOST_UNKNOWN, QUANTITIES
 from ..skeleton import AXIS_STUDIO, LEGACY, N_SEGMENTS, Skeleton
+from ..skeleton import get as get_skeleton
 from .csv_columns import COLUMNS_PER_SEGMENT, column_names, detect_skeleton
-from .dataframe import float_block, put_float_block
+from .dataframe import put_float_block
 from .output_files import StagedOutputs
 from .readers import CaptureReader, _check_file
 from .sinks import _Sink, avatar_path
@@ -42,8 +44,10 @@ from .sinks import _Sink, avatar_path
 #: ``mocapstream.format`` of our files, and the version of the layout.
 PARQUET_FORMAT = "mocapstream.frames"
 PARQUET_FORMAT_VERSION = 1
-#: Records per row group: about 20 MB of records; what a writer holds at most per avatar.
-ROW_GROUP_FRAMES = 4096
+#: Records per row group (about 39 MB of records): what a writer holds at most per avatar. Each
+#: row group written also costs about 1 MB until the file closes (pyarrow keeps its 1243
+#: column chunks' metadata for the footer), so fewer, larger groups keep memory lower.
+ROW_GROUP_FRAMES = 8192
 #: Column compression (zstd on byte-split floats: smaller than the CSV.gz, fast to read).
 COMPRESSION = "zstd"
 #: The per-frame columns before the segments'.
@@ -80,16 +84,24 @@ def _segment_names(skeleton: Skeleton) -> tuple[list[str], list[str]]:
     return lost, floats
 
 
-def parquet_schema(skeleton: Skeleton = AXIS_STUDIO,
-                   metadata: Mapping[str, str] | None = None) -> Any:
-    """The arrow schema of a capture file, with the session and the ``pandas`` metadata."""
+@functools.lru_cache(maxsize=4)
+def _base_schema(name: str) -> Any:
+    """The columns' arrow types and pandas' metadata for them (built once: it takes pandas
+    most of a second for 1243 columns)."""
     pa, _ = _pyarrow("Parquet captures")
     pd = require_extra("pandas", "dataframe", "Parquet captures")
+    skeleton = get_skeleton(name)
     lost, floats = _segment_names(skeleton)
     dtypes = {AVATAR: np.uint32, FRAME: np.int64, RECV_MONO: "Int64", RECV_WALL: "Int64",
               **dict.fromkeys(lost, "UInt8"), **dict.fromkeys(floats, np.float32)}
     empty = pd.DataFrame({c: pd.Series([], dtype=dtypes[c]) for c in column_layout(skeleton)})
-    schema = pa.Schema.from_pandas(empty, preserve_index=False)
+    return pa.Schema.from_pandas(empty, preserve_index=False)
+
+
+def parquet_schema(skeleton: Skeleton = AXIS_STUDIO,
+                   metadata: Mapping[str, str] | None = None) -> Any:
+    """The arrow schema of a capture file, with the session and the ``pandas`` metadata."""
+    schema = _base_schema(skeleton.name)
     kv = dict(schema.metadata or {})
     kv.update({str(k).encode(): str(v).encode() for k, v in (metadata or {}).items()})
     kv[b"mocapstream.format"] = PARQUET_FORMAT.encode()
@@ -107,12 +119,24 @@ def record_batch(frames: np.ndarray, schema: Any, skeleton: Skeleton = AXIS_STUD
         arrays.append(pa.array(v, mask=v == 0))
     lost = np.ascontiguousarray(frames["lost"].T)  # (59, N): each column contiguous
     unknown = lost == LOST_UNKNOWN
-    floats = np.ascontiguousarray(float_block(frames).T)  # (1180, N)
+    floats = float_columns(frames)  # (1180, N)
     per = COLUMNS_PER_SEGMENT - 1
     for i in range(N_SEGMENTS):
         arrays.append(pa.array(lost[i], mask=unknown[i]))
         arrays.extend(pa.array(floats[j]) for j in range(i * per, (i + 1) * per))
     return pa.RecordBatch.from_arrays(arrays, schema=schema)
+
+
+def float_columns(frames: np.ndarray) -> np.ndarray:
+    """(59 * 20, N) float32: row ``j`` is float column ``j`` (``dataframe.float_labels``
+    order), contiguous, in one copy of the records' floats."""
+    n = len(frames)
+    out = np.empty((N_SEGMENTS, COLUMNS_PER_SEGMENT - 1, n), dtype=np.float32)
+    start = 0
+    for name, _, _, comps in QUANTITIES:
+        out[:, start:start + len(comps), :] = frames[name].transpose(1, 2, 0)
+        start += len(comps)
+    return out.reshape(-1, n)
 
 
 class _ParquetFile:
@@ -127,26 +151,27 @@ class _ParquetFile:
             use_byte_stream_split=floats,
             # row-group statistics where they prune a read (by avatar, frame or time)
             write_statistics=list(FRAME_COLUMNS))
-        self._held: list[np.ndarray] = []
+        self._held: list[Any] = []  # RecordBatches of the row group being filled
         self._n = 0
         self.frames_written = 0
         self.bytes_estimate = 0
 
     def write(self, frames: np.ndarray) -> None:
-        self._held.append(frames)
+        """Held as arrow columns (not as records too) until a row group is full."""
+        self._held.append(record_batch(frames, self.schema, self.skeleton))
         self._n += len(frames)
         while self._n >= self.row_group:
             self._write_group(self.row_group)
 
     def _write_group(self, n: int) -> None:
-        held = np.concatenate(self._held) if len(self._held) > 1 else self._held[0]
-        group, rest = held[:n], held[n:]
-        self.writer.write_batch(record_batch(group, self.schema, self.skeleton),
-                                row_group_size=n)
-        self.frames_written += len(group)
-        self.bytes_estimate += group.nbytes
-        self._held = [rest.copy()] if len(rest) else []  # the group's memory is let go
-        self._n = len(rest)
+        pa, _ = _pyarrow("Parquet output")
+        table = pa.Table.from_batches(self._held, schema=self.schema)
+        self.writer.write_table(table.slice(0, n), row_group_size=n)
+        rest = table.slice(n)
+        self._held = rest.to_batches() if rest.num_rows else []
+        self._n = rest.num_rows
+        self.frames_written += n
+        self.bytes_estimate += n * FRAME_DTYPE.itemsize
 
     def flush(self) -> None:
         """Writes the held records as a row group (they are on disk only once it closes)."""
@@ -180,13 +205,12 @@ class ParquetSink(_Sink):
     ) -> None:
         _pyarrow("Parquet output")
         require_extra("pandas", "dataframe", "Parquet output")
-        from ..skeleton import get as by_name
         from .mcap_layout import version_text
 
         self.out = Path(out)
         if self.out.exists() and not overwrite:
             raise FileExistsError(f"{self.out} exists (pass --overwrite to replace it)")
-        self.skeleton = skeleton if isinstance(skeleton, Skeleton) else by_name(
+        self.skeleton = skeleton if isinstance(skeleton, Skeleton) else get_skeleton(
             skeleton or (metadata or {}).get("skeleton") or AXIS_STUDIO.name)
         self.main_avatar = main_avatar
         self._own = staging is None
@@ -334,8 +358,6 @@ class ParquetCaptureReader(CaptureReader):
         super().__init__(path)
         _check_file(self.path)
         _, pq = _pyarrow("Parquet input")
-        from ..skeleton import get as by_name
-
         try:
             pf = pq.ParquetFile(self.path)
         except Exception as exc:
@@ -345,7 +367,7 @@ class ParquetCaptureReader(CaptureReader):
         stated = self.session.get("skeleton")
         if skeleton is None and stated in (AXIS_STUDIO.name, LEGACY.name):
             skeleton = stated
-        skel = skeleton if isinstance(skeleton, Skeleton) or skeleton is None else by_name(
+        skel = skeleton if isinstance(skeleton, Skeleton) or skeleton is None else get_skeleton(
             skeleton)
         self.layout = _Layout(self.path, pf.schema_arrow.names, skel)
         self.skeleton = self.layout.skeleton
