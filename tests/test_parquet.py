@@ -231,6 +231,15 @@ def test_without_the_extra_parquet_says_what_to_install_and_the_rest_works(
                                         f"{hint}"]
     assert not (tmp_path / "a.parquet").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.csv", "a.mcap"]
+    made = tmp_path / "made.parquet"
+    convert(mcap, made)  # with the extra, here
+    for command in (["info", str(made)], ["replay", str(made), "--udp", "127.0.0.1:9", "--max"],
+                    ["convert", str(made), str(tmp_path / "b.mcap")]):
+        done = run(*command)
+        assert done.returncode == 1, done.stderr
+        (line,) = done.stderr.splitlines()
+        assert line.startswith(f"mocapstream {command[0]}: ") and line.endswith(hint)
+    assert not (tmp_path / "b.mcap").exists()
     code = ("import mocapstream\nfrom mocapstream.errors import MissingExtra\n"
             "try:\n    mocapstream.to_dataframe(mocapstream.empty_frames(1))\n"
             "except MissingExtra as e:\n    print(e)")
