@@ -41,8 +41,8 @@ def _kind(path: str | os.PathLike[str], kind: str | None, *, write: bool) -> Cap
 
 def open_capture(path: str | os.PathLike[str], *, kind: str | None = None,
                  **options: Any) -> Any:
-    """A reader of the capture at ``path``: CSV (``.csv``, ``.csv.gz``), MCAP or BVH (``.bvh``,
-    ``.bvh.gz``), by its name, else its content (``kind`` forces one).
+    """A reader of the capture at ``path``: CSV (``.csv``, ``.csv.gz``), MCAP, Parquet or BVH
+    (``.bvh``, ``.bvh.gz``), by its name, else its content (``kind`` forces one).
 
     The reader has ``frames(batch_size=1024)`` (an iterator of FRAME_DTYPE arrays, a new pass
     each call), ``poses(batch_size=...)`` for BVH (POSE_DTYPE arrays, as a BVH stream sends
@@ -62,8 +62,9 @@ def open_capture(path: str | os.PathLike[str], *, kind: str | None = None,
 
 def create_capture(path: str | os.PathLike[str], *, kind: str | None = None,
                    **options: Any) -> Any:
-    """A sink writing the capture at ``path``: CSV (``.csv``; ``.csv.gz`` compressed) or MCAP,
-    by its name (``kind`` forces one).
+    """A sink writing the capture at ``path``: CSV (``.csv``; ``.csv.gz`` compressed), MCAP or
+    Parquet (docs/DATAFRAME.md: one file per avatar, written whole), by its name (``kind``
+    forces one).
 
     The sink has ``write(batch)`` (FRAME_DTYPE, any avatars), ``flush()``,
     ``close(summary=None)``, ``files()`` (avatar -> file), ``outputs()``; it is a context

@@ -7,7 +7,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-HELP = "Stream captures (CSV, MCAP, BVH) as Axis Studio would: UDP target or TCP server."
+HELP = ("Stream captures (CSV, MCAP, Parquet, BVH) as Axis Studio would: UDP target or TCP "
+        "server.")
 
 DEFAULT_FIXTURE = "walk-60hz.csv.gz"
 
