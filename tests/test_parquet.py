@@ -246,3 +246,29 @@ def test_without_the_extra_parquet_says_what_to_install_and_the_rest_works(
     done = blocked(code)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == f"mocapstream.to_dataframe needs pandas: {hint}"
+
+
+def test_a_parquet_file_of_several_avatars_replays_each(tmp_path: Path) -> None:
+    """Not what convert writes (a file per avatar), but what pandas makes of a concatenation."""
+    import pyarrow as pa
+
+    from mocapstream.capture.parquet import parquet_schema, record_batch
+    from mocapstream.replay.sources import open_sources
+
+    per = synthetic_frames(0.5, 60, performers=2)
+    schema = parquet_schema()
+    out = tmp_path / "both.parquet"
+    pq.write_table(pa.Table.from_batches([record_batch(a, schema) for a in per]), out)
+    with open_capture(out) as cap:
+        assert cap.avatars == [0, 1]
+    with open_capture(out, avatar=1) as cap:
+        assert canonical(np.concatenate(list(cap.frames()))) == canonical(per[1])
+    sources = open_sources(out)
+    try:
+        assert [s.avatar for s in sources] == [0, 1]
+        for s, want in zip(sources, per, strict=True):
+            got = np.concatenate([s.first, *s.rest])
+            assert canonical(got) == canonical(want)
+    finally:
+        for s in sources:
+            s.close()

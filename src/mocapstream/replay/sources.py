@@ -128,7 +128,7 @@ def _recording_pass(reader: Any, size: int, damage: dict | None) -> Iterator[np.
 def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = BATCH_FRAMES,
                  child: bool | None = None, damage: dict | None = None,
                  bvh_skeleton: Any = None, bvh_rotation_order: str | None = None) -> list[Source]:
-    """The performers in one capture: one, except for a recording (MCAP, array) that holds
+    """The performers in one capture: one, except for a recording (MCAP, Parquet, array) that holds
     several avatars, which becomes one source per avatar (ascending), each reading its own.
     ``damage``: skip damaged MCAP chunks and record them there by (path, offset).
     ``bvh_skeleton`` / ``bvh_rotation_order``: what a BVH file must state (None: whatever it
@@ -143,11 +143,12 @@ def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int =
                       bvh_skeleton=bvh_skeleton, bvh_rotation_order=bvh_rotation_order)
     if src.capture is None or len(src.capture.avatars) < 2:
         return [src]
-    path, avatars = Path(capture), src.capture.avatars
+    path, avatars, kind = Path(capture), src.capture.avatars, src.capture.kind
     src.close()
     out = []
-    for a in avatars:
-        reader = open_capture(path, kind="mcap", avatar=a, skip_damaged=damage is not None)
+    for a in avatars:  # each avatar read by the kind that holds them (MCAP, a Parquet file)
+        options = {"skip_damaged": damage is not None} if kind == "mcap" else {}
+        reader = open_capture(path, kind=kind, avatar=a, **options)
         it = _recording_pass(reader, batch_frames, damage)
         first = next(it, None)
         if first is None:  # pragma: no cover - the avatar was in the sample
@@ -157,7 +158,7 @@ def open_sources(capture: str | os.PathLike | np.ndarray, *, batch_frames: int =
         out.append(Source(f"{path} avatar {a}", "records", reader.rate_hz, reader.rate_origin,
                           lambda r=reader: _recording_pass(r, batch_frames, damage),
                           first=first, rest=it, path=path, avatar=a, capture=reader,
-                          info={"avatar_name": meta["avatar_names"].get(a, ""),
+                          info={"avatar_name": meta.get("avatar_names", {}).get(a, ""),
                                 "skeleton": meta["skeleton"]}))
     return out
 
