@@ -197,6 +197,13 @@ def test_record_refuses_a_parquet_output(tmp_path: Path) -> None:
 
     with pytest.raises(CaptureError, match=r"record to \.mcap and convert"):
         open_sink(tmp_path / "x.parquet")
+    done = subprocess.run([sys.executable, "-m", "mocapstream", "record", "--out",
+                           str(tmp_path / "x.parquet"), "--udp", "127.0.0.1:0"],
+                          capture_output=True, text=True, env=ENV, timeout=60)
+    assert done.returncode == 2
+    (line,) = done.stderr.splitlines()
+    assert "readable only once complete" in line and "record to .mcap" in line
+    assert list(tmp_path.iterdir()) == []
 
 
 #: A Python whose imports of pandas and pyarrow fail, as where the dataframe extra is missing.
