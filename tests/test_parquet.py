@@ -279,3 +279,18 @@ def test_a_parquet_file_of_several_avatars_replays_each(tmp_path: Path) -> None:
     finally:
         for s in sources:
             s.close()
+
+
+def test_a_parquet_file_that_is_no_capture_is_one_line_and_status_1(tmp_path: Path) -> None:
+    foreign, junk = tmp_path / "foreign.parquet", tmp_path / "junk.parquet"
+    pd.DataFrame({"a": [1, 2]}).to_parquet(foreign)
+    junk.write_bytes(b"PAR1 and no footer")
+    for path, words in ((foreign, "1239 missing columns: Hips-Sensor-Lost"),
+                        (junk, "not a readable Parquet file")):
+        for command in (["info", str(path)], ["convert", str(path), str(tmp_path / "o.mcap")]):
+            done = subprocess.run([sys.executable, "-m", "mocapstream", *command],
+                                  capture_output=True, text=True, env=ENV, timeout=60)
+            assert done.returncode == 1
+            (line,) = done.stderr.splitlines()
+            assert line.startswith(f"mocapstream {command[0]}: {path}: ") and words in line
+    assert not (tmp_path / "o.mcap").exists()
