@@ -82,9 +82,10 @@ def open_sink(
     from .open import create_capture
 
     kind = capture_kind(out, writable=True, what="output format")
-    if kind.name == "bvh":  # written whole at its end: a recording must be readable as it runs
-        raise CaptureError(f"{out}: a recording is .mcap, .csv or .csv.gz, not BVH (convert "
-                           "it to BVH afterwards)")
+    if not kind.live:  # a recording must be readable while it runs and after a kill
+        raise CaptureError(f"{out}: a recording is .mcap, .csv or .csv.gz, not "
+                           f"{kind.name.upper()} (a {kind.name.upper()} file is readable only "
+                           "once complete): record to .mcap and convert it")
     mcap = "metadata" in kind.write_options  # a kind that keeps the session in the file
 
     def one(path: str | os.PathLike[str], main: int | None = None, part: int = 0) -> Sink:

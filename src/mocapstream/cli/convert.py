@@ -1,6 +1,7 @@
 """``mocapstream convert IN OUT``: MCAP capture <-> dataset CSV (and MCAP -> MCAP, CSV -> CSV);
 a BVH motion file to either, by the forward kinematics of a live BVH stream; any of them to a BVH
-motion file for animation tools (``capture.bvh_writer``).
+motion file for animation tools (``capture.bvh_writer``); any of them <-> Parquet for analysis
+(the ``dataframe`` extra; one file per avatar, docs/DATAFRAME.md).
 
 The conversion is the library's ``mocapstream.convert`` (``capture/convert.py``): this parses the
 arguments, calls it with a progress bar, and reports (warnings, damage, the summary).
@@ -17,18 +18,20 @@ import sys
 from ..capture.convert import convert
 from ..live.progress import Progress
 
-HELP = ("Convert a capture between MCAP and CSV (.csv, .csv.gz), a BVH file to either, or any "
-        "of them to BVH.")
+HELP = ("Convert a capture between MCAP, CSV (.csv, .csv.gz) and Parquet, a BVH file to any "
+        "of them, or any of them to BVH.")
 
 LIVE = False  # finite work: Ctrl-C leaves no output and is status 130
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "input", help="capture to read: .mcap, .csv, .csv.gz, or a BVH motion file (.bvh, .bvh.gz)"
+        "input", help="capture to read: .mcap, .csv, .csv.gz, .parquet, or a BVH motion file "
+        "(.bvh, .bvh.gz)"
     )
-    parser.add_argument("output", help="file to write: .mcap, .csv, .csv.gz, or BVH (.bvh, "
-                        ".bvh.gz; one file per avatar, as CSV)")
+    parser.add_argument("output", help="file to write: .mcap, .csv, .csv.gz, .parquet (needs "
+                        "the dataframe extra) or BVH (.bvh, .bvh.gz); one file per avatar, as "
+                        "CSV, for CSV, Parquet and BVH")
     parser.add_argument("--overwrite", action="store_true", help="replace existing output")
     parser.add_argument(
         "--progress",
