@@ -87,6 +87,12 @@ class CaptureKind:
     #: after a kill (a Parquet file is readable only once its footer is written, a BVH file
     #: once its header holds the frame count and offsets).
     live: bool = True
+    #: How messages name the kind ("MCAP", "Parquet"); the name in capitals when empty.
+    label: str = ""
+
+    @property
+    def title(self) -> str:
+        return self.label or self.name.upper()
 
     def check_options(self, path: str | os.PathLike[str], options: dict[str, Any], *,
                       write: bool = False) -> dict[str, Any]:
@@ -96,10 +102,10 @@ class CaptureKind:
         given = {k: v for k, v in options.items() if v is not None}
         for key in given:
             if key not in allowed:
-                takers = [k.name.upper() for k in KINDS.values()
+                takers = [k.title for k in KINDS.values()
                           if key in (k.write_options if write else k.read_options)]
                 where = f" (it applies to {', '.join(takers)} only)" if takers else ""
-                raise CaptureError(f"{path}: a {self.name.upper()} capture takes no "
+                raise CaptureError(f"{path}: a {self.title} capture takes no "
                                    f"{key}={where}")
         return given
 
@@ -122,7 +128,7 @@ class CaptureKind:
     def create(self, path: str | os.PathLike[str], **options: Any) -> Any:
         """A sink of this kind for ``path`` (see ``create_capture``)."""
         if self.writer is None:
-            raise CaptureError(f"{path}: {self.name.upper()} files are read, not written")
+            raise CaptureError(f"{path}: {self.title} files are read, not written")
         return self._load(self.writer)(path, **options)
 
 
@@ -159,7 +165,8 @@ KINDS: dict[str, CaptureKind] = {
                     frozenset({"avatar", "skeleton"}),
                     frozenset({"overwrite", "skeleton", "staging", "main_avatar", "metadata",
                                "rate_hz"}),
-                    summary="mocapstream.capture.parquet:parquet_info", live=False),
+                    summary="mocapstream.capture.parquet:parquet_info", live=False,
+                    label="Parquet"),
     )
 }
 

@@ -84,7 +84,7 @@ def open_sink(
     kind = capture_kind(out, writable=True, what="output format")
     if not kind.live:  # a recording must be readable while it runs and after a kill
         raise CaptureError(f"{out}: a recording is .mcap, .csv or .csv.gz, not "
-                           f"{kind.name.upper()} (a {kind.name.upper()} file is readable only "
+                           f"{kind.title} (a {kind.title} file is readable only "
                            "once complete): record to .mcap and convert it")
     mcap = "metadata" in kind.write_options  # a kind that keeps the session in the file
 

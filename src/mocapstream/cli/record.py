@@ -223,7 +223,7 @@ async def _main(args: argparse.Namespace) -> int:
     except CaptureError as exc:
         raise UsageError(f"--out {exc}") from None
     if not kind.live:  # a recording must be readable while it runs and after a kill
-        raise UsageError(f"--out {args.out}: a {kind.name.upper()} file is readable only once "
+        raise UsageError(f"--out {args.out}: a {kind.title} file is readable only once "
                          "complete; record writes .mcap, .csv or .csv.gz",
                          f"record to .mcap, then: mocapstream convert take.mcap {args.out}")
     # before the source opens: an output we cannot write is said first, naming it (an existing

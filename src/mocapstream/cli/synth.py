@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     with contextlib.suppress(CaptureError):  # by its name (the file need not exist)
         kind = capture_kind(out)
         if kind.writer is None:
-            raise UsageError(f"{out}: cannot write {kind.name.upper()} files")
+            raise UsageError(f"{out}: cannot write {kind.title} files")
     try:
         capture_kind(out, writable=True)
     except CaptureError as exc:
