@@ -230,3 +230,19 @@ def test_nothing_outside_the_kinds_table_tests_a_file_extension() -> None:
             if _EXTENSION_TEST.search(line):
                 offenders.append(f"{path.relative_to(root)}:{n}: {line.strip()}")
     assert offenders == []
+
+
+@pytest.mark.parametrize("out_name", ["again.mcap", "again.csv", "again.parquet"])
+def test_a_legacy_capture_stays_legacy_through_convert(tmp_path: Path, out_name: str) -> None:
+    frames = generate(6, 60.0, seed=3, skeleton=LEGACY)
+    src = tmp_path / "legacy.mcap"
+    with create_capture(src, skeleton="legacy") as sink:
+        sink.write(frames)
+    out = tmp_path / out_name
+    convert(src, out)
+    with open_capture(out) as cap:
+        assert cap.metadata["skeleton"] == "legacy"
+    if out.suffix == ".csv":  # the header names the legacy segments (Spine3, no Neck1)
+        header = out.read_text().splitlines()[0].split(",")
+        assert "Spine3-Sensor-Lost" in header and "Neck1-Sensor-Lost" not in header
+    same(read_all(out), frames, ("frame", "lost", "bone_quat", "joint_posi"))

@@ -220,10 +220,11 @@ def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, ov
     try:
         if out_kind == "mcap":
             # frames without receive times (a dataset CSV) get log times spaced at ``rate_hz``
-            scene = {"foxglove": True, "skeleton": reader.metadata.get("skeleton")} if foxglove \
-                else {}
+            # the input's skeleton goes along (a legacy take stays legacy, Spine3 and all)
             sink = create_capture(dst, staging=staging, metadata=metadata, rate_hz=rate_hz,
-                                  compression=compression, names=names or None, **scene)
+                                  compression=compression, names=names or None,
+                                  skeleton=reader.metadata.get("skeleton"),
+                                  foxglove=True if foxglove else None)
         elif bvh is not None:
             sink = create_capture(dst, overwrite=overwrite, staging=staging,
                                   **_bvh_settings(reader, src, bvh, rate_hz))
@@ -236,8 +237,7 @@ def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, ov
                                   rate_hz=known_rate or reader.rate_hz)
         else:
             sink = create_capture(dst, overwrite=overwrite, staging=staging,
-                                  skeleton=reader.metadata["skeleton"] if in_kind == "bvh"
-                                  else None)
+                                  skeleton=reader.metadata.get("skeleton"))
         for b in batches:
             sink.write(b)
             n += len(b)
