@@ -538,3 +538,90 @@ def test_create_capture_gives_the_bvh_sink_and_a_recording_refuses_it(tmp_path):
     with pytest.raises(CaptureError, match="not BVH"):
         open_sink(tmp_path / "r.bvh")
     assert not (tmp_path / "r.bvh").exists()
+
+
+# --- values the text cannot carry, errors, the rate ------------------------------------------
+
+
+def _columns(bvh: dict) -> dict[int, slice]:
+    """Joint index -> its columns in a MOTION line."""
+    cols, c = {}, 0
+    for k, j in enumerate(bvh["joints"]):
+        cols[k] = slice(c, c + len(j["channels"]))
+        c += len(j["channels"])
+    return cols
+
+
+def _json_summary(out: str) -> dict:
+    import json
+
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_an_out_of_range_position_is_held_and_counted_not_fatal(tmp_path, capsys):
+    """One garbage value (2e7 m, or inf) in an hour-long take must not stop its export: it is
+    held like NaN, with its own count, and so are the offsets computed from it."""
+    from mocapstream import create_capture
+
+    frames = synthetic_frames(10.0, 60.0)[0]  # 600 frames: the bad ones past the first block
+    assert np.isfinite(frames["joint_posi"]).all()
+    frames["joint_posi"][300, 5] = 2e7
+    frames["joint_posi"][400, 0, 1] = np.inf  # the Hips
+    src = tmp_path / "bad.mcap"
+    with create_capture(src) as sink:
+        sink.write(frames)
+    out = tmp_path / "bad.bvh"
+    assert main(["convert", str(src), str(out), "--displacement", "--json"]) == 0
+    captured = capsys.readouterr()
+    s = _json_summary(captured.out)["bvh_output"]["0"]
+    # joint 5's own translation and its children's offsets (computed from it); the Hips' own
+    # position and its children's offsets
+    kids5, kids0 = (len(AXIS_STUDIO.children(k, bvh=True)) for k in (5, 0))
+    assert s["held_out_of_range"] == 1 + kids5 + 1 + kids0
+    assert s["held_positions"] == 0 and s["held_rotations"] == 0
+    assert f"{1 + kids5 + 1 + kids0} positions or offsets beyond 1e+09 cm" in captured.err
+    bvh = parse_bvh(out)
+    v, cols = bvh["values"], _columns(bvh)
+    assert bvh["frames"] == 600 and np.isfinite(v).all() and np.abs(v).max() < 1e4
+    np.testing.assert_array_equal(v[300, cols[5]][:3], v[299, cols[5]][:3])
+    np.testing.assert_array_equal(v[400, cols[0]][:3], v[399, cols[0]][:3])
+    assert not np.array_equal(v[301, cols[5]][:3], v[300, cols[5]][:3])  # moves on after
+    # without displacement the Hips position is held the same way
+    assert main(["convert", str(src), str(tmp_path / "b3.bvh"), "--json"]) == 0
+    s = _json_summary(capsys.readouterr().out)["bvh_output"]["0"]
+    assert s["held_out_of_range"] == 1 and s["held_positions"] == 0
+
+
+@pytest.mark.parametrize("mode", ["first", "median"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, 2e7])
+def test_a_bad_position_is_never_an_offset(tmp_path, mode, bad):
+    """NaN, inf or an out-of-range position in the first frames (for ``median``: in most of
+    them) leaves the joint's OFFSET to the frames that place it."""
+    frames = consistent_frames(5)
+    j = AXIS_STUDIO.index("RightForeArm")
+    frames["joint_posi"][: 1 if mode == "first" else 3, j] = bad
+    s = write_bvh(tmp_path / "o.bvh", frames, offsets=mode, rate_hz=60)["per_avatar"]["0"]
+    assert s["offsets_from_standard"] == []  # the good frames gave every joint's offset
+    offsets = np.array([jt["offset"] for jt in parse_bvh(tmp_path / "o.bvh")["joints"]])
+    np.testing.assert_allclose(offsets[1:], standard_offsets()[1:], atol=1e-4)
+
+
+def test_first_offsets_of_a_joint_missing_from_the_first_frame(tmp_path):
+    frames = consistent_frames(4)
+    j = AXIS_STUDIO.index("LeftLeg")
+    frames["joint_posi"][0, j] = np.nan  # the whole first frame for that joint
+    frames["joint_posi"][1, j] += 0.01  # its second frame: 1 cm further along x
+    write_bvh(tmp_path / "f.bvh", frames, offsets="first", rate_hz=60)
+    offsets = np.array([jt["offset"] for jt in parse_bvh(tmp_path / "f.bvh")["joints"]])
+    assert np.isfinite(offsets).all()
+    assert np.abs(offsets[j] - standard_offsets()[j]).max() > 0.5  # frame 1's, not standard
+
+
+def test_format_fixed_refuses_what_it_cannot_write_with_a_typed_error():
+    from mocapstream.capture.bvh_writer import BvhValueError
+    from mocapstream.errors import MocapstreamError
+
+    for bad in (np.nan, np.inf, 2e9):
+        with pytest.raises(BvhValueError, match=r"row 1, channel 2") as info:
+            format_fixed(np.array([[0.0, 0.0, 0.0], [1.0, 2.0, bad]]))
+        assert isinstance(info.value, MocapstreamError)

@@ -22,8 +22,12 @@ its offset in its parent's frame (cm). The file is what Axis Studio / Axis Neuro
 
 NaN has no place in BVH: a joint whose rotation (or, with displacement, offset) is NaN in a
 frame holds its last finite value (before any: 0 0 0, the rest pose; the standard offset); a
-NaN Hips position likewise (before any: the standard Hips position). The counts are in the
-summary (``held_rotations`` / ``held_positions``). Lost flags have no place either:
+NaN Hips position likewise (before any: the standard Hips position). A position beyond what
+the text carries (infinite, or beyond ``MAX_VALUE`` cm: garbage, not a pose) is held the same
+way, and so is every value computed from it (the joint's and its children's offsets); such a
+value is never an offset either. The counts are in the summary (``held_rotations`` /
+``held_positions`` for NaN, ``held_out_of_range``): one bad value never stops an export.
+Lost flags have no place either:
 ``lost_sidecar`` writes them next to the file (``<stem>.lost.csv``: ``Frame-No`` then one
 column per segment, ``0`` / ``1``, empty for unknown, never 0), one row per MOTION line. BVH
 has no frame numbers: a capture's frames are written in order, gaps are not filled (the
@@ -51,6 +55,7 @@ import numpy as np
 
 from .. import quat
 from ..codecs.bvh_convert import local_rotations, offsets_in_parents
+from ..errors import MocapstreamError
 from ..framenumbers import OrderNumbers
 from ..quat import check_order
 from ..record import LOST_UNKNOWN, as_frames
@@ -73,6 +78,11 @@ _SPOOL_BUFFER = 1 << 20
 _BLOCK = 256
 
 
+class BvhValueError(MocapstreamError, ValueError):
+    """A value the BVH text cannot carry (NaN, infinite, beyond ``MAX_VALUE``) given to
+    ``format_fixed``; ``BvhWriter`` holds such values instead, so an export never sees it."""
+
+
 # --- fixed-decimal text, vectorised ----------------------------------------------------------
 
 
@@ -86,12 +96,11 @@ def format_fixed(values: np.ndarray, decimals: int = 6) -> bytes:
     n, c = v.shape
     if n == 0 or c == 0:
         return b"\n" * n if c == 0 else b""
-    if not np.isfinite(v).all():
-        raise ValueError("BVH values must be finite")
-    big = np.abs(v) > MAX_VALUE
-    if big.any():
-        r, k = np.argwhere(big)[0]
-        raise ValueError(f"value {v[r, k]} (row {r}, channel {k}) is beyond {MAX_VALUE:g}")
+    bad = ~(np.abs(v) <= MAX_VALUE)  # NaN too
+    if bad.any():
+        r, k = np.argwhere(bad)[0]
+        raise BvhValueError(f"value {v[r, k]} (row {r}, channel {k}) is not a finite value "
+                            f"within {MAX_VALUE:g}")
     scale = 10**decimals
     m = np.rint(np.abs(v) * scale).astype(np.int64)
     neg = (v < 0) & (m > 0)
@@ -244,6 +253,7 @@ class BvhWriter:
         self.frames_written = 0
         self.held_rotations = 0
         self.held_positions = 0
+        self.held_out_of_range = 0
         # the last value written per joint: held over NaN
         self._last_euler = np.zeros((N_SEGMENTS, 3))
         self._last_trans = self._standard.copy()  # row 0: the Hips position
@@ -281,9 +291,13 @@ class BvhWriter:
         if n == 0:
             return
         parents = self._parents
-        with np.errstate(invalid="ignore", divide="ignore"):
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
             g = quat.normalize(batch["bone_quat"].astype(np.float64))
             p = batch["joint_posi"].astype(np.float64) * 100.0  # cm
+            # a position the text cannot carry is not a pose: NaN from here on (held, never an
+            # offset), and so are the offsets computed from it; counted apart from NaN
+            far_p = (np.abs(p) > MAX_VALUE).any(axis=2)
+            p[far_p] = np.nan
             local, gpc = local_rotations(g, parents)
             euler = quat.to_euler(local, self.order)
             # the offsets of every frame only where they are written or still looked for; the
@@ -295,32 +309,39 @@ class BvhWriter:
                 off = np.empty_like(p)
                 off[:, 0] = p[:, 0]
                 off[:, 1:] = offsets_in_parents(gpc, p, parents)
+            # the joints whose written translation comes from a position out of range: its own
+            # (or, for an offset, its parent's too)
+            far_off = far_p.copy()
+            far_off[:, 1:] |= far_p[:, parents[1:]]
+            if off is not None:
+                far_off |= (np.abs(off) > MAX_VALUE).any(axis=2)
             if self.offsets_mode == "median":
                 pick = slice((-self._seen) % self._stride, None, self._stride)
                 if off is not None:
-                    picked = off[pick]
+                    picked = off[pick].copy()
                 else:
                     picked = np.empty_like(p[pick])
                     picked[:, 0] = p[pick, 0]
                     picked[:, 1:] = offsets_in_parents(gpc[pick], p[pick], parents)
+                picked[(np.abs(picked) > MAX_VALUE).any(axis=2)] = np.nan
                 self._add_to_sample(picked, n)
         ok_rot = np.isfinite(euler).all(axis=2)
-        if self.offsets_mode == "first" and off is not None:
-            self._first_offsets(off, np.isfinite(off).all(axis=2))
+        ok_off = None if off is None else np.isfinite(off).all(axis=2) & ~far_off
+        if self.offsets_mode == "first" and ok_off is not None:
+            self._first_offsets(off, ok_off)
         self._collect_rate(batch)
         self.held_rotations += int(ok_rot.size - np.count_nonzero(ok_rot))
         euler = _ffill(euler, ok_rot, self._last_euler)
         self._last_euler = euler[-1].copy()
         if self.displacement:
-            assert off is not None
-            ok_off = np.isfinite(off).all(axis=2)
-            self.held_positions += int(ok_off.size - np.count_nonzero(ok_off))
+            assert off is not None and ok_off is not None
+            self._count_held(ok_off, far_off)
             trans = _ffill(off, ok_off, self._last_trans)
             self._last_trans = trans[-1].copy()
             values = np.concatenate((trans, euler), axis=2).reshape(n, -1)
         else:
             ok_hips = np.isfinite(p[:, :1]).all(axis=2)
-            self.held_positions += int(n - np.count_nonzero(ok_hips))
+            self._count_held(ok_hips, far_p[:, :1])
             hips = _ffill(p[:, :1], ok_hips, self._last_trans[:1])
             self._last_trans[0] = hips[-1, 0]
             values = np.concatenate((hips[:, 0], euler.reshape(n, -1)), axis=1)
@@ -328,6 +349,12 @@ class BvhWriter:
         if self._sidecar is not None:
             self._write_lost(batch)
         self.frames_written += n
+
+    def _count_held(self, ok: np.ndarray, far: np.ndarray) -> None:
+        """Translations held: out of range (``far``), else NaN."""
+        far_held = int(np.count_nonzero(far & ~ok))
+        self.held_out_of_range += far_held
+        self.held_positions += int(ok.size - np.count_nonzero(ok)) - far_held
 
     def _first_offsets(self, off: np.ndarray, ok: np.ndarray) -> None:
         missing = np.isnan(self._first[:, 0])
@@ -440,6 +467,7 @@ class BvhWriter:
             "rate_origin": origin, "frame_time_s": 1.0 / rate, "offsets": self.offsets_mode,
             "offsets_from_standard": [self.skeleton.names[j] for j in fallback],
             "held_rotations": self.held_rotations, "held_positions": self.held_positions,
+            "held_out_of_range": self.held_out_of_range,
             "lost_sidecar": None if self.sidecar_path is None else str(self.sidecar_path),
         }
         return self._summary

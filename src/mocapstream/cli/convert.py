@@ -194,6 +194,8 @@ def _run(args: argparse.Namespace) -> int:
 
 def _bvh_notes(summary: dict) -> list[str]:
     """What a BVH output could not take from the capture, said (nothing succeeds silently)."""
+    from mocapstream.capture.bvh_writer import MAX_VALUE
+
     notes = []
     per_avatar = summary.get("bvh_output", {})
     if per_avatar and summary.get("rate_origin") == "rate_hz":
@@ -208,6 +210,9 @@ def _bvh_notes(summary: dict) -> list[str]:
         if s["held_rotations"] or s["held_positions"]:
             notes.append(f"avatar {a}: {s['held_rotations']} NaN joint rotations and "
                          f"{s['held_positions']} NaN positions held at their last value")
+        if s.get("held_out_of_range"):
+            notes.append(f"avatar {a}: {s['held_out_of_range']} positions or offsets beyond "
+                         f"{MAX_VALUE:g} cm or infinite held at their last value")
     return notes
 
 
