@@ -625,3 +625,12 @@ def test_format_fixed_refuses_what_it_cannot_write_with_a_typed_error():
         with pytest.raises(BvhValueError, match=r"row 1, channel 2") as info:
             format_fixed(np.array([[0.0, 0.0, 0.0], [1.0, 2.0, bad]]))
         assert isinstance(info.value, MocapstreamError)
+
+
+def test_an_existing_sidecar_is_refused_before_a_spool_is_made(tmp_path):
+    side = tmp_path / "b.lost.csv"
+    side.write_text("keep\n")
+    with pytest.raises(FileExistsError):
+        BvhWriter(tmp_path / "b.bvh", lost_sidecar=side)
+    assert [p.name for p in tmp_path.iterdir()] == ["b.lost.csv"]  # no spool left behind
+    assert side.read_text() == "keep\n"

@@ -265,15 +265,25 @@ class BvhWriter:
         self._seen = 0
         self._rate_rows: list[np.ndarray] = []
         self._rate_kept = 0
-        stem, _ = split_name(self.path)
-        fd, spool = tempfile.mkstemp(dir=self.path.parent, prefix=f".{stem}.", suffix=".spool")
-        self._spool_path = Path(spool)
-        self._spool = os.fdopen(fd, "wb", buffering=_SPOOL_BUFFER)
+        # the sidecar first: an existing one is refused before a spool exists to be left behind
         self._sidecar: Any = None
         self.sidecar_path = None if lost_sidecar is None else Path(lost_sidecar)
         if self.sidecar_path is not None:
             self._sidecar = open(self.sidecar_path, "w" if overwrite else "x",
                                  encoding="ascii", newline="\n", buffering=_SPOOL_BUFFER)
+        stem, _ = split_name(self.path)
+        try:
+            fd, spool = tempfile.mkstemp(dir=self.path.parent, prefix=f".{stem}.",
+                                         suffix=".spool")
+        except BaseException:
+            if self._sidecar is not None:  # the sidecar just made goes too
+                self._sidecar.close()
+                with contextlib.suppress(OSError):
+                    os.unlink(self.sidecar_path)  # type: ignore[arg-type]
+            raise
+        self._spool_path = Path(spool)
+        self._spool = os.fdopen(fd, "wb", buffering=_SPOOL_BUFFER)
+        if self._sidecar is not None:
             self._sidecar.write("Frame-No," + ",".join(self.skeleton.names) + "\n")
         self._closed = False
 
