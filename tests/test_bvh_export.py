@@ -627,6 +627,18 @@ def test_format_fixed_refuses_what_it_cannot_write_with_a_typed_error():
         assert isinstance(info.value, MocapstreamError)
 
 
+def test_a_data_error_is_status_1_not_a_usage_error(tmp_path, capsys, monkeypatch):
+    """Usage (2) is the arguments' fault; a plain ValueError from the data path is 1."""
+
+    def broken(self, frames):
+        raise ValueError("the data is bad")
+
+    monkeypatch.setattr(BvhWriter, "write", broken)
+    assert main(["convert", str(FIXTURE), str(tmp_path / "x.bvh")]) == 1
+    assert "the data is bad" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_an_existing_sidecar_is_refused_before_a_spool_is_made(tmp_path):
     side = tmp_path / "b.lost.csv"
     side.write_text("keep\n")

@@ -26,36 +26,43 @@ BATCH = 1024
 MCAP_BATCH = 4096
 
 
+class ConvertOptionError(MocapstreamError, ValueError):
+    """Paths or options that cannot go together (the input as output, an option for another
+    kind, a skeleton the input contradicts): the command line's fault, status 2 in the CLI.
+    Whatever the data does wrong is another error (status 1)."""
+
+
 def _input_kind(src: str) -> str:
     try:
         return capture_kind(src, what="input format").name
     except CaptureError as exc:
-        raise ValueError(str(exc)) from None
+        raise ConvertOptionError(str(exc)) from None
 
 
 def _output_kind(dst: str) -> Any:
     try:
         return capture_kind(dst, writable=True, what="output format")
     except CaptureError as exc:
-        raise ValueError(str(exc)) from None
+        raise ConvertOptionError(str(exc)) from None
 
 
 def check_paths(src: str, dst: str, *, compression: str = "none",
                 foxglove: bool = False, offsets: Any = None, displacement: bool = False,
                 lost_sidecar: bool = False) -> None:
-    """The mistakes a command line can make, before anything opens (``ValueError``): an
+    """The mistakes a command line can make, before anything opens (``ConvertOptionError``): an
     unknown kind of input or output, ``compression`` or ``foxglove`` for an output that takes
     none, a BVH output option (``offsets``, ``displacement``, ``lost_sidecar``) for another."""
     _input_kind(src)
     out = _output_kind(dst)
     if compression != "none" and "compression" not in out.write_options:
-        raise ValueError(f"{dst}: --compression applies to .mcap output only")
+        raise ConvertOptionError(f"{dst}: --compression applies to .mcap output only")
     if foxglove and "foxglove" not in out.write_options:
-        raise ValueError(f"{dst}: --foxglove applies to .mcap output only")
+        raise ConvertOptionError(f"{dst}: --foxglove applies to .mcap output only")
     for option, given in (("offsets", offsets is not None), ("displacement", displacement),
                           ("lost_sidecar", lost_sidecar)):
         if given and option not in out.write_options:
-            raise ValueError(f"{dst}: --{option.replace('_', '-')} applies to .bvh output only")
+            raise ConvertOptionError(f"{dst}: --{option.replace('_', '-')} applies to .bvh "
+                                     "output only")
 
 
 def _batches(reader: Any, kind: str) -> tuple[Iterator[np.ndarray], int | None]:
@@ -127,7 +134,7 @@ def convert(
 
     src, dst = str(src), str(dst)
     if Path(src).resolve() == Path(dst).resolve():
-        raise ValueError("input and output are the same file")
+        raise ConvertOptionError("input and output are the same file")
     check_paths(src, dst, compression=compression, foxglove=foxglove, offsets=offsets,
                 displacement=displacement, lost_sidecar=lost_sidecar)
     if foxglove:
@@ -142,8 +149,8 @@ def convert(
 
         require_parquet(f"{'reading' if in_kind == 'parquet' else 'writing'} Parquet")
     if in_kind != "bvh" and not bvh_out and (skeleton is not None or rotation_order is not None):
-        raise ValueError(f"{src}: a skeleton or rotation order applies to BVH input or output "
-                         "only")
+        raise ConvertOptionError(f"{src}: a skeleton or rotation order applies to BVH input or "
+                                 "output only")
     options: dict[str, Any] = {"avatar": avatar}
     bvh: dict[str, Any] | None = None
     if bvh_out:  # the order is the one written; the input's skeleton must be the one asked
@@ -172,8 +179,8 @@ def _bvh_settings(reader: Any, src: str, bvh: dict[str, Any], rate_hz: float) ->
     stated = reader.metadata.get("skeleton")
     asked = bvh["skeleton"]
     if asked is not None and stated is not None and stated != asked:
-        raise ValueError(f"{src} states the {stated} skeleton, not {asked} as asked; leave "
-                         "--skeleton out to use the input's")
+        raise ConvertOptionError(f"{src} states the {stated} skeleton, not {asked} as asked; "
+                                 "leave --skeleton out to use the input's")
     return {**bvh, "skeleton": asked or stated or "axis-studio",
             "rate_hz": reader.rate_hz or rate_hz}
 
@@ -292,4 +299,4 @@ def _chain(first: np.ndarray | None, rest: Iterator[np.ndarray]) -> Iterator[np.
     yield from rest
 
 
-__all__ = ["check_paths", "convert"]
+__all__ = ["ConvertOptionError", "check_paths", "convert"]

@@ -160,12 +160,13 @@ def _run(args: argparse.Namespace) -> int:
         if bar.done:
             bar.close()
         from mocapstream.capture.bvh_file import BvhSettingsError
+        from mocapstream.capture.convert import ConvertOptionError
 
         from .contract import CliError, Failure, UsageError
 
-        if isinstance(exc, BvhSettingsError) or (
-            isinstance(exc, ValueError) and not isinstance(exc, MocapstreamError)
-        ):  # an unknown extension, IN and OUT the same, an option the BVH file contradicts
+        # usage (2) is the arguments' fault only: IN and OUT the same, an option for another
+        # kind, a skeleton or order the input contradicts; what the data does wrong is 1
+        if isinstance(exc, (BvhSettingsError, ConvertOptionError)):
             raise UsageError(str(exc)) from None
         if getattr(exc, "skippable", False):
             raise Failure(str(exc), "--skip-damaged reads past it") from None
