@@ -646,3 +646,51 @@ def test_an_existing_sidecar_is_refused_before_a_spool_is_made(tmp_path):
         BvhWriter(tmp_path / "b.bvh", lost_sidecar=side)
     assert [p.name for p in tmp_path.iterdir()] == ["b.lost.csv"]  # no spool left behind
     assert side.read_text() == "keep\n"
+
+
+def _convert_to_parquet(src, dst):
+    pytest.importorskip("pyarrow")
+    assert main(["convert", str(src), str(dst)]) == 0
+
+
+@pytest.mark.parametrize("kind", ["mcap", "csv-name", "csv.gz-name", "bvh", "mcap-recorded",
+                                  "parquet"])
+def test_frame_time_is_the_rate_the_input_states(tmp_path, capsys, kind):
+    """A 120 Hz capture of every kind that can state its rate: MCAP by its receive times (or,
+    without them, its recorded rate), CSV by its name, BVH by its Frame Time, Parquet by its
+    receive times. The input's rate wins over --rate."""
+    from mocapstream.capture.synthetic import write_synthetic
+
+    if kind in ("mcap", "bvh", "parquet"):
+        src = tmp_path / f"s.{kind if kind != 'parquet' else 'mcap'}"
+        write_synthetic(src, 1.0, 120.0)
+    else:
+        src = tmp_path / f"s-120hz.{'csv.gz' if kind == 'csv.gz-name' else 'csv'}"
+        write_synthetic(src, 1.0, 120.0)
+    if kind == "mcap-recorded":  # no receive times: the rate its CSV's name stated
+        assert main(["convert", str(src), str(tmp_path / "r.mcap")]) == 0
+        src = tmp_path / "r.mcap"
+    if kind == "parquet":
+        _convert_to_parquet(src, tmp_path / "p.parquet")
+        src = tmp_path / "p.parquet"
+    capsys.readouterr()
+    out = tmp_path / "out.bvh"
+    assert main(["convert", str(src), str(out), "--rate", "30"]) == 0
+    assert "states no rate" not in capsys.readouterr().err
+    assert parse_bvh(out)["frame_time"] == 1 / 120
+
+
+def test_a_csv_that_states_no_rate_says_where_a_rate_goes(tmp_path, capsys):
+    """A dataset CSV carries no receive times: only its name can state its rate."""
+    from mocapstream.capture.synthetic import write_synthetic
+
+    src = tmp_path / "s120.csv"
+    write_synthetic(src, 1.0, 120.0)
+    assert main(["convert", str(src), str(tmp_path / "a.bvh")]) == 0
+    err = capsys.readouterr().err
+    assert ("the input states no rate: Frame Time is 1/60 s (give --rate); a CSV states its "
+            "rate only in its name, e.g. take-120hz.csv\n") in err
+    assert parse_bvh(tmp_path / "a.bvh")["frame_time"] == 1 / 60
+    assert main(["convert", str(src), str(tmp_path / "b.bvh"), "--rate", "120"]) == 0
+    assert "states no rate" not in capsys.readouterr().err
+    assert parse_bvh(tmp_path / "b.bvh")["frame_time"] == 1 / 120

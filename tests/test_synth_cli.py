@@ -129,3 +129,17 @@ def test_what_cannot_be_made_is_a_usage_error(tmp_path: Path, capsys, args, word
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0], err
     assert not out.exists()
+
+
+def test_a_csv_whose_name_does_not_state_its_rate_gets_a_note(tmp_path: Path, capsys) -> None:
+    """A dataset CSV has no receive times: at a rate readers would not assume (60), the name is
+    the only place for it, and synth says so."""
+    assert _synth(tmp_path / "s120.csv", "--seconds", "0.5", "--rate", "120") == 0
+    assert ("mocapstream synth: note: a CSV carries no rate: readers take 60 Hz unless its name "
+            "states it (e.g. s120-120hz.csv) or are told (--rate, --fps)\n"
+            ) in capsys.readouterr().err
+    for name, rate in (("s-120hz.csv", "120"), ("s.csv", "60"), ("s.mcap", "120")):
+        assert _synth(tmp_path / name, "--seconds", "0.5", "--rate", rate) == 0
+        assert "note" not in capsys.readouterr().err
+    with mocapstream.open_capture(tmp_path / "s-120hz.csv") as cap:
+        assert cap.rate_hz == 120

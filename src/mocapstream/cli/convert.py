@@ -45,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--rate",
         type=positive_float,
-        default=60.0,
+        default=None,  # 60; None: not given (a BVH output's note says so)
         metavar="HZ",
         help="MCAP log-time spacing for frames without receive times, and a BVH output's "
         "Frame Time when the input states no rate (default 60)",
@@ -140,7 +140,7 @@ def _run(args: argparse.Namespace) -> int:
                 args.output,
                 overwrite=args.overwrite,
                 avatar=args.avatar,
-                rate_hz=args.rate,
+                rate_hz=60.0 if args.rate is None else args.rate,
                 progress=bar,
                 skip_damaged=args.skip_damaged,
                 compression=args.compression,
@@ -176,7 +176,7 @@ def _run(args: argparse.Namespace) -> int:
     bar.close()
     for w in seen:
         print(f"mocapstream convert: warning: {w.message}", file=sys.stderr)
-    for note in _bvh_notes(summary):
+    for note in _bvh_notes(summary, rate_given=args.rate is not None):
         print(f"mocapstream convert: note: {note}", file=sys.stderr)
     damage = summary.pop("damage_text", "")
     if damage:
@@ -193,15 +193,19 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bvh_notes(summary: dict) -> list[str]:
+def _bvh_notes(summary: dict, *, rate_given: bool = False) -> list[str]:
     """What a BVH output could not take from the capture, said (nothing succeeds silently)."""
     from mocapstream.capture.bvh_writer import MAX_VALUE
+    from mocapstream.capture.kinds import capture_kind
 
     notes = []
     per_avatar = summary.get("bvh_output", {})
-    if per_avatar and summary.get("rate_origin") == "rate_hz":
+    if per_avatar and summary.get("rate_origin") == "rate_hz" and not rate_given:
         rate = next(iter(per_avatar.values()))["rate_hz"]
-        notes.append(f"the input states no rate: Frame Time is 1/{rate:g} s (give --rate)")
+        csv = capture_kind(summary["input"]).name == "csv"
+        notes.append(f"the input states no rate: Frame Time is 1/{rate:g} s (give --rate)"
+                     + ("; a CSV states its rate only in its name, e.g. take-120hz.csv"
+                        if csv else ""))
     for a, s in per_avatar.items():
         std = s["offsets_from_standard"]
         if std:

@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         if kind.writer is None:
             raise UsageError(f"{out}: cannot write {kind.title} files")
     try:
-        capture_kind(out, writable=True)
+        kind = capture_kind(out, writable=True)
     except CaptureError as exc:
         raise UsageError(str(exc)) from None
     if args.seconds > MAX_SECONDS:
@@ -80,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
     body = {"out": str(out), "files": {str(a): str(p) for a, p in files.items()},
             "frames": n * args.performers, "frames_per_performer": n, "rate_hz": args.rate,
             "performers": args.performers, "lost_bursts": args.lost_bursts, "seed": args.seed}
+    if kind.name == "csv":
+        _csv_rate_note(out, args.rate)
     if args.json:
         from .report import json_line
 
@@ -89,3 +91,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {n} frames x {args.performers} performer(s) at {args.rate:g} Hz "
               f"(seed {args.seed}) to {where}", file=sys.stderr)
     return 0
+
+
+def _csv_rate_note(out: object, rate: float) -> None:
+    """A dataset CSV has no receive times: only its name can state its rate, and readers take
+    60 Hz when nothing does; a rate they would get wrong is said."""
+    from ..capture.csv_info import rate_from_name
+    from ..capture.kinds import split_name
+
+    if rate == 60.0 or rate_from_name(str(out)) == rate:
+        return
+    stem, ext = split_name(str(out))
+    print(f"mocapstream synth: note: a CSV carries no rate: readers take 60 Hz unless its name "
+          f"states it (e.g. {stem}-{rate:g}hz{ext}) or are told (--rate, --fps)", file=sys.stderr)
