@@ -538,3 +538,159 @@ def test_create_capture_gives_the_bvh_sink_and_a_recording_refuses_it(tmp_path):
     with pytest.raises(CaptureError, match="not BVH"):
         open_sink(tmp_path / "r.bvh")
     assert not (tmp_path / "r.bvh").exists()
+
+
+# --- values the text cannot carry, errors, the rate ------------------------------------------
+
+
+def _columns(bvh: dict) -> dict[int, slice]:
+    """Joint index -> its columns in a MOTION line."""
+    cols, c = {}, 0
+    for k, j in enumerate(bvh["joints"]):
+        cols[k] = slice(c, c + len(j["channels"]))
+        c += len(j["channels"])
+    return cols
+
+
+def _json_summary(out: str) -> dict:
+    import json
+
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_an_out_of_range_position_is_held_and_counted_not_fatal(tmp_path, capsys):
+    """One garbage value (2e7 m, or inf) in an hour-long take must not stop its export: it is
+    held like NaN, with its own count, and so are the offsets computed from it."""
+    from mocapstream import create_capture
+
+    frames = synthetic_frames(10.0, 60.0)[0]  # 600 frames: the bad ones past the first block
+    assert np.isfinite(frames["joint_posi"]).all()
+    frames["joint_posi"][300, 5] = 2e7
+    frames["joint_posi"][400, 0, 1] = np.inf  # the Hips
+    src = tmp_path / "bad.mcap"
+    with create_capture(src) as sink:
+        sink.write(frames)
+    out = tmp_path / "bad.bvh"
+    assert main(["convert", str(src), str(out), "--displacement", "--json"]) == 0
+    captured = capsys.readouterr()
+    s = _json_summary(captured.out)["bvh_output"]["0"]
+    # joint 5's own translation and its children's offsets (computed from it); the Hips' own
+    # position and its children's offsets
+    kids5, kids0 = (len(AXIS_STUDIO.children(k, bvh=True)) for k in (5, 0))
+    assert s["held_out_of_range"] == 1 + kids5 + 1 + kids0
+    assert s["held_positions"] == 0 and s["held_rotations"] == 0
+    assert f"{1 + kids5 + 1 + kids0} positions or offsets beyond 1e+09 cm" in captured.err
+    bvh = parse_bvh(out)
+    v, cols = bvh["values"], _columns(bvh)
+    assert bvh["frames"] == 600 and np.isfinite(v).all() and np.abs(v).max() < 1e4
+    np.testing.assert_array_equal(v[300, cols[5]][:3], v[299, cols[5]][:3])
+    np.testing.assert_array_equal(v[400, cols[0]][:3], v[399, cols[0]][:3])
+    assert not np.array_equal(v[301, cols[5]][:3], v[300, cols[5]][:3])  # moves on after
+    # without displacement the Hips position is held the same way
+    assert main(["convert", str(src), str(tmp_path / "b3.bvh"), "--json"]) == 0
+    s = _json_summary(capsys.readouterr().out)["bvh_output"]["0"]
+    assert s["held_out_of_range"] == 1 and s["held_positions"] == 0
+
+
+@pytest.mark.parametrize("mode", ["first", "median"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, 2e7])
+def test_a_bad_position_is_never_an_offset(tmp_path, mode, bad):
+    """NaN, inf or an out-of-range position in the first frames (for ``median``: in most of
+    them) leaves the joint's OFFSET to the frames that place it."""
+    frames = consistent_frames(5)
+    j = AXIS_STUDIO.index("RightForeArm")
+    frames["joint_posi"][: 1 if mode == "first" else 3, j] = bad
+    s = write_bvh(tmp_path / "o.bvh", frames, offsets=mode, rate_hz=60)["per_avatar"]["0"]
+    assert s["offsets_from_standard"] == []  # the good frames gave every joint's offset
+    offsets = np.array([jt["offset"] for jt in parse_bvh(tmp_path / "o.bvh")["joints"]])
+    np.testing.assert_allclose(offsets[1:], standard_offsets()[1:], atol=1e-4)
+
+
+def test_first_offsets_of_a_joint_missing_from_the_first_frame(tmp_path):
+    frames = consistent_frames(4)
+    j = AXIS_STUDIO.index("LeftLeg")
+    frames["joint_posi"][0, j] = np.nan  # the whole first frame for that joint
+    frames["joint_posi"][1, j] += 0.01  # its second frame: 1 cm further along x
+    write_bvh(tmp_path / "f.bvh", frames, offsets="first", rate_hz=60)
+    offsets = np.array([jt["offset"] for jt in parse_bvh(tmp_path / "f.bvh")["joints"]])
+    assert np.isfinite(offsets).all()
+    assert np.abs(offsets[j] - standard_offsets()[j]).max() > 0.5  # frame 1's, not standard
+
+
+def test_format_fixed_refuses_what_it_cannot_write_with_a_typed_error():
+    from mocapstream.capture.bvh_writer import BvhValueError
+    from mocapstream.errors import MocapstreamError
+
+    for bad in (np.nan, np.inf, 2e9):
+        with pytest.raises(BvhValueError, match=r"row 1, channel 2") as info:
+            format_fixed(np.array([[0.0, 0.0, 0.0], [1.0, 2.0, bad]]))
+        assert isinstance(info.value, MocapstreamError)
+
+
+def test_a_data_error_is_status_1_not_a_usage_error(tmp_path, capsys, monkeypatch):
+    """Usage (2) is the arguments' fault; a plain ValueError from the data path is 1."""
+
+    def broken(self, frames):
+        raise ValueError("the data is bad")
+
+    monkeypatch.setattr(BvhWriter, "write", broken)
+    assert main(["convert", str(FIXTURE), str(tmp_path / "x.bvh")]) == 1
+    assert "the data is bad" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_existing_sidecar_is_refused_before_a_spool_is_made(tmp_path):
+    side = tmp_path / "b.lost.csv"
+    side.write_text("keep\n")
+    with pytest.raises(FileExistsError):
+        BvhWriter(tmp_path / "b.bvh", lost_sidecar=side)
+    assert [p.name for p in tmp_path.iterdir()] == ["b.lost.csv"]  # no spool left behind
+    assert side.read_text() == "keep\n"
+
+
+def _convert_to_parquet(src, dst):
+    pytest.importorskip("pyarrow")
+    assert main(["convert", str(src), str(dst)]) == 0
+
+
+@pytest.mark.parametrize("kind", ["mcap", "csv-name", "csv.gz-name", "bvh", "mcap-recorded",
+                                  "parquet"])
+def test_frame_time_is_the_rate_the_input_states(tmp_path, capsys, kind):
+    """A 120 Hz capture of every kind that can state its rate: MCAP by its receive times (or,
+    without them, its recorded rate), CSV by its name, BVH by its Frame Time, Parquet by its
+    receive times. The input's rate wins over --rate."""
+    from mocapstream.capture.synthetic import write_synthetic
+
+    if kind in ("mcap", "bvh", "parquet"):
+        src = tmp_path / f"s.{kind if kind != 'parquet' else 'mcap'}"
+        write_synthetic(src, 1.0, 120.0)
+    else:
+        src = tmp_path / f"s-120hz.{'csv.gz' if kind == 'csv.gz-name' else 'csv'}"
+        write_synthetic(src, 1.0, 120.0)
+    if kind == "mcap-recorded":  # no receive times: the rate its CSV's name stated
+        assert main(["convert", str(src), str(tmp_path / "r.mcap")]) == 0
+        src = tmp_path / "r.mcap"
+    if kind == "parquet":
+        _convert_to_parquet(src, tmp_path / "p.parquet")
+        src = tmp_path / "p.parquet"
+    capsys.readouterr()
+    out = tmp_path / "out.bvh"
+    assert main(["convert", str(src), str(out), "--rate", "30"]) == 0
+    assert "states no rate" not in capsys.readouterr().err
+    assert parse_bvh(out)["frame_time"] == 1 / 120
+
+
+def test_a_csv_that_states_no_rate_says_where_a_rate_goes(tmp_path, capsys):
+    """A dataset CSV carries no receive times: only its name can state its rate."""
+    from mocapstream.capture.synthetic import write_synthetic
+
+    src = tmp_path / "s120.csv"
+    write_synthetic(src, 1.0, 120.0)
+    assert main(["convert", str(src), str(tmp_path / "a.bvh")]) == 0
+    err = capsys.readouterr().err
+    assert ("the input states no rate: Frame Time is 1/60 s (give --rate); a CSV states its "
+            "rate only in its name, e.g. take-120hz.csv\n") in err
+    assert parse_bvh(tmp_path / "a.bvh")["frame_time"] == 1 / 60
+    assert main(["convert", str(src), str(tmp_path / "b.bvh"), "--rate", "120"]) == 0
+    assert "states no rate" not in capsys.readouterr().err
+    assert parse_bvh(tmp_path / "b.bvh")["frame_time"] == 1 / 120

@@ -45,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--rate",
         type=positive_float,
-        default=60.0,
+        default=None,  # 60; None: not given (a BVH output's note says so)
         metavar="HZ",
         help="MCAP log-time spacing for frames without receive times, and a BVH output's "
         "Frame Time when the input states no rate (default 60)",
@@ -140,7 +140,7 @@ def _run(args: argparse.Namespace) -> int:
                 args.output,
                 overwrite=args.overwrite,
                 avatar=args.avatar,
-                rate_hz=args.rate,
+                rate_hz=60.0 if args.rate is None else args.rate,
                 progress=bar,
                 skip_damaged=args.skip_damaged,
                 compression=args.compression,
@@ -160,12 +160,13 @@ def _run(args: argparse.Namespace) -> int:
         if bar.done:
             bar.close()
         from mocapstream.capture.bvh_file import BvhSettingsError
+        from mocapstream.capture.convert import ConvertOptionError
 
         from .contract import CliError, Failure, UsageError
 
-        if isinstance(exc, BvhSettingsError) or (
-            isinstance(exc, ValueError) and not isinstance(exc, MocapstreamError)
-        ):  # an unknown extension, IN and OUT the same, an option the BVH file contradicts
+        # usage (2) is the arguments' fault only: IN and OUT the same, an option for another
+        # kind, a skeleton or order the input contradicts; what the data does wrong is 1
+        if isinstance(exc, (BvhSettingsError, ConvertOptionError)):
             raise UsageError(str(exc)) from None
         if getattr(exc, "skippable", False):
             raise Failure(str(exc), "--skip-damaged reads past it") from None
@@ -175,7 +176,7 @@ def _run(args: argparse.Namespace) -> int:
     bar.close()
     for w in seen:
         print(f"mocapstream convert: warning: {w.message}", file=sys.stderr)
-    for note in _bvh_notes(summary):
+    for note in _bvh_notes(summary, rate_given=args.rate is not None):
         print(f"mocapstream convert: note: {note}", file=sys.stderr)
     damage = summary.pop("damage_text", "")
     if damage:
@@ -192,13 +193,19 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bvh_notes(summary: dict) -> list[str]:
+def _bvh_notes(summary: dict, *, rate_given: bool = False) -> list[str]:
     """What a BVH output could not take from the capture, said (nothing succeeds silently)."""
+    from mocapstream.capture.bvh_writer import MAX_VALUE
+    from mocapstream.capture.kinds import capture_kind
+
     notes = []
     per_avatar = summary.get("bvh_output", {})
-    if per_avatar and summary.get("rate_origin") == "rate_hz":
+    if per_avatar and summary.get("rate_origin") == "rate_hz" and not rate_given:
         rate = next(iter(per_avatar.values()))["rate_hz"]
-        notes.append(f"the input states no rate: Frame Time is 1/{rate:g} s (give --rate)")
+        csv = capture_kind(summary["input"]).name == "csv"
+        notes.append(f"the input states no rate: Frame Time is 1/{rate:g} s (give --rate)"
+                     + ("; a CSV states its rate only in its name, e.g. take-120hz.csv"
+                        if csv else ""))
     for a, s in per_avatar.items():
         std = s["offsets_from_standard"]
         if std:
@@ -208,6 +215,9 @@ def _bvh_notes(summary: dict) -> list[str]:
         if s["held_rotations"] or s["held_positions"]:
             notes.append(f"avatar {a}: {s['held_rotations']} NaN joint rotations and "
                          f"{s['held_positions']} NaN positions held at their last value")
+        if s.get("held_out_of_range"):
+            notes.append(f"avatar {a}: {s['held_out_of_range']} positions or offsets beyond "
+                         f"{MAX_VALUE:g} cm or infinite held at their last value")
     return notes
 
 
