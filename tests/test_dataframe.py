@@ -60,24 +60,25 @@ def test_the_layout_is_the_csv_names_in_a_multiindex() -> None:
     frames["joint_posi"][7, 9, 0] = np.nan
     frames["recv_wall_ns"][4] = 0
     df = mocapstream.to_dataframe(frames)
-    assert df.index.names == ["avatar", "frame"]
+    assert df.index.names == ["avatar", "frame", "time"]
     assert df.columns.names == ["segment", "field", "component"]
     assert df.columns.to_list() == column_labels()
-    assert df.shape == (60, 2 + 59 * 21)
+    assert df.shape == (60, 1 + 59 * 21)
     i = AXIS_STUDIO.index("RightForeArm")
     col = df[("RightForeArm", "Joint-Posi", "x")]
     assert col.dtype == np.float32
     assert col.to_numpy().tobytes() == frames["joint_posi"][:, i, 0].tobytes()
-    assert df.loc[(0, 7), (AXIS_STUDIO.names[9], "Joint-Posi", "x")] != \
-        df.loc[(0, 7), (AXIS_STUDIO.names[9], "Joint-Posi", "x")]  # NaN stays NaN
+    assert np.isnan(df.xs(7, level="frame")[(AXIS_STUDIO.names[9], "Joint-Posi", "x")].iloc[0])
     assert df[("RightForeArm", "Bone-Quat", "w")].dtype == np.float32
     lost = df[("Hips", "Sensor-Lost", "")]
     assert str(lost.dtype) == "UInt8"
     assert lost.isna().to_numpy().tolist() == (frames["lost"][:, 0] == LOST_UNKNOWN).tolist()
     assert lost.dropna().isin([0, 1]).all()  # unknown is NA, never 0
     assert int(lost.fillna(0).sum()) == int((frames["lost"][:, 0] == 1).sum())
-    wall = df[RECV_WALL]
-    assert str(wall.dtype) == "Int64" and wall.isna().sum() == 1 and pd.isna(wall.iloc[4])
+    time = df.index.get_level_values("time")  # the receive wall clock, in the index
+    assert str(time.dtype) == "datetime64[ns, UTC]" and time.isna().sum() == 1
+    assert pd.isna(time[4]) and time[0].value == frames["recv_wall_ns"][0]
+    assert RECV_WALL not in df.columns and str(df[RECV_MONO].dtype) == "Int64"
     assert df[RECV_MONO].iloc[0] == frames["recv_mono_ns"][0]
     assert df.index.get_level_values("frame").to_numpy().tolist() == frames["frame"].tolist()
 
@@ -107,8 +108,8 @@ def test_legacy_names_and_missing_or_unknown_columns() -> None:
     df = mocapstream.to_dataframe(frames, skeleton=LEGACY)
     assert ("Spine3", "Sensor-Lost", "") in df.columns
     assert canonical(mocapstream.from_dataframe(df)) == canonical(frames)  # detected
-    part = df.drop(columns=[("Hips", "Joint-Posi", "x"), ("Head", "Sensor-Lost", ""),
-                            RECV_WALL])
+    part = df.drop(columns=[("Hips", "Joint-Posi", "x"), ("Head", "Sensor-Lost", "")])
+    part = part.reset_index("time", drop=True)
     back = mocapstream.from_dataframe(part)
     assert np.isnan(back["joint_posi"][:, 0, 0]).all()
     assert (back["lost"][:, LEGACY.index("Head")] == LOST_UNKNOWN).all()
@@ -118,3 +119,60 @@ def test_legacy_names_and_missing_or_unknown_columns() -> None:
     bad[("Tail", "Joint-Posi", "x")] = np.float32(0)
     with pytest.raises(ValueError, match="Tail"):
         mocapstream.from_dataframe(bad)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 8), cut=st.integers(0, 8))
+def test_sorted_sliced_and_concatenated_frames_come_back_bit_for_bit(seed: int, n: int,
+                                                                     cut: int) -> None:
+    frames = random_records(seed, n, 0.2)
+    df = mocapstream.to_dataframe(frames)
+    order = np.lexsort((frames["recv_wall_ns"], frames["frame"], frames["avatar"]))
+    assert canonical(mocapstream.from_dataframe(df.sort_index())) == canonical(frames[order])
+    part = df.iloc[cut % n:]
+    assert canonical(mocapstream.from_dataframe(part)) == canonical(frames[cut % n:])
+    both = pd.concat([df, part])
+    assert canonical(mocapstream.from_dataframe(both)) == \
+        canonical(np.concatenate([frames, frames[cut % n:]]))
+    assert canonical(mocapstream.from_dataframe(df.xs(frames["avatar"][0], level="avatar",
+                                                      drop_level=False))) == \
+        canonical(frames[frames["avatar"] == frames["avatar"][0]])
+
+
+def test_the_dataframe_owns_its_data() -> None:
+    """A one-record batch too: a receive buffer reused afterwards leaves the DataFrame as it was."""
+    for n in (1, 3):
+        frames = synthetic_frames(0.1, 60)[0][:n].copy()
+        frames["recv_mono_ns"] = frames["recv_wall_ns"] = 5
+        df = mocapstream.to_dataframe(frames)
+        before = canonical(mocapstream.from_dataframe(df))
+        frames["frame"] += 100
+        frames["avatar"] = 7
+        frames["recv_mono_ns"] = frames["recv_wall_ns"] = 9
+        frames["lost"] = 1
+        frames["joint_posi"] = 42.0
+        assert canonical(mocapstream.from_dataframe(df)) == before
+        assert df[("Hips", "Joint-Posi", "x")].iloc[0] != 42.0
+
+
+@pytest.mark.filterwarnings("ignore::pandas.errors.PerformanceWarning")  # pandas' reset_index
+def test_index_levels_as_columns_and_what_is_refused() -> None:
+    frames = synthetic_frames(0.1, 60, performers=2)[1]
+    frames["recv_wall_ns"][2] = 0
+    df = mocapstream.to_dataframe(frames)
+    assert canonical(mocapstream.from_dataframe(df.reset_index())) == canonical(frames)
+    assert canonical(mocapstream.from_dataframe(df.reset_index("time"))) == canonical(frames)
+    renamed = df.rename_axis(index=["performer", "frame", "time"])
+    with pytest.raises(ValueError, match="index levels must be named avatar, frame and time"):
+        mocapstream.from_dataframe(renamed)
+    dup = pd.concat([df, df[[("Hips", "Joint-Posi", "x")]]], axis=1)
+    with pytest.raises(ValueError, match=r"duplicate column labels: \('Hips', 'Joint-Posi'"):
+        mocapstream.from_dataframe(dup)
+    with pytest.raises(TypeError, match="takes a pandas DataFrame, not ndarray"):
+        mocapstream.from_dataframe(frames)
+    with pytest.raises(TypeError, match="not Series"):
+        mocapstream.from_dataframe(df[("Hips", "Joint-Posi", "x")])
+    both = df.reset_index("avatar")
+    both.index = df.index
+    with pytest.raises(ValueError, match="avatar is both an index level and a column"):
+        mocapstream.from_dataframe(both)

@@ -2,15 +2,16 @@
 
 Layout (docs/DATAFRAME.md), one row per record:
 
-- **index**: a MultiIndex of ``avatar`` (uint32) and ``frame`` (int64), so one frame of several
-  performers is several rows (``df.xs(1, level="avatar")`` is performer 1's take);
+- **index**: a MultiIndex of ``avatar`` (uint32), ``frame`` (int64) and ``time``, the receive
+  wall clock (``time.time_ns`` when the packet was read) as ``datetime64[ns, UTC]``, NaT where
+  unknown (the record's 0); one frame of several performers is several rows
+  (``df.xs(1, level="avatar")`` is performer 1's take);
 - **columns**: a MultiIndex of ``segment``, ``field`` and ``component`` named like the CSV's
   columns: ``("RightForeArm", "Joint-Posi", "x")`` is ``RightForeArm-Joint-Posi-x``; each
   segment's Lost is ``(<segment>, "Sensor-Lost", "")``, a nullable ``UInt8`` (unknown Lost is
   NA, never 0); the floats stay float32 (NaN is absent, as in the record);
-- the receive times, first: ``("Receive", "Mono", "ns")`` and ``("Receive", "Wall", "ns")``,
-  nullable ``Int64`` nanoseconds (``time.monotonic_ns`` / ``time.time_ns`` when the packet was
-  read; NA where unknown, the record's 0).
+- the monotonic receive time, first: ``("Receive", "Mono", "ns")``, nullable ``Int64``
+  nanoseconds (``time.monotonic_ns``; NA where unknown, the record's 0).
 
 ``from_dataframe`` is its inverse, bit for bit (NaN payloads and -0.0 included). Both are column
 operations on the whole batch: no Python loop runs per row.
@@ -18,6 +19,7 @@ operations on the whole batch: no Python loop runs per row.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -26,13 +28,14 @@ from ..errors import require_extra
 from ..record import FLOATS_PER_SEGMENT, FRAME_DTYPE, LOST_UNKNOWN, QUANTITIES
 from ..record import as_frames as _as_frames
 from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
+from ..skeleton import get as get_skeleton
 
 #: Column labels of the receive times (level ``segment``, ``field``, ``component``).
 RECV_MONO = ("Receive", "Mono", "ns")
 RECV_WALL = ("Receive", "Wall", "ns")
 #: The ``field`` label of a segment's Lost (component "").
 LOST_FIELD = "Sensor-Lost"
-INDEX_NAMES = ("avatar", "frame")
+INDEX_NAMES = ("avatar", "frame", "time")
 COLUMN_NAMES = ("segment", "field", "component")
 
 
@@ -49,10 +52,10 @@ def float_labels(skeleton: Skeleton = AXIS_STUDIO) -> list[tuple[str, str, str]]
 
 
 def column_labels(skeleton: Skeleton = AXIS_STUDIO) -> list[tuple[str, str, str]]:
-    """Every column label in the frame's order: the receive times, then each segment's Lost
+    """Every column label in the frame's order: the monotonic receive time, then each segment's Lost
     and floats in the CSV's order."""
     floats = float_labels(skeleton)
-    out = [RECV_MONO, RECV_WALL]
+    out = [RECV_MONO]
     for i, seg in enumerate(skeleton.names):
         out.append((seg, LOST_FIELD, ""))
         out.extend(floats[i * FLOATS_PER_SEGMENT:(i + 1) * FLOATS_PER_SEGMENT])
@@ -79,23 +82,26 @@ def to_dataframe(frames: np.ndarray, *, skeleton: Skeleton = AXIS_STUDIO) -> Any
     """FRAME_DTYPE records as a ``pandas.DataFrame`` (the layout in this module's docstring).
 
     ``skeleton`` names the segments (Axis Studio's by default; ``skeleton.LEGACY`` for a
-    legacy capture). Needs the ``dataframe`` extra (``MissingExtra`` otherwise).
+    legacy capture). The DataFrame owns its data (a copy: a receive buffer reused afterwards
+    does not change it). Needs the ``dataframe`` extra (``MissingExtra`` otherwise).
     """
     pd = _pandas("mocapstream.to_dataframe")
     frames = _as_frames(frames)
+    wall = np.array(frames["recv_wall_ns"], dtype=np.int64)
+    time = pd.DatetimeIndex(np.where(wall == 0, np.datetime64("NaT", "ns"),
+                                     wall.view("datetime64[ns]"))).tz_localize("UTC")
     index = pd.MultiIndex.from_arrays(
-        [pd.Index(frames["avatar"], dtype=np.uint32), pd.Index(frames["frame"], dtype=np.int64)],
+        [pd.Index(np.array(frames["avatar"], dtype=np.uint32), dtype=np.uint32),
+         pd.Index(np.array(frames["frame"], dtype=np.int64), dtype=np.int64), time],
         names=list(INDEX_NAMES))
-    floats = float_block(frames)
+    floats = float_block(frames)  # a new array (np.concatenate copies)
     columns: dict[tuple[str, str, str], Any] = {}
-    for label, field in ((RECV_MONO, "recv_mono_ns"), (RECV_WALL, "recv_wall_ns")):
-        values = np.ascontiguousarray(frames[field])
-        columns[label] = pd.arrays.IntegerArray(values, values == 0)
-    lost = frames["lost"]
+    mono = np.array(frames["recv_mono_ns"], dtype=np.int64)
+    columns[RECV_MONO] = pd.arrays.IntegerArray(mono, mono == 0)
+    lost = np.array(frames["lost"].T, dtype=np.uint8)  # (59, N), a copy: rows contiguous
     labels = float_labels(skeleton)
     for i, seg in enumerate(skeleton.names):
-        values = np.ascontiguousarray(lost[:, i])
-        columns[(seg, LOST_FIELD, "")] = pd.arrays.IntegerArray(values, values == LOST_UNKNOWN)
+        columns[(seg, LOST_FIELD, "")] = pd.arrays.IntegerArray(lost[i], lost[i] == LOST_UNKNOWN)
         for j in range(i * FLOATS_PER_SEGMENT, (i + 1) * FLOATS_PER_SEGMENT):
             columns[labels[j]] = floats[:, j]
     df = pd.DataFrame(columns, index=index, copy=False)
@@ -103,36 +109,101 @@ def to_dataframe(frames: np.ndarray, *, skeleton: Skeleton = AXIS_STUDIO) -> Any
     return df
 
 
+#: Flat column names (a Parquet capture read by plain pandas, a CSV's header) and what they are.
+_FLAT_FRAME = {"Avatar": "avatar", "Frame-No": "frame", "Recv-Mono-ns": RECV_MONO,
+               "Recv-Wall-ns": RECV_WALL, "avatar": "avatar", "frame": "frame", "time": "time"}
+
+
+@functools.lru_cache(maxsize=4)
+def _flat_labels(name: str) -> dict[str, tuple[str, str, str]]:
+    """``<Segment>-Sensor-Lost`` / ``<Segment>-<Group>-<Quantity>-<c>`` -> the column label."""
+    from .csv_columns import column_names
+
+    skeleton = get_skeleton(name)
+    labels = [lb for lb in column_labels(skeleton) if lb != RECV_MONO]
+    return dict(zip(column_names(skeleton)[1:], labels, strict=True))
+
+
+def _wall_ns(values: Any, pd: Any) -> np.ndarray:
+    """Receive wall times as the record's int64 ns (0 where unknown): from datetimes (naive ones
+    taken as UTC; NaT is unknown) or from integer nanoseconds (NA is unknown)."""
+    if pd.api.types.is_datetime64_any_dtype(values.dtype):
+        dt = pd.DatetimeIndex(values)
+        if dt.tz is not None:
+            dt = dt.tz_convert("UTC").tz_localize(None)
+        out = np.array(dt.as_unit("ns").asi8, dtype=np.int64)
+        out[np.asarray(dt.isna())] = 0
+        return out
+    return np.asarray(pd.array(values).to_numpy(dtype=np.int64, na_value=0))
+
+
 def from_dataframe(df: Any, *, skeleton: Skeleton | None = None) -> np.ndarray:
     """A DataFrame of ``to_dataframe``'s layout back to FRAME_DTYPE records, bit for bit.
 
-    Columns may come in any order; a missing one is absent in every record (floats NaN, Lost
-    unknown, receive time unknown), a column the layout does not have raises ``ValueError``.
-    Without an ``avatar`` index level the records are avatar 0; without a ``frame`` level the
-    frame numbers are the row positions. ``skeleton``: the segment names (default: Axis
-    Studio's, else the legacy order when the columns name Spine3 and not Neck1).
+    Also takes the flat layout of a Parquet capture read by plain pandas
+    (``pandas.read_parquet``: ``Avatar``, ``Frame-No``, ``Recv-Mono-ns``, ``Recv-Wall-ns`` and
+    the CSV's segment names), and ``avatar`` / ``frame`` / ``time`` as columns instead of index
+    levels (after ``reset_index()``). Columns may come in any order; a missing one is absent in
+    every record (floats NaN, Lost unknown, receive time unknown). A column the layout does not
+    have, a duplicate column label or an index level not named ``avatar``, ``frame`` or
+    ``time`` raises ``ValueError``; anything but a DataFrame ``TypeError``. Without an avatar
+    the records are avatar 0; without a frame number the frame numbers are the row positions.
+    ``skeleton``: the segment names (default: Axis Studio's, else the legacy order when the
+    columns name Spine3 and not Neck1).
     """
     pd = _pandas("mocapstream.from_dataframe")
-    if not isinstance(df.columns, pd.MultiIndex) or df.columns.nlevels != 3:
+    if not isinstance(df, pd.DataFrame):
+        raise TypeError(f"from_dataframe takes a pandas DataFrame, not {type(df).__name__}")
+    cols = df.columns
+    if cols.has_duplicates:
+        dup = cols[cols.duplicated()].unique().to_list()
+        raise ValueError("duplicate column labels: " + ", ".join(map(str, dup[:5])))
+    multi = isinstance(cols, pd.MultiIndex)
+    if multi and cols.nlevels != 3:
         raise ValueError("expected the columns of to_dataframe: a MultiIndex of segment, field "
-                         "and component")
+                         "and component (or the flat names of a Parquet capture)")
+    names = [str(s) for s in (cols.get_level_values(0).unique() if multi else cols)]
     if skeleton is None:
         from .csv_columns import detect_skeleton
 
-        skeleton = detect_skeleton([str(s) for s in df.columns.get_level_values(0).unique()])
-    known = set(column_labels(skeleton))
-    where = {label: j for j, label in enumerate(df.columns.to_list())}
-    unknown = [label for label in where if label not in known]
+        skeleton = detect_skeleton(names)
+    known = set(column_labels(skeleton)) | {RECV_WALL}
+    flat = None if multi else _flat_labels(skeleton.name)
+    where: dict[Any, int] = {}  # canonical label or "avatar" / "frame" / "time" -> position
+    unknown = []
+    for j, label in enumerate(cols.to_list()):
+        if multi:
+            key = label[0] if label[1:] == ("", "") and label[0] in INDEX_NAMES else label
+        else:
+            key = _FLAT_FRAME.get(label) or flat.get(label)  # type: ignore[union-attr]
+        if key is None or (isinstance(key, tuple) and key not in known):
+            unknown.append(label)
+        where[key] = j
     if unknown:
         raise ValueError(f"columns not in the {skeleton.name} layout: "
                          + ", ".join(map(str, unknown[:5])) + (" ..." if len(unknown) > 5 else ""))
     n = len(df)
+    levels: dict[str, Any] = {}
+    if not (df.index.nlevels == 1 and df.index.names == [None]):  # a plain index: positions
+        for k, name in enumerate(df.index.names):
+            if name not in INDEX_NAMES or name in levels:
+                raise ValueError(f"index levels must be named avatar, frame and time (as "
+                                 f"to_dataframe's), not {list(df.index.names)}")
+            levels[name] = df.index.get_level_values(k)
+    for name in INDEX_NAMES:
+        if name in levels and name in where:
+            raise ValueError(f"{name} is both an index level and a column")
+        if name in where:
+            levels[name] = df.iloc[:, where.pop(name)]
+    if "time" in levels and RECV_WALL in where:
+        raise ValueError("the receive wall time is both the time level and a column")
     out = np.zeros(n, dtype=FRAME_DTYPE)
-    names = list(df.index.names)
-    out["avatar"] = (df.index.get_level_values("avatar").to_numpy(dtype=np.uint32)
-                     if "avatar" in names else 0)
-    out["frame"] = (df.index.get_level_values("frame").to_numpy(dtype=np.int64)
-                    if "frame" in names else np.arange(n))
+    out["avatar"] = (pd.array(levels["avatar"]).to_numpy(dtype=np.uint32)
+                     if "avatar" in levels else 0)
+    out["frame"] = (pd.array(levels["frame"]).to_numpy(dtype=np.int64)
+                    if "frame" in levels else np.arange(n))
+    if "time" in levels:
+        out["recv_wall_ns"] = _wall_ns(levels["time"], pd)
 
     def column(label: tuple[str, str, str], dtype: Any, na: Any) -> np.ndarray | None:
         j = where.get(label)
