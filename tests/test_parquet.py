@@ -108,7 +108,9 @@ def test_a_parquet_reader_sees_flat_named_typed_columns_and_the_session(take,
     assert str(df["Recv-Wall-ns"].dtype) == "Int64" and df["Recv-Wall-ns"].isna().sum() == 1
     assert df["RightForeArm-Joint-Posi-x"].dtype == np.float32
     assert df["Frame-No"].tolist() == per[0]["frame"].tolist()
-    assert mocapstream.to_dataframe(read_all(out)).shape == (len(df), 2 + 59 * 21)
+    assert mocapstream.to_dataframe(read_all(out)).shape == (len(df), 1 + 59 * 21)
+    # and plain pandas' DataFrame of it goes back to the records, bit for bit
+    assert canonical(mocapstream.from_dataframe(df)) == canonical(per[0])
 
 
 def test_row_groups_bound_what_a_writer_holds(tmp_path: Path) -> None:
@@ -294,3 +296,174 @@ def test_a_parquet_file_that_is_no_capture_is_one_line_and_status_1(tmp_path: Pa
             (line,) = done.stderr.splitlines()
             assert line.startswith(f"mocapstream {command[0]}: {path}: ") and words in line
     assert not (tmp_path / "o.mcap").exists()
+
+
+def foreign_file(path: Path, frames: np.ndarray, **replace: object) -> Path:
+    """A file another tool could write: our columns, with some replaced (``None``: dropped)."""
+    import pyarrow as pa
+
+    from mocapstream.capture.parquet import parquet_schema, record_batch
+
+    table = pa.Table.from_batches([record_batch(frames, parquet_schema())])
+    table = table.replace_schema_metadata(None)
+    for name, values in replace.items():
+        i = table.schema.get_field_index(name)
+        table = table.remove_column(i)
+        if values is not None:
+            table = table.add_column(i, name, values if isinstance(values, pa.Array)
+                                     else pa.array(values))
+    pq.write_table(table, path)
+    return path
+
+
+def cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "mocapstream", *args], capture_output=True,
+                          text=True, env=ENV, timeout=60)
+
+
+def test_foreign_columns_of_the_wrong_type_or_range_are_refused_by_name(tmp_path: Path) -> None:
+    from mocapstream.capture.parquet import ParquetFormatError
+
+    frames = synthetic_frames(0.1, 60)[0]
+    n = len(frames)
+    cases = {
+        "str-frame": ({"Frame-No": [str(i) for i in range(n)]}, "column Frame-No is string"),
+        "float-avatar": ({"Avatar": [0.5] * n}, "column Avatar is double, not an integer"),
+        "float-lost": ({"Hips-Sensor-Lost": [0.0] * n}, "column Hips-Sensor-Lost is double"),
+        "big-lost": ({"Head-Sensor-Lost": [300] + [0] * (n - 1)},
+                     "column Head-Sensor-Lost holds 300, outside the record's 0..255"),
+        "neg-avatar": ({"Avatar": [-1] * n}, "column Avatar holds -1, outside"),
+        "str-float": ({"Hips-Joint-Posi-x": ["a"] * n}, "column Hips-Joint-Posi-x is string"),
+    }
+    for name, (replace, words) in cases.items():
+        path = foreign_file(tmp_path / f"{name}.parquet", frames, **replace)
+        with pytest.raises(ParquetFormatError, match=words):
+            read_all(path)
+        for command in (["info", str(path)], ["convert", str(path), str(tmp_path / "o.csv")]):
+            done = cli(*command)
+            assert done.returncode == 1, (name, done.stderr)
+            (line,) = done.stderr.splitlines()
+            assert line.startswith(f"mocapstream {command[0]}: {path}: ") and words in line
+    assert not (tmp_path / "o.csv").exists()
+
+
+def test_null_frame_numbers_and_avatars_and_no_frame_column(tmp_path: Path) -> None:
+    """A frame number the file lacks is the record's position in its avatar's records (as the
+    docs say), in every output; a null avatar is the one the file states, else 0."""
+    per = synthetic_frames(0.2, 60, performers=2)  # 12 frames each
+    both = np.concatenate([per[0][:5], per[1][:7], per[0][5:], per[1][7:]])
+    frame = both["frame"].tolist()
+    frame[1] = frame[13] = None  # avatar 0's second record, avatar 1's 6th (positions 1 and 5)
+    avatar = both["avatar"].tolist()
+    avatar[2] = None
+    path = foreign_file(tmp_path / "nulls.parquet", both, **{"Frame-No": frame,
+                                                            "Avatar": avatar})
+    got = read_all(path)
+    assert got["avatar"].tolist() == both["avatar"].tolist()  # avatar 0 (none stated)
+    assert got["frame"].tolist() == both["frame"].tolist()  # positions = the numbers here
+    nums = foreign_file(tmp_path / "nonums.parquet", both, **{"Frame-No": None})
+    both_renum = both.copy()
+    both_renum["frame"] = [0, 1, 2, 3, 4, 0, 1, 2, 3, 4, 5, 6, 5, 6, 7, 8, 9, 10, 11,
+                           7, 8, 9, 10, 11]
+    assert canonical(read_all(nums)) == canonical(both_renum)
+    with open_capture(nums, avatar=1) as cap:
+        assert np.concatenate(list(cap.frames(5)))["frame"].tolist() == list(range(12))
+    convert(nums, tmp_path / "n.mcap")
+    convert(nums, tmp_path / "n.csv")
+    assert read_all(tmp_path / "n.mcap")["frame"].tolist() == both_renum["frame"].tolist()
+    assert read_all(tmp_path / "n.csv")["frame"].tolist() == list(range(12))
+
+
+def test_avatar_names_survive_mcap_to_parquet_to_mcap_and_replay(tmp_path: Path) -> None:
+    from mocapstream.replay.sources import open_source, open_sources
+
+    per = synthetic_frames(0.5, 60, performers=2)
+    src = tmp_path / "named.mcap"
+    with create_capture(src, names={0: "Alice", 1: "Bob"}) as sink:
+        sink.write(np.concatenate(per))
+    summary = convert(src, tmp_path / "named.parquet")
+    files = {int(a): Path(p) for a, p in summary["files"].items()}
+    for a, name in ((0, "Alice"), (1, "Bob")):
+        with open_capture(files[a]) as cap:
+            assert cap.metadata["avatar_names"] == {a: name}
+        assert pq.read_schema(files[a]).metadata[b"avatar_name"] == name.encode()
+        convert(files[a], tmp_path / f"back{a}.mcap")
+        with open_capture(tmp_path / f"back{a}.mcap") as cap:
+            assert cap.metadata["avatar_names"] == {a: name}
+        s = open_source(files[a])
+        try:
+            assert s.info["avatar_name"] == name
+        finally:
+            s.close()
+    import pyarrow as pa
+
+    from mocapstream.capture.parquet import parquet_schema, record_batch
+
+    two = tmp_path / "two.parquet"  # two avatars in one file, its stated avatar named
+    pq.write_table(pa.Table.from_batches(
+        [record_batch(a, parquet_schema(metadata={"avatar": "1", "avatar_name": "Bob"}))
+         for a in per]), two)
+    sources = open_sources(two)
+    try:
+        assert [s.info["avatar_name"] for s in sources] == ["", "Bob"]
+    finally:
+        for s in sources:
+            s.close()
+
+
+def test_a_dataframe_saved_by_pandas_is_refused_with_the_way_to_read_it(tmp_path: Path) -> None:
+    frames = synthetic_frames(0.1, 60)[0]
+    df = mocapstream.to_dataframe(frames)
+    path = tmp_path / "pandas.parquet"
+    df.to_parquet(path)
+    with pytest.raises(mocapstream.capture.parquet.ParquetFormatError,
+                       match=r"from_dataframe\(pandas.read_parquet\(path\)\).*create_capture"):
+        read_all(path)
+    assert canonical(mocapstream.from_dataframe(pd.read_parquet(path))) == canonical(frames)
+
+
+def test_provenance_is_one_level_through_conversions(take, tmp_path: Path) -> None:
+    path, _ = take
+    convert(path, tmp_path / "a.parquet")
+    convert(tmp_path / "a.parquet", tmp_path / "b.parquet")
+    convert(tmp_path / "b.parquet", tmp_path / "c.parquet")
+    convert(tmp_path / "c.parquet", tmp_path / "d.mcap")
+    convert(tmp_path / "d.mcap", tmp_path / "e.mcap")
+    first = {k.decode(): v.decode() for k, v in pq.read_schema(tmp_path / "a.parquet")
+             .metadata.items() if k.startswith(b"source")}
+    assert first["source"] == first["source.source"] == "udp 127.0.0.1:7001"
+    assert first["source.wire_format"] == "calc" and first["source.rate_hz"] == "60"
+    for name in ("b.parquet", "c.parquet", "e.mcap"):
+        with open_capture(tmp_path / name) as cap:
+            session = cap.metadata["session"]
+        assert not any(k.startswith("source.source.") for k in session), session
+        # the first input's session stays the provenance, as it was
+        assert {k: session.get(k) for k in first} == first or name == "e.mcap"
+        assert {k: session.get(k) for k in first if k != "source"} == \
+            {k: v for k, v in first.items() if k != "source"}
+        assert "source.avatar" not in session and "source.converted_from" in session
+        if name.endswith(".parquet"):
+            assert session["converted_from"] == chr(ord(name[0]) - 1) + ".parquet"
+
+
+def test_info_reads_the_footer_once_and_gives_the_lowest_and_highest_frame(
+        tmp_path: Path, monkeypatch) -> None:
+    from mocapstream.capture.parquet import parquet_info
+
+    frames = synthetic_frames(0.1, 60)[0]
+    frames["frame"] = [7, 8, 9, 2, 3, 4]
+    out = tmp_path / "x.parquet"
+    with create_capture(out) as sink:
+        sink.write(frames)
+    opened = []
+
+    class Tracked(pq.ParquetFile):
+        def __init__(self, *args: object, **kw: object) -> None:
+            super().__init__(*args, **kw)
+            opened.append(self)
+
+    monkeypatch.setattr(pq, "ParquetFile", Tracked)
+    info = parquet_info(out)
+    assert (info["first_frame"], info["last_frame"]) == (2, 9)
+    assert info["row_groups"] == 1 and info["columns"] == 4 + 59 * 21
+    assert opened and all(f.closed for f in opened)

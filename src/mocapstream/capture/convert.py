@@ -206,12 +206,17 @@ def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, ov
         # the source's session metadata and avatar names travel along
         first = next(batches, None)
         meta = reader.metadata
-        metadata.update({f"source.{k}": v for k, v in meta["session"].items()})
+        metadata.update(_provenance(meta["session"]))
         names = dict(meta["avatar_names"])
         batches = _chain(first, batches)
-    elif in_kind == "parquet":  # its session travels along, as an MCAP's
+    elif in_kind == "parquet":  # its session and avatar names travel along, as an MCAP's
         session = reader.metadata["session"]
-        metadata.update({f"source.{k}": v for k, v in session.items()})
+        # what the output states itself is not repeated as provenance
+        stated_again = {"skeleton", "rate_hz", "avatar", "avatar_name"}
+        if out_kind == "parquet":
+            stated_again.add("source")
+        metadata.update(_provenance(session, stated_again))
+        names = dict(reader.metadata.get("avatar_names") or {})
         if reader.rate_origin == "recorded rate":
             rate_hz = reader.rate_hz or rate_hz
             metadata["rate_hz"] = f"{rate_hz:g}"
@@ -233,7 +238,7 @@ def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, ov
                 metadata.setdefault("source", stated["source"])
             sink = create_capture(dst, overwrite=overwrite, staging=staging, metadata=metadata,
                                   skeleton=reader.metadata.get("skeleton"),
-                                  rate_hz=known_rate or reader.rate_hz)
+                                  rate_hz=known_rate or reader.rate_hz, names=names or None)
         else:
             sink = create_capture(dst, overwrite=overwrite, staging=staging,
                                   skeleton=reader.metadata["skeleton"] if in_kind == "bvh"
@@ -274,6 +279,18 @@ def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, ov
         summary["damaged"] = reader.damage_summary()
         summary["damage_text"] = reader.damage_text()
     return summary
+
+
+def _provenance(session: dict[str, str], skip: set[str] | frozenset[str] = frozenset()
+                ) -> dict[str, str]:
+    """The input's session as the output's provenance: ``source.<key>`` for each of its keys,
+    one level only (a key already ``source.<key>``, from an earlier conversion, is kept as it is
+    and wins over a key it would repeat), without the keys in ``skip``."""
+    out = {k: v for k, v in session.items() if k.startswith("source.")}
+    for k, v in session.items():
+        if not k.startswith("source.") and k not in skip:
+            out.setdefault(f"source.{k}", v)
+    return out
 
 
 def _numbered(batches: Iterator[np.ndarray]) -> Iterator[np.ndarray]:

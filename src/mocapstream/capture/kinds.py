@@ -164,7 +164,7 @@ KINDS: dict[str, CaptureKind] = {
                     "mocapstream.capture.parquet:ParquetSink",
                     frozenset({"avatar", "skeleton"}),
                     frozenset({"overwrite", "skeleton", "staging", "main_avatar", "metadata",
-                               "rate_hz"}),
+                               "rate_hz", "names"}),
                     summary="mocapstream.capture.parquet:parquet_info", live=False,
                     label="Parquet"),
     )

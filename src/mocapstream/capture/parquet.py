@@ -25,7 +25,7 @@ from __future__ import annotations
 import functools
 import os
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -187,9 +187,10 @@ class ParquetSink(_Sink):
     """Write records to Parquet, one file per avatar as ``CsvSink`` (the first avatar seen, or
     ``main_avatar``, writes the path exactly). ``metadata``: the session (text values), stored
     in each file's key-value metadata with ``skeleton``, ``rate_hz`` (when given), ``software``,
-    ``created_wall_ns`` and ``avatar``. Files appear only on ``close()`` (or ``staging``'s
-    commit); leaving a ``with`` block by an exception leaves none. An existing file is refused
-    unless ``overwrite``."""
+    ``created_wall_ns``, ``avatar`` and ``avatar_name`` (from ``names``: avatar index -> name, or
+    a callable giving them, asked when an avatar first appears; none when empty). Files appear
+    only on ``close()`` (or ``staging``'s commit); leaving a ``with`` block by an exception
+    leaves none. An existing file is refused unless ``overwrite``."""
 
     def __init__(
         self,
@@ -202,6 +203,7 @@ class ParquetSink(_Sink):
         metadata: Mapping[str, Any] | None = None,
         rate_hz: float | None = None,
         row_group_frames: int = ROW_GROUP_FRAMES,
+        names: Callable[[], Mapping[int, str]] | Mapping[int, str] | None = None,
     ) -> None:
         _pyarrow("Parquet output")
         require_extra("pandas", "dataframe", "Parquet output")
@@ -222,6 +224,7 @@ class ParquetSink(_Sink):
         self.session["skeleton"] = self.skeleton.name
         if rate_hz:
             self.session.setdefault("rate_hz", f"{rate_hz:g}")
+        self._names = names
         self._files: dict[int, _ParquetFile] = {}
         self._paths: dict[int, Path] = {}
         self._closed = False
@@ -231,7 +234,12 @@ class ParquetSink(_Sink):
             self.main_avatar = avatar
         path = self.out if avatar == self.main_avatar else avatar_path(self.out, avatar)
         work = self.staging.stage(path)
-        schema = parquet_schema(self.skeleton, {**self.session, "avatar": str(avatar)})
+        kv = {**self.session, "avatar": str(avatar)}
+        if self._names is not None:
+            names = (self._names() if callable(self._names) else self._names) or {}
+            if names.get(avatar):
+                kv["avatar_name"] = str(names[avatar])
+        schema = parquet_schema(self.skeleton, kv)
         f = _ParquetFile(work, schema, self.skeleton, self.row_group)
         self._files[avatar], self._paths[avatar] = f, path
         return f
@@ -306,16 +314,33 @@ def _session(kv: Mapping[bytes, bytes] | None) -> dict[str, str]:
     return out
 
 
-class _Layout:
-    """Where each record field is in a file's columns (by name: any order)."""
+#: The range of each per-frame column's values (the record field's), and of a Lost column's.
+_RANGES = {AVATAR: (0, 2**32 - 1), FRAME: (-(2**63), 2**63 - 1),
+           RECV_MONO: (-(2**63), 2**63 - 1), RECV_WALL: (-(2**63), 2**63 - 1)}
+_LOST_RANGE = (0, 255)
 
-    def __init__(self, path: Path, names: list[str], skeleton: Skeleton | None) -> None:
+
+class _Layout:
+    """Where each record field is in a file's columns (by name: any order), and their types
+    checked: what another tool wrote is refused by column (``ParquetFormatError``), never a
+    raw arrow error."""
+
+    def __init__(self, path: Path, schema: Any, skeleton: Skeleton | None,
+                 stated_avatar: int = 0) -> None:
+        pa, _ = _pyarrow("Parquet input")
+        names = schema.names
+        self.path = path
         if skeleton is None:
             skeleton = detect_skeleton(names)
         self.skeleton = skeleton
         self.lost, self.floats = _segment_names(skeleton)
         have = set(names)
         missing = [n for n in (*self.lost, *self.floats) if n not in have]
+        if missing and any(n.startswith("('") for n in names):
+            raise ParquetFormatError(
+                f"{path}: columns named like {names[-1]}: a DataFrame of to_dataframe saved by "
+                "pandas, not a capture; read it with from_dataframe(pandas.read_parquet(path)), "
+                "and write captures with create_capture or mocapstream convert")
         if missing:
             raise ParquetFormatError(
                 f"{path}: not a capture of the {skeleton.name} layout: {len(missing)} missing "
@@ -323,23 +348,85 @@ class _Layout:
                 + (" ..." if len(missing) > 5 else ""))
         self.optional = [c for c in FRAME_COLUMNS if c in have]
         self.columns = [*self.optional, *self.lost, *self.floats]
+        for name in (*self.optional, *self.lost):
+            t = schema.field(name).type
+            if not (pa.types.is_integer(t) or pa.types.is_null(t)):
+                raise ParquetFormatError(f"{path}: column {name} is {t}, not an integer")
+        for name in self.floats:
+            t = schema.field(name).type
+            if not (pa.types.is_floating(t) or pa.types.is_integer(t) or pa.types.is_null(t)):
+                raise ParquetFormatError(f"{path}: column {name} is {t}, not a float")
+        self.stated_avatar = stated_avatar
 
-    def records(self, rb: Any, avatar: int | None) -> np.ndarray:
+    def _ints(self, arr: Any, name: str, lo: int, hi: int, fill: int,
+              dtype: Any) -> tuple[np.ndarray, np.ndarray | None]:
+        """An integer column as ``dtype`` (nulls ``fill``) and where it was null (None: nowhere);
+        a value out of ``lo..hi`` (the record field's range) is refused."""
+        pa, _ = _pyarrow("Parquet input")
+        n = len(arr)
+        if pa.types.is_null(arr.type):
+            return np.full(n, fill, dtype=dtype), np.ones(n, dtype=bool)
+        null = None
+        if arr.null_count:
+            null = arr.is_null().to_numpy(zero_copy_only=False)
+            arr = arr.fill_null(0)
+        v = arr.to_numpy()
+        if n and (v.min() < lo or v.max() > hi):
+            bad = v[(v < lo) | (v > hi)][0]
+            raise ParquetFormatError(f"{self.path}: column {name} holds {bad}, outside the "
+                                     f"record's {lo}..{hi}")
+        out = v.astype(dtype, copy=False)
+        if null is not None:
+            out = out.copy() if out is v else out
+            out[null] = fill
+        return out, null
+
+    def records(self, rb: Any, avatar: int | None, seen: dict[int, int]) -> np.ndarray:
+        """A batch as records. A frame number the file lacks (no ``Frame-No`` column, or null)
+        becomes the record's position in its avatar's records in the file, counted in
+        ``seen`` (avatar -> records so far) across the batches of a pass."""
+        pa, _ = _pyarrow("Parquet input")
         n = rb.num_rows
         out = np.zeros(n, dtype=FRAME_DTYPE)
         col = {name: rb.column(i) for i, name in enumerate(rb.schema.names)}
-        out["avatar"] = col[AVATAR].to_numpy() if AVATAR in col else (avatar or 0)
-        out["frame"] = col[FRAME].to_numpy() if FRAME in col else -1
+        if AVATAR in col:  # a null avatar: the one the file states, else 0
+            out["avatar"] = self._ints(col[AVATAR], AVATAR, *_RANGES[AVATAR],
+                                       self.stated_avatar, np.uint32)[0]
+        else:
+            out["avatar"] = self.stated_avatar if avatar is None else avatar
+        unnumbered: np.ndarray | None = np.ones(n, dtype=bool)
+        if FRAME in col:
+            out["frame"], unnumbered = self._ints(col[FRAME], FRAME, *_RANGES[FRAME], -1,
+                                                  np.int64)
+        avatars = out["avatar"]
+        first = int(avatars[0]) if n else 0
+        groups = ([(first, None)] if n and not (avatars != first).any()
+                  else [(a, np.flatnonzero(avatars == a)) for a in np.unique(avatars).tolist()])
+        for a, idx in groups:
+            k = n if idx is None else len(idx)
+            base = seen.get(a, 0)
+            seen[a] = base + k
+            if unnumbered is not None:
+                pos = np.arange(base, base + k, dtype=np.int64)
+                sel = unnumbered if idx is None else unnumbered[idx]
+                if idx is None:
+                    out["frame"][sel] = pos[sel]
+                else:
+                    out["frame"][idx[sel]] = pos[sel]
         for name, field in ((RECV_MONO, "recv_mono_ns"), (RECV_WALL, "recv_wall_ns")):
             if name in col:
-                out[field] = col[name].fill_null(0).to_numpy()
+                out[field] = self._ints(col[name], name, *_RANGES[name], 0, np.int64)[0]
         lost = np.empty((N_SEGMENTS, n), dtype=np.uint8)
         for i, name in enumerate(self.lost):
-            lost[i] = col[name].fill_null(LOST_UNKNOWN).to_numpy()
+            lost[i] = self._ints(col[name], name, *_LOST_RANGE, LOST_UNKNOWN, np.uint8)[0]
         out["lost"] = lost.T
         block = np.empty((len(self.floats), n), dtype=np.float32)
         for j, name in enumerate(self.floats):
-            block[j] = col[name].to_numpy(zero_copy_only=False)  # a null (not ours) is NaN
+            c = col[name]
+            if pa.types.is_null(c.type):
+                block[j] = np.nan
+            else:  # a null (not ours) is NaN
+                block[j] = c.to_numpy(zero_copy_only=False)
         put_float_block(out, block.T)
         return out
 
@@ -362,31 +449,49 @@ class ParquetCaptureReader(CaptureReader):
             pf = pq.ParquetFile(self.path)
         except Exception as exc:
             raise ParquetFormatError(f"{self.path}: not a readable Parquet file ({exc})") from None
-        self._file = pf
-        self.session = _session(pf.schema_arrow.metadata)
-        stated = self.session.get("skeleton")
-        if skeleton is None and stated in (AXIS_STUDIO.name, LEGACY.name):
-            skeleton = stated
-        skel = skeleton if isinstance(skeleton, Skeleton) or skeleton is None else get_skeleton(
-            skeleton)
-        self.layout = _Layout(self.path, pf.schema_arrow.names, skel)
+        try:
+            self.session = _session(pf.schema_arrow.metadata)
+            stated = self.session.get("skeleton")
+            if skeleton is None and stated in (AXIS_STUDIO.name, LEGACY.name):
+                skeleton = stated
+            skel = skeleton if isinstance(skeleton, Skeleton) or skeleton is None else \
+                get_skeleton(skeleton)
+            try:
+                stated_avatar = int(self.session.get("avatar", "0"))
+            except ValueError:
+                stated_avatar = 0
+            self.layout = _Layout(self.path, pf.schema_arrow, skel, stated_avatar)
+            meta = pf.metadata
+            self._metadata.update(row_groups=meta.num_row_groups, columns=meta.num_columns,
+                                  created_by=meta.created_by)
+        finally:
+            pf.close()
         self.skeleton = self.layout.skeleton
         self.avatar = None if avatar is None else int(avatar)
+        name = self.session.get("avatar_name")  # written by ParquetSink from the input's names
         self._metadata.update(skeleton=self.skeleton.name, session=dict(self.session),
-                              row_groups=pf.num_row_groups)
-        pf.close()
+                              avatar_names={stated_avatar: name} if name else {})
 
     def _open(self) -> Any:
         _, pq = _pyarrow("Parquet input")
         return pq.ParquetFile(self.path)
 
     def _batches(self, batch_size: int) -> Iterator[np.ndarray]:
+        pa, _ = _pyarrow("Parquet input")
         pf = self._open()
         has_avatar = AVATAR in self.layout.optional
+        seen: dict[int, int] = {}  # records per avatar so far: positions for missing numbers
         try:
-            for rb in pf.iter_batches(batch_size=batch_size, columns=self.layout.columns,
-                                      use_threads=False):
-                arr = self.layout.records(rb, self.avatar)
+            it = pf.iter_batches(batch_size=batch_size, columns=self.layout.columns,
+                                 use_threads=False)
+            while True:
+                try:
+                    rb = next(it, None)
+                except pa.ArrowException as exc:  # a damaged page, a foreign encoding
+                    raise ParquetFormatError(f"{self.path}: unreadable data ({exc})") from None
+                if rb is None:
+                    break
+                arr = self.layout.records(rb, self.avatar, seen)
                 if self.avatar is not None and has_avatar:
                     arr = arr[arr["avatar"] == self.avatar]
                 if len(arr):
@@ -400,15 +505,21 @@ class ParquetCaptureReader(CaptureReader):
     def _probe(self) -> None:
         from .rate import RATE_SAMPLE, infer_rate
 
+        pa, _ = _pyarrow("Parquet input")
         pf = self._open()
         try:
             names = pf.schema_arrow.names
             if AVATAR in names:
                 seen: set[int] = set()
-                for rb in pf.iter_batches(batch_size=1 << 16, columns=[AVATAR]):
-                    seen.update(np.unique(rb.column(0).to_numpy()).tolist())
+                try:
+                    for rb in pf.iter_batches(batch_size=1 << 16, columns=[AVATAR]):
+                        values = self.layout._ints(rb.column(0), AVATAR, *_RANGES[AVATAR],
+                                                   self.layout.stated_avatar, np.uint32)[0]
+                        seen.update(np.unique(values).tolist())
+                except pa.ArrowException as exc:
+                    raise ParquetFormatError(f"{self.path}: unreadable data ({exc})") from None
             else:
-                seen = {self.avatar or 0}
+                seen = {self.layout.stated_avatar if self.avatar is None else self.avatar}
         finally:
             pf.close()
         self._avatars = sorted(seen) if self.avatar is None else [self.avatar]
@@ -440,7 +551,7 @@ class ParquetCaptureReader(CaptureReader):
 def parquet_info(path: str | os.PathLike[str], *, rate_hz: float | None = None,
                  skeleton: Any = None) -> dict:
     """What ``mocapstream info`` says of a Parquet capture, from one pass: frames per avatar,
-    first and last frame number, rate and duration (receive times, else the stated rate, else
+    lowest and highest frame number, rate and duration (receive times, else the stated rate, else
     ``rate_hz``), Lost per segment, the session, row groups and columns."""
     from .rate import RATE_SAMPLE, infer_rate
 
@@ -456,9 +567,9 @@ def parquet_info(path: str | os.PathLike[str], *, rate_hz: float | None = None,
     n_sample = 0
     with reader:
         for batch in reader.frames(8192):
-            if first is None:
-                first = int(batch["frame"][0])
-            last = int(batch["frame"][-1])
+            lo, hi = int(batch["frame"].min()), int(batch["frame"].max())
+            first = lo if first is None else min(first, lo)
+            last = hi if last is None else max(last, hi)
             for a, c in zip(*np.unique(batch["avatar"], return_counts=True), strict=True):
                 per_avatar[int(a)] = per_avatar.get(int(a), 0) + int(c)
             lost = batch["lost"]
@@ -489,8 +600,7 @@ def parquet_info(path: str | os.PathLike[str], *, rate_hz: float | None = None,
     with np.errstate(invalid="ignore", divide="ignore"):
         pct = np.where(known_count > 0, 100.0 * lost_count / np.maximum(known_count, 1), np.nan)
     total_known = int(known_count.sum())
-    _, pq = _pyarrow("Parquet input")
-    meta = pq.ParquetFile(path).metadata
+    meta = reader.metadata
     return {
         "path": str(path),
         "kind": "parquet",
@@ -510,9 +620,9 @@ def parquet_info(path: str | os.PathLike[str], *, rate_hz: float | None = None,
         ),
         "lost_unknown_frames": unknown_frames,
         "session": session,
-        "row_groups": meta.num_row_groups,
-        "columns": meta.num_columns,
-        "created_by": meta.created_by,
+        "row_groups": meta["row_groups"],
+        "columns": meta["columns"],
+        "created_by": meta["created_by"],
     }
 
 

@@ -265,7 +265,7 @@ def open_source(capture: str | os.PathLike | np.ndarray, *, batch_frames: int = 
         reader.close()
         raise
     meta = reader.metadata
-    if kind == "mcap":  # the recorded avatar name goes out again (unless one is given)
+    if "avatar_names" in meta:  # the recorded avatar name goes out again (unless one is given)
         src.info["avatar_name"] = meta["avatar_names"].get(int(first["avatar"][0]), "")
     src.info["skeleton"] = meta["skeleton"]
     return src
