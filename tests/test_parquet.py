@@ -127,7 +127,9 @@ def test_row_groups_bound_what_a_writer_holds(tmp_path: Path) -> None:
     assert canonical(read_all(out)) == canonical(frames)
 
 
-def test_a_failure_leaves_no_file_and_an_old_one_untouched(tmp_path: Path) -> None:
+def test_a_failure_leaves_no_file_and_an_old_one_untouched(tmp_path: Path, monkeypatch) -> None:
+    from mocapstream.capture import parquet
+
     frames = synthetic_frames(1, 60)[0]
     out = tmp_path / "x.parquet"
     with pytest.raises(RuntimeError), create_capture(out) as sink:
@@ -136,12 +138,27 @@ def test_a_failure_leaves_no_file_and_an_old_one_untouched(tmp_path: Path) -> No
     assert list(tmp_path.iterdir()) == []
     out.write_bytes(b"old")
     bad = tmp_path / "bad.csv"
-    good = FIXTURE
-    lines = __import__("gzip").open(good, "rt").read().splitlines()
-    lines[200] = "1,2,3"  # a row that does not parse, well after the first row group
+    with create_capture(bad) as sink:
+        sink.write(synthetic_frames(20, 60)[0])  # 1200 rows: two batches of convert's reader
+    lines = bad.read_text().splitlines()
+    lines[1100] = "1,2,3"  # a row that does not parse, in the second batch
     bad.write_text("\n".join(lines) + "\n")
+    groups: list[int] = []
+    write_group = parquet._ParquetFile._write_group
+
+    def counted(self: object, n: int) -> None:
+        write_group(self, n)
+        groups.append(n)
+
+    class SmallGroups(parquet.ParquetSink):
+        def __init__(self, *args: object, **kw: object) -> None:
+            super().__init__(*args, row_group_frames=64, **kw)
+
+    monkeypatch.setattr(parquet._ParquetFile, "_write_group", counted)
+    monkeypatch.setattr(parquet, "ParquetSink", SmallGroups)
     with pytest.raises(mocapstream.CsvFormatError):
         convert(bad, out, overwrite=True)
+    assert groups == [64] * 16  # the first batch's 1024 rows were written as row groups
     assert out.read_bytes() == b"old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv", "x.parquet"]
 
