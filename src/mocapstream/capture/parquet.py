@@ -336,9 +336,10 @@ class _Layout:
         self.lost, self.floats = _segment_names(skeleton)
         have = set(names)
         missing = [n for n in (*self.lost, *self.floats) if n not in have]
-        if missing and any(n.startswith("('") for n in names):
+        tuples = [n for n in names if n.startswith("('")]
+        if missing and tuples:
             raise ParquetFormatError(
-                f"{path}: columns named like {names[-1]}: a DataFrame of to_dataframe saved by "
+                f"{path}: columns named like {tuples[0]}: a DataFrame of to_dataframe saved by "
                 "pandas, not a capture; read it with from_dataframe(pandas.read_parquet(path)), "
                 "and write captures with create_capture or mocapstream convert")
         if missing:
@@ -433,10 +434,13 @@ class _Layout:
 
 class ParquetCaptureReader(CaptureReader):
     """A Parquet capture (``.parquet``): ours, or any file with the CSV's segment columns
-    (``Avatar``, ``Frame-No`` and the receive times optional). ``avatar``: read only that
+    (``Avatar``, ``Frame-No`` and the receive times optional or null: a frame number the file
+    lacks is the record's position among its avatar's records; docs/DATAFRAME.md). A column of
+    the wrong type or range is a ``ParquetFormatError`` naming it. ``avatar``: read only that
     avatar's records (a file without an ``Avatar`` column: the avatar its records get, default
-    0). ``skeleton``: the segment names to expect (default: the file's metadata, else its
-    columns). Read in batches of its row groups: memory stays bounded."""
+    the one the file states, else 0). ``skeleton``: the segment names to expect (default: the
+    file's metadata, else its columns). ``metadata["avatar_names"]``: the stated avatar's name
+    (``avatar_name``). Read in batches of its row groups: memory stays bounded."""
 
     kind = "parquet"
 
