@@ -484,3 +484,19 @@ def test_info_reads_the_footer_once_and_gives_the_lowest_and_highest_frame(
     assert (info["first_frame"], info["last_frame"]) == (2, 9)
     assert info["row_groups"] == 1 and info["columns"] == 4 + 59 * 21
     assert opened and all(f.closed for f in opened)
+
+
+def test_a_damaged_page_is_one_line_naming_the_file_and_status_1(tmp_path: Path) -> None:
+    out = tmp_path / "damaged.parquet"
+    with create_capture(out) as sink:
+        sink.write(synthetic_frames(2, 60)[0])
+    data = bytearray(out.read_bytes())
+    third = len(data) // 3
+    data[third:third + 2000] = bytes(b ^ 0x55 for b in data[third:third + 2000])  # pages only
+    out.write_bytes(bytes(data))
+    for command in (["info", str(out)], ["convert", str(out), str(tmp_path / "o.csv")]):
+        done = cli(*command)
+        assert done.returncode == 1, done.stderr
+        (line,) = done.stderr.splitlines()
+        assert line.startswith(f"mocapstream {command[0]}: {out}: unreadable data ("), line
+    assert not (tmp_path / "o.csv").exists()

@@ -491,7 +491,7 @@ class ParquetCaptureReader(CaptureReader):
             while True:
                 try:
                     rb = next(it, None)
-                except pa.ArrowException as exc:  # a damaged page, a foreign encoding
+                except (pa.ArrowException, OSError) as exc:  # a damaged page, an encoding
                     raise ParquetFormatError(f"{self.path}: unreadable data ({exc})") from None
                 if rb is None:
                     break
@@ -520,7 +520,7 @@ class ParquetCaptureReader(CaptureReader):
                         values = self.layout._ints(rb.column(0), AVATAR, *_RANGES[AVATAR],
                                                    self.layout.stated_avatar, np.uint32)[0]
                         seen.update(np.unique(values).tolist())
-                except pa.ArrowException as exc:
+                except (pa.ArrowException, OSError) as exc:
                     raise ParquetFormatError(f"{self.path}: unreadable data ({exc})") from None
             else:
                 seen = {self.layout.stated_avatar if self.avatar is None else self.avatar}
