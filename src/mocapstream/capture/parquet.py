@@ -372,7 +372,8 @@ class _Layout:
             null = arr.is_null().to_numpy(zero_copy_only=False)
             arr = arr.fill_null(0)
         v = arr.to_numpy()
-        if n and (v.min() < lo or v.max() > hi):
+        info = np.iinfo(v.dtype)
+        if n and (info.min < lo or info.max > hi) and (v.min() < lo or v.max() > hi):
             bad = v[(v < lo) | (v > hi)][0]
             raise ParquetFormatError(f"{self.path}: column {name} holds {bad}, outside the "
                                      f"record's {lo}..{hi}")
