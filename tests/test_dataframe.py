@@ -176,3 +176,18 @@ def test_index_levels_as_columns_and_what_is_refused() -> None:
     both.index = df.index
     with pytest.raises(ValueError, match="avatar is both an index level and a column"):
         mocapstream.from_dataframe(both)
+
+
+def test_a_segment_or_field_is_selected_as_a_slice_without_a_warning() -> None:
+    import warnings
+
+    frames = synthetic_frames(0.2, 60, performers=1)[0]
+    df = mocapstream.to_dataframe(frames)
+    assert [c[0] for c in df.columns[:3]] == ["Receive", "Hips", "Hips"]  # the CSV's order
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # pandas' PerformanceWarning: past lexsort depth
+        elbow = df[("RightForeArm", "Joint-Posi")]
+        arm = df["RightForeArm"]
+    assert list(elbow.columns) == ["x", "y", "z"] and arm.shape == (len(frames), 21)
+    i = AXIS_STUDIO.index("RightForeArm")
+    assert elbow["y"].to_numpy().tobytes() == frames["joint_posi"][:, i, 1].tobytes()

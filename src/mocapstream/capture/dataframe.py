@@ -105,8 +105,20 @@ def to_dataframe(frames: np.ndarray, *, skeleton: Skeleton = AXIS_STUDIO) -> Any
         for j in range(i * FLOATS_PER_SEGMENT, (i + 1) * FLOATS_PER_SEGMENT):
             columns[labels[j]] = floats[:, j]
     df = pd.DataFrame(columns, index=index, copy=False)
-    df.columns = pd.MultiIndex.from_tuples(list(columns), names=list(COLUMN_NAMES))
+    df.columns = _in_order(pd, list(columns))
     return df
+
+
+def _in_order(pd: Any, labels: list[tuple[str, str, str]]) -> Any:
+    """The columns' MultiIndex with each level's values in the order they first appear (the
+    CSV's), not sorted: its codes are then lexsorted in the CSV's order, so selecting a segment
+    or a field (``df["RightForeArm"]``) is a fast, warning-free slice."""
+    levels, codes = [], []
+    for values in zip(*labels, strict=True):
+        c, u = pd.factorize(pd.Index(values, dtype=object), sort=False)
+        levels.append(u)
+        codes.append(c)
+    return pd.MultiIndex(levels=levels, codes=codes, names=list(COLUMN_NAMES))
 
 
 #: Flat column names (a Parquet capture read by plain pandas, a CSV's header) and what they are.
