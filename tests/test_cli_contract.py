@@ -119,6 +119,7 @@ CASES: list[tuple[str, int]] = [
     ("keys", U),
     ("keys generate", U),
     ("keys generate DIR --name a/b", U),
+    ("keys generate EXISTS", U),  # a file where the directory goes: "not a directory"
     ("keys generate /sys/mocapstream-keys", F),
     ("record --split-size 0", U),
     ("record --zmq garbage --out NEW", U),

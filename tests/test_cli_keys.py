@@ -46,6 +46,39 @@ def test_keys_generate_writes_a_pair_with_an_owner_only_secret(
     assert load_public(public).decode() != got["public_key"]
 
 
+def test_keys_generate_into_a_file_says_it_is_not_a_directory(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    file = tmp_path / "notes.txt"
+    file.write_text("keep me\n")
+    for extra in ([], ["--overwrite"]):  # --overwrite does not make a file a directory
+        assert main(["keys", "generate", str(file), "--name", "lab1", *extra]) == EXIT_USAGE
+        _, err = capfd.readouterr()
+        assert err.count("\n") == 1 and f"{file}: not a directory" in err, err
+        assert "--overwrite" not in err
+    assert file.read_text() == "keep me\n"
+
+
+def test_publish_skips_a_bad_key_file_in_the_allow_directory(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """A public key in Z85 characters whose value overflows (``struct.error`` in z85.decode)
+    is one skipped file, not a traceback."""
+    assert main(["keys", "generate", str(tmp_path), "--name", "server"]) == 0
+    allow = tmp_path / "allow"
+    allow.mkdir()
+    (allow / "overflow.key").write_text('curve\n    public-key = "' + "#" * 40 + '"\n')
+    capfd.readouterr()
+    status = main(["publish", "--udp", "127.0.0.1:0", "--bind", "tcp://127.0.0.1:0",
+                   "--curve-secret", str(tmp_path / "server.key_secret"),
+                   "--curve-allow", str(allow), "--duration", "0.1", "--json"])
+    out, err = capfd.readouterr()
+    assert status == 0 and "Traceback" not in err, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["published"]["bad_key_files"] == 1
+    assert summary["published"]["allowed_keys"] == 0
+
+
 def test_publish_refuses_a_secret_others_can_read(
     tmp_path: Path, capfd: pytest.CaptureFixture[str]
 ) -> None:

@@ -53,6 +53,9 @@ def run(args: argparse.Namespace) -> int:
     name = args.name or socket.gethostname().split(".")[0] or "mocapstream"
     try:
         public, secret = generate_keys(args.dir, name, overwrite=args.overwrite)
+    except NotADirectoryError:  # a file where the directory goes: the command line's mistake
+        raise UsageError(f"{args.dir}: not a directory", "give a directory for the key pair"
+                         ) from None
     except ValueError as exc:  # a name that is not a plain file name
         raise UsageError(f"--name: {exc}") from None
     key = load_public(public).decode()

@@ -9,6 +9,7 @@ Every refusal is a ``KeyFileError`` naming the file and what to do.
 
 from __future__ import annotations
 
+import errno
 import os
 import stat
 import tempfile
@@ -23,6 +24,11 @@ PUBLIC_SUFFIX = ".key"
 SECRET_SUFFIX = ".key_secret"
 #: Permission bits a secret file must not have.
 SECRET_FORBIDDEN_MODE = 0o077
+#: Whether the mode bits mean anything: on Windows ``st_mode`` is 0o666 or 0o444 whatever the
+#: file's ACL, so the check would refuse every secret; there the ACL is the user's job.
+CHECK_SECRET_MODE = os.name != "nt"
+#: A key file is about 300 bytes; more than this is not one (and is not read whole).
+MAX_KEY_FILE_BYTES = 64 << 10
 
 PathLike = str | os.PathLike[str]
 
@@ -36,35 +42,59 @@ def _decode(key: bytes | None, path: Path, what: str) -> bytes:
         raise KeyFileError(f"{path}: the {what} is not a 40-character Z85 CURVE key")
     try:
         raw = z85.decode(key)
-    except (ValueError, KeyError, TypeError):
+    except Exception:  # KeyError, TypeError, struct.error (a value over 2**32), ...: all "bad"
         raise KeyFileError(f"{path}: the {what} is not valid Z85") from None
     if len(raw) != 32:
         raise KeyFileError(f"{path}: the {what} is not a 32-byte CURVE key")
     return key
 
 
-def _read(path: PathLike) -> tuple[Path, bytes, bytes | None]:
-    p = Path(path)
-    if p.is_dir():
-        raise KeyFileError(f"{p}: is a directory, not a key file")
-    if not p.exists():
-        raise KeyFileError(f"{p}: no such key file; make one with 'mocapstream keys generate'")
-    try:
-        public, secret = zmq.auth.load_certificate(p)
-    except ValueError:
-        raise KeyFileError(f"{p}: not a ZeroMQ certificate (no public-key line)") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise KeyFileError(f"{p}: cannot read the key file ({exc})") from None
-    return p, _decode(public, p, "public key"), secret
+def _parse(data: bytes, path: Path) -> tuple[bytes, bytes | None]:
+    """(public, secret or None) of a certificate's bytes, read as ``zmq.auth.load_certificate``
+    reads them (``public-key = "..."`` / ``secret-key = "..."`` lines, ``#`` comments)."""
+    public = secret = None
+    for line in data.splitlines():
+        line = line.strip()
+        if line.startswith(b"#") or b"=" not in line:
+            continue
+        value = line.split(b"=", 1)[1].strip(b" \t'\"")
+        if line.startswith(b"public-key") and public is None:
+            public = value
+        elif line.startswith(b"secret-key") and secret is None:
+            secret = value
+    if public is None:
+        raise KeyFileError(f"{path}: not a ZeroMQ certificate (no public-key line)")
+    return public, secret
 
 
-def check_secret_mode(path: PathLike) -> None:
-    """Raise ``KeyFileError`` when group or others may read or write the secret file."""
+def _read(path: PathLike) -> tuple[Path, bytes, bytes | None, int]:
+    """(path, public, secret or None, st_mode) of a key file opened once: the mode is
+    ``os.fstat`` of the descriptor read, so the mode checked is the file read (a symlink is
+    followed: its target's mode counts)."""
     p = Path(path)
     try:
-        mode = stat.S_IMODE(os.stat(p).st_mode)
+        with open(p, "rb") as f:
+            st = os.fstat(f.fileno())
+            if stat.S_ISDIR(st.st_mode):
+                raise IsADirectoryError
+            data = f.read(MAX_KEY_FILE_BYTES + 1)
+    except IsADirectoryError:
+        raise KeyFileError(f"{p}: is a directory, not a key file") from None
+    except FileNotFoundError:
+        raise KeyFileError(f"{p}: no such key file; make one with 'mocapstream keys generate'"
+                           ) from None
     except OSError as exc:
         raise KeyFileError(f"{p}: cannot read the key file ({exc.strerror or exc})") from None
+    if len(data) > MAX_KEY_FILE_BYTES:
+        raise KeyFileError(f"{p}: not a ZeroMQ certificate (over {MAX_KEY_FILE_BYTES} bytes)")
+    public, secret = _parse(data, p)
+    return p, _decode(public, p, "public key"), secret, st.st_mode
+
+
+def _check_mode(p: Path, st_mode: int) -> None:
+    if not CHECK_SECRET_MODE:
+        return
+    mode = stat.S_IMODE(st_mode)
     if mode & SECRET_FORBIDDEN_MODE:
         raise KeyFileError(
             f"{p}: secret key file has mode {mode:04o}, readable beyond its owner; "
@@ -72,21 +102,33 @@ def check_secret_mode(path: PathLike) -> None:
         )
 
 
+def check_secret_mode(path: PathLike) -> None:
+    """Raise ``KeyFileError`` when group or others may read or write the secret file (never
+    on Windows, where the mode bits say nothing of the file's ACL)."""
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except OSError as exc:
+        raise KeyFileError(f"{p}: cannot read the key file ({exc.strerror or exc})") from None
+    _check_mode(p, st.st_mode)
+
+
 def load_secret(path: PathLike) -> tuple[bytes, bytes]:
-    """(public, secret) Z85 keys of a ``NAME.key_secret`` file, its mode checked."""
-    p, public, secret = _read(path)
+    """(public, secret) Z85 keys of a ``NAME.key_secret`` file, its mode checked on the
+    descriptor it is read from."""
+    p, public, secret, mode = _read(path)
     if secret is None:
         raise KeyFileError(
             f"{p}: holds no secret key (a public key file?); give the NAME{SECRET_SUFFIX} file"
         )
-    check_secret_mode(p)
+    _check_mode(p, mode)
     return public, _decode(secret, p, "secret key")
 
 
 def load_public(path: PathLike) -> bytes:
     """The Z85 public key of a ``NAME.key`` file; a file with a secret in it is refused (it is
     not the file to hand around)."""
-    p, public, secret = _read(path)
+    p, public, secret, _ = _read(path)
     if secret is not None:
         raise KeyFileError(
             f"{p}: is a secret key file; give the server's public key file (NAME{PUBLIC_SUFFIX}),"
@@ -107,11 +149,14 @@ def generate_keys(directory: PathLike, name: str, *, overwrite: bool = False) ->
 
     The files are written in a private temporary directory and moved into place, so the secret
     is never readable by others, not even for a moment; existing files are kept unless
-    ``overwrite`` (``FileExistsError``).
+    ``overwrite`` (``FileExistsError``); a ``directory`` that is a file is
+    ``NotADirectoryError``.
     """
     if not name or "/" in name or name.startswith(".") or os.sep in name:
         raise ValueError(f"key name {name!r}: give a plain file name, e.g. the host's name")
     d = Path(directory)
+    if d.exists() and not d.is_dir():  # else mkdir's FileExistsError: "pass --overwrite"
+        raise NotADirectoryError(errno.ENOTDIR, "not a directory", str(d))
     d.mkdir(mode=0o700, parents=True, exist_ok=True)
     public, secret = key_paths(d, name)
     if not overwrite:
@@ -128,7 +173,8 @@ def generate_keys(directory: PathLike, name: str, *, overwrite: bool = False) ->
 
 
 def scan_allow_dir(directory: PathLike) -> tuple[dict[bytes, bool], list[str]]:
-    """(usable public keys, one message per ``*.key`` file that could not be used)."""
+    """(usable public keys, one message per ``*.key`` file that could not be used: skipped,
+    never an exception, so one bad file neither stops a publisher nor hides the others)."""
     d = Path(directory)
     if not d.is_dir():
         raise KeyFileError(f"{d}: not a directory of allowed public keys")
@@ -139,6 +185,8 @@ def scan_allow_dir(directory: PathLike) -> tuple[dict[bytes, bool], list[str]]:
             keys[load_public(p)] = True
         except KeyFileError as exc:
             bad.append(str(exc))
+        except Exception as exc:  # whatever a file holds, the others still count
+            bad.append(f"{p}: not a usable key file ({type(exc).__name__}: {exc})")
     return keys, bad
 
 
