@@ -10,7 +10,9 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import socket
 import stat
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +100,8 @@ def test_only_the_listed_key_receives_and_refusals_are_counted_and_logged_once(
     try:
         assert pub.wait_for_subscriber(10)
         assert pub.wait_for_refusals(1, 10, reason="unlisted-key")
+        # libzmq sees a plain client as a mechanism mismatch, or (when the client spots it
+        # first and hangs up) as NO_DETAIL with EPIPE: either path is "no-key"
         assert pub.wait_for_refusals(1, 10, reason="no-key"), str(pub.stats())
         sent = frames(500)
         pub.publish(sent[:250], name="Alice")
@@ -122,9 +126,12 @@ def test_only_the_listed_key_receives_and_refusals_are_counted_and_logged_once(
         assert s["security"] == "curve" and s["allowed_keys"] == 1
         assert s["refused_by_reason"]["unlisted-key"] >= 2
         assert s["refused_by_reason"]["no-key"] >= 1
+        assert set(s["refused_by_reason"]) == {"unlisted-key", "no-key"}, s  # no bad-handshake
         assert s["refused"] == sum(s["refused_by_reason"].values())
+        assert s["refused_distinct"] == 2  # (unlisted-key, the stranger's key), (no-key, "")
         stranger_key = load_public(keys["stranger"][0]).decode()
-        lines = [r.getMessage() for r in caplog.records]
+        lines = [r.getMessage() for r in caplog.records if r.name == "mocapstream.zmq.security"]
+        assert len(lines) == 2, lines
         assert sum(stranger_key in m for m in lines) == 1, lines
         assert sum("without CURVE keys" in m for m in lines) == 1, lines
         assert not any(load_public(keys["good"][0]).decode() in m for m in lines)
@@ -257,3 +264,223 @@ def test_allow_without_the_address_refuses_it() -> None:
         pub.close(0)
     with pytest.raises(ValueError, match="not an IP address"):
         Publisher(ANY, allow=["lab-pc"])
+
+
+# --- review fixes: bad key files, the watcher, refusal reasons, modes, IPv4-mapped ----------
+
+OVERFLOW = 'curve\n    public-key = "' + "#" * 40 + '"\n'  # Z85 characters, a value over 2**32
+
+
+def close_within(pub: Publisher, seconds: float = 10.0) -> bool:
+    """close() in a thread: True when it returned (a hang fails the test, not the run)."""
+    t = threading.Thread(target=pub.close, args=(0,), daemon=True)
+    t.start()
+    t.join(seconds)
+    return not t.is_alive()
+
+
+def test_a_key_in_z85_characters_that_overflows_is_a_key_file_error(tmp_path: Path) -> None:
+    bad = tmp_path / "overflow.key"
+    bad.write_text(OVERFLOW)
+    with pytest.raises(KeyFileError, match=r"overflow\.key: the public key is not valid Z85"):
+        load_public(bad)
+
+
+def test_a_bad_key_file_at_start_is_skipped_and_counted(keys: dict, tmp_path: Path) -> None:
+    allow = tmp_path / "allow"
+    (allow / "overflow.key").write_text(OVERFLOW)
+    pub = Publisher(ANY, curve_secret=keys["server"][1], curve_allow=allow)
+    try:
+        s = pub.stats()
+        assert (s["allowed_keys"], s["bad_key_files"]) == (1, 1)
+    finally:
+        assert close_within(pub)
+
+
+def test_a_bad_key_file_dropped_in_never_stops_the_watcher(
+    keys: dict, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.WARNING, logger="mocapstream.zmq.security")
+    allow = tmp_path / "allow"
+    pub = Publisher(ANY, curve_secret=keys["server"][1], curve_allow=allow)
+    assert pub.security is not None
+    try:
+        (allow / "overflow.key").write_text(OVERFLOW)
+        assert pub.security.wait(lambda s: s["bad_key_files"] == 1, 10), pub.stats()
+        shutil.copy(keys["stranger"][0], allow / "stranger.key")  # a good key, after it
+        assert pub.security.wait(lambda s: s["allowed_keys"] == 2, 10), pub.stats()
+        assert pub.stats()["bad_key_files"] == 1  # still there, still skipped
+        now = subscribe_blocking(pub.endpoint, curve_secret=keys["stranger"][1],
+                                 curve_server_key=keys["server"][0])
+        assert pub.wait_for_subscriber(10)
+        pub.publish(frames(10))
+        np.testing.assert_array_equal(read_all(now, 10)["frame"], np.arange(10))
+        now.close()
+        lines = [r.getMessage() for r in caplog.records]
+        assert sum("overflow.key" in m for m in lines) == 1, lines  # logged once
+    finally:
+        assert close_within(pub)
+
+
+def test_an_error_in_the_watcher_is_logged_and_the_watch_goes_on(
+    keys: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from mocapstream.zmq import security
+
+    allow = tmp_path / "allow"
+    pub = Publisher(ANY, curve_secret=keys["server"][1], curve_allow=allow)
+    assert pub.security is not None
+    real, calls = security.scan_allow_dir, []
+
+    def fails_once(directory):  # type: ignore[no-untyped-def]
+        calls.append(directory)
+        if len(calls) == 1:
+            raise RuntimeError("a surprise")
+        return real(directory)
+
+    monkeypatch.setattr(security, "scan_allow_dir", fails_once)
+    try:
+        shutil.copy(keys["stranger"][0], allow / "stranger.key")
+        assert pub.security.wait(lambda s: s["allowed_keys"] == 2, 10), pub.stats()
+        assert pub.stats()["watch_errors"] == 1 and len(calls) >= 2
+    finally:
+        assert close_within(pub)
+
+
+def test_close_returns_when_the_watcher_is_already_gone(keys: dict, tmp_path: Path) -> None:
+    pub = Publisher(ANY, curve_secret=keys["server"][1], curve_allow=tmp_path / "allow")
+    sec = pub.security
+    assert sec is not None and sec._watcher is not None and sec._stop is not None
+    import time
+
+    import zmq
+
+    sec._stop.send(b"stop")  # the watcher ends as if it had died: no peer for the next stop
+    sec._watcher.join(10)
+    assert not sec._watcher.is_alive()
+    deadline = time.monotonic() + 10  # its end of the pipe goes away in libzmq's reaper thread
+    while sec._stop.getsockopt(zmq.EVENTS) & zmq.POLLOUT and time.monotonic() < deadline:
+        threading.Event().wait(0.01)
+    assert not sec._stop.getsockopt(zmq.EVENTS) & zmq.POLLOUT  # a blocking send would hang
+    assert close_within(pub)
+
+
+def test_one_plain_client_is_one_reason_and_refusals_are_attempts(keys: dict,
+                                                                  tmp_path: Path) -> None:
+    """libzmq reports a plain client as a mechanism mismatch or, when the client hung up
+    first, as NO_DETAIL with EPIPE: both are "no-key", not "bad-handshake" (a wrong server
+    key); the same reason again is another attempt, not another distinct refusal."""
+    import errno
+
+    import zmq
+
+    from mocapstream.zmq.security import ServerSecurity
+
+    for value in (errno.EPIPE, errno.ECONNRESET):
+        sec = ServerSecurity(curve_secret=keys["server"][1], curve_allow=tmp_path / "allow")
+        sec._monitor_event(zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL, value)
+        assert sec.stats()["refused_by_reason"] == {"no-key": 1}
+    sec = ServerSecurity(curve_secret=keys["server"][1], curve_allow=tmp_path / "allow")
+    for _ in range(3):  # three attempts, of one reason and no peer named: one distinct
+        sec._monitor_event(zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL,
+                           zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH)
+    sec._monitor_event(zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL,
+                       zmq.PROTOCOL_ERROR_ZMTP_CRYPTOGRAPHIC)  # another server key
+    s = sec.stats()
+    assert s["refused_by_reason"] == {"no-key": 3, "bad-handshake": 1}
+    assert (s["refused"], s["refused_distinct"]) == (4, 2)
+
+
+def test_a_wrong_server_key_is_retried_by_libzmq_and_each_attempt_counted(
+    keys: dict, tmp_path: Path
+) -> None:
+    """What the docs say of ``refused``: handshake attempts, not clients."""
+    pub = Publisher(ANY, curve_secret=keys["server"][1], curve_allow=tmp_path / "allow")
+    wrong = subscribe_blocking(pub.endpoint, curve_secret=keys["good"][1],
+                               curve_server_key=keys["stranger"][0])  # not the server's key
+    try:
+        assert pub.wait_for_refusals(3, 20, reason="bad-handshake"), pub.stats()
+        assert pub.stats()["refused_distinct"] == 1
+    finally:
+        wrong.close()
+        pub.close(0)
+
+
+def test_the_mode_checked_is_the_mode_of_the_file_read(
+    keys: dict, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Read then check (two looks at a path) would pass a 0644 secret made 0600 in between."""
+    import zmq.auth
+
+    secret = keys["server"][1]
+    os.chmod(secret, 0o644)
+    real = zmq.auth.load_certificate
+
+    def chmod_after_reading(path):  # type: ignore[no-untyped-def]
+        out = real(path)
+        os.chmod(path, 0o600)
+        return out
+
+    monkeypatch.setattr(zmq.auth, "load_certificate", chmod_after_reading)
+    with pytest.raises(KeyFileError, match="0644"):
+        load_secret(secret)
+
+
+def test_a_symlinked_secret_is_judged_by_its_target(keys: dict, tmp_path: Path) -> None:
+    secret = keys["server"][1]
+    link = tmp_path / "link.key_secret"
+    link.symlink_to(secret)
+    assert load_secret(link) == load_secret(secret)
+    os.chmod(secret, 0o640)
+    with pytest.raises(KeyFileError, match="0640"):
+        load_secret(link)
+
+
+def test_on_windows_the_mode_bits_are_not_checked(keys: dict,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """There st_mode is 0o666 whatever the ACL: checking it would refuse every secret."""
+    from mocapstream.zmq import keys as keys_module
+
+    secret = keys["server"][1]
+    os.chmod(secret, 0o666)
+    monkeypatch.setattr(keys_module, "CHECK_SECRET_MODE", False)  # what os.name == "nt" sets
+    assert len(load_secret(secret)[1]) == 40
+
+
+def _ipv6_loopback() -> bool:
+    if not socket.has_ipv6:
+        return False
+    try:
+        with socket.socket(socket.AF_INET6, socket.SOCK_STREAM) as s:
+            s.bind(("::1", 0))
+    except OSError:
+        return False
+    return True
+
+
+def test_ipv4_mapped_addresses_are_the_ipv4_address() -> None:
+    from mocapstream.zmq.security import normal_address, parse_addresses
+
+    assert parse_addresses(["::ffff:127.0.0.1", "[::1]", "10.0.0.5"]) == [
+        "127.0.0.1", "::1", "10.0.0.5"]
+    assert normal_address("::ffff:10.0.0.5") == "10.0.0.5"
+    assert normal_address("::1") == "::1" and normal_address("not-an-ip") == "not-an-ip"
+
+
+@pytest.mark.skipif(not _ipv6_loopback(), reason="no IPv6 loopback on this machine")
+def test_allow_an_ipv4_address_on_a_dual_stack_bind_lets_it_in() -> None:
+    """Bound on [::], an IPv4 client is ::ffff:127.0.0.1 to ZAP: it is 127.0.0.1."""
+    pub = Publisher("tcp://[::]:*", allow=["127.0.0.1", "::1"], allow_remote=True)
+    port = pub.endpoint.rsplit(":", 1)[1]
+    v4 = subscribe_blocking(f"tcp://127.0.0.1:{port}")
+    v6 = subscribe_blocking(f"tcp://[::1]:{port}")
+    try:
+        assert pub.wait_for_subscriber(10) and pub.wait_for_subscriber(10), pub.stats()
+        pub.publish(frames(50))
+        for sub in (v4, v6):
+            np.testing.assert_array_equal(read_all(sub, 50)["frame"], np.arange(50))
+        assert pub.stats()["refused"] == 0
+    finally:
+        v4.close()
+        v6.close()
+        pub.close(0)

@@ -198,7 +198,8 @@ async def _main(args: argparse.Namespace) -> int:
                     sent = pub.frames_sent - last_sent
                     published = pub.stats()
                     view.title = f"publish -> {pub.endpoint} {pub.frames_sent} sent ({sent}/s)" + (
-                        f", refused {published['refused']}" if published.get("refused") else "")
+                        f", refused attempts {published['refused']}"
+                        if published.get("refused") else "")
                     view.update({**stats, "published": published})
                 last_sent = pub.frames_sent
             remove()

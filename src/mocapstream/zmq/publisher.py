@@ -60,8 +60,8 @@ class Publisher:
 
     Binds only to loopback unless ``allow_remote=True`` (a plain PUB socket has no
     authentication) or CURVE is on (``curve_secret`` + ``curve_allow``): then any address.
-    ``allow`` (IP addresses) refuses connections from others, with or without CURVE; refusals
-    are counted in ``stats()`` (``refused``...) and logged once per key or address.
+    ``allow`` (IP addresses) refuses connections from others, with or without CURVE; refused
+    handshakes are counted in ``stats()`` (``refused``...) and logged once per key or address.
     """
 
     def __init__(
@@ -175,14 +175,18 @@ class Publisher:
                 return True
 
     def wait_for_refusals(self, count: int = 1, timeout: float = 5.0,
-                          reason: str | None = None) -> bool:
-        """Block until ``count`` connections were refused (of ``reason``, e.g.
-        ``"unlisted-key"``, ``"no-key"``, ``"address"``), True, or ``timeout`` s pass."""
+                          reason: str | Iterable[str] | None = None) -> bool:
+        """Block until ``count`` handshakes were refused (of ``reason``, e.g.
+        ``"unlisted-key"``, ``"no-key"``, ``"address"``, or any of several), True, or
+        ``timeout`` s pass."""
         if self.security is None:
             raise ValueError("this publisher refuses nobody: it has no curve_secret or allow")
+        reasons = None if reason is None else (
+            (reason,) if isinstance(reason, str) else tuple(reason))
 
         def enough(s: dict) -> bool:
-            n = s["refused"] if reason is None else s["refused_by_reason"].get(reason, 0)
+            by = s["refused_by_reason"]
+            n = s["refused"] if reasons is None else sum(by.get(r, 0) for r in reasons)
             return n >= count
 
         return self.security.wait(enough, timeout)

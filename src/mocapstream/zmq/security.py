@@ -12,13 +12,20 @@ keys) and starts two small threads beside it, never on the sending path:
   directory every ``RELOAD_INTERVAL_S`` and swaps the key set in when a ``*.key`` file was added,
   removed or rewritten: no restart.
 
-Every refusal is counted by reason (``unlisted-key``, ``address``, ``no-key``, ``bad-handshake``)
-and logged once per key (or address, or reason when the handshake names neither). A refused
-client is not retried by libzmq: once its key is listed it gets in when it connects again.
+Every refused handshake is counted by reason (``REASONS``) and logged once per key (or address,
+or reason when the handshake names neither: the monitor gives the bound endpoint, not the
+peer's). ``refused`` counts handshake attempts, not clients: libzmq retries a client holding the
+wrong server key by itself about every 100 ms, for ever, each attempt refused and counted; a
+ZAP refusal (unlisted key, address) and a plain client are not retried: once its key is listed a
+client gets in when it connects again.
+
+A key file in the allow directory that does not parse is skipped, counted (``bad_key_files``)
+and logged once per file; nothing in the directory stops the watcher.
 """
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 import logging
 import threading
@@ -45,7 +52,25 @@ _EVENTS = (
     | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
     | zmq.EVENT_HANDSHAKE_FAILED_AUTH
 )
+#: Why a handshake was refused: a key not in the allow directory (ZAP); an address not in
+#: ``allow`` (ZAP); a client without CURVE keys at a CURVE server; anything else (another
+#: server key: the client's HELLO does not decrypt). libzmq reports a plain client either as a
+#: mechanism mismatch or, when the client saw the mismatch first and hung up, as NO_DETAIL with
+#: EPIPE/ECONNRESET: both are ``no-key`` (a CURVE client never hangs up first: the server is
+#: the one to find its HELLO undecryptable).
 REASONS = ("unlisted-key", "address", "no-key", "bad-handshake")
+_HUNG_UP_ERRNOS = (errno.EPIPE, errno.ECONNRESET)
+
+
+def normal_address(text: str) -> str:
+    """An address as it is compared: ``::ffff:10.0.0.5`` (an IPv4 client of a dual-stack
+    ``tcp://[::]:port`` socket) is ``10.0.0.5``; other text is kept as it is."""
+    try:
+        ip = ipaddress.ip_address(text.strip("[]"))
+    except ValueError:
+        return text
+    mapped = getattr(ip, "ipv4_mapped", None)
+    return str(mapped if mapped is not None else ip)
 
 
 def parse_addresses(addresses: Iterable[str]) -> list[str]:
@@ -56,12 +81,13 @@ def parse_addresses(addresses: Iterable[str]) -> list[str]:
         if not text:
             continue
         try:
-            out.append(str(ipaddress.ip_address(text.strip("[]"))))
+            ipaddress.ip_address(text.strip("[]"))
         except ValueError:
             raise ValueError(
                 f"allow: {text!r} is not an IP address (ZeroMQ's ZAP sees the peer's address, "
                 "not its name)"
             ) from None
+        out.append(normal_address(text))
     if not out:
         raise ValueError("allow: no address given")
     return out
@@ -77,8 +103,10 @@ class _Authenticator(ThreadAuthenticator):
 
     async def handle_zap_message(self, msg: list[bytes]) -> None:
         if len(msg) >= 6:
+            address = normal_address(msg[3].decode("utf-8", "replace"))
+            msg = [*msg[:3], address.encode(), *msg[4:]]  # what the allow list is matched with
             key = msg[6] if msg[5] == b"CURVE" and len(msg) == 7 else None
-            self._request = (msg[3].decode("utf-8", "replace"), msg[5], key)
+            self._request = (address, msg[5], key)
         await super().handle_zap_message(msg)
 
     def _send_zap_reply(self, request_id: bytes, status_code: bytes, status_text: bytes,
@@ -105,6 +133,8 @@ class ServerSecurity:
         if curve_secret is None and allow is None:
             raise ValueError("nothing to enforce: give curve_secret + curve_allow, or allow")
         self._bad_logged: set[str] = set()
+        self.bad_key_files = 0
+        self.watch_errors = 0
         self.allow = None if allow is None else parse_addresses(allow)
         self.curve_allow = None if curve_allow is None else str(curve_allow)
         self._public = self._secret = b""
@@ -134,6 +164,7 @@ class ServerSecurity:
         return self._public
 
     def _log_bad(self, bad: list[str]) -> None:
+        self.bad_key_files = len(bad)
         for message in bad:
             if message not in self._bad_logged:
                 self._bad_logged.add(message)
@@ -183,8 +214,12 @@ class ServerSecurity:
         except zmq.ZMQError:
             pass
         if self._watcher is not None and self._stop is not None:
-            self._stop.send(b"stop")
-            self._watcher.join(5.0)
+            if self._watcher.is_alive():
+                try:  # never blocks: a watcher that is gone has no peer socket to take it
+                    self._stop.send(b"stop", zmq.NOBLOCK)
+                except zmq.ZMQError:
+                    pass
+                self._watcher.join(5.0)
             self._stop.close(0)
             self._watcher = None
 
@@ -199,22 +234,35 @@ class ServerSecurity:
         poller.register(monitor, zmq.POLLIN)
         poller.register(wake, zmq.POLLIN)
         next_scan = time.monotonic() + RELOAD_INTERVAL_S
+        logged: set[str] = set()
         try:
             while True:
-                timeout = max(0.0, next_scan - time.monotonic()) if self.curve else None
-                events = dict(poller.poll(None if timeout is None else int(timeout * 1000) + 1))
-                if wake in events:
+                try:
+                    timeout = max(0.0, next_scan - time.monotonic()) if self.curve else None
+                    ms = None if timeout is None else int(timeout * 1000) + 1
+                    events = dict(poller.poll(ms))
+                    if wake in events:
+                        return
+                    if monitor in events:
+                        while True:
+                            try:
+                                event = parse_monitor_message(monitor.recv_multipart(zmq.NOBLOCK))
+                            except zmq.Again:
+                                break
+                            self._monitor_event(event["event"], event["value"])
+                    if self.curve and time.monotonic() >= next_scan:
+                        next_scan = time.monotonic() + RELOAD_INTERVAL_S
+                        self._rescan()
+                except zmq.ContextTerminated:
                     return
-                if monitor in events:
-                    while True:
-                        try:
-                            event = parse_monitor_message(monitor.recv_multipart(zmq.NOBLOCK))
-                        except zmq.Again:
-                            break
-                        self._monitor_event(event["event"], event["value"])
-                if self.curve and time.monotonic() >= next_scan:
-                    self._rescan()
-                    next_scan = time.monotonic() + RELOAD_INTERVAL_S
+                except Exception as exc:  # a bug or a surprise: log it, count it, carry on
+                    self.watch_errors += 1
+                    if type(exc).__name__ not in logged:
+                        logged.add(type(exc).__name__)
+                        log.exception("ZeroMQ publisher's security watcher: %s; going on "
+                                      "(further errors of this kind are counted)", exc)
+                    if wake.poll(int(RELOAD_INTERVAL_S * 1000)):  # no busy loop on a repeat
+                        return
         finally:
             monitor.close(0)
             wake.close(0)
@@ -231,12 +279,19 @@ class ServerSecurity:
         elif event not in (zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL,
                            zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL):
             return  # MONITOR_STOPPED at the end
-        elif self.curve and value == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH:
-            self._refuse("no-key", "", "a subscriber without CURVE keys (a plain connection)")
+        elif value == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH or (
+            event == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL and value in _HUNG_UP_ERRNOS
+        ):  # the two ways libzmq reports one plain client (see REASONS)
+            if self.curve:
+                self._refuse("no-key", "", "a subscriber without CURVE keys (a plain connection)")
+            else:
+                self._refuse("bad-handshake", "", "a subscriber that speaks CURVE (this "
+                             "publisher has no keys: give it a curve_secret, or the subscriber "
+                             "none)")
         else:
             self._refuse("bad-handshake", "",
                          "a subscriber whose CURVE handshake failed (it holds another server "
-                         "key, or speaks another security mechanism)")
+                         "key: libzmq retries it about every 100 ms, each attempt counted)")
 
     def _zap_refused(self, address: str, mechanism: bytes, key: bytes | None,
                      text: bytes) -> None:
@@ -267,13 +322,14 @@ class ServerSecurity:
         signature = dir_signature(self.curve_allow)
         if signature == self._signature:
             return
-        self._signature = signature
         try:
             keys, bad = scan_allow_dir(self.curve_allow)
         except ValueError as exc:  # the directory was removed: keep the keys it had
+            self._signature = signature
             log.warning("allow directory: %s; keeping the %d keys read before", exc,
                         len(self._keys))
             return
+        self._signature = signature  # after the scan: one that failed is tried again
         self._log_bad(bad)
         if self._auth is not None:
             self._auth.certs[DOMAIN] = keys  # one assignment: the handler sees old or new
@@ -295,12 +351,15 @@ class ServerSecurity:
             "security": "curve" if self.curve else "addresses",
             "refused": sum(self.refused.values()),
             "refused_by_reason": {k: v for k, v in self.refused.items() if v},
-            "refused_clients": len(self._seen),
+            "refused_distinct": len(self._seen),
             "accepted": self.accepted,
         }
         if self.curve:
             out["allowed_keys"] = len(self._keys)
             out["key_reloads"] = self.key_reloads
+            out["bad_key_files"] = self.bad_key_files
+        if self.watch_errors:
+            out["watch_errors"] = self.watch_errors
         if self.allow is not None:
             out["allowed_addresses"] = list(self.allow)
         return out
@@ -329,4 +388,12 @@ def apply_client(sock: zmq.Socket, curve_secret: PathLike | None,
     return True
 
 
-__all__ = ["DOMAIN", "RELOAD_INTERVAL_S", "ServerSecurity", "apply_client", "parse_addresses"]
+__all__ = [
+    "DOMAIN",
+    "REASONS",
+    "RELOAD_INTERVAL_S",
+    "ServerSecurity",
+    "apply_client",
+    "normal_address",
+    "parse_addresses",
+]

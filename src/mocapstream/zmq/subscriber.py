@@ -24,8 +24,11 @@ connects again at once (``reconnects`` in stats; frames lost meanwhile show as `
 
 CURVE (``curve_secret=`` this client's secret key file, ``curve_server_key=`` the publisher's
 public key file; ``security.py``): a publisher that refuses the handshake (an unlisted key, no
-key, the wrong server key) sends nothing; the subscription counts it (``refused`` in stats),
-logs it once and does not hammer the publisher with reconnects.
+key, the wrong server key) sends nothing; the subscription counts each refused attempt
+(``refused`` in stats), logs it once and adds no reconnects of its own. libzmq itself tries
+again about every 100-150 ms, for ever, when the key is missing or the server key wrong (each
+attempt refused and counted on both sides); after a ZAP refusal (an unlisted key, an address)
+it does not.
 """
 
 from __future__ import annotations
