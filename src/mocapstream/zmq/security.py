@@ -14,10 +14,10 @@ keys) and starts two small threads beside it, never on the sending path:
 
 Every refused handshake is counted by reason (``REASONS``) and logged once per key (or address,
 or reason when the handshake names neither: the monitor gives the bound endpoint, not the
-peer's). ``refused`` counts handshake attempts, not clients: libzmq retries a client holding the
-wrong server key by itself about every 100 ms, for ever, each attempt refused and counted; a
-ZAP refusal (unlisted key, address) and a plain client are not retried: once its key is listed a
-client gets in when it connects again.
+peer's). ``refused`` counts handshake attempts, not clients: libzmq retries a client without
+keys or holding the wrong server key by itself about every 100-150 ms, for ever, each attempt
+refused and counted; a ZAP refusal (unlisted key, address) is not retried: once its key is
+listed a client gets in when it connects again.
 
 A key file in the allow directory that does not parse is skipped, counted (``bad_key_files``)
 and logged once per file; nothing in the directory stops the watcher.
@@ -56,8 +56,8 @@ _EVENTS = (
 #: ``allow`` (ZAP); a client without CURVE keys at a CURVE server; anything else (another
 #: server key: the client's HELLO does not decrypt). libzmq reports a plain client either as a
 #: mechanism mismatch or, when the client saw the mismatch first and hung up, as NO_DETAIL with
-#: EPIPE/ECONNRESET: both are ``no-key`` (a CURVE client never hangs up first: the server is
-#: the one to find its HELLO undecryptable).
+#: EPIPE/ECONNRESET: both are ``no-key`` (a client with the wrong server key does not hang up
+#: first: the server is the one to find its HELLO undecryptable).
 REASONS = ("unlisted-key", "address", "no-key", "bad-handshake")
 _HUNG_UP_ERRNOS = (errno.EPIPE, errno.ECONNRESET)
 
