@@ -484,3 +484,48 @@ def test_allow_an_ipv4_address_on_a_dual_stack_bind_lets_it_in() -> None:
         v4.close()
         v6.close()
         pub.close(0)
+
+
+def test_a_surprise_in_the_refusal_accounting_leaves_the_zap_handler_answering(
+    keys: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The ZAP handler's thread runs our accounting: an exception there must not end it (a
+    dead handler lets no one in, and its TERMINATE at close would block)."""
+    from mocapstream.zmq import security
+
+    def fails(self, *args):  # type: ignore[no-untyped-def]
+        raise RuntimeError("a surprise in the accounting")
+
+    monkeypatch.setattr(security.ServerSecurity, "_zap_refused", fails)
+    pub = Publisher(ANY, curve_secret=keys["server"][1], curve_allow=tmp_path / "allow")
+    assert pub.security is not None
+    stranger = subscribe_blocking(pub.endpoint, curve_secret=keys["stranger"][1],
+                                  curve_server_key=keys["server"][0])
+    try:
+        assert pub.security.wait(lambda s: s.get("watch_errors", 0) >= 1, 10), pub.stats()
+        assert pub.security.zap_alive()
+        shutil.copy(keys["good"][0], tmp_path / "allow" / "good.key")  # listed: gets in
+        good = subscribe_blocking(pub.endpoint, curve_secret=keys["good"][1],
+                                  curve_server_key=keys["server"][0])
+        try:
+            assert pub.wait_for_subscriber(10), pub.stats()
+        finally:
+            good.close()
+    finally:
+        stranger.close()
+        assert close_within(pub)
+
+
+def test_a_zap_handler_that_died_is_said_once_and_close_returns(
+    keys: dict, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.ERROR, logger="mocapstream.zmq.security")
+    pub = Publisher(ANY, curve_secret=keys["server"][1], curve_allow=tmp_path / "allow")
+    sec = pub.security
+    assert sec is not None and sec._auth is not None and sec.zap_alive()
+    sec._auth.pipe.send(b"TERMINATE")  # its thread ends, as on an error inside zmq.auth
+    sec._auth.thread.join(10)
+    assert not sec.zap_alive()
+    assert sec.wait(lambda s: s.get("zap_stopped") is True, 10), pub.stats()
+    assert sum("ZAP handler stopped" in r.getMessage() for r in caplog.records) == 1
+    assert close_within(pub)

@@ -25,6 +25,7 @@ and logged once per file; nothing in the directory stops the watcher.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import ipaddress
 import logging
@@ -113,7 +114,10 @@ class _Authenticator(ThreadAuthenticator):
                         user_id: str = "anonymous") -> None:
         super()._send_zap_reply(request_id, status_code, status_text, user_id)
         if status_code != b"200":
-            self._owner._zap_refused(*self._request, status_text)
+            try:  # the handler's thread must outlive any surprise in our accounting
+                self._owner._zap_refused(*self._request, status_text)
+            except Exception as exc:
+                self._owner._watch_error(exc)
 
 
 class ServerSecurity:
@@ -135,6 +139,9 @@ class ServerSecurity:
         self._bad_logged: set[str] = set()
         self.bad_key_files = 0
         self.watch_errors = 0
+        self._errors_logged: set[str] = set()
+        #: The ZAP handler's thread ended while the publisher runs (said once, in the stats).
+        self.zap_stopped = False
         self.allow = None if allow is None else parse_addresses(allow)
         self.curve_allow = None if curve_allow is None else str(curve_allow)
         self._public = self._secret = b""
@@ -224,22 +231,51 @@ class ServerSecurity:
             self._watcher = None
 
     def stop_zap(self) -> None:
-        """Stop the ZAP handler (after the publisher closed its socket)."""
-        if self._auth is not None:
-            self._auth.stop()
-            self._auth = None
+        """Stop the ZAP handler (after the publisher closed its socket). Never blocks: a
+        handler whose thread is gone has no peer to take ``zmq.auth``'s TERMINATE message."""
+        auth, self._auth = self._auth, None
+        if auth is None:
+            return
+        thread = auth.thread
+        if thread is not None and thread.is_alive():
+            with contextlib.suppress(zmq.ZMQError):
+                auth.pipe.send(b"TERMINATE", zmq.NOBLOCK)
+            thread.join(5.0)
+        for sock in (auth.pipe, auth.zap_socket):
+            if sock is not None:
+                sock.close(0)
+        auth.pipe = auth.zap_socket = None  # type: ignore[assignment]
+        auth.thread = None  # type: ignore[assignment]
+
+    def zap_alive(self) -> bool:
+        """Whether the ZAP handler still answers (without it no new subscriber gets in)."""
+        auth = self._auth
+        return auth is not None and auth.thread is not None and auth.thread.is_alive()
+
+    def _check_zap(self) -> None:
+        if self._auth is not None and not self.zap_alive() and not self.zap_stopped:
+            self.zap_stopped = True
+            log.error("ZeroMQ publisher's ZAP handler stopped: no new subscriber can get in "
+                      "(those connected keep receiving); restart the publisher")
+
+    def _watch_error(self, exc: BaseException) -> None:
+        """A bug or a surprise in a security thread: counted, logged once per kind."""
+        self.watch_errors += 1
+        kind = type(exc).__name__
+        if kind not in self._errors_logged:
+            self._errors_logged.add(kind)
+            log.error("ZeroMQ publisher's security threads: %s: %s; going on (further errors "
+                      "of this kind are counted)", kind, exc, exc_info=exc)
 
     def _watch(self, monitor: zmq.Socket, wake: zmq.Socket) -> None:
         poller = zmq.Poller()
         poller.register(monitor, zmq.POLLIN)
         poller.register(wake, zmq.POLLIN)
         next_scan = time.monotonic() + RELOAD_INTERVAL_S
-        logged: set[str] = set()
         try:
             while True:
                 try:
-                    timeout = max(0.0, next_scan - time.monotonic()) if self.curve else None
-                    ms = None if timeout is None else int(timeout * 1000) + 1
+                    ms = int(max(0.0, next_scan - time.monotonic()) * 1000) + 1
                     events = dict(poller.poll(ms))
                     if wake in events:
                         return
@@ -250,17 +286,15 @@ class ServerSecurity:
                             except zmq.Again:
                                 break
                             self._monitor_event(event["event"], event["value"])
-                    if self.curve and time.monotonic() >= next_scan:
+                    if time.monotonic() >= next_scan:
                         next_scan = time.monotonic() + RELOAD_INTERVAL_S
-                        self._rescan()
+                        self._check_zap()
+                        if self.curve:
+                            self._rescan()
                 except zmq.ContextTerminated:
                     return
                 except Exception as exc:  # a bug or a surprise: log it, count it, carry on
-                    self.watch_errors += 1
-                    if type(exc).__name__ not in logged:
-                        logged.add(type(exc).__name__)
-                        log.exception("ZeroMQ publisher's security watcher: %s; going on "
-                                      "(further errors of this kind are counted)", exc)
+                    self._watch_error(exc)
                     if wake.poll(int(RELOAD_INTERVAL_S * 1000)):  # no busy loop on a repeat
                         return
         finally:
@@ -360,6 +394,8 @@ class ServerSecurity:
             out["bad_key_files"] = self.bad_key_files
         if self.watch_errors:
             out["watch_errors"] = self.watch_errors
+        if self.zap_stopped:
+            out["zap_stopped"] = True
         if self.allow is not None:
             out["allowed_addresses"] = list(self.allow)
         return out
