@@ -523,9 +523,43 @@ def test_a_zap_handler_that_died_is_said_once_and_close_returns(
     pub = Publisher(ANY, curve_secret=keys["server"][1], curve_allow=tmp_path / "allow")
     sec = pub.security
     assert sec is not None and sec._auth is not None and sec.zap_alive()
-    sec._auth.pipe.send(b"TERMINATE")  # its thread ends, as on an error inside zmq.auth
-    sec._auth.thread.join(10)
+    sec._auth.stop_serving(10)  # its thread ends, as on an error inside zmq.auth
     assert not sec.zap_alive()
     assert sec.wait(lambda s: s.get("zap_stopped") is True, 10), pub.stats()
     assert sum("ZAP handler stopped" in r.getMessage() for r in caplog.records) == 1
     assert close_within(pub)
+
+
+def test_a_zap_request_that_raises_is_answered_and_the_next_one_served(
+    keys: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A REP socket must reply before it can take the next request: a handler that raised is
+    answered 500 (that client refused) and the thread goes on serving."""
+    from mocapstream.zmq import security
+
+    real, calls = security._Authenticator._authenticate_curve, []
+
+    async def fails_once(self, domain, client_key):  # type: ignore[no-untyped-def]
+        calls.append(client_key)
+        if len(calls) == 1:
+            raise RuntimeError("a surprise in zmq.auth")
+        return await real(self, domain, client_key)
+
+    monkeypatch.setattr(security._Authenticator, "_authenticate_curve", fails_once)
+    allow = tmp_path / "allow"
+    pub = Publisher(ANY, curve_secret=keys["server"][1], curve_allow=allow)
+    assert pub.security is not None
+    first = subscribe_blocking(pub.endpoint, curve_secret=keys["stranger"][1],
+                               curve_server_key=keys["server"][0])
+    try:
+        assert pub.security.wait(lambda s: s.get("watch_errors", 0) == 1, 10), pub.stats()
+        good = subscribe_blocking(pub.endpoint, curve_secret=keys["good"][1],
+                                  curve_server_key=keys["server"][0])
+        try:
+            assert pub.wait_for_subscriber(10), pub.stats()
+            assert pub.security.zap_alive() and len(calls) >= 2
+        finally:
+            good.close()
+    finally:
+        first.close()
+        assert close_within(pub)

@@ -4,7 +4,8 @@ A ``ServerSecurity`` is made from the options (key files read and checked there,
 socket), then ``attach(context, socket)`` turns the publisher's socket into a CURVE server (with
 keys) and starts two small threads beside it, never on the sending path:
 
-- the ZAP handler (``zmq.auth.ThreadAuthenticator``, subclassed to see each verdict): a client
+- the ZAP handler (``zmq.auth``'s checks, served by a thread of ours, see ``_Authenticator``;
+  subclassed to see each verdict): a client
   whose public key is not in the allow directory, or whose address is not in ``allow``, is
   refused; libzmq then sends it nothing;
 - a watcher on the socket's monitor (handshakes that fail before ZAP is asked: a plain client
@@ -25,6 +26,7 @@ and logged once per file; nothing in the directory stops the watcher.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import errno
 import ipaddress
@@ -35,7 +37,7 @@ from collections.abc import Iterable
 from typing import Any
 
 import zmq
-from zmq.auth.thread import ThreadAuthenticator
+from zmq.auth.base import Authenticator
 from zmq.utils.monitor import parse_monitor_message
 
 from .keys import PathLike, dir_signature, load_secret, scan_allow_dir
@@ -46,6 +48,8 @@ log = logging.getLogger(__name__)
 DOMAIN = "mocapstream"
 #: How often the allow directory is looked at for added, removed or changed keys.
 RELOAD_INTERVAL_S = 0.5
+#: How long the ZAP thread waits for a request before it looks for a stop again.
+ZAP_POLL_MS = 200
 _ZAP_ENDPOINT = "inproc://zeromq.zap.01"
 _EVENTS = (
     zmq.EVENT_HANDSHAKE_SUCCEEDED
@@ -94,13 +98,55 @@ def parse_addresses(addresses: Iterable[str]) -> list[str]:
     return out
 
 
-class _Authenticator(ThreadAuthenticator):
-    """``zmq.auth``'s handler, telling ``ServerSecurity`` each refusal with its client."""
+class _Authenticator(Authenticator):
+    """``zmq.auth``'s handler, telling ``ServerSecurity`` each refusal with its client, served
+    by a thread of ours. Not ``zmq.auth.ThreadAuthenticator``: its thread waits in an asyncio
+    poller on ZeroMQ's edge-triggered descriptors, and in one full test run of about 50 here it
+    missed its wake-up for good, answering neither clients nor its TERMINATE (so closing the
+    context hung). This thread polls the ZAP socket itself (level-triggered ``zmq_poll``) with
+    a timeout, so it always sees a request and a stop."""
 
     def __init__(self, owner: ServerSecurity, context: zmq.Context) -> None:
         super().__init__(context, log=logging.getLogger(__name__ + ".zap"))
         self._owner = owner
         self._request: tuple[str, bytes, bytes | None] = ("", b"", None)
+        self._stopping = threading.Event()
+        self.thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        super().start()  # binds the ZAP socket here; from now on only the thread touches it
+        self.thread = threading.Thread(target=self._serve, name="mocapstream-zmq-zap",
+                                       daemon=True)
+        self.thread.start()
+
+    def stop_serving(self, timeout: float = 5.0) -> None:
+        """End the thread (it closes the ZAP socket) within about ``ZAP_POLL_MS``."""
+        self._stopping.set()
+        if self.thread is not None:
+            self.thread.join(timeout)
+
+    def _serve(self) -> None:
+        loop = asyncio.new_event_loop()  # zmq.auth's handler is a coroutine; it awaits nothing
+        sock = self.zap_socket
+        try:
+            while not self._stopping.is_set():
+                try:
+                    if not sock.poll(ZAP_POLL_MS):
+                        continue
+                    msg = sock.recv_multipart()
+                except zmq.ContextTerminated:
+                    return
+                try:
+                    loop.run_until_complete(self.handle_zap_message(msg))
+                except Exception as exc:  # answer anyway: a REP socket must reply to go on
+                    self._owner._watch_error(exc)
+                    if len(msg) >= 2:
+                        with contextlib.suppress(zmq.ZMQError):
+                            super()._send_zap_reply(msg[1], b"500", b"internal error")
+        finally:
+            loop.close()
+            sock.close(0)
+            self.zap_socket = None  # type: ignore[assignment]
 
     async def handle_zap_message(self, msg: list[bytes]) -> None:
         if len(msg) >= 6:
@@ -136,6 +182,7 @@ class ServerSecurity:
                              "file and the directory of the public keys it accepts)")
         if curve_secret is None and allow is None:
             raise ValueError("nothing to enforce: give curve_secret + curve_allow, or allow")
+        self._cond = threading.Condition()
         self._bad_logged: set[str] = set()
         self.bad_key_files = 0
         self.watch_errors = 0
@@ -156,7 +203,6 @@ class ServerSecurity:
         self.accepted = 0
         self.key_reloads = 0
         self._seen: set[tuple[str, str]] = set()
-        self._cond = threading.Condition()
         self._auth: _Authenticator | None = None
         self._watcher: threading.Thread | None = None
         self._stop: zmq.Socket | None = None
@@ -171,7 +217,9 @@ class ServerSecurity:
         return self._public
 
     def _log_bad(self, bad: list[str]) -> None:
-        self.bad_key_files = len(bad)
+        with self._cond:
+            self.bad_key_files = len(bad)
+            self._cond.notify_all()
         for message in bad:
             if message not in self._bad_logged:
                 self._bad_logged.add(message)
@@ -231,21 +279,11 @@ class ServerSecurity:
             self._watcher = None
 
     def stop_zap(self) -> None:
-        """Stop the ZAP handler (after the publisher closed its socket). Never blocks: a
-        handler whose thread is gone has no peer to take ``zmq.auth``'s TERMINATE message."""
+        """Stop the ZAP handler (after the publisher closed its socket); its thread sees the
+        stop within ``ZAP_POLL_MS`` and closes the ZAP socket itself."""
         auth, self._auth = self._auth, None
-        if auth is None:
-            return
-        thread = auth.thread
-        if thread is not None and thread.is_alive():
-            with contextlib.suppress(zmq.ZMQError):
-                auth.pipe.send(b"TERMINATE", zmq.NOBLOCK)
-            thread.join(5.0)
-        for sock in (auth.pipe, auth.zap_socket):
-            if sock is not None:
-                sock.close(0)
-        auth.pipe = auth.zap_socket = None  # type: ignore[assignment]
-        auth.thread = None  # type: ignore[assignment]
+        if auth is not None:
+            auth.stop_serving()
 
     def zap_alive(self) -> bool:
         """Whether the ZAP handler still answers (without it no new subscriber gets in)."""
@@ -254,13 +292,17 @@ class ServerSecurity:
 
     def _check_zap(self) -> None:
         if self._auth is not None and not self.zap_alive() and not self.zap_stopped:
-            self.zap_stopped = True
+            with self._cond:
+                self.zap_stopped = True
+                self._cond.notify_all()
             log.error("ZeroMQ publisher's ZAP handler stopped: no new subscriber can get in "
                       "(those connected keep receiving); restart the publisher")
 
     def _watch_error(self, exc: BaseException) -> None:
         """A bug or a surprise in a security thread: counted, logged once per kind."""
-        self.watch_errors += 1
+        with self._cond:  # wait() is woken by every change it may be waiting for
+            self.watch_errors += 1
+            self._cond.notify_all()
         kind = type(exc).__name__
         if kind not in self._errors_logged:
             self._errors_logged.add(kind)
