@@ -527,7 +527,19 @@ def test_a_zap_handler_that_died_is_said_once_and_close_returns(
     assert not sec.zap_alive()
     assert sec.wait(lambda s: s.get("zap_stopped") is True, 10), pub.stats()
     assert sum("ZAP handler stopped" in r.getMessage() for r in caplog.records) == 1
-    assert close_within(pub)
+    # no handler answers now: everyone is refused (libzmq's default would let them all in)
+    subs = [subscribe_blocking(pub.endpoint, curve_secret=keys[k][1],
+                               curve_server_key=keys["server"][0]) for k in ("good", "stranger")]
+    try:
+        assert pub.wait_for_refusals(2, 10, reason="zap-stopped"), pub.stats()
+        assert not pub.wait_for_subscriber(0.5)
+        pub.publish(frames(20), name="Alice")
+        assert [received_now(s) for s in subs] == [0, 0]
+        assert pub.stats()["accepted"] == 0
+    finally:
+        for s in subs:
+            s.close()
+        assert close_within(pub)
 
 
 def test_a_zap_request_that_raises_is_answered_and_the_next_one_served(
@@ -558,8 +570,78 @@ def test_a_zap_request_that_raises_is_answered_and_the_next_one_served(
         try:
             assert pub.wait_for_subscriber(10), pub.stats()
             assert pub.security.zap_alive() and len(calls) >= 2
+            assert pub.stats()["refused_by_reason"]["check-failed"] == 1  # the 500 is counted
         finally:
             good.close()
     finally:
         first.close()
         assert close_within(pub)
+
+
+def test_a_fifo_named_like_a_key_is_skipped_and_never_blocks(keys: dict, tmp_path: Path) -> None:
+    allow = tmp_path / "allow"
+    os.mkfifo(allow / "pipe.key")  # present at start: opening it must not block the constructor
+    done: list[Publisher] = []
+    t = threading.Thread(target=lambda: done.append(
+        Publisher(ANY, curve_secret=keys["server"][1], curve_allow=allow)), daemon=True)
+    t.start()
+    t.join(10)
+    assert done, "the constructor blocked on a FIFO"
+    pub = done[0]
+    try:
+        assert pub.stats()["bad_key_files"] == 1 and pub.stats()["allowed_keys"] == 1
+        os.mkfifo(allow / "later.key")  # and one dropped in while running: the watch goes on
+        shutil.copy(keys["stranger"][0], allow / "stranger.key")
+        assert pub.security is not None
+        assert pub.security.wait(lambda s: s["allowed_keys"] == 2 and s["bad_key_files"] == 2,
+                                 10), pub.stats()
+    finally:
+        assert close_within(pub)
+
+
+def test_a_zap_request_of_too_few_frames_is_answered_and_the_next_one_served(
+    keys: dict, tmp_path: Path
+) -> None:
+    import zmq
+
+    pub = Publisher(ANY, curve_secret=keys["server"][1], curve_allow=tmp_path / "allow")
+    peer = pub._ctx.socket(zmq.DEALER)  # a broken ZAP client in the publisher's context
+    peer.connect("inproc://zeromq.zap.01")
+    good = None
+    try:
+        peer.send_multipart([b"", b"1.0"])  # a REP socket left unanswered takes nothing more
+        assert peer.poll(10_000), "no answer to a short request"
+        assert peer.recv_multipart()[3] == b"400"
+        good = subscribe_blocking(pub.endpoint, curve_secret=keys["good"][1],
+                                  curve_server_key=keys["server"][0])
+        assert pub.wait_for_subscriber(10), pub.stats()
+    finally:
+        peer.close(0)
+        if good is not None:
+            good.close()
+        assert close_within(pub)
+
+
+def test_close_returns_while_a_security_thread_is_stuck(
+    keys: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A ZAP thread stuck outside ZeroMQ (in our accounting here) must not hold close(): its
+    context is then ended in the background."""
+    from mocapstream.zmq import security
+
+    inside, release = threading.Event(), threading.Event()
+
+    def stuck(self, *args):  # type: ignore[no-untyped-def]
+        inside.set()
+        release.wait(30)
+
+    monkeypatch.setattr(security.ServerSecurity, "_zap_refused", stuck)
+    pub = Publisher(ANY, curve_secret=keys["server"][1], curve_allow=tmp_path / "allow")
+    stranger = subscribe_blocking(pub.endpoint, curve_secret=keys["stranger"][1],
+                                  curve_server_key=keys["server"][0])
+    try:
+        assert inside.wait(10)
+        stranger.close()
+        assert close_within(pub, 15)  # the ZAP thread's join gives up after 5 s
+    finally:
+        release.set()

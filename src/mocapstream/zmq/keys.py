@@ -73,10 +73,14 @@ def _read(path: PathLike) -> tuple[Path, bytes, bytes | None, int]:
     followed: its target's mode counts)."""
     p = Path(path)
     try:
-        with open(p, "rb") as f:
+        # O_NONBLOCK: a FIFO (or a device) named like a key must not block the open for ever
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
+        with open(fd, "rb") as f:
             st = os.fstat(f.fileno())
             if stat.S_ISDIR(st.st_mode):
                 raise IsADirectoryError
+            if not stat.S_ISREG(st.st_mode):
+                raise KeyFileError(f"{p}: not a regular file, not a key file")
             data = f.read(MAX_KEY_FILE_BYTES + 1)
     except IsADirectoryError:
         raise KeyFileError(f"{p}: is a directory, not a key file") from None

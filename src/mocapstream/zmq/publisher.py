@@ -22,7 +22,9 @@ messages sent before that are lost by design of PUB/SUB (the "slow joiner").
 from __future__ import annotations
 
 import ipaddress
+import logging
 import os
+import threading
 import time
 from collections.abc import Iterable, Mapping
 from typing import TYPE_CHECKING
@@ -33,6 +35,8 @@ import zmq
 
 from ..record import FRAME_DTYPE
 from .envelope import MAX_FRAMES_PER_MESSAGE, pack, topic
+
+log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
     from .security import ServerSecurity
@@ -215,7 +219,15 @@ class Publisher:
         if self.security is not None:
             self.security.stop_zap()
         if self._own_ctx:
-            self._ctx.term()  # waits for the linger: queued messages still go out
+            if self.security is not None and self.security.threads_alive():
+                # a security thread stuck outside ZeroMQ would hold term() for as long: let
+                # the context end in the background rather than hang the caller
+                log.error("ZeroMQ publisher: a security thread did not stop; its context is "
+                          "closed in the background")
+                threading.Thread(target=self._ctx.term, name="mocapstream-zmq-term",
+                                 daemon=True).start()
+            else:
+                self._ctx.term()  # waits for the linger: queued messages still go out
 
     def close(self, linger_ms: int | None = None) -> None:
         if not self._closed:

@@ -63,7 +63,8 @@ _EVENTS = (
 #: mechanism mismatch or, when the client saw the mismatch first and hung up, as NO_DETAIL with
 #: EPIPE/ECONNRESET: both are ``no-key`` (a client with the wrong server key does not hang up
 #: first: the server is the one to find its HELLO undecryptable).
-REASONS = ("unlisted-key", "address", "no-key", "bad-handshake")
+REASONS = ("unlisted-key", "address", "no-key", "bad-handshake", "check-failed",
+           "zap-stopped")
 _HUNG_UP_ERRNOS = (errno.EPIPE, errno.ECONNRESET)
 
 
@@ -136,19 +137,27 @@ class _Authenticator(Authenticator):
                     msg = sock.recv_multipart()
                 except zmq.ContextTerminated:
                     return
+                self._request = ("", b"", None)  # a request's own, never the one before
                 try:
                     loop.run_until_complete(self.handle_zap_message(msg))
                 except Exception as exc:  # answer anyway: a REP socket must reply to go on
                     self._owner._watch_error(exc)
-                    if len(msg) >= 2:
-                        with contextlib.suppress(zmq.ZMQError):
-                            super()._send_zap_reply(msg[1], b"500", b"internal error")
+                    with contextlib.suppress(zmq.ZMQError):
+                        super()._send_zap_reply(msg[1] if len(msg) >= 2 else b"", b"500",
+                                                b"internal error")
+                    address = self._request[0] or "?"
+                    with contextlib.suppress(Exception):
+                        self._owner._refuse("check-failed", address, f"a subscriber from "
+                                            f"{address}: checking it failed ({exc})")
         finally:
             loop.close()
             sock.close(0)
             self.zap_socket = None  # type: ignore[assignment]
 
     async def handle_zap_message(self, msg: list[bytes]) -> None:
+        if len(msg) < 2:  # zmq.auth leaves it unanswered, and a REP socket then takes no more
+            super()._send_zap_reply(b"", b"400", b"Not enough frames")
+            return
         if len(msg) >= 6:
             address = normal_address(msg[3].decode("utf-8", "replace"))
             msg = [*msg[:3], address.encode(), *msg[4:]]  # what the allow list is matched with
@@ -204,6 +213,7 @@ class ServerSecurity:
         self.key_reloads = 0
         self._seen: set[tuple[str, str]] = set()
         self._auth: _Authenticator | None = None
+        self._lingering: list[threading.Thread] = []  # stopped, yet still running
         self._watcher: threading.Thread | None = None
         self._stop: zmq.Socket | None = None
 
@@ -249,6 +259,19 @@ class ServerSecurity:
             sock.curve_secretkey = self._secret
             sock.curve_publickey = self._public
         sock.zap_domain = DOMAIN.encode()
+        # without it libzmq lets every handshake through once no ZAP handler answers (a handler
+        # that ended would open the door); with it such a handshake fails
+        enforce = getattr(zmq, "ZAP_ENFORCE_DOMAIN", None)
+        try:
+            if enforce is None:
+                raise zmq.ZMQError(errno.EINVAL)
+            sock.setsockopt(enforce, 1)
+        except zmq.ZMQError:
+            self.stop_zap()
+            raise ValueError(f"this libzmq ({zmq.zmq_version()}) cannot enforce the ZAP "
+                             "domain (ZMQ_ZAP_ENFORCE_DOMAIN, libzmq >= 4.3): a secured "
+                             "publisher would let everyone in if its ZAP handler stopped"
+                             ) from None
         monitor = sock.get_monitor_socket(_EVENTS)
         endpoint = f"inproc://mocapstream.security.{id(self)}"
         self._stop = context.socket(zmq.PAIR)
@@ -276,6 +299,8 @@ class ServerSecurity:
                     pass
                 self._watcher.join(5.0)
             self._stop.close(0)
+            if self._watcher.is_alive():
+                self._lingering.append(self._watcher)
             self._watcher = None
 
     def stop_zap(self) -> None:
@@ -284,6 +309,12 @@ class ServerSecurity:
         auth, self._auth = self._auth, None
         if auth is not None:
             auth.stop_serving()
+            if auth.thread is not None and auth.thread.is_alive():
+                self._lingering.append(auth.thread)
+
+    def threads_alive(self) -> bool:
+        """Whether a security thread outlived its stop (``ctx.term()`` would wait on it)."""
+        return any(t.is_alive() for t in self._lingering)
 
     def zap_alive(self) -> bool:
         """Whether the ZAP handler still answers (without it no new subscriber gets in)."""
@@ -337,7 +368,10 @@ class ServerSecurity:
                     return
                 except Exception as exc:  # a bug or a surprise: log it, count it, carry on
                     self._watch_error(exc)
-                    if wake.poll(int(RELOAD_INTERVAL_S * 1000)):  # no busy loop on a repeat
+                    try:
+                        if wake.poll(int(RELOAD_INTERVAL_S * 1000)):  # no busy loop on a repeat
+                            return
+                    except zmq.ZMQError:  # the context is going away
                         return
         finally:
             monitor.close(0)
@@ -355,6 +389,9 @@ class ServerSecurity:
         elif event not in (zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL,
                            zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL):
             return  # MONITOR_STOPPED at the end
+        elif self._auth is not None and not self.zap_alive():
+            self._refuse("zap-stopped", "", "a subscriber: the ZAP handler has stopped, so no "
+                         "one gets in (restart the publisher)")
         elif value == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH or (
             event == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL and value in _HUNG_UP_ERRNOS
         ):  # the two ways libzmq reports one plain client (see REASONS)
