@@ -75,3 +75,18 @@ def test_lost_rate_ignores_unknown() -> None:
     assert np.isnan(r[1])
     assert abs(r[2] - 1 / 3) < 1e-12
     assert r[3] == 0.0
+
+
+def test_by_avatar_splits_in_order_of_first_appearance() -> None:
+    from mocapstream.record import by_avatar
+
+    f = empty_frames(6)
+    f["avatar"] = [3, 1, 3, 0, 1, 3]
+    f["frame"] = np.arange(6)
+    got = [(a, part["frame"].tolist()) for a, part in by_avatar(f)]
+    assert got == [(3, [0, 2, 5]), (1, [1, 4]), (0, [3])]
+    one = empty_frames(4)
+    one["avatar"] = 2
+    [(a, part)] = list(by_avatar(one))
+    assert a == 2 and np.shares_memory(part, one)  # one avatar: handed on, not copied
+    assert list(by_avatar(empty_frames(0))) == []

@@ -8,7 +8,7 @@ Quaternions are (x, y, z, w), as in a capture's CSV columns and on Axis Studio's
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 
@@ -74,6 +74,22 @@ def check_out(out: np.ndarray, count: int) -> None:
         raise ValueError(f"out holds {len(out)} frames, the data holds {count}")
 
 
+def by_avatar(frames: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
+    """``(avatar, its records)`` for each avatar of a batch, in order of first appearance
+    (what a per-avatar sink writes: each file gets its frames in the batch's order). A batch
+    of one avatar is handed on whole, without a copy."""
+    if not len(frames):
+        return
+    avatars = frames["avatar"]
+    first = int(avatars[0])
+    if not np.any(avatars != first):
+        yield first, frames
+        return
+    uniq, first_at = np.unique(avatars, return_index=True)
+    for a in uniq[np.argsort(first_at)].tolist():
+        yield a, frames[avatars == a]
+
+
 def concat(batches: Iterable[np.ndarray]) -> np.ndarray:
     parts = [as_frames(b) for b in batches]
     return np.concatenate(parts) if parts else np.empty(0, dtype=FRAME_DTYPE)
@@ -107,6 +123,7 @@ __all__ = [
     "LOST_UNKNOWN",
     "QUANTITIES",
     "as_frames",
+    "by_avatar",
     "check_out",
     "concat",
     "empty_frames",

@@ -58,7 +58,7 @@ from ..codecs.bvh_convert import local_rotations, offsets_in_parents
 from ..errors import MocapstreamError
 from ..framenumbers import OrderNumbers
 from ..quat import check_order
-from ..record import LOST_UNKNOWN, as_frames
+from ..record import LOST_UNKNOWN, as_frames, by_avatar
 from ..skeleton import AXIS_STUDIO, N_SEGMENTS, Skeleton
 from ..skeleton import get as get_skeleton
 from ..tpose import bone_offsets, end_sites, tpose_positions
@@ -592,15 +592,8 @@ class BvhSink:
         batch = as_frames(frames)
         if not len(batch):
             return
-        batch = self._order.fill(batch)
-        avatars = batch["avatar"]
-        first = int(avatars[0])
-        if not np.any(avatars != first):
-            (self._writers.get(first) or self._writer(first)).write(batch)
-            return
-        uniq, first_at = np.unique(avatars, return_index=True)
-        for a in uniq[np.argsort(first_at)].tolist():
-            (self._writers.get(a) or self._writer(a)).write(batch[avatars == a])
+        for a, part in by_avatar(self._order.fill(batch)):
+            (self._writers.get(a) or self._writer(a)).write(part)
 
     def flush(self) -> None:
         """Nothing to hand over early: a BVH file is written whole at ``close``."""

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import MocapstreamError, require_extra
-from ..record import FRAME_DTYPE, LOST_UNKNOWN, QUANTITIES
+from ..record import FRAME_DTYPE, LOST_UNKNOWN, QUANTITIES, by_avatar
 from ..skeleton import AXIS_STUDIO, LEGACY, N_SEGMENTS, Skeleton
 from ..skeleton import get as get_skeleton
 from .csv_columns import COLUMNS_PER_SEGMENT, column_names, detect_skeleton
@@ -247,14 +247,8 @@ class ParquetSink(_Sink):
     def write(self, frames: np.ndarray) -> None:
         if not len(frames):
             return
-        avatars = frames["avatar"]
-        first = int(avatars[0])
-        if not np.any(avatars != first):
-            (self._files.get(first) or self._file(first)).write(frames)
-            return
-        uniq, first_at = np.unique(avatars, return_index=True)
-        for a in uniq[np.argsort(first_at)].tolist():  # in order of appearance
-            (self._files.get(a) or self._file(a)).write(frames[avatars == a])
+        for a, part in by_avatar(frames):
+            (self._files.get(a) or self._file(a)).write(part)
 
     def flush(self) -> None:
         for f in self._files.values():

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..framenumbers import OrderNumbers
+from ..record import by_avatar
 from .kinds import split_name
 from .output_files import StagedOutputs
 
@@ -185,15 +186,8 @@ class CsvSink(_Sink):
     def write(self, frames: np.ndarray) -> None:
         if not len(frames):
             return
-        frames = self._order.fill(frames)
-        avatars = frames["avatar"]
-        first = int(avatars[0])
-        if not np.any(avatars != first):
-            (self._writers.get(first) or self._writer(first)).write(frames)
-            return
-        uniq, first_at = np.unique(avatars, return_index=True)
-        for a in uniq[np.argsort(first_at)].tolist():  # in order of appearance
-            (self._writers.get(a) or self._writer(a)).write(frames[avatars == a])
+        for a, part in by_avatar(self._order.fill(frames)):
+            (self._writers.get(a) or self._writer(a)).write(part)
 
     def flush(self) -> None:
         for w in self._writers.values():
