@@ -3,6 +3,8 @@ bit for bit (NaN payloads, -0.0, Lost unknown, receive times unknown), for any r
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -155,7 +157,20 @@ def test_the_dataframe_owns_its_data() -> None:
         assert df[("Hips", "Joint-Posi", "x")].iloc[0] != 42.0
 
 
-@pytest.mark.filterwarnings("ignore::pandas.errors.PerformanceWarning")  # pandas' reset_index
+def test_the_dataframe_is_not_fragmented() -> None:
+    """The floats are one block: reset_index() (an input of from_dataframe) and inserting a
+    column raise no PerformanceWarning ("highly fragmented"), which 1240 blocks did."""
+    frames = synthetic_frames(0.1, 60, performers=2)[1]
+    df = mocapstream.to_dataframe(frames)
+    assert df._mgr.nblocks < 100
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        flat = df.reset_index()
+        df[("Extra", "Col", "")] = 1.0
+    assert canonical(mocapstream.from_dataframe(flat)) == canonical(frames)
+    assert df.columns.is_unique and df[("Extra", "Col", "")].eq(1.0).all()
+
+
 def test_index_levels_as_columns_and_what_is_refused() -> None:
     frames = synthetic_frames(0.1, 60, performers=2)[1]
     frames["recv_wall_ns"][2] = 0

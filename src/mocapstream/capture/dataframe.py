@@ -94,18 +94,25 @@ def to_dataframe(frames: np.ndarray, *, skeleton: Skeleton = AXIS_STUDIO) -> Any
         [pd.Index(np.array(frames["avatar"], dtype=np.uint32), dtype=np.uint32),
          pd.Index(np.array(frames["frame"], dtype=np.int64), dtype=np.int64), time],
         names=list(INDEX_NAMES))
-    floats = float_block(frames)  # a new array (np.concatenate copies)
-    columns: dict[tuple[str, str, str], Any] = {}
+    # One 2-D float32 block (not 1180 columns: a DataFrame of 1240 blocks makes pandas warn
+    # "highly fragmented" on reset_index() or any insert) beside the 60 nullable columns, then
+    # one take into the CSV's order; every part is a new array, so the DataFrame owns its data.
+    floats = pd.DataFrame(float_block(frames), copy=False)  # np.concatenate copies
     mono = np.array(frames["recv_mono_ns"], dtype=np.int64)
-    columns[RECV_MONO] = pd.arrays.IntegerArray(mono, mono == 0)
     lost = np.array(frames["lost"].T, dtype=np.uint8)  # (59, N), a copy: rows contiguous
-    labels = float_labels(skeleton)
-    for i, seg in enumerate(skeleton.names):
-        columns[(seg, LOST_FIELD, "")] = pd.arrays.IntegerArray(lost[i], lost[i] == LOST_UNKNOWN)
-        for j in range(i * FLOATS_PER_SEGMENT, (i + 1) * FLOATS_PER_SEGMENT):
-            columns[labels[j]] = floats[:, j]
-    df = pd.DataFrame(columns, index=index, copy=False)
-    df.columns = _in_order(pd, list(columns))
+    nullable = {0: pd.arrays.IntegerArray(mono, mono == 0)}
+    for i in range(N_SEGMENTS):
+        nullable[i + 1] = pd.arrays.IntegerArray(lost[i], lost[i] == LOST_UNKNOWN)
+    labels = column_labels(skeleton)
+    # positions in [floats..., mono, lost...] of each column in the CSV's order
+    k = np.arange(N_SEGMENTS * FLOATS_PER_SEGMENT).reshape(N_SEGMENTS, FLOATS_PER_SEGMENT)
+    lost_at = N_SEGMENTS * FLOATS_PER_SEGMENT + 1 + np.arange(N_SEGMENTS)
+    order = np.concatenate([[N_SEGMENTS * FLOATS_PER_SEGMENT],
+                            np.column_stack([lost_at, k]).ravel()])
+    parts = pd.concat([floats, pd.DataFrame(nullable, copy=False)], axis=1, ignore_index=True)
+    df = parts.take(order, axis=1)
+    df.index = index
+    df.columns = _in_order(pd, labels)
     return df
 
 
