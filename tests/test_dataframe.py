@@ -206,3 +206,37 @@ def test_a_segment_or_field_is_selected_as_a_slice_without_a_warning() -> None:
     assert list(elbow.columns) == ["x", "y", "z"] and arm.shape == (len(frames), 21)
     i = AXIS_STUDIO.index("RightForeArm")
     assert elbow["y"].to_numpy().tobytes() == frames["joint_posi"][:, i, 1].tobytes()
+
+
+def test_integer_columns_are_checked_never_wrapped_or_truncated() -> None:
+    """A flat or reset_index() frame number, avatar, Lost or receive time that a cast would wrap
+    or truncate (Avatar -1 -> 4294967295, 2**40 -> 0, Frame-No 0.7 -> 0) is refused by name, as
+    are an NA avatar or frame number and a frame number under two names."""
+    frames = synthetic_frames(0.1, 60)[0][:2].copy()
+    flat = mocapstream.to_dataframe(frames).reset_index()
+    flat.columns = ["Avatar" if c[0] == "avatar" else "Frame-No" if c[0] == "frame"
+                    else "time" if c[0] == "time" else "-".join(x for x in c if x)
+                    if c != RECV_MONO else "Recv-Mono-ns" for c in flat.columns]
+    assert canonical(mocapstream.from_dataframe(flat)) == canonical(frames)
+    bad: list[tuple[str, object, str]] = [
+        ("Avatar", [-1, 0], r"column Avatar holds -1, outside the record's 0\.\.4294967295"),
+        ("Avatar", [2**40, 0], r"column Avatar holds 1099511627776, outside"),
+        ("Avatar", pd.array([1, None], dtype="Int64"), "column Avatar holds NA at row 1"),
+        ("Frame-No", [0.7, 1.2], "column Frame-No is float64, not integers"),
+        ("Frame-No", pd.array([None, 1], dtype="Int64"), "column Frame-No holds NA at row 0"),
+        ("Frame-No", np.array([2**63, 0], dtype=np.uint64), "column Frame-No holds 9223372036"),
+        ("Hips-Sensor-Lost", [256, 0], "column Hips-Sensor-Lost holds 256, outside the record's"),
+        ("Hips-Sensor-Lost", [1.5, 0.0], "column Hips-Sensor-Lost is float64"),
+        ("Recv-Mono-ns", [1.5, 2.0], "column Recv-Mono-ns is float64, not integers"),
+    ]
+    for name, values, message in bad:
+        df = flat.copy()
+        df[name] = values
+        with pytest.raises(ValueError, match=message):
+            mocapstream.from_dataframe(df)
+    both = flat.assign(frame=flat["Frame-No"])
+    with pytest.raises(ValueError, match="columns Frame-No and frame are both frame"):
+        mocapstream.from_dataframe(both)
+    idx = mocapstream.to_dataframe(frames).rename(index={0: 2**40}, level="avatar")
+    with pytest.raises(ValueError, match="column index level avatar holds 1099511627776"):
+        mocapstream.from_dataframe(idx)

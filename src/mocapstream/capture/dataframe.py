@@ -143,7 +143,36 @@ def _flat_labels(name: str) -> dict[str, tuple[str, str, str]]:
     return dict(zip(column_names(skeleton)[1:], labels, strict=True))
 
 
-def _wall_ns(values: Any, pd: Any) -> np.ndarray:
+_INT64 = (-(2**63), 2**63 - 1)
+#: The record field's range of each integer column (docs/DATAFRAME.md), as a Parquet reader's.
+_RANGES = {"avatar": (0, 2**32 - 1), "frame": _INT64, RECV_MONO: _INT64, RECV_WALL: _INT64,
+           "time": _INT64}
+_LOST_RANGE = (0, 255)
+
+
+def _ints(values: Any, name: str, lo: int, hi: int, fill: int | None, dtype: Any,
+          pd: Any) -> np.ndarray:
+    """An integer column (or index level) as ``dtype``, NA as ``fill`` (None: NA refused).
+    Floats, a value out of ``lo..hi`` (the record field's range) or a refused NA are a
+    ``ValueError`` naming the column: a cast would wrap or truncate them silently."""
+    arr = pd.array(values)
+    if not pd.api.types.is_integer_dtype(arr.dtype):
+        raise ValueError(f"column {name} is {arr.dtype}, not integers")
+    null = np.asarray(arr.isna(), dtype=bool)
+    if fill is None and null.any():
+        raise ValueError(f"column {name} holds NA at row {int(np.flatnonzero(null)[0])}")
+    v = arr.to_numpy(dtype=arr.dtype.numpy_dtype, na_value=0)
+    info = np.iinfo(v.dtype)
+    if len(v) and (info.min < lo or info.max > hi) and (v.min() < lo or v.max() > hi):
+        bad = v[(v < lo) | (v > hi)][0]
+        raise ValueError(f"column {name} holds {bad}, outside the record's {lo}..{hi}")
+    out = np.array(v, dtype=dtype)
+    if null.any():
+        out[null] = fill
+    return out
+
+
+def _wall_ns(values: Any, pd: Any, name: str = "time") -> np.ndarray:
     """Receive wall times as the record's int64 ns (0 where unknown): from datetimes (naive ones
     taken as UTC; NaT is unknown) or from integer nanoseconds (NA is unknown)."""
     if pd.api.types.is_datetime64_any_dtype(values.dtype):
@@ -153,7 +182,7 @@ def _wall_ns(values: Any, pd: Any) -> np.ndarray:
         out = np.array(dt.as_unit("ns").asi8, dtype=np.int64)
         out[np.asarray(dt.isna())] = 0
         return out
-    return np.asarray(pd.array(values).to_numpy(dtype=np.int64, na_value=0))
+    return _ints(values, name, *_RANGES["time"], 0, np.int64, pd)
 
 
 def from_dataframe(df: Any, *, skeleton: Skeleton | None = None) -> np.ndarray:
@@ -165,8 +194,11 @@ def from_dataframe(df: Any, *, skeleton: Skeleton | None = None) -> np.ndarray:
     levels (after ``reset_index()``). Columns may come in any order; a missing one is absent in
     every record (floats NaN, Lost unknown, receive time unknown). A column the layout does not
     have, a duplicate column label or an index level not named ``avatar``, ``frame`` or
-    ``time`` raises ``ValueError``; anything but a DataFrame ``TypeError``. Without an avatar
-    the records are avatar 0; without a frame number the frame numbers are the row positions.
+    ``time``, one field under two names (``frame`` and ``Frame-No``), or an avatar, frame
+    number, Lost or integer receive time that is not an integer in the record's range (a cast
+    would wrap or truncate it; an NA avatar or frame number too) raises ``ValueError`` naming
+    the column; anything but a DataFrame ``TypeError``. Without an avatar the records are
+    avatar 0; without a frame number the frame numbers are the row positions.
     ``skeleton``: the segment names (default: Axis Studio's, else the legacy order when the
     columns name Spine3 and not Neck1).
     """
@@ -190,13 +222,17 @@ def from_dataframe(df: Any, *, skeleton: Skeleton | None = None) -> np.ndarray:
     flat = None if multi else _flat_labels(skeleton.name)
     where: dict[Any, int] = {}  # canonical label or "avatar" / "frame" / "time" -> position
     unknown = []
-    for j, label in enumerate(cols.to_list()):
+    labels_ = cols.to_list()
+    for j, label in enumerate(labels_):
         if multi:
             key = label[0] if label[1:] == ("", "") and label[0] in INDEX_NAMES else label
         else:
             key = _FLAT_FRAME.get(label) or flat.get(label)  # type: ignore[union-attr]
         if key is None or (isinstance(key, tuple) and key not in known):
             unknown.append(label)
+            continue
+        if key in where:  # Frame-No and frame, Avatar and avatar: which one would be meant?
+            raise ValueError(f"columns {labels_[where[key]]} and {label} are both {key}")
         where[key] = j
     if unknown:
         raise ValueError(f"columns not in the {skeleton.name} layout: "
@@ -208,33 +244,38 @@ def from_dataframe(df: Any, *, skeleton: Skeleton | None = None) -> np.ndarray:
             if name not in INDEX_NAMES or name in levels:
                 raise ValueError(f"index levels must be named avatar, frame and time (as "
                                  f"to_dataframe's), not {list(df.index.names)}")
-            levels[name] = df.index.get_level_values(k)
+            levels[name] = (df.index.get_level_values(k), f"index level {name}")
     for name in INDEX_NAMES:
         if name in levels and name in where:
             raise ValueError(f"{name} is both an index level and a column")
         if name in where:
-            levels[name] = df.iloc[:, where.pop(name)]
+            j = where.pop(name)
+            levels[name] = (df.iloc[:, j], str(labels_[j]))
     if "time" in levels and RECV_WALL in where:
         raise ValueError("the receive wall time is both the time level and a column")
     out = np.zeros(n, dtype=FRAME_DTYPE)
-    out["avatar"] = (pd.array(levels["avatar"]).to_numpy(dtype=np.uint32)
-                     if "avatar" in levels else 0)
-    out["frame"] = (pd.array(levels["frame"]).to_numpy(dtype=np.int64)
-                    if "frame" in levels else np.arange(n))
+    for name, dtype in (("avatar", np.uint32), ("frame", np.int64)):
+        if name in levels:
+            out[name] = _ints(*levels[name], *_RANGES[name], None, dtype, pd)
+    if "frame" not in levels:
+        out["frame"] = np.arange(n)
     if "time" in levels:
-        out["recv_wall_ns"] = _wall_ns(levels["time"], pd)
+        values, label = levels["time"]
+        out["recv_wall_ns"] = _wall_ns(values, pd, label)
 
-    def column(label: tuple[str, str, str], dtype: Any, na: Any) -> np.ndarray | None:
+    def column(label: tuple[str, str, str], lo: int, hi: int, dtype: Any,
+               na: int) -> np.ndarray | None:
         j = where.get(label)
-        return None if j is None else df.iloc[:, j].to_numpy(dtype=dtype, na_value=na)
+        return None if j is None else _ints(df.iloc[:, j], str(labels_[j]), lo, hi, na, dtype,
+                                            pd)
 
     for label, field in ((RECV_MONO, "recv_mono_ns"), (RECV_WALL, "recv_wall_ns")):
-        values = column(label, np.int64, 0)
+        values = column(label, *_RANGES[label], np.int64, 0)
         if values is not None:
             out[field] = values
     lost = np.full((n, N_SEGMENTS), LOST_UNKNOWN, dtype=np.uint8)
     for i, seg in enumerate(skeleton.names):
-        values = column((seg, LOST_FIELD, ""), np.uint8, LOST_UNKNOWN)
+        values = column((seg, LOST_FIELD, ""), *_LOST_RANGE, np.uint8, LOST_UNKNOWN)
         if values is not None:
             lost[:, i] = values
     out["lost"] = lost
