@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -362,6 +363,24 @@ def test_foreign_columns_of_the_wrong_type_or_range_are_refused_by_name(tmp_path
             (line,) = done.stderr.splitlines()
             assert line.startswith(f"mocapstream {command[0]}: {path}: ") and words in line
     assert not (tmp_path / "o.csv").exists()
+
+
+def test_a_foreign_float64_beyond_float32_is_inf_without_a_warning(tmp_path: Path) -> None:
+    """1e300 in another tool's float64 column is +inf (-1e300 -inf), as docs/DATAFRAME.md says:
+    not numpy's "overflow encountered in cast" RuntimeWarning (an error under -W error)."""
+    frames = synthetic_frames(0.1, 60)[0]
+    n = len(frames)
+    x = np.zeros(n)
+    x[:3] = [1e300, -1e300, 1.5]
+    path = foreign_file(tmp_path / "big.parquet", frames, **{"Hips-Joint-Posi-x": x})
+    flat = pd.read_parquet(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = read_all(path)
+        again = mocapstream.from_dataframe(flat)
+    for records in (got, again):
+        assert records["joint_posi"][:3, 0, 0].tolist() == [np.inf, -np.inf, 1.5]
+        assert records["joint_posi"].dtype == np.float32
 
 
 def test_null_frame_numbers_and_avatars_and_no_frame_column(tmp_path: Path) -> None:

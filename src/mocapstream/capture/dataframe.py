@@ -284,7 +284,8 @@ def from_dataframe(df: Any, *, skeleton: Skeleton | None = None) -> np.ndarray:
     have = [j for j in present if j >= 0]
     block = np.full((n, len(labels)), np.nan, dtype=np.float32)
     if have:
-        got = df.iloc[:, have].to_numpy(dtype=np.float32)
+        with np.errstate(over="ignore"):  # a float64 beyond float32's range is ±inf
+            got = df.iloc[:, have].to_numpy(dtype=np.float32)
         if len(have) == len(labels):
             block = got
         else:

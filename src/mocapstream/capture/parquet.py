@@ -423,12 +423,13 @@ class _Layout:
             lost[i] = self._ints(col[name], name, *_LOST_RANGE, LOST_UNKNOWN, np.uint8)[0]
         out["lost"] = lost.T
         block = np.empty((len(self.floats), n), dtype=np.float32)
-        for j, name in enumerate(self.floats):
-            c = col[name]
-            if pa.types.is_null(c.type):
-                block[j] = np.nan
-            else:  # a null (not ours) is NaN
-                block[j] = c.to_numpy(zero_copy_only=False)
+        with np.errstate(over="ignore"):  # a float64 beyond float32's range is ±inf, no warning
+            for j, name in enumerate(self.floats):
+                c = col[name]
+                if pa.types.is_null(c.type):
+                    block[j] = np.nan
+                else:  # a null (not ours) is NaN
+                    block[j] = c.to_numpy(zero_copy_only=False)
         put_float_block(out, block.T)
         return out
 
