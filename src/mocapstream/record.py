@@ -8,7 +8,7 @@ Quaternions are (x, y, z, w), as in a capture's CSV columns and on Axis Studio's
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -116,12 +116,49 @@ def lost_rate(frames: np.ndarray) -> np.ndarray:
         return np.where(n > 0, (lost == 1).sum(axis=0) / np.maximum(n, 1), np.nan)
 
 
+class LostTally:
+    """Lost flags counted over a capture's batches, per segment, for ``info``: a percentage of
+    the frames whose Lost is known (unknown is never counted as 0) and the frames with any
+    unknown flag."""
+
+    def __init__(self, segments: int = N_SEGMENTS) -> None:
+        self.lost = np.zeros(segments, dtype=np.int64)
+        self.known = np.zeros(segments, dtype=np.int64)
+        self.unknown_frames = 0
+
+    def add(self, lost: np.ndarray) -> None:
+        """``lost``: a batch's ``frames["lost"]`` (frames x segments)."""
+        known = lost != LOST_UNKNOWN
+        self.lost += (lost == 1).sum(axis=0)
+        self.known += known.sum(axis=0)
+        self.unknown_frames += int((~known).any(axis=1).sum())
+
+    def summary(self, names: Sequence[str]) -> dict:
+        """``lost_percent`` ({segment: percent, or None when never known}),
+        ``lost_percent_all`` (over every known segment-frame, or None) and
+        ``lost_unknown_frames``."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            pct = np.where(self.known > 0, 100.0 * self.lost / np.maximum(self.known, 1), np.nan)
+        total_known = int(self.known.sum())
+        return {
+            "lost_percent": {
+                n: None if np.isnan(p) else round(float(p), 4)
+                for n, p in zip(names, pct, strict=True)
+            },
+            "lost_percent_all": (
+                round(100.0 * int(self.lost.sum()) / total_known, 4) if total_known else None
+            ),
+            "lost_unknown_frames": self.unknown_frames,
+        }
+
+
 __all__ = [
     "FLOATS_PER_SEGMENT",
     "FLOAT_FIELDS",
     "FRAME_DTYPE",
     "LOST_UNKNOWN",
     "QUANTITIES",
+    "LostTally",
     "as_frames",
     "by_avatar",
     "check_out",

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..framenumbers import FrameNumbers
-from ..record import LOST_UNKNOWN
+from ..record import LostTally
 from ..skeleton import Skeleton
 
 _RATE_IN_NAME = re.compile(r"(?<![\d.])(\d+(?:\.\d+)?)\s*hz(?![a-z])", re.IGNORECASE)
@@ -78,9 +78,7 @@ def csv_info(
     first = last = None
     numbers = FrameNumbers()
     gap_list: list[list[int]] = []
-    lost_count = np.zeros(len(names), dtype=np.int64)
-    known_count = np.zeros(len(names), dtype=np.int64)
-    unknown_frames = 0
+    tally = LostTally(len(names))
     posi_seen = np.zeros(len(names), dtype=bool)  # segments with a joint position somewhere
     with reader, warnings.catch_warnings():
         warnings.simplefilter("ignore", TornRowWarning)  # reported as torn_last_row instead
@@ -90,11 +88,7 @@ def csv_info(
                 first = int(fr[0])
             _account(numbers, fr, gap_list)
             last = int(fr[-1])
-            lost = batch["lost"]
-            known = lost != LOST_UNKNOWN
-            lost_count += (lost == 1).sum(axis=0)
-            known_count += known.sum(axis=0)
-            unknown_frames += int((~known).any(axis=1).sum())
+            tally.add(batch["lost"])
             posi_seen |= np.isfinite(batch["joint_posi"]).all(axis=2).any(axis=0)
             frames += len(batch)
     source = None
@@ -111,9 +105,6 @@ def csv_info(
     if rate_hz is not None and frames:
         span = (last - first + 1) if (out_of_order == 0 and last is not None) else frames
         duration = span / rate_hz
-    with np.errstate(invalid="ignore", divide="ignore"):
-        pct = np.where(known_count > 0, 100.0 * lost_count / np.maximum(known_count, 1), np.nan)
-    total_known = int(known_count.sum())
     return {
         "path": str(path),
         "skeleton": reader.skeleton.name,
@@ -132,13 +123,7 @@ def csv_info(
         "reordered": numbers.reordered,
         "restarts": numbers.restarts,
         "out_of_order": out_of_order,
-        "lost_percent": {
-            n: None if np.isnan(p) else round(float(p), 4) for n, p in zip(names, pct, strict=True)
-        },
-        "lost_percent_all": (
-            round(100.0 * int(lost_count.sum()) / total_known, 4) if total_known else None
-        ),
-        "lost_unknown_frames": unknown_frames,
+        **tally.summary(names),
         # segments whose joint_posi is not NaN in every frame (1: Hips only, as records made
         # from a BVH stream without per-joint translation are)
         "joint_posi_segments": int(posi_seen.sum()) if frames else None,

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import MocapstreamError, require_extra
-from ..record import FRAME_DTYPE, LOST_UNKNOWN, QUANTITIES, by_avatar
+from ..record import FRAME_DTYPE, LOST_UNKNOWN, QUANTITIES, LostTally, by_avatar
 from ..skeleton import AXIS_STUDIO, LEGACY, N_SEGMENTS, Skeleton
 from ..skeleton import get as get_skeleton
 from .csv_columns import COLUMNS_PER_SEGMENT, column_names, detect_skeleton
@@ -558,9 +558,7 @@ def parquet_info(path: str | os.PathLike[str], *, rate_hz: float | None = None,
     reader = ParquetCaptureReader(path, skeleton=skeleton)
     names = reader.skeleton.names
     per_avatar: dict[int, int] = {}
-    lost_count = np.zeros(len(names), dtype=np.int64)
-    known_count = np.zeros(len(names), dtype=np.int64)
-    unknown_frames = 0
+    tally = LostTally(len(names))
     first = last = None
     wall: list[int] = []
     sample: list[np.ndarray] = []
@@ -572,11 +570,7 @@ def parquet_info(path: str | os.PathLike[str], *, rate_hz: float | None = None,
             last = hi if last is None else max(last, hi)
             for a, c in zip(*np.unique(batch["avatar"], return_counts=True), strict=True):
                 per_avatar[int(a)] = per_avatar.get(int(a), 0) + int(c)
-            lost = batch["lost"]
-            known = lost != LOST_UNKNOWN
-            lost_count += (lost == 1).sum(axis=0)
-            known_count += known.sum(axis=0)
-            unknown_frames += int((~known).any(axis=1).sum())
+            tally.add(batch["lost"])
             w = batch["recv_wall_ns"][batch["recv_wall_ns"] != 0]
             if len(w):
                 wall = [min([*wall, int(w.min())]), max([*wall, int(w.max())])]
@@ -597,9 +591,6 @@ def parquet_info(path: str | os.PathLike[str], *, rate_hz: float | None = None,
         rate, origin = rate_hz, "argument"
     duration = (wall[1] - wall[0]) / 1e9 if len(wall) == 2 and wall[1] > wall[0] else (
         frames / rate if rate and frames else None)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        pct = np.where(known_count > 0, 100.0 * lost_count / np.maximum(known_count, 1), np.nan)
-    total_known = int(known_count.sum())
     meta = reader.metadata
     return {
         "path": str(path),
@@ -612,13 +603,7 @@ def parquet_info(path: str | os.PathLike[str], *, rate_hz: float | None = None,
         "rate_hz": rate,
         "rate_source": origin,
         "duration_s": duration,
-        "lost_percent": {
-            n: None if np.isnan(p) else round(float(p), 4) for n, p in zip(names, pct, strict=True)
-        },
-        "lost_percent_all": (
-            round(100.0 * int(lost_count.sum()) / total_known, 4) if total_known else None
-        ),
-        "lost_unknown_frames": unknown_frames,
+        **tally.summary(names),
         "session": session,
         "row_groups": meta["row_groups"],
         "columns": meta["columns"],
