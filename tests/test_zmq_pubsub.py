@@ -243,3 +243,37 @@ def test_subscriber_in_another_process(pub: Publisher) -> None:
         proc.kill()
     assert out["n"] == 2000 and out["last"] == 1999
     assert out["gaps"] == 0 and out["dropped"] == 0 and out["malformed"] == 0
+
+
+@pytest.mark.parametrize("form", ["async", "blocking"])
+async def test_a_closed_subscription_never_closes_a_later_socket(
+    pub: Publisher, form: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every socket a subscription made is closed through its own object: one closed through a
+    shadow stays open on freed memory, and pyzmq closes that address again when the object is
+    collected: by then often another socket's, as libzmq reuses it (a full suite run saw others'
+    sockets closed under them)."""
+    import gc
+
+    closed_itself: set[int] = set()
+    close = zmq.Socket.close
+
+    def noting_close(self: zmq.Socket, linger: int | None = None) -> None:
+        closed_itself.add(id(self))
+        close(self, linger)
+
+    monkeypatch.setattr(zmq.Socket, "close", noting_close)
+    sub = subscribe(pub.endpoint) if form == "async" else subscribe_blocking(pub.endpoint)
+    made = [sub._asock, sub._amon] if form == "async" else [sub._core.sock, sub._core.monitor]
+    sub.close()
+    assert [s for s in made if id(s) not in closed_itself] == []
+    # and what that prevents: new sockets (malloc reuses by size: both kinds) outlive it
+    ctx = zmq.Context.instance()
+    later = [ctx.socket((zmq.SUB, zmq.PAIR)[i % 2]) for i in range(200)]
+    try:
+        del sub, made
+        gc.collect()
+        assert [s for s in later if s.closed] == []
+    finally:
+        for s in later:
+            s.close(0)

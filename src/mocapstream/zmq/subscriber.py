@@ -212,9 +212,12 @@ class _Core:
             )
 
     def close(self) -> None:
+        """Stop the monitor; the sockets are closed by their owner, through the very objects
+        it made: the async form hands this core shadows, and closing a handle through a shadow
+        leaves the owner's object open on freed memory, which pyzmq closes again when it is
+        collected, by then often another socket's (libzmq reuses the address at once)."""
         with contextlib.suppress(zmq.ZMQError):
             self.sock.disable_monitor()
-        self.monitor.close(0)
 
     def take(self, n: int) -> np.ndarray:
         """Up to ``n`` buffered frames as one array (empty when none)."""
@@ -370,6 +373,7 @@ class Subscription:
         if not self._closed:
             self._closed = True
             self._core.close()
+            self._amon.close(0)
             self._asock.close(0)
 
     async def __aenter__(self) -> Subscription:
@@ -454,6 +458,7 @@ class BlockingSubscription:
         if not self._closed:
             self._closed = True
             self._core.close()
+            self._core.monitor.close(0)
             self._core.sock.close(0)
 
     def __enter__(self) -> BlockingSubscription:
