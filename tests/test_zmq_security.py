@@ -13,6 +13,7 @@ import shutil
 import socket
 import stat
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -645,3 +646,37 @@ def test_close_returns_while_a_security_thread_is_stuck(
         assert close_within(pub, 15)  # the ZAP thread's join gives up after 5 s
     finally:
         release.set()
+
+
+class _SlowHandler(logging.Handler):
+    """A log sink that takes its time (a network or disk handler): what it is given is noted
+    only once it has been written."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.written: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        time.sleep(0.2)  # the write itself, not a wait for an outcome
+        self.written.append(record.getMessage())
+
+
+def test_what_a_count_waits_for_has_been_logged_when_the_wait_returns() -> None:
+    """Refusals and a stopped ZAP handler are logged before their counts move, so a caller
+    woken by a count finds the line already written, however slow the log sink."""
+    slow = _SlowHandler()
+    logger = logging.getLogger("mocapstream.zmq.security")
+    logger.addHandler(slow)
+    pub = Publisher(ANY, allow=["10.9.9.9"])
+    sub = subscribe_blocking(pub.endpoint)
+    try:
+        assert pub.wait_for_refusals(1, 10, reason="address"), pub.stats()
+        assert sum("not in the allowed addresses" in m for m in slow.written) == 1, slow.written
+        assert pub.security is not None and pub.security._auth is not None
+        pub.security._auth.stop_serving(10)
+        assert pub.security.wait(lambda s: s.get("zap_stopped") is True, 10)
+        assert sum("ZAP handler stopped" in m for m in slow.written) == 1, slow.written
+    finally:
+        logger.removeHandler(slow)
+        sub.close()
+        assert close_within(pub)

@@ -227,13 +227,13 @@ class ServerSecurity:
         return self._public
 
     def _log_bad(self, bad: list[str]) -> None:
-        with self._cond:
+        with self._cond:  # said before the count moves: whoever waits on it finds it logged
+            for message in bad:
+                if message not in self._bad_logged:
+                    self._bad_logged.add(message)
+                    log.warning("allow directory: skipped %s", message)
             self.bad_key_files = len(bad)
             self._cond.notify_all()
-        for message in bad:
-            if message not in self._bad_logged:
-                self._bad_logged.add(message)
-                log.warning("allow directory: skipped %s", message)
 
     # --- wiring ------------------------------------------------------------------------------
 
@@ -324,21 +324,21 @@ class ServerSecurity:
     def _check_zap(self) -> None:
         if self._auth is not None and not self.zap_alive() and not self.zap_stopped:
             with self._cond:
+                log.error("ZeroMQ publisher's ZAP handler stopped: no new subscriber can get "
+                          "in (those connected keep receiving); restart the publisher")
                 self.zap_stopped = True
                 self._cond.notify_all()
-            log.error("ZeroMQ publisher's ZAP handler stopped: no new subscriber can get in "
-                      "(those connected keep receiving); restart the publisher")
 
     def _watch_error(self, exc: BaseException) -> None:
         """A bug or a surprise in a security thread: counted, logged once per kind."""
-        with self._cond:  # wait() is woken by every change it may be waiting for
+        kind = type(exc).__name__
+        with self._cond:  # wait() is woken by every change it may be waiting for, once said
+            if kind not in self._errors_logged:
+                self._errors_logged.add(kind)
+                log.error("ZeroMQ publisher's security threads: %s: %s; going on (further "
+                          "errors of this kind are counted)", kind, exc, exc_info=exc)
             self.watch_errors += 1
             self._cond.notify_all()
-        kind = type(exc).__name__
-        if kind not in self._errors_logged:
-            self._errors_logged.add(kind)
-            log.error("ZeroMQ publisher's security threads: %s: %s; going on (further errors "
-                      "of this kind are counted)", kind, exc, exc_info=exc)
 
     def _watch(self, monitor: zmq.Socket, wake: zmq.Socket) -> None:
         poller = zmq.Poller()
@@ -422,13 +422,13 @@ class ServerSecurity:
                          f"a subscriber from {address} ({text.decode('utf-8', 'replace')})")
 
     def _refuse(self, reason: str, who: str, what: str) -> None:
-        with self._cond:
+        with self._cond:  # logged before the count moves: whoever waits on it finds it said
+            if (reason, who) not in self._seen:
+                self._seen.add((reason, who))
+                log.warning("ZeroMQ publisher refused %s; further refusals of it are counted",
+                            what)
             self.refused[reason] += 1
-            first = (reason, who) not in self._seen
-            self._seen.add((reason, who))
             self._cond.notify_all()
-        if first:
-            log.warning("ZeroMQ publisher refused %s; further refusals of it are counted", what)
 
     def _rescan(self) -> None:
         assert self.curve_allow is not None
@@ -447,10 +447,10 @@ class ServerSecurity:
         if self._auth is not None:
             self._auth.certs[DOMAIN] = keys  # one assignment: the handler sees old or new
         with self._cond:
+            log.info("allow directory %s reloaded: %d keys", self.curve_allow, len(keys))
             self._keys = keys
             self.key_reloads += 1
             self._cond.notify_all()
-        log.info("allow directory %s reloaded: %d keys", self.curve_allow, len(keys))
 
     # --- what it did -------------------------------------------------------------------------
 
