@@ -238,6 +238,9 @@ async def _main(args: argparse.Namespace) -> int:
     from ._common import curve_client_kwargs
 
     curve = curve_client_kwargs(args)  # a half-given pair is a usage error before anything
+    from .record import udp_sender_filter
+
+    udp_sender_filter(args)  # and so is --allow-from beside another source
     kind = "frame"
     if not zmq:
         from mocapstream.codecs import FORMATS

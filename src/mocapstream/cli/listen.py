@@ -43,8 +43,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=positive_int, metavar="N", help="stop after N frames")
     parser.add_argument("--interval", type=positive_float, default=1.0, metavar="S",
                         help="refresh interval (default 1 s)")
-    parser.add_argument("--source", action="append", metavar="HOST",
-                        help="accept UDP datagrams only from this sender (repeatable)")
     parser.add_argument("--multicast-interface", metavar="IF",
                         help="interface for a multicast group (IPv4 address; IPv6 name/index)")
     parser.add_argument("--capacity", type=positive_int, default=4096,
@@ -53,9 +51,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="UDP receive buffer to ask for, bytes (default 8 MiB)")
     parser.add_argument("--idle-timeout", type=positive_float, default=5.0, metavar="S",
                         help="TCP: reconnect after S seconds without data (default 5)")
-    from .record import add_max_avatars_argument
+    from .record import add_allow_from_argument, add_max_avatars_argument
 
     add_max_avatars_argument(parser)
+    add_allow_from_argument(parser)
 
 
 async def _main(args: argparse.Namespace, udp, tcp) -> int:
@@ -68,6 +67,7 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
     from ..live.view import LiveView
     from ._common import report_output
     from .contract import Failure, UsageError
+    from .record import udp_sender_filter
 
     try:
         rx = Receiver(
@@ -77,7 +77,7 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
             skeleton=args.skeleton,
             capacity=args.capacity,
             rcvbuf=args.rcvbuf,
-            sources=args.source,
+            sources=udp_sender_filter(args),
             multicast_interface=args.multicast_interface,
             rotation_order=args.rotation_order,
             idle_timeout=args.idle_timeout,
@@ -148,7 +148,9 @@ async def _main(args: argparse.Namespace, udp, tcp) -> int:
 def run(args: argparse.Namespace) -> int:
     from ._common import AddressError, parse_host_port
     from .contract import Failure, UsageError
+    from .record import udp_sender_filter
 
+    udp_sender_filter(args)  # --allow-from beside --tcp or --lsl is a usage error, before all
     if getattr(args, "lsl", None):  # an LSL stream instead of a receiver (docs/LSL.md)
         from .lsl import listen_lsl
 

@@ -98,6 +98,9 @@ async def _main(args: argparse.Namespace) -> int:
     from ._common import curve_client_kwargs
 
     curve = curve_client_kwargs(args)  # a half-given pair is a usage error before anything
+    from .record import udp_sender_filter
+
+    udp_sender_filter(args)  # and so is --allow-from beside another source
     if not zmq_source:
         resolve_skeleton(args)
     skeleton = get_skeleton(args.skeleton or "axis-studio")

@@ -84,6 +84,47 @@ def add_source_arguments(parser: argparse.ArgumentParser, *, zmq: bool, lsl: boo
         "forward kinematics",
     )
     add_max_avatars_argument(parser)
+    add_allow_from_argument(parser)
+
+
+def add_allow_from_argument(parser: argparse.ArgumentParser) -> None:
+    """``--allow-from HOST[,HOST...]``: the UDP receiver's sender filter."""
+    parser.add_argument(
+        "--allow-from", action="append", metavar="HOST[,HOST...]",
+        help="UDP: take datagrams only from these senders: IP addresses, networks "
+        "(10.0.0.0/24) or host names (resolved at start); repeatable; the rest are dropped, "
+        "counted and the first from each sender logged (a filter on the claimed address, not "
+        "authentication)",
+    )
+
+
+def udp_sender_filter(args: argparse.Namespace) -> Any:
+    """``--allow-from`` as the receiver's ``SourceFilter`` (None without it), made once and
+    kept on ``args``; a usage error beside a source that is not UDP, or for an entry that is no
+    address, network or resolvable name."""
+    if hasattr(args, "sender_filter"):
+        return args.sender_filter
+    entries = getattr(args, "allow_from", None)
+    args.sender_filter = None
+    if not entries:
+        return None
+    from .contract import UsageError
+
+    other = next((f"--{k}" for k in ("tcp", "zmq", "lsl") if getattr(args, k, None)), None)
+    if other is not None:
+        raise UsageError(
+            f"--allow-from filters UDP senders; it does not apply to {other}",
+            "a ZeroMQ publisher picks its subscribers itself: 'mocapstream publish --allow' or "
+            "CURVE keys" if other == "--zmq" else None,
+        )
+    from ..live.source_filter import SourceFilter
+
+    try:
+        args.sender_filter = SourceFilter(entries)
+    except ValueError as exc:
+        raise UsageError(str(exc), "give IP addresses, networks such as 10.0.0.0/24, or host "
+                         "names that resolve") from None
+    return args.sender_filter
 
 
 def add_max_avatars_argument(parser: argparse.ArgumentParser) -> None:
@@ -167,6 +208,9 @@ def receiver_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         kwargs["tcp"] = args.tcp
     else:
         kwargs["udp"] = args.udp or ("0.0.0.0", 7012)
+    sender_filter = udp_sender_filter(args)
+    if sender_filter is not None:
+        kwargs["sources"] = sender_filter
     return kwargs
 
 
@@ -211,6 +255,7 @@ async def _main(args: argparse.Namespace) -> int:
     from ._common import curve_client_kwargs
 
     curve = curve_client_kwargs(args)  # a half-given pair is a usage error before anything
+    udp_sender_filter(args)  # and so is --allow-from beside another source
     split = args.split_duration is not None or args.split_size is not None
     if args.out is None:
         args.out = str(default_name(".", ".mcap", split=split))

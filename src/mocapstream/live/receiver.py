@@ -30,6 +30,7 @@ from ..errors import MocapstreamError
 from ..framenumbers import REORDER_WINDOW, RESTART_JUMP
 from ..record import FRAME_DTYPE
 from ..skeleton import Skeleton
+from .source_filter import SourceFilter
 from .stats import MalformedCounter, NoteCounter
 from .stream import Stream
 from .subscription import Subscription
@@ -111,7 +112,9 @@ class Receiver:
 
     Options: ``capacity`` frames per avatar ring (default 4096, 17 s at 240 Hz); ``spill`` frames
     each ``block`` subscriber may keep beyond the ring (default = capacity); ``rcvbuf`` bytes asked
-    for SO_RCVBUF (granted size in stats); ``sources`` accept UDP datagrams only from these hosts;
+    for SO_RCVBUF (granted size in stats); ``sources`` accept UDP datagrams only from these
+    senders (addresses, networks such as ``10.0.0.0/24``, or host names resolved here; see
+    ``source_filter``);
     ``multicast_interface`` for joining a group; ``allow_nonfinite`` keeps frames with NaN / inf
     (default: dropped and counted as malformed ``non-finite``); ``skeleton`` the sender's segment
     order, None (default) for the format's own (``codecs.registry.skeleton_for``: legacy for Axis
@@ -137,7 +140,7 @@ class Receiver:
         *,
         spill: int | None = None,
         rcvbuf: int | None = DEFAULT_RCVBUF,
-        sources: Iterable[str] | None = None,
+        sources: SourceFilter | Iterable[str] | None = None,
         multicast_interface: str | int | None = None,
         reuse_port: bool = False,
         rotation_order: str = "YXZ",
@@ -197,9 +200,14 @@ class Receiver:
         self._control: Any = None  # RemoteControl, over TCP
         self._udp_args = udp
         self._tcp_args = tcp
+        if sources is not None and udp is None:
+            raise ValueError("sources (allow-from) filters UDP senders, and this receiver has "
+                             "no UDP socket")
         self._udp_opts = {
             "rcvbuf": rcvbuf,
-            "sources": sources,
+            # parsed (and names resolved) here: a bad entry is a ValueError before any socket
+            "sources": sources if sources is None or isinstance(sources, SourceFilter)
+            else SourceFilter(sources),
             "multicast_interface": multicast_interface,
             "reuse_port": reuse_port,
             "max_batch": max_batch,

@@ -26,6 +26,8 @@ import time
 from collections.abc import Iterable, Sequence
 from typing import Any, Protocol
 
+from .source_filter import SourceFilter
+
 log = logging.getLogger("mocapstream.live")
 
 DEFAULT_PORT = 7012
@@ -191,7 +193,7 @@ class UdpTransport:
         intake: Intake,
         *,
         rcvbuf: int | None = DEFAULT_RCVBUF,
-        sources: Iterable[str] | None = None,
+        sources: SourceFilter | Iterable[str] | None = None,
         multicast_interface: str | int | None = None,
         reuse_port: bool = False,
         max_batch: int = 256,
@@ -199,7 +201,9 @@ class UdpTransport:
         self.host, self.port = host, int(port)
         self._intake: Intake | None = intake
         self._rcvbuf = rcvbuf
-        self._sources = None if sources is None else self._normalise_sources(sources)
+        if sources is not None and not isinstance(sources, SourceFilter):
+            sources = SourceFilter(sources)
+        self._filter: SourceFilter | None = sources
         self._multicast_interface = multicast_interface
         self._reuse_port = reuse_port
         self._max_batch = int(max_batch)
@@ -212,14 +216,6 @@ class UdpTransport:
         self.batches = 0
         self.socket_errors = 0
         self._error_kinds: set[str] = set()
-
-    @staticmethod
-    def _normalise_sources(sources: Iterable[str]) -> frozenset[str]:
-        out = set()
-        for s in sources:
-            for info in socket.getaddrinfo(s, None, 0, socket.SOCK_DGRAM):
-                out.add(info[4][0])
-        return frozenset(out)
 
     @property
     def bound_address(self) -> tuple[str, int] | None:
@@ -237,7 +233,7 @@ class UdpTransport:
             reuse_port=self._reuse_port,
         )
         self._loop = loop
-        drain = self._drain if self._sources is None else self._drain_filtered
+        drain = self._drain if self._filter is None else self._drain_filtered
         loop.add_reader(self._sock.fileno(), drain)
 
     def close(self) -> None:
@@ -257,6 +253,14 @@ class UdpTransport:
         if kind not in self._error_kinds:
             self._error_kinds.add(kind)
             log.warning("UDP receive error (%s): %s; counted, receiving on", kind, exc)
+
+    def _say_refused(self, address: str, source_filter: SourceFilter) -> None:
+        if source_filter.refused_other:
+            log.warning("UDP datagrams from more than %d unlisted senders: further ones are "
+                        "counted together (stats: filtered_other)", len(source_filter.refused_from))
+        else:
+            log.warning("UDP datagrams from %s dropped: not in allow-from (%s); further ones "
+                        "counted (stats: filtered_from)", address, source_filter.describe())
 
     def _drain(self) -> None:
         sock, intake = self._sock, self._intake
@@ -287,7 +291,9 @@ class UdpTransport:
         if sock is None or intake is None:
             return
         recvfrom_into, rows, feed = sock.recvfrom_into, intake.receive_rows, intake.feed
-        sources = self._sources
+        source_filter = self._filter
+        assert source_filter is not None
+        allows = source_filter.allows
         mono, wall = time.monotonic_ns, time.time_ns
         row = count = nbytes = 0
         for _ in range(self._max_batch):
@@ -302,8 +308,10 @@ class UdpTransport:
             tm, tw = mono(), wall()
             count += 1
             nbytes += n
-            if addr[0] not in sources:
+            if not allows(addr[0]):
                 self.filtered += 1
+                if source_filter.refused(addr[0]):
+                    self._say_refused(addr[0], source_filter)
                 continue
             row = feed(buf, n, tm, tw)
         self.datagrams += count
@@ -317,6 +325,7 @@ class UdpTransport:
             "datagrams": self.datagrams,
             "bytes": self.bytes,
             "filtered": self.filtered,
+            **({} if self._filter is None else self._filter.stats()),
             "batches": self.batches,
             "socket_errors": self.socket_errors,
             "kernel_drops": None if self._sock is None else kernel_drops(self._sock),

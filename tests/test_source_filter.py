@@ -1,0 +1,189 @@
+"""The UDP sender filter (``--allow-from``, ``Receiver(sources=)``): its parsing and verdicts,
+then real datagrams on loopback from allowed and unlisted source addresses."""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import logging
+import socket
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from mocapstream.live import Receiver
+from mocapstream.live.source_filter import NAMED_LIMIT, SourceFilter, parse_entries
+
+from .cli_helpers import free_port, start, wait_udp_bound
+from .receiver_helpers import assert_frames_equal, make_frames, packets
+
+
+def test_entries_are_addresses_networks_and_names() -> None:
+    f = SourceFilter(["10.0.0.5, 10.0.1.0/24", "fd00::/64", "localhost"])
+    assert f.entries == ["10.0.0.5", "10.0.1.0/24", "fd00::/64", "localhost"]
+    shown = f.stats()["allow_from"]
+    assert shown[:3] == ["10.0.0.5", "10.0.1.0/24", "fd00::/64"]
+    assert "127.0.0.1" in shown  # what localhost resolved to
+    assert f.describe().startswith("10.0.0.5, 10.0.1.0/24, fd00::/64, localhost (")
+    for yes in ("10.0.0.5", "10.0.1.77", "fd00::1234", "127.0.0.1"):
+        assert f.allows(yes), yes
+    for no in ("10.0.0.6", "10.0.2.1", "fd01::1", "192.168.1.1", "not-an-address"):
+        assert not f.allows(no), no
+
+
+def test_an_ipv4_sender_on_a_dual_stack_socket_matches_its_ipv4_entry() -> None:
+    f = SourceFilter(["10.0.0.5", "192.168.4.0/24"])
+    assert f.allows("::ffff:10.0.0.5") and f.allows("::ffff:192.168.4.9")
+    assert not f.allows("::ffff:10.0.0.6")
+    mapped = SourceFilter(["::ffff:10.0.0.0/120"])  # a mapped network is its IPv4 network
+    assert mapped.allows("10.0.0.200") and mapped.allows("::ffff:10.0.0.1")
+    scoped = SourceFilter(["fe80::1"])
+    assert scoped.allows("fe80::1%eth0")  # the scope is not compared
+
+
+@pytest.mark.parametrize("bad, says", [
+    ("10.0.0.0/33", "'10.0.0.0/33' is not a network"),
+    ("nosuch.invalid", "'nosuch.invalid' is not an IP address or network, and does not resolve"),
+    (" , ", "no sender given"),
+])
+def test_a_bad_entry_is_a_value_error_naming_it(bad: str, says: str) -> None:
+    with pytest.raises(ValueError, match=says):
+        parse_entries([bad])
+
+
+def test_refusals_are_counted_by_sender_then_together() -> None:
+    f = SourceFilter(["10.0.0.5"])
+    firsts = [f.refused(f"10.1.0.{i}") for i in range(NAMED_LIMIT + 3)]
+    assert firsts == [True] * NAMED_LIMIT + [True, False, False]  # the overflow said once
+    assert f.refused("10.1.0.0") is False and f.refused("::ffff:10.1.0.1") is False
+    assert f.refused_from["10.1.0.0"] == 2 and f.refused_from["10.1.0.1"] == 2
+    assert len(f.refused_from) == NAMED_LIMIT and f.refused_other == 3
+    assert f.stats()["filtered_other"] == 3
+
+
+ipv4 = st.integers(0, 2**32 - 1).map(lambda n: str(ipaddress.IPv4Address(n)))
+network = st.tuples(st.integers(0, 2**32 - 1), st.integers(0, 32)).map(
+    lambda t: ipaddress.IPv4Network((t[0], t[1]), strict=False))
+
+
+@given(st.lists(network, min_size=1, max_size=4), st.lists(ipv4, min_size=1, max_size=20))
+def test_verdicts_are_membership_and_the_cache_never_changes_one(nets, addresses) -> None:
+    f = SourceFilter([str(n) for n in nets])
+    for a in addresses + addresses:  # the second round comes from the cache
+        expected = any(ipaddress.IPv4Address(a) in n for n in nets)
+        assert f.allows(a) is expected
+        assert f.allows(f"::ffff:{a}") is expected
+
+
+async def test_only_allowed_senders_reach_a_dual_stack_receiver(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """On ``[::]`` an IPv4 sender's address is ``::ffff:127.0.0.2``: it must match
+    ``127.0.0.2``; other senders are dropped, counted by address and said once each."""
+    caplog.set_level(logging.WARNING, logger="mocapstream.live")
+    sent = make_frames(6)
+    try:
+        rx = Receiver(udp=("::", 0), sources=["127.0.0.2"])
+        await rx.start()
+    except OSError as exc:  # pragma: no cover - a host without IPv6
+        pytest.skip(f"no dual-stack socket here ({exc})")
+    try:
+        port = rx.bound_address[1]
+        others = []
+        for host in ("127.0.0.1", "127.0.0.3"):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind((host, 0))
+            others.append(s)
+        allowed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        allowed.bind(("127.0.0.2", 0))
+        try:
+            for p in packets(sent):
+                for s in others:
+                    s.sendto(p, ("127.0.0.1", port))
+            for p in packets(sent):
+                allowed.sendto(p, ("127.0.0.1", port))
+        finally:
+            for s in (*others, allowed):
+                s.close()
+        await rx.wait_for_frames(6, timeout=5)
+        udp = rx.stats()["receiver"]["udp"]
+        assert_frames_equal(rx.latest(6), sent)
+    finally:
+        await rx.close()
+    assert rx.stats()["receiver"]["frames"] == 6
+    assert udp["filtered"] == 12
+    assert udp["filtered_from"] == {"127.0.0.1": 6, "127.0.0.3": 6}
+    assert udp["allow_from"] == ["127.0.0.2"]
+    said = [r.getMessage() for r in caplog.records if "not in allow-from" in r.getMessage()]
+    assert len(said) == 2 and any("127.0.0.3" in m for m in said), said
+
+
+async def test_a_network_entry_takes_its_senders() -> None:
+    sent = make_frames(4)
+    async with Receiver(udp=("127.0.0.1", 0), sources=["127.0.0.0/30"]) as rx:
+        inside = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        outside = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        inside.bind(("127.0.0.2", 0))
+        outside.bind(("127.0.0.9", 0))
+        try:
+            for p in packets(sent):
+                outside.sendto(p, rx.bound_address)
+                inside.sendto(p, rx.bound_address)
+        finally:
+            inside.close()
+            outside.close()
+        await rx.wait_for_frames(4, timeout=5)
+        assert rx.stats()["receiver"]["frames"] == 4
+        assert rx.stats()["receiver"]["udp"]["filtered_from"] == {"127.0.0.9": 4}
+
+
+def test_receiver_refuses_a_bad_entry_or_a_filter_without_udp() -> None:
+    with pytest.raises(ValueError, match="not a network"):
+        Receiver(udp=("127.0.0.1", 0), sources=["10.0.0.0/40"])
+    with pytest.raises(ValueError, match="no UDP socket"):
+        Receiver(udp=None, tcp=("127.0.0.1", 7001), sources=["10.0.0.5"])
+
+
+def test_listen_allow_from_drops_and_reports_unlisted_senders() -> None:
+    port = free_port()
+    proc = start("listen", "--udp", f"127.0.0.1:{port}", "--allow-from", "127.0.0.2",
+                 "--json", "--frames", "5", "--interval", "0.2")
+    try:
+        wait_udp_bound(port, proc)
+        other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        allowed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        allowed.bind(("127.0.0.2", 0))
+        try:
+            frames = make_frames(5)
+            for p in packets(frames):
+                other.sendto(p, ("127.0.0.1", port))
+            for p in packets(frames):
+                allowed.sendto(p, ("127.0.0.1", port))
+        finally:
+            other.close()
+            allowed.close()
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    last = json.loads(out.strip().splitlines()[-1])
+    assert last["streams"]["0"]["frames"] == 5
+    assert last["receiver"]["udp"]["filtered_from"] == {"127.0.0.1": 5}
+    assert "UDP datagrams from 127.0.0.1 dropped: not in allow-from (127.0.0.2)" in err
+
+
+@pytest.mark.parametrize("command, args, says", [
+    ("listen", ["--tcp", "127.0.0.1:7001"], "it does not apply to --tcp"),
+    ("record", ["--zmq", "tcp://127.0.0.1:5555", "--frames", "1"],
+     "it does not apply to --zmq"),
+    ("publish", ["--udp", "127.0.0.1:0", "--frames", "1"], None),
+])
+def test_allow_from_mistakes_are_usage_errors(command: str, args: list[str],
+                                              says: str | None) -> None:
+    entries = ["10.0.0.0/40"] if says is None else ["10.0.0.5"]
+    proc = start(command, *args, "--allow-from", *entries)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2, (out, err)
+    assert (says or "'10.0.0.0/40' is not a network") in err
+    assert len(err.strip().splitlines()) == 1, err
