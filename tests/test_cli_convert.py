@@ -107,3 +107,21 @@ def test_an_existing_output_is_refused_unless_overwrite(tmp_path, capture_csv, n
     assert json.loads(r.stdout)["frames"] == N
     got = read_mcap(out, strict=True) if name.endswith(".mcap") else read_csv(out)
     assert_same_frames(concat(list(got)), frames)
+
+
+@pytest.mark.parametrize("out", ["take.mcap", "take.parquet"])
+def test_a_given_rate_is_recorded_for_an_input_that_states_none(tmp_path, capture_csv,
+                                                                out) -> None:
+    """in.csv states no rate (none in its name, no receive times): ``--rate 240`` is the
+    output's recorded rate, read back by open_capture (and so replay and info); without it
+    nothing is recorded and the rate stays unknown, never a silent 60."""
+    from mocapstream import open_capture
+
+    src, _ = capture_csv
+    given, plain = tmp_path / f"given-{out}", tmp_path / f"plain-{out}"
+    assert convert(str(src), str(given), "--rate", "240").returncode == 0
+    assert convert(str(src), str(plain)).returncode == 0
+    with open_capture(given) as cap:
+        assert (cap.rate_hz, cap.rate_origin) == (240.0, "recorded rate")
+    with open_capture(plain) as cap:
+        assert cap.rate_hz is None

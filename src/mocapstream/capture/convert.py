@@ -20,6 +20,10 @@ import numpy as np
 from ..errors import MocapstreamError
 from .kinds import KINDS, CaptureError, capture_kind
 
+#: Log-time spacing of frames without receive times when neither the input nor the caller
+#: gives a rate (nothing is recorded as the output's rate then).
+DEFAULT_RATE_HZ = 60.0
+
 #: Records read at a time.
 BATCH = 1024
 #: Records read at a time from an MCAP (binary: larger batches cost nothing).
@@ -85,7 +89,7 @@ def convert(
     *,
     overwrite: bool = False,
     avatar: int | None = None,
-    rate_hz: float = 60.0,
+    rate_hz: float | None = None,
     progress: Any = None,
     skip_damaged: bool = False,
     compression: str = "none",
@@ -106,7 +110,8 @@ def convert(
     contradict it are refused (``BvhSettingsError``); they apply to BVH input only. The rate
     the input states (a BVH file's Frame Time, a rate in a CSV's name) goes into an MCAP's
     session metadata and spaces the log times of frames without receive times; ``rate_hz``
-    does when the input states none. Records without frame numbers (an MCAP of a stream that
+    does when the input states none (and is recorded as the output's rate; None: 60 Hz
+    spacing, no rate recorded). Records without frame numbers (an MCAP of a stream that
     had none) are numbered by their position in their avatar's stream.
 
     The output appears only when complete (``output_files.StagedOutputs``): a failure or an
@@ -186,9 +191,11 @@ def _bvh_settings(reader: Any, src: str, bvh: dict[str, Any], rate_hz: float) ->
 
 
 def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, overwrite: bool,
-             rate_hz: float, progress: Any, compression: str, staging: Any,
+             rate_hz: float | None, progress: Any, compression: str, staging: Any,
              create_capture: Any, foxglove: bool = False,
              bvh: dict[str, Any] | None = None) -> dict:
+    given_rate = rate_hz
+    rate_hz = DEFAULT_RATE_HZ if rate_hz is None else rate_hz
     batches, estimate = _batches(reader, in_kind)
     if progress is not None:
         progress.total = estimate
@@ -208,6 +215,11 @@ def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, ov
     if known_rate:  # the rate the input states (Frame Time, a rate in a CSV's name) goes
         metadata["rate_hz"] = f"{known_rate:g}"  # along, as replay and info read it
         rate_hz = known_rate
+    elif given_rate is not None and not reader.rate_hz:
+        # an input that states no rate and has no receive times to give one: the caller's
+        # word is recorded, so replay and info read it back instead of guessing
+        metadata["rate_hz"] = f"{given_rate:g}"
+        known_rate = given_rate
     names: dict[int, str] = {}
     if in_kind == "mcap":
         # the source's session metadata and avatar names travel along

@@ -47,8 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=positive_float,
         default=None,  # 60; None: not given (a BVH output's note says so)
         metavar="HZ",
-        help="MCAP log-time spacing for frames without receive times, and a BVH output's "
-        "Frame Time when the input states no rate (default 60)",
+        help="the rate of an input that states none (a CSV without a rate in its name): "
+        "recorded in an MCAP or Parquet output, the log-time spacing of frames without "
+        "receive times, a BVH output's Frame Time (default: 60 Hz spacing, no rate recorded)",
     )
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
     parser.add_argument(
@@ -140,7 +141,7 @@ def _run(args: argparse.Namespace) -> int:
                 args.output,
                 overwrite=args.overwrite,
                 avatar=args.avatar,
-                rate_hz=60.0 if args.rate is None else args.rate,
+                rate_hz=args.rate,
                 progress=bar,
                 skip_damaged=args.skip_damaged,
                 compression=args.compression,
