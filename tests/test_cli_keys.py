@@ -59,6 +59,17 @@ def test_keys_generate_into_a_file_says_it_is_not_a_directory(
     assert file.read_text() == "keep me\n"
 
 
+@pytest.mark.parametrize("name, says", [("", "an empty key name"), ("  ", "an empty key name"),
+                                         ("../x", "give a plain file name")])
+def test_keys_generate_refuses_a_name_that_is_no_file_name(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str], name: str, says: str
+) -> None:
+    assert main(["keys", "generate", str(tmp_path / "k"), "--name", name]) == EXIT_USAGE
+    _, err = capfd.readouterr()
+    assert err.count("\n") == 1 and says in err, err
+    assert not (tmp_path / "k").exists() or list((tmp_path / "k").iterdir()) == []
+
+
 def test_publish_skips_a_bad_key_file_in_the_allow_directory(
     tmp_path: Path, capfd: pytest.CaptureFixture[str]
 ) -> None:

@@ -50,6 +50,9 @@ def run(args: argparse.Namespace) -> int:
 
     from mocapstream.zmq.keys import generate_keys, load_public
 
+    if args.name is not None and not args.name.strip():
+        raise UsageError("--name: an empty key name", "give a plain file name, or leave "
+                         "--name out for this machine's host name")
     name = args.name or socket.gethostname().split(".")[0] or "mocapstream"
     try:
         public, secret = generate_keys(args.dir, name, overwrite=args.overwrite)
