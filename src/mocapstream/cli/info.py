@@ -208,8 +208,8 @@ def _positions(info: dict[str, Any]) -> str | None:
     if n is None or n == 59:
         return None
     if n == 1:
-        return ("joint_posi NaN for every joint but Hips (records from a BVH stream without "
-                "per-joint translation)")
+        return ("joint_posi NaN for every joint but Hips (the source sent no others: a BVH "
+                "stream without per-joint translation, or an LSL stream without them)")
     return f"joint_posi NaN throughout for {59 - n} of 59 segments"
 
 
