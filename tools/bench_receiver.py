@@ -6,7 +6,8 @@ bytes, full body, every field) over loopback UDP, paced at a given rate or as fa
 The receiving side, in this process, is one of:
 
 - ``mocapstream``: ``Receiver`` (its one receive path into the rings, stats, one ``ring``
-  subscriber reading batches in a task), on uvloop and on the stock asyncio loop;
+  subscriber reading batches in a task), on uvloop and on the stock asyncio loop, and on
+  uvloop with a sender filter (``sources=``, the CLI's ``--allow-from``; the sender allowed);
 - ``blocking recv_into``: a bare blocking ``sock.recv_into`` loop into one preallocated buffer,
   "decoding" each datagram as ``np.frombuffer`` views (no copy) - the practical single-thread
   Python limit;
@@ -175,9 +176,12 @@ def pct(values: list[float] | np.ndarray, q: float) -> float | None:
 class MocapstreamTarget:
     """Receiver + one ring subscriber; runs its own event loop (uvloop or asyncio)."""
 
-    def __init__(self, use_uvloop: bool) -> None:
+    def __init__(self, use_uvloop: bool, sources: list[str] | None = None) -> None:
         self.use_uvloop = use_uvloop
+        self.sources = sources
         self.name = "mocapstream/" + ("uvloop" if use_uvloop else "asyncio")
+        if sources is not None:  # --allow-from: recvfrom_into and a verdict per datagram
+            self.name += " allow-from"
 
     def run(self, sender: Sender, plan: list) -> list[dict]:
         factory = loop_factory(self.use_uvloop)
@@ -189,7 +193,8 @@ class MocapstreamTarget:
         # the four performers' rings exist before the run, as they would after the first
         # second of a real session (a new avatar's ring costs a few ms once)
         async with Receiver(
-            udp=("127.0.0.1", 0), rcvbuf=RCVBUF, preallocate=range(AVATARS_960)
+            udp=("127.0.0.1", 0), rcvbuf=RCVBUF, preallocate=range(AVATARS_960),
+            sources=self.sources,
         ) as rx:
             port = rx.bound_address[1]
             for step in plan:
@@ -649,6 +654,7 @@ def main(argv: list[str] | None = None) -> int:
     targets = []
     if uvloop_available():
         targets.append(MocapstreamTarget(True))
+        targets.append(MocapstreamTarget(True, sources=["127.0.0.1"]))
     if not args.no_asyncio or not uvloop_available():
         targets.append(MocapstreamTarget(False))
     targets.append(BlockingTarget("view"))
