@@ -680,3 +680,53 @@ def test_what_a_count_waits_for_has_been_logged_when_the_wait_returns() -> None:
         logger.removeHandler(slow)
         sub.close()
         assert close_within(pub)
+
+
+@pytest.mark.parametrize("form", ["blocking", "async"])
+async def test_a_subscriber_refused_then_listed_gets_in_without_a_restart(
+    keys: dict, tmp_path: Path, form: str
+) -> None:
+    """libzmq never tries a ZAP refusal again: the subscriber itself connects again (backing
+    off) while it is read, so once its key is in the allow directory its frames arrive."""
+    allow = tmp_path / "allow"
+    pub = Publisher(ANY, curve_secret=keys["server"][1], curve_allow=allow)
+    opts = {"curve_secret": keys["stranger"][1], "curve_server_key": keys["server"][0]}
+    sub = subscribe_blocking(pub.endpoint, **opts) if form == "blocking" else None
+    try:
+        if sub is None:
+            from mocapstream.zmq import subscribe
+
+            sub = subscribe(pub.endpoint, **opts)
+        assert pub.wait_for_refusals(1, 10, reason="unlisted-key")
+        if form == "blocking":
+            with pytest.raises(TimeoutError):  # read: it sees its refusal, plans a new try
+                sub.read(1, timeout=0.3)
+        else:
+            with pytest.raises(TimeoutError):
+                await sub.read(1, timeout=0.3)
+        assert sub.stats()["refused"] >= 1
+        shutil.copy(keys["stranger"][0], allow / "stranger.key")
+        assert pub.security is not None
+        assert pub.security.wait(lambda s: s["allowed_keys"] == 2, 10)
+        got: list[np.ndarray] = []
+
+        def publish_once_in() -> None:
+            assert pub.wait_for_subscriber(20)
+            pub.publish(frames(10))
+
+        sender = threading.Thread(target=publish_once_in, daemon=True)
+        sender.start()
+        if form == "blocking":
+            got.append(read_all(sub, 10, timeout=20))
+        else:
+            have = 0
+            while have < 10:
+                got.append(await sub.read(10 - have, timeout=20))
+                have += len(got[-1])
+        sender.join(20)
+        np.testing.assert_array_equal(np.concatenate(got)["frame"], np.arange(10))
+        assert sub.stats()["refused_retries"] >= 1
+    finally:
+        if sub is not None:
+            sub.close()
+        pub.close(0)

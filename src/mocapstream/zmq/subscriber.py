@@ -82,6 +82,11 @@ _MONITORED = zmq.EVENT_DISCONNECTED | _REFUSED
 #: A lost connection this soon after a refused handshake is that handshake's end: not
 #: reconnected by hand (libzmq retries a failed handshake itself, but not a ZAP refusal).
 REFUSED_QUIET_S = 1.0
+#: A ZAP refusal (key or address not allowed) is final for libzmq: the subscriber connects
+#: again itself this long after one, doubling up to ``REFUSED_RETRY_MAX_S``, while it is read,
+#: so a key listed later lets it in without a restart (each try is one refusal at the publisher).
+REFUSED_RETRY_S = 1.0
+REFUSED_RETRY_MAX_S = 30.0
 
 
 class _Core:
@@ -113,7 +118,10 @@ class _Core:
         self.max_message_bytes = int(max_message_bytes)
         self.reconnects = 0
         self.refused = 0
+        self.refused_retries = 0
         self._refused_at = -1.0
+        self._retry_at: float | None = None  # when to connect again after a ZAP refusal
+        self._retry_s = REFUSED_RETRY_S
         self.curve = apply_client(sock, *curve)  # type: ignore[arg-type]
         sock.setsockopt(zmq.RCVHWM, self.hwm)
         sock.setsockopt(zmq.MAXMSGSIZE, self.max_message_bytes)
@@ -152,6 +160,8 @@ class _Core:
         if self.avatars is not None and env.avatar not in self.avatars:
             return
         self.counter.feed(env.avatar, env.frames, name=env.name, pub=env.pub, seq=env.seq)
+        if self._retry_s != REFUSED_RETRY_S or self._retry_at is not None:
+            self._retry_at, self._retry_s = None, REFUSED_RETRY_S  # in: the backoff starts over
         self._pending.append(env.frames)
         self._buffered += len(env.frames)
 
@@ -183,6 +193,9 @@ class _Core:
                 lost += 1
             elif kind & _REFUSED:
                 self._count_refusal()
+                if kind == zmq.EVENT_HANDSHAKE_FAILED_AUTH and self._retry_at is None:
+                    self._retry_at = time.monotonic() + self._retry_s
+                    self._retry_s = min(self._retry_s * 2, REFUSED_RETRY_MAX_S)
         if not lost:
             return
         if time.monotonic() - self._refused_at < REFUSED_QUIET_S:
@@ -199,16 +212,33 @@ class _Core:
             self.sock.disconnect(self.url)
         self.sock.connect(self.url)
 
+    def retry_in(self) -> float | None:
+        """Seconds until connecting again after a ZAP refusal (None: none pending)."""
+        if self._retry_at is None:
+            return None
+        return max(0.0, self._retry_at - time.monotonic())
+
+    def retry_if_due(self) -> None:
+        if self._retry_at is None or time.monotonic() < self._retry_at:
+            return
+        self._retry_at = None
+        self.refused_retries += 1
+        with contextlib.suppress(zmq.ZMQError):  # the endpoint may be gone already
+            self.sock.disconnect(self.url)
+        self.sock.connect(self.url)
+
     def _count_refusal(self) -> None:
         self.refused += 1
         self._refused_at = time.monotonic()
         if self.refused == 1:
             log.warning(
                 "ZeroMQ publisher at %s refused this subscriber's handshake (%s); nothing will "
-                "arrive until it accepts; further refusals are counted in stats",
+                "arrive until it accepts (tried again, less and less often, up to every %g s); "
+                "further refusals are counted in stats",
                 self.url,
                 "its CURVE key is not in the publisher's allow list, or the server key is wrong"
                 if self.curve else "the publisher needs CURVE keys, or refuses this address",
+                REFUSED_RETRY_MAX_S,
             )
 
     def close(self) -> None:
@@ -265,10 +295,24 @@ class _Core:
         out["buffered"] = self._buffered
         out["reconnects"] = self.reconnects
         out["refused"] = self.refused
+        out["refused_retries"] = self.refused_retries
         out["rcvhwm"] = self.hwm
         out["max_message_bytes"] = self.max_message_bytes
         out["elapsed_s"] = round(time.monotonic() - self.started, 3)
         return out
+
+
+def _poll_wait(deadline: float | None, retry_in: float | None) -> int | bool | None:
+    """Milliseconds to poll (None: until something comes), or False when the deadline passed;
+    a pending retry after a refusal cuts the wait short."""
+    left = None
+    if deadline is not None:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return False
+    if retry_in is not None:
+        left = retry_in if left is None else min(left, retry_in)
+    return None if left is None else int(left * 1000) + 1
 
 
 class Subscription:
@@ -321,14 +365,12 @@ class Subscription:
                 raise StopAsyncIteration
             if core.drain():
                 continue
-            if deadline is None:
-                await self._poller.poll(None)
-            else:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                await self._poller.poll(int(left * 1000) + 1)
+            wait = _poll_wait(deadline, core.retry_in())
+            if wait is False:
+                return False
+            await self._poller.poll(wait)
             core.check_connection()
+            core.retry_if_due()
         return True
 
     async def read(self, n: int = 1024, timeout: float | None = None) -> np.ndarray:
@@ -419,14 +461,12 @@ class BlockingSubscription:
                 raise core.error
             if core.drain():
                 continue
-            if deadline is None:
-                self._poller.poll(None)
-            else:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self._poller.poll(int(left * 1000) + 1)
+            wait = _poll_wait(deadline, core.retry_in())
+            if wait is False:
+                return False
+            self._poller.poll(wait)
             core.check_connection()
+            core.retry_if_due()
         return True
 
     def read(self, n: int = 1024, timeout: float | None = None) -> np.ndarray:
