@@ -146,18 +146,6 @@ def cpu_s(pid: int) -> tuple[float, float]:
     return own_cpu_s(pid), sum(own_cpu_s(c) for c in children(pid))
 
 
-def wait_udp_bound(port: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and proc.poll() is None:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-            try:
-                probe.bind(("127.0.0.1", port))
-            except OSError:
-                return
-        time.sleep(0.02)
-    raise RuntimeError("the receiver never bound its port")
-
-
 def start_sender(port: int, args: argparse.Namespace):
     ctx = mp.get_context("spawn")
     go, out = ctx.Event(), ctx.Queue()
@@ -179,7 +167,9 @@ def run_baseline(args: argparse.Namespace) -> dict:
     port = free_udp_port()
     sender, go, out = start_sender(port, args)
     child = Child("listen", "--udp", f"127.0.0.1:{port}", "--json", "--interval", "5")
-    wait_udp_bound(port, child.proc)
+    from tests.cli_helpers import wait_udp_bound
+
+    wait_udp_bound(port, child.proc, timeout=60.0)
     c0, t0 = cpu_s(child.proc.pid), time.monotonic()
     go.set()
     sent = out.get(timeout=args.seconds + 120)
