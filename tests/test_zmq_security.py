@@ -682,6 +682,41 @@ def test_what_a_count_waits_for_has_been_logged_when_the_wait_returns() -> None:
         assert close_within(pub)
 
 
+class _HeldHandler(logging.Handler):
+    """A log sink stuck in its write (a full pipe) until released."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.writing = threading.Event()
+        self.release = threading.Event()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.writing.set()
+        self.release.wait(20)
+
+
+def test_a_stuck_log_sink_holds_up_no_stats_call() -> None:
+    """The refusal is logged outside the lock stats() and wait() take: a publisher's stats
+    (the CLI's view, on the receiver's event loop) never wait on a log handler."""
+    held = _HeldHandler()
+    logger = logging.getLogger("mocapstream.zmq.security")
+    logger.addHandler(held)
+    pub = Publisher(ANY, allow=["10.9.9.9"])
+    sub = subscribe_blocking(pub.endpoint)
+    try:
+        assert held.writing.wait(10)  # the refusal's line is being written, and stays so
+        got: list[dict] = []
+        t = threading.Thread(target=lambda: got.append(pub.stats()), daemon=True)
+        t.start()
+        t.join(10)
+        assert got and got[0]["security"] == "addresses", "stats() waited on the log sink"
+    finally:
+        held.release.set()
+        logger.removeHandler(held)
+        sub.close()
+        assert close_within(pub)
+
+
 @pytest.mark.parametrize("form", ["blocking", "async"])
 async def test_a_subscriber_refused_then_listed_gets_in_without_a_restart(
     keys: dict, tmp_path: Path, form: str

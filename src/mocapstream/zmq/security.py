@@ -213,6 +213,7 @@ class ServerSecurity:
         self.accepted = 0
         self.key_reloads = 0
         self._seen: set[tuple[str, str]] = set()
+        self._said: set[tuple[str, str]] = set()  # logged (before _seen and the counts move)
         self._auth: _Authenticator | None = None
         self._lingering: list[threading.Thread] = []  # stopped, yet still running
         self._watcher: threading.Thread | None = None
@@ -228,11 +229,12 @@ class ServerSecurity:
         return self._public
 
     def _log_bad(self, bad: list[str]) -> None:
-        with self._cond:  # said before the count moves: whoever waits on it finds it logged
-            for message in bad:
-                if message not in self._bad_logged:
-                    self._bad_logged.add(message)
-                    log.warning("allow directory: skipped %s", message)
+        with self._cond:
+            new = [m for m in bad if m not in self._bad_logged]
+            self._bad_logged.update(new)
+        for message in new:  # said (outside the lock: a slow log sink holds no stats() call)
+            log.warning("allow directory: skipped %s", message)
+        with self._cond:  # before the count moves: whoever waits on it finds it logged
             self.bad_key_files = len(bad)
             self._cond.notify_all()
 
@@ -324,20 +326,22 @@ class ServerSecurity:
 
     def _check_zap(self) -> None:
         if self._auth is not None and not self.zap_alive() and not self.zap_stopped:
-            with self._cond:
-                log.error("ZeroMQ publisher's ZAP handler stopped: no new subscriber can get "
-                          "in (those connected keep receiving); restart the publisher")
+            log.error("ZeroMQ publisher's ZAP handler stopped: no new subscriber can get in "
+                      "(those connected keep receiving); restart the publisher")
+            with self._cond:  # only the watcher thread gets here: said once
                 self.zap_stopped = True
                 self._cond.notify_all()
 
     def _watch_error(self, exc: BaseException) -> None:
         """A bug or a surprise in a security thread: counted, logged once per kind."""
         kind = type(exc).__name__
+        with self._cond:
+            first = kind not in self._errors_logged
+            self._errors_logged.add(kind)
+        if first:
+            log.error("ZeroMQ publisher's security threads: %s: %s; going on (further errors "
+                      "of this kind are counted)", kind, exc, exc_info=exc)
         with self._cond:  # wait() is woken by every change it may be waiting for, once said
-            if kind not in self._errors_logged:
-                self._errors_logged.add(kind)
-                log.error("ZeroMQ publisher's security threads: %s: %s; going on (further "
-                          "errors of this kind are counted)", kind, exc, exc_info=exc)
             self.watch_errors += 1
             self._cond.notify_all()
 
@@ -423,11 +427,13 @@ class ServerSecurity:
                          f"a subscriber from {address} ({text.decode('utf-8', 'replace')})")
 
     def _refuse(self, reason: str, who: str, what: str) -> None:
+        with self._cond:
+            first = (reason, who) not in self._said
+            self._said.add((reason, who))
+        if first:  # outside the lock: a slow log sink holds up no stats() or wait()
+            log.warning("ZeroMQ publisher refused %s; further refusals of it are counted", what)
         with self._cond:  # logged before the count moves: whoever waits on it finds it said
-            if (reason, who) not in self._seen:
-                self._seen.add((reason, who))
-                log.warning("ZeroMQ publisher refused %s; further refusals of it are counted",
-                            what)
+            self._seen.add((reason, who))
             self.refused[reason] += 1
             self._cond.notify_all()
 
@@ -447,8 +453,8 @@ class ServerSecurity:
         self._log_bad(bad)
         if self._auth is not None:
             self._auth.certs[DOMAIN] = keys  # one assignment: the handler sees old or new
+        log.info("allow directory %s reloaded: %d keys", self.curve_allow, len(keys))
         with self._cond:
-            log.info("allow directory %s reloaded: %d keys", self.curve_allow, len(keys))
             self._keys = keys
             self.key_reloads += 1
             self._cond.notify_all()
