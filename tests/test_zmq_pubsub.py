@@ -267,7 +267,9 @@ async def test_a_closed_subscription_never_closes_a_later_socket(
     made = [sub._asock, sub._amon] if form == "async" else [sub._core.sock, sub._core.monitor]
     sub.close()
     assert [s for s in made if id(s) not in closed_itself] == []
-    # and what that prevents: new sockets (malloc reuses by size: both kinds) outlive it
+    # and what that prevents, as far as malloc shows it: new sockets (it reuses by size: both
+    # kinds) outlive the subscription's collection; this half catches the bug only when an
+    # address is reused (often, not always); the assertion above is the one that always does
     ctx = zmq.Context.instance()
     later = [ctx.socket((zmq.SUB, zmq.PAIR)[i % 2]) for i in range(200)]
     try:
@@ -277,3 +279,36 @@ async def test_a_closed_subscription_never_closes_a_later_socket(
     finally:
         for s in later:
             s.close(0)
+
+
+async def test_close_from_another_task_ends_a_waiting_read_and_a_cancel_stays_a_cancel(
+    pub: Publisher,
+) -> None:
+    """A read waiting when close() comes returns empty (and touches no closed socket); a read
+    whose task is cancelled still raises CancelledError."""
+    import asyncio
+
+    sub = subscribe(pub.endpoint)
+    try:
+        reading = asyncio.create_task(sub.read(1, timeout=30))
+        await asyncio.sleep(0)  # it waits in its poll
+        sub.close()
+        got = await asyncio.wait_for(reading, 10)
+        assert len(got) == 0 and got.dtype == FRAME_DTYPE
+    finally:
+        sub.close()
+    sub = subscribe(pub.endpoint)
+    try:
+        reading = asyncio.create_task(sub.read(1, timeout=30))
+        await asyncio.sleep(0)
+        reading.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await reading
+        async def iterate() -> list:
+            return [f async for f in sub]
+        iterating = asyncio.create_task(iterate())
+        await asyncio.sleep(0)
+        sub.close()
+        assert await asyncio.wait_for(iterating, 10) == []
+    finally:
+        sub.close()

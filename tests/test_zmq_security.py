@@ -744,10 +744,12 @@ async def test_a_subscriber_refused_then_listed_gets_in_without_a_restart(
         assert pub.security is not None
         assert pub.security.wait(lambda s: s["allowed_keys"] == 2, 10)
         got: list[np.ndarray] = []
+        waited: list[bool] = []
 
         def publish_once_in() -> None:
-            assert pub.wait_for_subscriber(20)
-            pub.publish(frames(10))
+            waited.append(pub.wait_for_subscriber(20))
+            if waited[-1]:
+                pub.publish(frames(10))
 
         sender = threading.Thread(target=publish_once_in, daemon=True)
         sender.start()
@@ -759,8 +761,13 @@ async def test_a_subscriber_refused_then_listed_gets_in_without_a_restart(
                 got.append(await sub.read(10 - have, timeout=20))
                 have += len(got[-1])
         sender.join(20)
+        assert waited == [True]
         np.testing.assert_array_equal(np.concatenate(got)["frame"], np.arange(10))
-        assert sub.stats()["refused_retries"] >= 1
+        # it got in by its own try (libzmq never tries a ZAP refusal again; the same test
+        # fails with every read timing out on the code before the retry), not by a reconnect
+        st = sub.stats()
+        assert st["refused_retries"] >= 1 and st["reconnects"] == 0, st
+        assert pub.stats()["accepted"] == 1
     finally:
         if sub is not None:
             sub.close()

@@ -15,9 +15,9 @@ keys) and starts two small threads beside it, never on the sending path:
 
 Every refused handshake is counted by reason (``REASONS``) and logged once per key (or address,
 or reason when the handshake names neither: the monitor gives the bound endpoint, not the
-peer's). ``refused`` counts handshake attempts, not clients: libzmq retries a client without
-keys or holding the wrong server key by itself about every 100-150 ms, for ever, each attempt
-refused and counted; libzmq never retries a ZAP refusal (unlisted key, address): our
+peer's). ``refused`` counts handshake attempts, not clients: libzmq retries a client holding
+the wrong server key by itself about every 100-150 ms, for ever, each attempt refused and
+counted (a client without keys: once or a few times, then not); libzmq never retries a ZAP refusal (unlisted key, address): our
 subscribers connect again themselves, backing off (``subscriber.REFUSED_RETRY_S``), so a client
 gets in once its key is listed.
 

@@ -25,10 +25,13 @@ connects again at once (``reconnects`` in stats; frames lost meanwhile show as `
 CURVE (``curve_secret=`` this client's secret key file, ``curve_server_key=`` the publisher's
 public key file; ``security.py``): a publisher that refuses the handshake (an unlisted key, no
 key, the wrong server key) sends nothing; the subscription counts each refused attempt
-(``refused`` in stats), logs it once and adds no reconnects of its own. libzmq itself tries
-again about every 100-150 ms, for ever, when the key is missing or the server key wrong (each
-attempt refused and counted on both sides); after a ZAP refusal (an unlisted key, an address)
-it does not.
+(``refused`` in stats) and logs the first, saying why. libzmq itself tries again about every
+100-150 ms, for ever, when the server key is wrong; a subscriber without keys is refused once
+or a few times and then left. After a ZAP refusal (an unlisted key, an address) libzmq never
+tries again: the subscription connects again itself while it is read, ``REFUSED_RETRY_S``
+after the refusal, doubling up to ``REFUSED_RETRY_MAX_S`` (``refused_retries``; not counted
+as ``reconnects``), so a key listed later lets it in; the backoff starts over once a
+handshake succeeds.
 """
 
 from __future__ import annotations
@@ -78,7 +81,7 @@ _REFUSED = (
     | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
     | zmq.EVENT_HANDSHAKE_FAILED_AUTH
 )
-_MONITORED = zmq.EVENT_DISCONNECTED | _REFUSED
+_MONITORED = zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_SUCCEEDED | _REFUSED
 #: A lost connection this soon after a refused handshake is that handshake's end: not
 #: reconnected by hand (libzmq retries a failed handshake itself, but not a ZAP refusal).
 REFUSED_QUIET_S = 1.0
@@ -160,8 +163,6 @@ class _Core:
         if self.avatars is not None and env.avatar not in self.avatars:
             return
         self.counter.feed(env.avatar, env.frames, name=env.name, pub=env.pub, seq=env.seq)
-        if self._retry_s != REFUSED_RETRY_S or self._retry_at is not None:
-            self._retry_at, self._retry_s = None, REFUSED_RETRY_S  # in: the backoff starts over
         self._pending.append(env.frames)
         self._buffered += len(env.frames)
 
@@ -191,8 +192,10 @@ class _Core:
             kind = parse_monitor_message(event)["event"]
             if kind == zmq.EVENT_DISCONNECTED:
                 lost += 1
+            elif kind == zmq.EVENT_HANDSHAKE_SUCCEEDED:
+                self._retry_at, self._retry_s = None, REFUSED_RETRY_S  # in: backoff over
             elif kind & _REFUSED:
-                self._count_refusal()
+                self._count_refusal(kind)
                 if kind == zmq.EVENT_HANDSHAKE_FAILED_AUTH and self._retry_at is None:
                     self._retry_at = time.monotonic() + self._retry_s
                     self._retry_s = min(self._retry_s * 2, REFUSED_RETRY_MAX_S)
@@ -227,19 +230,24 @@ class _Core:
             self.sock.disconnect(self.url)
         self.sock.connect(self.url)
 
-    def _count_refusal(self) -> None:
+    def _count_refusal(self, kind: int) -> None:
         self.refused += 1
         self._refused_at = time.monotonic()
-        if self.refused == 1:
-            log.warning(
-                "ZeroMQ publisher at %s refused this subscriber's handshake (%s); nothing will "
-                "arrive until it accepts (tried again, less and less often, up to every %g s); "
-                "further refusals are counted in stats",
-                self.url,
-                "its CURVE key is not in the publisher's allow list, or the server key is wrong"
-                if self.curve else "the publisher needs CURVE keys, or refuses this address",
-                REFUSED_RETRY_MAX_S,
-            )
+        if self.refused > 1:
+            return
+        if kind == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+            why = ("its CURVE key is not in the publisher's allow directory, or its address is "
+                   f"not allowed; it connects again 1 s later, then less often, up to every "
+                   f"{REFUSED_RETRY_MAX_S:g} s, so it gets in once allowed")
+        elif self.curve:
+            why = ("the publisher's key is not the server key given, or the publisher has no "
+                   "CURVE; libzmq tries again by itself")
+        else:
+            why = ("the publisher needs CURVE keys: give this subscriber curve_secret and "
+                   "curve_server_key (--curve-secret, --curve-server-key)")
+        log.warning("ZeroMQ publisher at %s refused this subscriber's handshake: %s; nothing "
+                    "arrives until it accepts; further refusals are counted in stats",
+                    self.url, why)
 
     def close(self) -> None:
         """Stop the monitor; the sockets are closed by their owner, through the very objects
@@ -369,6 +377,8 @@ class Subscription:
             if wait is False:
                 return False
             await self._poller.poll(wait)
+            if self._closed:  # closed while this task waited: its sockets are gone
+                raise StopAsyncIteration
             core.check_connection()
             core.retry_if_due()
         return True
@@ -384,6 +394,10 @@ class Subscription:
             filled = await self._fill(timeout)
         except StopAsyncIteration:
             return np.empty(0, dtype=FRAME_DTYPE)
+        except (zmq.ZMQError, asyncio.CancelledError):
+            if self._closed_under_us():
+                return np.empty(0, dtype=FRAME_DTYPE)
+            raise
         if not filled:
             raise TimeoutError(f"no frame from {self._core.url} within {timeout} s")
         if self._core._buffered < n:
@@ -400,13 +414,20 @@ class Subscription:
         try:
             await self._fill(None)
         except (zmq.ZMQError, asyncio.CancelledError):
-            if self._closed:
+            if self._closed_under_us():
                 raise StopAsyncIteration from None
             raise
         rec = self._core.next_frame()
         if rec is None:
             raise StopAsyncIteration
         return rec
+
+    def _closed_under_us(self) -> bool:
+        """Whether what a waiting read raised came of ``close()`` from elsewhere (zmq.asyncio
+        cancels the poll of a closed socket), not of this task being cancelled."""
+        task = asyncio.current_task()
+        cancelling = getattr(task, "cancelling", None)  # Python >= 3.11
+        return self._closed and (cancelling is None or not cancelling())
 
     def stats(self) -> dict:
         return self._core.stats()
