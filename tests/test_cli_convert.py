@@ -125,3 +125,8 @@ def test_a_given_rate_is_recorded_for_an_input_that_states_none(tmp_path, captur
         assert (cap.rate_hz, cap.rate_origin) == (240.0, "recorded rate")
     with open_capture(plain) as cap:
         assert cap.rate_hz is None
+    # and it goes along through further conversions, MCAP and Parquet alike
+    for again in ("again.mcap", "again.parquet"):
+        assert convert(str(given), str(tmp_path / again)).returncode == 0
+        with open_capture(tmp_path / again) as cap:
+            assert (cap.rate_hz, cap.rate_origin) == (240.0, "recorded rate"), again

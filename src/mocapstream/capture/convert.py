@@ -236,9 +236,10 @@ def _convert(reader: Any, in_kind: str, src: str, dst: str, out_kind: str, *, ov
             stated_again.add("source")
         metadata.update(_provenance(session, stated_again))
         names = dict(reader.metadata.get("avatar_names") or {})
-        if reader.rate_origin == "recorded rate":
-            rate_hz = reader.rate_hz or rate_hz
-            metadata["rate_hz"] = f"{rate_hz:g}"
+    if in_kind in ("mcap", "parquet") and reader.rate_origin == "recorded rate":
+        # frames without receive times whose rate an earlier convert recorded: it goes along
+        rate_hz = known_rate = reader.rate_hz or rate_hz
+        metadata["rate_hz"] = f"{rate_hz:g}"
     sink: Any = None
     n = 0
     try:
