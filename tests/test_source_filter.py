@@ -40,12 +40,15 @@ def test_an_ipv4_sender_on_a_dual_stack_socket_matches_its_ipv4_entry() -> None:
     assert mapped.allows("10.0.0.200") and mapped.allows("::ffff:10.0.0.1")
     scoped = SourceFilter(["fe80::1"])
     assert scoped.allows("fe80::1%eth0")  # the scope is not compared
+    one = SourceFilter("10.0.0.5,10.0.0.6")  # a string is entries, not characters
+    assert one.entries == ["10.0.0.5", "10.0.0.6"] and one.allows("10.0.0.6")
 
 
 @pytest.mark.parametrize("bad, says", [
     ("10.0.0.0/33", "'10.0.0.0/33' is not a network"),
     ("nosuch.invalid", "'nosuch.invalid' is not an IP address or network, and does not resolve"),
     (" , ", "no sender given"),
+    ("::ffff:10.0.0.0/8", "reaches beyond the IPv4-mapped addresses"),
 ])
 def test_a_bad_entry_is_a_value_error_naming_it(bad: str, says: str) -> None:
     with pytest.raises(ValueError, match=says):
@@ -55,8 +58,10 @@ def test_a_bad_entry_is_a_value_error_naming_it(bad: str, says: str) -> None:
 def test_refusals_are_counted_by_sender_then_together() -> None:
     f = SourceFilter(["10.0.0.5"])
     firsts = [f.refused(f"10.1.0.{i}") for i in range(NAMED_LIMIT + 3)]
-    assert firsts == [True] * NAMED_LIMIT + [True, False, False]  # the overflow said once
-    assert f.refused("10.1.0.0") is False and f.refused("::ffff:10.1.0.1") is False
+    names = [f"10.1.0.{i}" for i in range(NAMED_LIMIT + 1)]
+    assert firsts == [*names, None, None]  # the overflow said once
+    assert f.refused("10.1.0.0") is None and f.refused("::ffff:10.1.0.1") is None
+    assert SourceFilter(["10.0.0.5"]).refused("::ffff:10.1.0.9") == "10.1.0.9"  # as IPv4
     assert f.refused_from["10.1.0.0"] == 2 and f.refused_from["10.1.0.1"] == 2
     assert len(f.refused_from) == NAMED_LIMIT and f.refused_other == 3
     assert f.stats()["filtered_other"] == 3
@@ -145,9 +150,11 @@ def test_receiver_refuses_a_bad_entry_or_a_filter_without_udp() -> None:
         Receiver(udp=None, tcp=("127.0.0.1", 7001), sources=["10.0.0.5"])
 
 
-def test_listen_allow_from_drops_and_reports_unlisted_senders() -> None:
+@pytest.mark.parametrize("host", ["127.0.0.1", "[::]"])
+def test_listen_allow_from_drops_and_reports_unlisted_senders(host: str) -> None:
+    """On a dual-stack ``[::]`` socket too: there the senders are ``::ffff:127.0.0.x``."""
     port = free_port()
-    proc = start("listen", "--udp", f"127.0.0.1:{port}", "--allow-from", "127.0.0.2",
+    proc = start("listen", "--udp", f"{host}:{port}", "--allow-from", "127.0.0.2",
                  "--json", "--frames", "5", "--interval", "0.2")
     try:
         wait_udp_bound(port, proc)
@@ -175,9 +182,16 @@ def test_listen_allow_from_drops_and_reports_unlisted_senders() -> None:
 
 @pytest.mark.parametrize("command, args, says", [
     ("listen", ["--tcp", "127.0.0.1:7001"], "it does not apply to --tcp"),
+    ("listen", ["--lsl", "nosuchstream"], "it does not apply to --lsl"),
+    ("listen", ["--tcp", "127.0.0.1:7001", "--source", "10.0.0.6"],  # --allow-from's old name
+     "it does not apply to --tcp"),
     ("record", ["--zmq", "tcp://127.0.0.1:5555", "--frames", "1"],
      "it does not apply to --zmq"),
+    ("record", ["--udp", "127.0.0.1:0", "--frames", "1"], None),
     ("publish", ["--udp", "127.0.0.1:0", "--frames", "1"], None),
+    ("publish", ["--tcp", "127.0.0.1:7001", "--frames", "1"], "it does not apply to --tcp"),
+    ("foxglove", ["--zmq", "tcp://127.0.0.1:5555"], "it does not apply to --zmq"),
+    ("lsl", ["--tcp", "127.0.0.1:7001"], "it does not apply to --tcp"),
 ])
 def test_allow_from_mistakes_are_usage_errors(command: str, args: list[str],
                                               says: str | None) -> None:
@@ -187,3 +201,39 @@ def test_allow_from_mistakes_are_usage_errors(command: str, args: list[str],
     assert proc.returncode == 2, (out, err)
     assert (says or "'10.0.0.0/40' is not a network") in err
     assert len(err.strip().splitlines()) == 1, err
+
+
+def test_record_keeps_only_the_allowed_senders_frames(tmp_path) -> None:
+    """The filter reaches the recorder's receiver: another sender's frames (numbers 100-104)
+    are not in the recording, the allowed one's (0-4) are, values intact."""
+    from mocapstream import read_csv
+    from mocapstream.record import concat
+
+    port = free_port()
+    out = tmp_path / "take.csv"
+    proc = start("record", "--udp", f"127.0.0.1:{port}", "--allow-from", "127.0.0.0/31",
+                 "--out", str(out), "--frames", "5")
+    try:
+        wait_udp_bound(port, proc)
+        mine, theirs = make_frames(5), make_frames(5, start=100)
+        other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        allowed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        other.bind(("127.0.0.7", 0))
+        allowed.bind(("127.0.0.1", 0))
+        try:
+            for p in packets(theirs):
+                other.sendto(p, ("127.0.0.1", port))
+            for p in packets(mine):
+                allowed.sendto(p, ("127.0.0.1", port))
+        finally:
+            other.close()
+            allowed.close()
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    got = concat(list(read_csv(out)))
+    assert list(got["frame"]) == [0, 1, 2, 3, 4]
+    for field in ("bone_quat", "joint_posi", "lost"):
+        assert (got[field] == mine[field]).all(), field
+    assert "UDP datagrams from 127.0.0.7 dropped" in err

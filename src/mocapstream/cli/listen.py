@@ -55,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     add_max_avatars_argument(parser)
     add_allow_from_argument(parser)
+    # its name before --allow-from, kept so that scripts written for it still run
+    parser.add_argument("--source", action="append", dest="allow_from", metavar="HOST",
+                        help=argparse.SUPPRESS)
 
 
 async def _main(args: argparse.Namespace, udp, tcp) -> int:

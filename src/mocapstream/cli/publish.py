@@ -80,7 +80,9 @@ async def _main(args: argparse.Namespace) -> int:
 
     from ._common import live_view, report_output
     from .contract import Failure, UsageError
+    from .record import udp_sender_filter
 
+    udp_sender_filter(args)  # a bad --allow-from is a usage error before anything binds
     if (args.curve_secret is None) != (args.curve_allow is None):
         raise UsageError("--curve-secret and --curve-allow go together",
                          "give the publisher's secret key file and the directory of the "

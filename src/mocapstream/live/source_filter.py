@@ -9,7 +9,8 @@ job earlier, and ZeroMQ with CURVE is what crosses untrusted networks (docs/FANO
 Entries are IP addresses (``10.0.0.5``, ``fe80::1``), networks (``10.0.0.0/24``, ``fd00::/64``)
 or host names, resolved once, when the filter is made, to every address they have. An IPv4
 sender seen by a dual-stack ``[::]`` socket (``::ffff:10.0.0.5``) matches its IPv4 entry; an
-IPv6 scope (``%eth0``) is not compared.
+IPv6 scope (``%eth0``) is not compared. IPv4 senders match IPv4 entries only: ``::/0`` is
+every IPv6 sender, ``0.0.0.0/0`` every IPv4 one.
 """
 
 from __future__ import annotations
@@ -35,6 +36,16 @@ def _normal(text: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address | None:
     return mapped if mapped is not None else ip
 
 
+def _mapped_base(text: str) -> ipaddress.IPv4Address | None:
+    """The IPv4 address of an IPv4-mapped network's base as written (``strict=False`` would
+    mask ``::ffff:10.0.0.0/8`` down to ``::/8`` and lose that it was one)."""
+    try:
+        ip = ipaddress.ip_address(text)
+    except ValueError:
+        return None
+    return getattr(ip, "ipv4_mapped", None)
+
+
 def parse_entries(entries: Iterable[str]) -> tuple[list[IPNetwork], list[str]]:
     """The networks the entries name (an address is a /32 or /128), and the entries as given.
 
@@ -43,6 +54,8 @@ def parse_entries(entries: Iterable[str]) -> tuple[list[IPNetwork], list[str]]:
     """
     networks: list[IPNetwork] = []
     given: list[str] = []
+    if isinstance(entries, str):  # one "10.0.0.5,10.0.0.6" string, not its characters
+        entries = [entries]
     for raw in entries:
         for text in str(raw).split(","):
             text = text.strip()
@@ -54,8 +67,12 @@ def parse_entries(entries: Iterable[str]) -> tuple[list[IPNetwork], list[str]]:
                     net = ipaddress.ip_network(text.strip("[]"), strict=False)
                 except ValueError as exc:
                     raise ValueError(f"allow-from: {text!r} is not a network ({exc})") from None
-                mapped = getattr(net.network_address, "ipv4_mapped", None)
-                if mapped is not None and net.prefixlen >= 96:  # ::ffff:10.0.0.0/120
+                base = _mapped_base(text.strip("[]").split("/", 1)[0])
+                mapped = getattr(net.network_address, "ipv4_mapped", None) or base
+                if mapped is not None:  # ::ffff:10.0.0.0/120 is 10.0.0.0/24
+                    if net.prefixlen < 96:
+                        raise ValueError(f"allow-from: {text!r} reaches beyond the IPv4-mapped "
+                                         "addresses (::ffff:0:0/96): give an IPv4 network")
                     net = ipaddress.ip_network(f"{mapped}/{net.prefixlen - 96}")
                 networks.append(net)
                 continue
@@ -89,6 +106,7 @@ class SourceFilter:
     def __init__(self, entries: Iterable[str]) -> None:
         self.networks, self.entries = parse_entries(entries)
         self._verdicts: dict[str, bool] = {}
+        self._names: dict[str, str] = {}  # a refused address as counted and said
         #: refused datagrams by source address (the first ``NAMED_LIMIT`` addresses)
         self.refused_from: dict[str, int] = {}
         #: refused datagrams from further addresses
@@ -103,18 +121,23 @@ class SourceFilter:
                 self._verdicts[address] = verdict
         return verdict
 
-    def refused(self, address: str) -> bool:
-        """Count a refused datagram; True the first time this address is refused (say it)."""
-        text = str(_normal(address) or address)
+    def refused(self, address: str) -> str | None:
+        """Count a refused datagram; the sender's address (IPv4-mapped ones as IPv4) the first
+        time it is refused (to say it), else None."""
+        text = self._names.get(address)
+        if text is None:
+            text = str(_normal(address) or address)
+            if len(self._names) < CACHE_LIMIT:
+                self._names[address] = text
         n = self.refused_from.get(text)
         if n is not None:
             self.refused_from[text] = n + 1
-            return False
+            return None
         if len(self.refused_from) < NAMED_LIMIT:
             self.refused_from[text] = 1
-            return True
+            return text
         self.refused_other += 1
-        return self.refused_other == 1
+        return text if self.refused_other == 1 else None
 
     def describe(self) -> str:
         """The entries as given, and what they match where that differs (a resolved name)."""

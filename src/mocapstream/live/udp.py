@@ -310,8 +310,9 @@ class UdpTransport:
             nbytes += n
             if not allows(addr[0]):
                 self.filtered += 1
-                if source_filter.refused(addr[0]):
-                    self._say_refused(addr[0], source_filter)
+                said = source_filter.refused(addr[0])
+                if said is not None:
+                    self._say_refused(said, source_filter)
                 continue
             row = feed(buf, n, tm, tw)
         self.datagrams += count

@@ -17,9 +17,9 @@ Every refused handshake is counted by reason (``REASONS``) and logged once per k
 or reason when the handshake names neither: the monitor gives the bound endpoint, not the
 peer's). ``refused`` counts handshake attempts, not clients: libzmq retries a client holding
 the wrong server key by itself about every 100-150 ms, for ever, each attempt refused and
-counted (a client without keys: once or a few times, then not); libzmq never retries a ZAP refusal (unlisted key, address): our
-subscribers connect again themselves, backing off (``subscriber.REFUSED_RETRY_S``), so a client
-gets in once its key is listed.
+counted (a client without keys: once or a few times, then not); libzmq never retries a ZAP
+refusal (unlisted key, address): our subscribers connect again themselves, backing off
+(``subscriber.REFUSED_RETRY_S``), so a client gets in once its key is listed.
 
 A key file in the allow directory that does not parse is skipped, counted (``bad_key_files``)
 and logged once per file; nothing in the directory stops the watcher.
