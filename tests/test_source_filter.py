@@ -237,3 +237,22 @@ def test_record_keeps_only_the_allowed_senders_frames(tmp_path) -> None:
     for field in ("bone_quat", "joint_posi", "lost"):
         assert (got[field] == mine[field]).all(), field
     assert "UDP datagrams from 127.0.0.7 dropped" in err
+
+
+def test_a_source_heard_only_from_unlisted_senders_says_so() -> None:
+    """Nothing arrived because every datagram came from a sender --allow-from leaves out: the
+    notice says that, not 'did not decode, check --format'."""
+    from mocapstream.cli.notices import Notices
+
+    n = Notices("listen", "udp://0.0.0.0:7012", wire_format="calc", after_s=3.0)
+    udp = {"datagrams": 70, "filtered": 70, "filtered_from": {"127.0.0.1": 70},
+           "allow_from": ["127.0.0.2", "10.0.0.0/24"]}
+    n.check({"receiver": {"frames": 0, "udp": udp}}, now=n.started + 3.5)
+    said = n.said["nothing"]
+    assert ("70 datagrams from senders not in --allow-from (127.0.0.2, 10.0.0.0/24): "
+            "127.0.0.1; is --allow-from the suit PC's address?") in said, said
+    assert "did not decode" not in said
+    mixed = Notices("listen", "udp://0.0.0.0:7012", wire_format="calc", after_s=3.0)
+    mixed.check({"receiver": {"frames": 0, "udp": {**udp, "datagrams": 75}}},
+                now=mixed.started + 3.5)
+    assert "and 5 that did not decode" in mixed.said["nothing"]

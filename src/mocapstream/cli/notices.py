@@ -55,7 +55,17 @@ class Notices:
         waited = f"nothing has arrived from {self.source} after {self.after_s:g} s"
         scheme = self.source.split("://", 1)[0]
         if scheme == "udp":
-            datagrams = (receiver.get("udp") or {}).get("datagrams", 0)
+            udp = receiver.get("udp") or {}
+            filtered = udp.get("filtered", 0) or 0
+            datagrams = (udp.get("datagrams", 0) or 0) - filtered
+            if filtered:  # the sender is there, but not the one --allow-from names
+                senders = ", ".join(list(udp.get("filtered_from") or {})[:3])
+                allowed = ", ".join(udp.get("allow_from") or [])
+                undecoded = (f" and {datagrams} that did not decode (check --format and "
+                             "--skeleton)") if datagrams else ""
+                return (f"{waited} but {filtered} datagrams from senders not in --allow-from "
+                        f"({allowed}): {senders or 'others'}{undecoded}; is --allow-from the "
+                        "suit PC's address?")
             if datagrams:
                 return (f"{waited} but {datagrams} datagrams that did not decode; check "
                         "--format and --skeleton")
