@@ -117,6 +117,10 @@ def test_view_formats_the_numbers() -> None:
     assert row[:4] == ["0", "Alice", "240.0", "480"] and row[4] == "3"
     assert row[-4:] == ["1.25", "0.12", "0.58", "0"]
     assert lines[-1] == "malformed: too-short 2"
+    assert "filtered" not in lines[0]
+    udp = {**STATS["receiver"]["udp"], "filtered": 17}  # from senders --allow-from leaves out
+    filtered = format_view({**STATS, "receiver": {**STATS["receiver"], "udp": udp}})
+    assert "datagrams 482  filtered 17" in filtered[0]
     plain = format_plain(STATS)
     assert "avatar 0: 240.0 Hz gaps 3 lost 1.25% p50 0.12 ms p99 0.58 ms" in plain
 

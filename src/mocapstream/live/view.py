@@ -53,6 +53,8 @@ def source_line(receiver: dict) -> str:
         parts.append(where)
         parts.append(f"rcvbuf {_bytes(udp.get('rcvbuf_granted'))}")
         parts.append(f"datagrams {udp.get('datagrams', 0)}")
+        if udp.get("filtered"):  # from senders --allow-from leaves out
+            parts.append(f"filtered {udp['filtered']}")
     tcp = receiver.get("tcp")
     if tcp:
         host, port = tcp.get("address", ["?", "?"])
