@@ -688,11 +688,11 @@ class _HeldHandler(logging.Handler):
     def __init__(self) -> None:
         super().__init__(logging.WARNING)
         self.writing = threading.Event()
-        self.release = threading.Event()
+        self.go_on = threading.Event()  # (not .release: that is Handler's lock method)
 
     def emit(self, record: logging.LogRecord) -> None:
         self.writing.set()
-        self.release.wait(20)
+        self.go_on.wait(20)
 
 
 def test_a_stuck_log_sink_holds_up_no_stats_call() -> None:
@@ -710,8 +710,12 @@ def test_a_stuck_log_sink_holds_up_no_stats_call() -> None:
         t.start()
         t.join(10)
         assert got and got[0]["security"] == "addresses", "stats() waited on the log sink"
+        assert got[0]["refused"] == 0  # not counted before its line is written
+        held.go_on.set()
+        assert pub.wait_for_refusals(1, 10, reason="address"), pub.stats()
+        assert "watch_errors" not in pub.stats()
     finally:
-        held.release.set()
+        held.go_on.set()
         logger.removeHandler(held)
         sub.close()
         assert close_within(pub)
@@ -772,3 +776,29 @@ async def test_a_subscriber_refused_then_listed_gets_in_without_a_restart(
         if sub is not None:
             sub.close()
         pub.close(0)
+
+
+def test_a_count_from_a_second_thread_waits_for_the_first_threads_line() -> None:
+    """Two security threads meeting the same kind of trouble at once: the second one's count
+    does not move before the first one's line is written."""
+    from mocapstream.zmq.security import ServerSecurity
+
+    held = _HeldHandler()
+    logger = logging.getLogger("mocapstream.zmq.security")
+    logger.addHandler(held)
+    sec = ServerSecurity(allow=["10.9.9.9"])
+    try:
+        first = threading.Thread(target=sec._watch_error, args=(RuntimeError("a"),), daemon=True)
+        first.start()
+        assert held.writing.wait(10)  # the first one is writing its line, and stays so
+        second = threading.Thread(target=sec._watch_error, args=(RuntimeError("b"),),
+                                  daemon=True)
+        second.start()
+        assert not sec.wait(lambda s: s.get("watch_errors", 0) >= 1, 0.3)  # nothing counted
+        held.go_on.set()
+        assert sec.wait(lambda s: s.get("watch_errors", 0) == 2, 10)
+        first.join(10)
+        second.join(10)
+    finally:
+        held.go_on.set()
+        logger.removeHandler(held)

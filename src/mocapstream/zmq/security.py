@@ -49,6 +49,9 @@ log = logging.getLogger(__name__)
 DOMAIN = "mocapstream"
 #: How often the allow directory is looked at for added, removed or changed keys.
 RELOAD_INTERVAL_S = 0.5
+#: How long a second thread's count waits for the first one's log line (a stuck log sink
+#: delays a count at most this long, never for good).
+SAY_WAIT_S = 5.0
 #: How long the ZAP thread waits for a request before it looks for a stop again.
 ZAP_POLL_MS = 200
 _ZAP_ENDPOINT = "inproc://zeromq.zap.01"
@@ -193,10 +196,9 @@ class ServerSecurity:
         if curve_secret is None and allow is None:
             raise ValueError("nothing to enforce: give curve_secret + curve_allow, or allow")
         self._cond = threading.Condition()
-        self._bad_logged: set[str] = set()
+        self._said: dict[tuple, threading.Event] = {}  # set once its line is logged
         self.bad_key_files = 0
         self.watch_errors = 0
-        self._errors_logged: set[str] = set()
         #: The ZAP handler's thread ended while the publisher runs (said once, in the stats).
         self.zap_stopped = False
         self.allow = None if allow is None else parse_addresses(allow)
@@ -213,7 +215,6 @@ class ServerSecurity:
         self.accepted = 0
         self.key_reloads = 0
         self._seen: set[tuple[str, str]] = set()
-        self._said: set[tuple[str, str]] = set()  # logged (before _seen and the counts move)
         self._auth: _Authenticator | None = None
         self._lingering: list[threading.Thread] = []  # stopped, yet still running
         self._watcher: threading.Thread | None = None
@@ -228,13 +229,28 @@ class ServerSecurity:
         """The server's Z85 public key (what clients pass as the server key)."""
         return self._public
 
-    def _log_bad(self, bad: list[str]) -> None:
+    def _say_once(self, key: tuple, say: Any) -> None:
+        """``say()`` the first time ``key`` comes, outside the lock (a slow log sink holds up
+        no ``stats()`` or ``wait()``); a later caller, on any thread, returns once that line
+        is written, so no count moves before the line that goes with it."""
         with self._cond:
-            new = [m for m in bad if m not in self._bad_logged]
-            self._bad_logged.update(new)
-        for message in new:  # said (outside the lock: a slow log sink holds no stats() call)
-            log.warning("allow directory: skipped %s", message)
-        with self._cond:  # before the count moves: whoever waits on it finds it logged
+            said = self._said.get(key)
+            first = said is None
+            if said is None:
+                said = self._said[key] = threading.Event()
+        if first:
+            try:
+                say()
+            finally:
+                said.set()
+        else:
+            said.wait(SAY_WAIT_S)
+
+    def _log_bad(self, bad: list[str]) -> None:
+        for message in bad:
+            self._say_once(("bad", message),
+                           lambda m=message: log.warning("allow directory: skipped %s", m))
+        with self._cond:  # after the lines: whoever waits on the count finds them logged
             self.bad_key_files = len(bad)
             self._cond.notify_all()
 
@@ -335,15 +351,14 @@ class ServerSecurity:
     def _watch_error(self, exc: BaseException) -> None:
         """A bug or a surprise in a security thread: counted, logged once per kind."""
         kind = type(exc).__name__
-        with self._cond:
-            first = kind not in self._errors_logged
-            self._errors_logged.add(kind)
-        if first:
-            log.error("ZeroMQ publisher's security threads: %s: %s; going on (further errors "
-                      "of this kind are counted)", kind, exc, exc_info=exc)
-        with self._cond:  # wait() is woken by every change it may be waiting for, once said
-            self.watch_errors += 1
-            self._cond.notify_all()
+        try:
+            self._say_once(("error", kind), lambda: log.error(
+                "ZeroMQ publisher's security threads: %s: %s; going on (further errors of this "
+                "kind are counted)", kind, exc, exc_info=exc))
+        finally:
+            with self._cond:  # wait() is woken by every change it may be waiting for
+                self.watch_errors += 1
+                self._cond.notify_all()
 
     def _watch(self, monitor: zmq.Socket, wake: zmq.Socket) -> None:
         poller = zmq.Poller()
@@ -427,15 +442,14 @@ class ServerSecurity:
                          f"a subscriber from {address} ({text.decode('utf-8', 'replace')})")
 
     def _refuse(self, reason: str, who: str, what: str) -> None:
-        with self._cond:
-            first = (reason, who) not in self._said
-            self._said.add((reason, who))
-        if first:  # outside the lock: a slow log sink holds up no stats() or wait()
-            log.warning("ZeroMQ publisher refused %s; further refusals of it are counted", what)
-        with self._cond:  # logged before the count moves: whoever waits on it finds it said
-            self._seen.add((reason, who))
-            self.refused[reason] += 1
-            self._cond.notify_all()
+        try:
+            self._say_once(("refused", reason, who), lambda: log.warning(
+                "ZeroMQ publisher refused %s; further refusals of it are counted", what))
+        finally:  # counted even if a log handler raised
+            with self._cond:  # after the line: whoever waits on the count finds it said
+                self._seen.add((reason, who))
+                self.refused[reason] += 1
+                self._cond.notify_all()
 
     def _rescan(self) -> None:
         assert self.curve_allow is not None
