@@ -304,6 +304,15 @@ async def test_close_from_another_task_ends_a_waiting_read_and_a_cancel_stays_a_
         reading.cancel()
         with pytest.raises(asyncio.CancelledError):
             await reading
+        # the usual shutdown, cancel and close at once: the cancel is not lost (before, the
+        # read returned empty without Task.cancelling(), Python 3.10, and a loop went on)
+        reading = asyncio.create_task(sub.read(1, timeout=30))
+        await asyncio.sleep(0)
+        reading.cancel()
+        sub.close()
+        with pytest.raises(asyncio.CancelledError):
+            await reading
+        sub = subscribe(pub.endpoint)
         async def iterate() -> list:
             return [f async for f in sub]
         iterating = asyncio.create_task(iterate())

@@ -360,6 +360,7 @@ class Subscription:
             self._asock.close(0)
             raise
         self._closed = False
+        self._waiting: asyncio.Future | None = None  # the poll a read awaits; close() ends it
 
     async def _fill(self, timeout: float | None) -> bool:
         core = self._core
@@ -376,12 +377,23 @@ class Subscription:
             wait = _poll_wait(deadline, core.retry_in())
             if wait is False:
                 return False
-            await self._poller.poll(wait)
-            if self._closed:  # closed while this task waited: its sockets are gone
-                raise StopAsyncIteration
+            await self._poll(wait)
             core.check_connection()
             core.retry_if_due()
         return True
+
+    async def _poll(self, wait: int | None) -> None:
+        """Wait for the sockets, or for ``close()``: it completes this wait itself, before
+        closing the sockets (whose poll zmq.asyncio would cancel), so a close from elsewhere
+        ends a read as closed, and a CancelledError that reaches the caller is always a real
+        cancellation of its task."""
+        self._waiting = waiting = self._poller.poll(wait)
+        try:
+            await waiting
+        finally:
+            self._waiting = None
+        if self._closed:  # closed while this task waited: its sockets are gone
+            raise StopAsyncIteration
 
     async def read(self, n: int = 1024, timeout: float | None = None) -> np.ndarray:
         """Wait for at least one frame and return 1..n (as the in-process ``Subscription``).
@@ -394,8 +406,8 @@ class Subscription:
             filled = await self._fill(timeout)
         except StopAsyncIteration:
             return np.empty(0, dtype=FRAME_DTYPE)
-        except (zmq.ZMQError, asyncio.CancelledError):
-            if self._closed_under_us():
+        except zmq.ZMQError:
+            if self._closed:  # closed under a socket call
                 return np.empty(0, dtype=FRAME_DTYPE)
             raise
         if not filled:
@@ -413,8 +425,8 @@ class Subscription:
             return rec
         try:
             await self._fill(None)
-        except (zmq.ZMQError, asyncio.CancelledError):
-            if self._closed_under_us():
+        except zmq.ZMQError:
+            if self._closed:  # closed under a socket call
                 raise StopAsyncIteration from None
             raise
         rec = self._core.next_frame()
@@ -422,19 +434,15 @@ class Subscription:
             raise StopAsyncIteration
         return rec
 
-    def _closed_under_us(self) -> bool:
-        """Whether what a waiting read raised came of ``close()`` from elsewhere (zmq.asyncio
-        cancels the poll of a closed socket), not of this task being cancelled."""
-        task = asyncio.current_task()
-        cancelling = getattr(task, "cancelling", None)  # Python >= 3.11
-        return self._closed and (cancelling is None or not cancelling())
-
     def stats(self) -> dict:
         return self._core.stats()
 
     def close(self) -> None:
         if not self._closed:
             self._closed = True
+            waiting = self._waiting
+            if waiting is not None and not waiting.done():
+                waiting.set_result([])  # a waiting read ends as closed, not cancelled
             self._core.close()
             self._amon.close(0)
             self._asock.close(0)
