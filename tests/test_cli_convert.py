@@ -125,8 +125,19 @@ def test_a_given_rate_is_recorded_for_an_input_that_states_none(tmp_path, captur
         assert (cap.rate_hz, cap.rate_origin) == (240.0, "recorded rate")
     with open_capture(plain) as cap:
         assert cap.rate_hz is None
-    # and it goes along through further conversions, MCAP and Parquet alike
+    # and it goes along through further conversions, MCAP and Parquet alike, and spaces the
+    # log times of an MCAP made from them at 1/240 s (not 60 Hz)
     for again in ("again.mcap", "again.parquet"):
         assert convert(str(given), str(tmp_path / again)).returncode == 0
         with open_capture(tmp_path / again) as cap:
             assert (cap.rate_hz, cap.rate_origin) == (240.0, "recorded rate"), again
+        if again.endswith(".parquet"):
+            assert convert(str(tmp_path / again), str(tmp_path / "back.mcap")).returncode == 0
+    for made in [given, tmp_path / "again.mcap", tmp_path / "back.mcap"] * (out == "take.mcap"):
+        from mcap.reader import make_reader
+
+        with open(made, "rb") as fh:
+            times = [m.log_time for _, _, m in make_reader(fh).iter_messages()
+                     if m.channel_id == 1][:50]
+        assert len(times) == 50, made  # the frames' channel (the capture's first)
+        assert set(np.diff(times).tolist()) <= {4_166_666, 4_166_667}, made

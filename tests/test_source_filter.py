@@ -203,6 +203,20 @@ def test_allow_from_mistakes_are_usage_errors(command: str, args: list[str],
     assert len(err.strip().splitlines()) == 1, err
 
 
+def test_publish_says_a_bad_allow_from_before_it_binds() -> None:
+    """The --bind port is taken: a bad --allow-from is still the error said (status 2), as
+    nothing was bound yet; before, the bind failed first (status 1)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        proc = start("publish", "--udp", "127.0.0.1:0", "--bind", f"tcp://127.0.0.1:{port}",
+                     "--allow-from", "10.0.0.0/40", "--frames", "1")
+        out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2, (out, err)
+    assert "'10.0.0.0/40' is not a network" in err and "cannot bind" not in err
+
+
 def test_record_keeps_only_the_allowed_senders_frames(tmp_path) -> None:
     """The filter reaches the recorder's receiver: another sender's frames (numbers 100-104)
     are not in the recording, the allowed one's (0-4) are, values intact."""
@@ -256,3 +270,9 @@ def test_a_source_heard_only_from_unlisted_senders_says_so() -> None:
     mixed.check({"receiver": {"frames": 0, "udp": {**udp, "datagrams": 75}}},
                 now=mixed.started + 3.5)
     assert "and 5 that did not decode" in mixed.said["nothing"]
+    many = Notices("listen", "udp://0.0.0.0:7012", wire_format="calc", after_s=3.0)
+    five = {f"10.1.0.{i}": 1 for i in range(5)}
+    many.check({"receiver": {"frames": 0, "udp": {**udp, "filtered_from": five,
+                                                  "filtered_other": 9}}},
+               now=many.started + 3.5)
+    assert "10.1.0.0, 10.1.0.1, 10.1.0.2 and 3 more;" in many.said["nothing"]

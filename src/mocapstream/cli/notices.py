@@ -59,7 +59,9 @@ class Notices:
             filtered = udp.get("filtered", 0) or 0
             datagrams = (udp.get("datagrams", 0) or 0) - filtered
             if filtered:  # the sender is there, but not the one --allow-from names
-                senders = ", ".join(list(udp.get("filtered_from") or {})[:3])
+                named = list(udp.get("filtered_from") or {})
+                more = len(named) - 3 + (1 if udp.get("filtered_other") else 0)
+                senders = ", ".join(named[:3]) + (f" and {more} more" if more > 0 else "")
                 allowed = ", ".join(udp.get("allow_from") or [])
                 undecoded = (f" and {datagrams} that did not decode (check --format and "
                              "--skeleton)") if datagrams else ""

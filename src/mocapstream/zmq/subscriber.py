@@ -236,9 +236,10 @@ class _Core:
         if self.refused > 1:
             return
         if kind == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
-            why = ("its CURVE key is not in the publisher's allow directory, or its address is "
-                   f"not allowed; it connects again 1 s later, then less often, up to every "
-                   f"{REFUSED_RETRY_MAX_S:g} s, so it gets in once allowed")
+            who = ("its CURVE key is not in the publisher's allow directory, or its address is "
+                   "not allowed" if self.curve else "its address is not allowed")
+            why = (f"{who}; it connects again {REFUSED_RETRY_S:g} s later, then less often, up "
+                   f"to every {REFUSED_RETRY_MAX_S:g} s, so it gets in once allowed")
         elif self.curve:
             why = ("the publisher's key is not the server key given, or the publisher has no "
                    "CURVE; libzmq tries again by itself")
