@@ -19,6 +19,17 @@ from .cli_helpers import free_port, start, wait_udp_bound
 from .receiver_helpers import assert_frames_equal, make_frames, packets
 
 
+def send_from(port: int, *senders: tuple[str, object]) -> None:
+    """Each (source address, frames) in turn: its Calc packets from a socket bound to that
+    address, to 127.0.0.1:port."""
+    for host, frames in senders:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind((host, 0))
+            for p in packets(frames):
+                s.sendto(p, ("127.0.0.1", port))
+
+
+
 def test_entries_are_addresses_networks_and_names() -> None:
     f = SourceFilter(["10.0.0.5, 10.0.1.0/24", "fd00::/64", "localhost"])
     assert f.entries == ["10.0.0.5", "10.0.1.0/24", "fd00::/64", "localhost"]
@@ -94,23 +105,8 @@ async def test_only_allowed_senders_reach_a_dual_stack_receiver(
     except OSError as exc:  # pragma: no cover - a host without IPv6
         pytest.skip(f"no dual-stack socket here ({exc})")
     try:
-        port = rx.bound_address[1]
-        others = []
-        for host in ("127.0.0.1", "127.0.0.3"):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind((host, 0))
-            others.append(s)
-        allowed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        allowed.bind(("127.0.0.2", 0))
-        try:
-            for p in packets(sent):
-                for s in others:
-                    s.sendto(p, ("127.0.0.1", port))
-            for p in packets(sent):
-                allowed.sendto(p, ("127.0.0.1", port))
-        finally:
-            for s in (*others, allowed):
-                s.close()
+        send_from(rx.bound_address[1], ("127.0.0.1", sent), ("127.0.0.3", sent),
+                  ("127.0.0.2", sent))
         await rx.wait_for_frames(6, timeout=5)
         udp = rx.stats()["receiver"]["udp"]
         assert_frames_equal(rx.latest(6), sent)
@@ -127,17 +123,7 @@ async def test_only_allowed_senders_reach_a_dual_stack_receiver(
 async def test_a_network_entry_takes_its_senders() -> None:
     sent = make_frames(4)
     async with Receiver(udp=("127.0.0.1", 0), sources=["127.0.0.0/30"]) as rx:
-        inside = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        outside = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        inside.bind(("127.0.0.2", 0))
-        outside.bind(("127.0.0.9", 0))
-        try:
-            for p in packets(sent):
-                outside.sendto(p, rx.bound_address)
-                inside.sendto(p, rx.bound_address)
-        finally:
-            inside.close()
-            outside.close()
+        send_from(rx.bound_address[1], ("127.0.0.9", sent), ("127.0.0.2", sent))
         await rx.wait_for_frames(4, timeout=5)
         assert rx.stats()["receiver"]["frames"] == 4
         assert rx.stats()["receiver"]["udp"]["filtered_from"] == {"127.0.0.9": 4}
@@ -158,18 +144,8 @@ def test_listen_allow_from_drops_and_reports_unlisted_senders(host: str) -> None
                  "--json", "--frames", "5", "--interval", "0.2")
     try:
         wait_udp_bound(port, proc)
-        other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        allowed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        allowed.bind(("127.0.0.2", 0))
-        try:
-            frames = make_frames(5)
-            for p in packets(frames):
-                other.sendto(p, ("127.0.0.1", port))
-            for p in packets(frames):
-                allowed.sendto(p, ("127.0.0.1", port))
-        finally:
-            other.close()
-            allowed.close()
+        frames = make_frames(5)
+        send_from(port, ("127.0.0.1", frames), ("127.0.0.2", frames))
         out, err = proc.communicate(timeout=30)
     finally:
         proc.kill()
@@ -230,18 +206,7 @@ def test_record_keeps_only_the_allowed_senders_frames(tmp_path) -> None:
     try:
         wait_udp_bound(port, proc)
         mine, theirs = make_frames(5), make_frames(5, start=100)
-        other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        allowed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        other.bind(("127.0.0.7", 0))
-        allowed.bind(("127.0.0.1", 0))
-        try:
-            for p in packets(theirs):
-                other.sendto(p, ("127.0.0.1", port))
-            for p in packets(mine):
-                allowed.sendto(p, ("127.0.0.1", port))
-        finally:
-            other.close()
-            allowed.close()
+        send_from(port, ("127.0.0.7", theirs), ("127.0.0.1", mine))
         _, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
