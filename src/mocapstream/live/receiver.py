@@ -206,8 +206,7 @@ class Receiver:
         self._udp_opts = {
             "rcvbuf": rcvbuf,
             # parsed (and names resolved) here: a bad entry is a ValueError before any socket
-            "sources": sources if sources is None or isinstance(sources, SourceFilter)
-            else SourceFilter(sources),
+            "sources": SourceFilter.of(sources),
             "multicast_interface": multicast_interface,
             "reuse_port": reuse_port,
             "max_batch": max_batch,

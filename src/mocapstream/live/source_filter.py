@@ -67,13 +67,12 @@ def parse_entries(entries: Iterable[str]) -> tuple[list[IPNetwork], list[str]]:
                     net = ipaddress.ip_network(text.strip("[]"), strict=False)
                 except ValueError as exc:
                     raise ValueError(f"allow-from: {text!r} is not a network ({exc})") from None
-                base = _mapped_base(text.strip("[]").split("/", 1)[0])
-                mapped = getattr(net.network_address, "ipv4_mapped", None) or base
+                mapped = _mapped_base(text.strip("[]").split("/", 1)[0])
                 if mapped is not None:  # ::ffff:10.0.0.0/120 is 10.0.0.0/24
                     if net.prefixlen < 96:
                         raise ValueError(f"allow-from: {text!r} reaches beyond the IPv4-mapped "
                                          "addresses (::ffff:0:0/96): give an IPv4 network")
-                    net = ipaddress.ip_network(f"{mapped}/{net.prefixlen - 96}")
+                    net = ipaddress.ip_network(f"{mapped}/{net.prefixlen - 96}", strict=False)
                 networks.append(net)
                 continue
             ip = _normal(text.strip("[]"))
@@ -111,6 +110,11 @@ class SourceFilter:
         self.refused_from: dict[str, int] = {}
         #: refused datagrams from further addresses
         self.refused_other = 0
+
+    @classmethod
+    def of(cls, sources: SourceFilter | Iterable[str] | None) -> SourceFilter | None:
+        """``sources`` as a filter: None stays None, a filter stays itself."""
+        return sources if sources is None or isinstance(sources, cls) else cls(sources)
 
     def allows(self, address: str) -> bool:
         verdict = self._verdicts.get(address)

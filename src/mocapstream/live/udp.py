@@ -201,9 +201,7 @@ class UdpTransport:
         self.host, self.port = host, int(port)
         self._intake: Intake | None = intake
         self._rcvbuf = rcvbuf
-        if sources is not None and not isinstance(sources, SourceFilter):
-            sources = SourceFilter(sources)
-        self._filter: SourceFilter | None = sources
+        self._filter = SourceFilter.of(sources)
         self._multicast_interface = multicast_interface
         self._reuse_port = reuse_port
         self._max_batch = int(max_batch)

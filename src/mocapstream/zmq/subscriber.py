@@ -211,6 +211,9 @@ class _Core:
                 self.url,
                 self.max_message_bytes,
             )
+        self._connect_again()
+
+    def _connect_again(self) -> None:
         with contextlib.suppress(zmq.ZMQError):  # the endpoint may be gone already
             self.sock.disconnect(self.url)
         self.sock.connect(self.url)
@@ -226,9 +229,7 @@ class _Core:
             return
         self._retry_at = None
         self.refused_retries += 1
-        with contextlib.suppress(zmq.ZMQError):  # the endpoint may be gone already
-            self.sock.disconnect(self.url)
-        self.sock.connect(self.url)
+        self._connect_again()
 
     def _count_refusal(self, kind: int) -> None:
         self.refused += 1
