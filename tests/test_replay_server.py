@@ -329,7 +329,8 @@ async def test_tcp_server_reads_and_drops_client_input_and_notices_a_close():
     # the server now parses what it reads (remote commands): a frame it sends after the
     # client's close may be answered by a reset before the server reads the end of stream
     assert c["closed"] in ("the client closed the connection",
-                           "receive failed: Connection reset by peer")
+                           "receive failed: Connection reset by peer",
+                           "send failed: Connection reset by peer")  # the reset, met sending
     # its length (20) is one more than its JSON (19): each frame is refused for its trailer,
     # the last one waits for a byte that never comes
     assert c["commands"]["errors"] == {"command-bad-trailer": 500 * 20 - 1}
